@@ -1,0 +1,828 @@
+"""Goal relabelling for offline goal-conditioned RL: hindsight and negative goal samplers.
+
+The strategies follow the papers this package implements:
+
+* MBOLD (Tian et al., ICLR 2021, https://arxiv.org/abs/2012.15373): half of each batch takes
+  the state ``Delta ~ Geometric(p=0.3)`` steps ahead in the same episode ("positives", offset
+  at least 1, clamped to the episode end), half takes a state of *another* episode whose
+  proprioceptive part is a nearest neighbour of the current one ("negatives").
+* GOPlan (Wang et al., 2023) and WGCSL: goals are achieved goals drawn uniformly from the future
+  of the same episode, with relabelling probability 1.
+* HER (Andrychowicz et al., 2017): future / final / episode / random.
+
+TorchRL's :class:`~torchrl.data.HERReplayBuffer` covers HER's four strategies but cannot express
+what the papers above need, so :class:`GoalRelabelReplayBuffer` extends TorchRL's
+:class:`~torchrl.data.TensorDictReplayBuffer` instead of subclassing it:
+
+* its ``"future"`` offset is uniform and may be 0 (the goal can be the current state), and
+  there is no geometric offset;
+* one strategy per buffer: no mixing of several strategies within a batch, and no negatives;
+* the goal is read from the current state of the goal transition, so the episode's final
+  state (``("next", achieved_goal)`` of the last transition) can never be a goal;
+* episode bounds come from a ``searchsorted`` per batch and the relabelling runs *after* the
+  buffer's transforms; only 1-d storages are supported.
+
+Here, episode bounds are precomputed per stored transition (one gather per batch), states are
+numbered so that ``s_{t+1}`` is ``("next", key)`` at transition ``t``, several strategies share
+a batch with fixed fractions, and multi-dimensional storages (e.g. ``[num_envs, time]``) are
+read through a flat view.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import RandomSampler, Sampler
+
+from torchrl_goalplan.data.knn import cross_episode_neighbors
+
+__all__ = [
+    "EpisodeBounds",
+    "GoalStrategy",
+    "FutureGeometricGoals",
+    "FutureUniformGoals",
+    "FinalGoals",
+    "EpisodeGoals",
+    "RandomGoals",
+    "ProprioNeighborGoals",
+    "ThresholdSuccess",
+    "ExactMatchSuccess",
+    "GoalRelabeler",
+    "GoalRelabelReplayBuffer",
+]
+
+
+def _next(key: NestedKey) -> tuple:
+    return ("next", *key) if isinstance(key, tuple) else ("next", key)
+
+
+@dataclass
+class EpisodeBounds:
+    """First and last flat transition index of the episode of every stored transition.
+
+    Attributes:
+        start: ``(N,)`` int64, index of the first transition of each row's episode.
+        end: ``(N,)`` int64, index of the last transition of each row's episode.
+        episode: ``(N,)`` int64, an episode id per row (consecutive runs get distinct ids).
+    """
+
+    start: torch.Tensor
+    end: torch.Tensor
+    episode: torch.Tensor
+
+    @classmethod
+    def from_data(
+        cls,
+        data: TensorDictBase,
+        *,
+        episode_key: NestedKey | None = "episode",
+        end_key: NestedKey = ("next", "done"),
+        row_length: int | None = None,
+        cursor: int | None = None,
+    ) -> EpisodeBounds:
+        """Computes the bounds from a flat TensorDict of transitions stored episode by episode.
+
+        Episodes are the maximal runs of equal ``episode_key`` values when that key is present,
+        else the runs closed by ``end_key`` (``done``; ``terminated`` and ``truncated`` beside
+        it count too). ``row_length`` adds a boundary every ``row_length`` rows (the rows of a
+        multi-dimensional storage), ``cursor`` one before a circular buffer's write position.
+
+        Args:
+            data: TensorDict with batch size ``[N]``.
+
+        Keyword Args:
+            episode_key: key of the episode index, or ``None`` to use ``end_key`` only.
+            end_key: key of the done flag.
+            row_length: length of the storage's last dimension, when flattened.
+            cursor: write cursor of a full circular storage.
+
+        Returns:
+            The bounds, on ``data``'s device.
+
+        Raises:
+            KeyError: when neither ``episode_key`` nor an end flag is in ``data``.
+        """
+        n = data.shape[0]
+        device = data.device if data.device is not None else torch.device("cpu")
+        last = torch.zeros(n, dtype=torch.bool, device=device)
+        ep = data.get(episode_key, None) if episode_key is not None else None
+        if ep is not None:
+            ep = ep.reshape(n)
+            last[:-1] = ep[1:] != ep[:-1]
+        else:
+            prefix = end_key[:-1] if isinstance(end_key, tuple) else ()
+            flags = [data.get(end_key, None)] + [
+                data.get((*prefix, name), None) for name in ("terminated", "truncated")
+            ]
+            flags = [f.reshape(n).bool() for f in flags if f is not None]
+            if not flags:
+                raise KeyError(
+                    f"Cannot find episode boundaries: neither {episode_key!r} nor {end_key!r} "
+                    f"(or terminated/truncated beside it) is in the data; keys are "
+                    f"{sorted(map(str, data.keys(True, True)))}."
+                )
+            for f in flags:
+                last |= f
+        if row_length is not None:
+            last[row_length - 1 :: row_length] = True
+        if cursor is not None and 0 < cursor < n:
+            last[cursor - 1] = True
+        last[-1] = True
+        run = torch.cat([last.new_zeros(1, dtype=torch.long), last[:-1].long().cumsum(0)])
+        ends = last.nonzero().squeeze(-1)
+        starts = torch.cat([ends.new_zeros(1), ends[:-1] + 1])
+        return cls(start=starts[run], end=ends[run], episode=run)
+
+
+class GoalStrategy:
+    """Base class of goal strategies.
+
+    A strategy maps a batch of transition indices ``idx`` to goal *states*, given as a flat
+    transition index ``j`` and a flag ``from_next``: the goal is the state ``("next", key)`` of
+    transition ``j`` when the flag is set, else the state ``key`` of transition ``j``. Subclasses
+    implement :meth:`sample`; everything is vectorised over the batch.
+    """
+
+    #: the goal lies in the same episode as the transition (hindsight); ``False`` for negatives
+    same_episode: bool = True
+
+    def prepare(self, data: TensorDictBase, bounds: EpisodeBounds) -> None:  # noqa: B027
+        """Precomputes whatever the strategy needs from the stored data (called on change)."""
+
+    def sample(
+        self,
+        idx: torch.Tensor,
+        bounds: EpisodeBounds,
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Returns ``(j, from_next)`` for the flat transition indices ``idx``."""
+        raise NotImplementedError
+
+
+def _check_p(p: float) -> float:
+    if not 0.0 < p <= 1.0:
+        raise ValueError(f"The geometric parameter p must be in (0, 1], got {p}.")
+    return float(p)
+
+
+class FutureGeometricGoals(GoalStrategy):
+    """The state ``Delta`` steps ahead, ``Delta ~ Geometric(p)`` on ``{1, 2, ...}`` (MBOLD).
+
+    ``P(Delta = k) = (1 - p)^(k - 1) p``; offsets past the episode end are clamped to its final
+    state ``s_T``, as in MBOLD's code. MBOLD uses ``p = 0.3``.
+
+    Args:
+        p: success probability of the geometric distribution, in ``(0, 1]``.
+
+    Example:
+        >>> import torch
+        >>> bounds = EpisodeBounds(torch.zeros(10, dtype=torch.long),
+        ...     torch.full((10,), 9), torch.zeros(10, dtype=torch.long))
+        >>> j, from_next = FutureGeometricGoals(0.3).sample(torch.arange(10), bounds)
+        >>> bool((j >= torch.arange(10)).all() and (j <= 9).all() and from_next.all())
+        True
+    """
+
+    def __init__(self, p: float = 0.3) -> None:
+        self.p = _check_p(p)
+
+    def sample(self, idx, bounds, generator=None):  # noqa: D102
+        u = torch.rand(idx.shape, device=idx.device, generator=generator)
+        if self.p == 1.0:
+            delta = torch.ones_like(idx)
+        else:
+            # inverse CDF of Geometric(p) on {1, 2, ...}
+            delta = (torch.log1p(-u) / math.log1p(-self.p)).floor().long() + 1
+        # s_{t+delta} is ("next", key) at transition t + delta - 1, at most the episode's last
+        j = torch.minimum(idx + delta - 1, bounds.end[idx])
+        return j, torch.ones_like(idx, dtype=torch.bool)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(p={self.p})"
+
+
+class FutureUniformGoals(GoalStrategy):
+    """A state drawn uniformly from ``s_{t+1} ... s_T`` of the same episode (GOPlan, WGCSL).
+
+    Example:
+        >>> import torch
+        >>> bounds = EpisodeBounds(torch.zeros(5, dtype=torch.long),
+        ...     torch.full((5,), 4), torch.zeros(5, dtype=torch.long))
+        >>> j, _ = FutureUniformGoals().sample(torch.tensor([4, 4]), bounds)
+        >>> j.tolist()
+        [4, 4]
+    """
+
+    def sample(self, idx, bounds, generator=None):  # noqa: D102
+        span = bounds.end[idx] - idx + 1  # number of future states
+        u = torch.rand(idx.shape, device=idx.device, generator=generator)
+        j = idx + (u * span).long().clamp_max(span - 1)
+        return j, torch.ones_like(idx, dtype=torch.bool)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+
+class FinalGoals(GoalStrategy):
+    """The episode's final state ``s_T``."""
+
+    def sample(self, idx, bounds, generator=None):  # noqa: D102
+        return bounds.end[idx], torch.ones_like(idx, dtype=torch.bool)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+
+class EpisodeGoals(GoalStrategy):
+    """A state drawn uniformly from the whole episode, ``s_0 ... s_T`` (HER's "episode")."""
+
+    def sample(self, idx, bounds, generator=None):  # noqa: D102
+        start = bounds.start[idx]
+        span = bounds.end[idx] - start + 2  # T + 1 states
+        u = torch.rand(idx.shape, device=idx.device, generator=generator)
+        k = (u * span).long().clamp_max(span - 1)  # state index s_k inside the episode
+        from_next = k > 0
+        return start + (k - 1).clamp_min(0), from_next
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+
+class RandomGoals(GoalStrategy):
+    """A state drawn uniformly from the whole dataset (any episode)."""
+
+    same_episode = False
+
+    def sample(self, idx, bounds, generator=None):  # noqa: D102
+        n = bounds.start.shape[0]
+        j = torch.randint(n, idx.shape, device=idx.device, generator=generator)
+        return j, torch.zeros_like(idx, dtype=torch.bool)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+
+class ProprioNeighborGoals(GoalStrategy):
+    """Negative goals: a state of another episode whose proprio key is nearest (MBOLD).
+
+    The neighbour table (``num_neighbors`` nearest rows of other episodes for every stored
+    row, the row's own episode excluded, so never the state itself) is built once per change
+    of the stored data with :func:`~torchrl_goalplan.data.knn.cross_episode_neighbors`: exact
+    chunked search in torch, or FAISS ``IndexIVFFlat`` for large datasets (MBOLD's choice; its
+    code takes the 2nd nearest neighbour to skip the state itself, which ``num_neighbors=1``
+    with own-episode exclusion matches). A sample picks one of the ``num_neighbors`` uniformly.
+
+    Args:
+        num_neighbors: size of the neighbour set sampled from.
+
+    Keyword Args:
+        key: the key matched on; only the robot's actuated state, never objects.
+        backend: ``"auto"``, ``"torch"`` or ``"faiss"``.
+        **search_kwargs: forwarded to :func:`cross_episode_neighbors`.
+    """
+
+    same_episode = False
+
+    def __init__(
+        self,
+        num_neighbors: int = 1,
+        *,
+        key: NestedKey = "proprio",
+        backend: Literal["auto", "torch", "faiss"] = "auto",
+        **search_kwargs: Any,
+    ) -> None:
+        if num_neighbors < 1:
+            raise ValueError(f"num_neighbors must be >= 1, got {num_neighbors}.")
+        self.num_neighbors = num_neighbors
+        self.key = key
+        self.backend = backend
+        self.search_kwargs = search_kwargs
+        self.neighbors: torch.Tensor | None = None
+
+    def prepare(self, data, bounds):  # noqa: D102
+        keys = data.get(self.key, None)
+        if keys is None:
+            raise KeyError(
+                f"Negative goals match on {self.key!r}, which is not in the data; keys are "
+                f"{sorted(map(str, data.keys(True, True)))}."
+            )
+        keys = keys.reshape(keys.shape[0], -1)
+        self.neighbors, _ = cross_episode_neighbors(
+            keys, bounds.episode, self.num_neighbors, backend=self.backend, **self.search_kwargs
+        )
+
+    def sample(self, idx, bounds, generator=None):  # noqa: D102
+        if self.neighbors is None:
+            raise RuntimeError("ProprioNeighborGoals.prepare must run before sample.")
+        if self.num_neighbors == 1:
+            j = self.neighbors[idx, 0]
+        else:
+            col = torch.randint(
+                self.num_neighbors, idx.shape, device=idx.device, generator=generator
+            )
+            j = self.neighbors[idx, col]
+        return j, torch.zeros_like(idx, dtype=torch.bool)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(num_neighbors={self.num_neighbors}, key={self.key!r})"
+
+
+class ThresholdSuccess:
+    """Goal reached when ``||achieved - goal|| <= threshold`` (the default success test).
+
+    Args:
+        threshold: distance below which the goal counts as reached (e.g. 0.05 m).
+
+    Keyword Args:
+        achieved_key: key of the achieved goal after the step.
+        goal_key: key of the (relabelled) desired goal.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"desired_goal": torch.zeros(2, 3),
+        ...     "next": {"achieved_goal": torch.tensor([[0.0, 0.0, 0.04], [0.1, 0.0, 0.0]])}}, [2])
+        >>> ThresholdSuccess(0.05)(td).squeeze(-1).tolist()
+        [True, False]
+    """
+
+    def __init__(
+        self,
+        threshold: float = 0.05,
+        *,
+        achieved_key: NestedKey = ("next", "achieved_goal"),
+        goal_key: NestedKey = "desired_goal",
+    ) -> None:
+        if not threshold >= 0:
+            raise ValueError(f"threshold must be >= 0, got {threshold}.")
+        self.threshold = threshold
+        self.achieved_key = achieved_key
+        self.goal_key = goal_key
+
+    def __call__(self, td: TensorDictBase) -> torch.Tensor:
+        """Returns a bool tensor of shape ``(*batch, 1)``."""
+        diff = td.get(self.achieved_key) - td.get(self.goal_key)
+        return (diff.flatten(td.ndim).norm(dim=-1, keepdim=True)) <= self.threshold
+
+
+class ExactMatchSuccess:
+    """Goal reached when the next state equals the goal exactly (for image goals, say).
+
+    Keyword Args:
+        achieved_key: key compared, e.g. ``("next", "pixels")``.
+        goal_key: key of the goal, e.g. ``"goal_pixels"``.
+    """
+
+    def __init__(
+        self,
+        *,
+        achieved_key: NestedKey = ("next", "achieved_goal"),
+        goal_key: NestedKey = "desired_goal",
+    ) -> None:
+        self.achieved_key = achieved_key
+        self.goal_key = goal_key
+
+    def __call__(self, td: TensorDictBase) -> torch.Tensor:
+        """Returns a bool tensor of shape ``(*batch, 1)``."""
+        eq = td.get(self.achieved_key) == td.get(self.goal_key)
+        return eq.flatten(td.ndim).all(-1, keepdim=True)
+
+
+def _normalise_strategies(
+    strategies: Mapping[GoalStrategy, float] | Sequence[tuple[GoalStrategy, float]],
+) -> list[tuple[GoalStrategy, float]]:
+    items = list(strategies.items()) if isinstance(strategies, Mapping) else list(strategies)
+    if not items:
+        raise ValueError("At least one goal strategy is needed.")
+    out = []
+    for item in items:
+        if not (isinstance(item, tuple) and len(item) == 2):
+            raise TypeError(f"Strategies are (GoalStrategy, fraction) pairs, got {item!r}.")
+        strategy, frac = item
+        if not isinstance(strategy, GoalStrategy):
+            raise TypeError(f"{strategy!r} is not a GoalStrategy.")
+        if not 0.0 <= float(frac) <= 1.0:
+            raise ValueError(f"Fraction of {strategy!r} must be in [0, 1], got {frac}.")
+        out.append((strategy, float(frac)))
+    total = sum(f for _, f in out)
+    if total > 1.0 + 1e-6:
+        raise ValueError(f"Strategy fractions sum to {total} > 1.")
+    return out
+
+
+def _split_counts(fracs: Sequence[float], batch: int) -> list[int]:
+    """Per-strategy counts that sum to ``round(sum(fracs) * batch)`` (largest remainder)."""
+    raw = [f * batch for f in fracs]
+    counts = [math.floor(r + 1e-9) for r in raw]
+    missing = round(sum(raw)) - sum(counts)
+    order = sorted(range(len(raw)), key=lambda i: counts[i] - raw[i])
+    for i in order[:missing]:
+        counts[i] += 1
+    return counts
+
+
+class GoalRelabeler:
+    """Relabels the goals of a batch of transitions, vectorised, with mixed strategies.
+
+    The batch is split into consecutive slices, one per strategy, of sizes
+    ``round(fraction * batch)`` (largest remainder, so the fractions hold exactly per batch);
+    what the fractions leave keeps its stored goal. For each relabelled transition, every
+    ``goal_keys`` pair ``dest <- src`` writes the goal state's ``src`` into ``dest`` (and into
+    ``("next", dest)`` if present), then success, reward and done are recomputed:
+
+    * ``("next", "success") = success_fn(batch)`` (bool, ``(*B, 1)``);
+    * ``("next", "reward") = reward_fn(batch)``, by default ``success`` as float (0/1);
+    * with ``terminate_on_success``, ``("next", "terminated") = success`` (the goal-reaching
+      MDP of MBOLD) and ``("next", "done") = terminated | truncated``.
+
+    Diagnostics go into ``"goal_info"``: ``"strategy"`` (index into ``strategies``, ``-1`` for
+    kept goals), ``"index"`` (flat index of the goal's transition), ``"from_next"`` and
+    ``"offset"`` (steps from ``s_t`` to the goal for same-episode goals, ``-1`` otherwise;
+    the regression target of temporal-distance baselines).
+
+    Args:
+        strategies: ``{strategy: fraction}`` or a sequence of such pairs.
+
+    Keyword Args:
+        goal_keys: ``{dest: src}``; default ``{"desired_goal": "achieved_goal"}``. For image
+            goals add ``"goal_pixels": "pixels"``.
+        success_fn: callable on the relabelled batch returning bool ``(*B, 1)``. Default:
+            :class:`ThresholdSuccess` (0.05) on ``("next", "achieved_goal")`` vs
+            ``"desired_goal"``.
+        reward_fn: callable on the batch (with ``("next", "success")`` set) returning the
+            reward ``(*B, 1)``; default ``success.float()``.
+        terminate_on_success: make reaching the relabelled goal terminal.
+        episode_key: episode id key (``None``: use ``end_key``).
+        end_key: done key used when ``episode_key`` is absent.
+        pack: keep a packed copy of the stored transitions (one ``(N, F)`` tensor per dtype) so
+            that :meth:`gather` reads a batch with one ``index_select`` per dtype instead of
+            one per key (about 10x faster for 1M transitions of ~20 keys; it doubles the
+            memory of the data). ``None`` (default) packs in-memory data up to 4 GiB and never
+            memory-mapped data.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> n = 20
+        >>> data = TensorDict({
+        ...     "achieved_goal": torch.arange(n, dtype=torch.float32)[:, None],
+        ...     "desired_goal": torch.zeros(n, 1), "episode": torch.arange(n) // 10,
+        ...     "next": {"achieved_goal": torch.arange(1, n + 1, dtype=torch.float32)[:, None],
+        ...              "reward": torch.zeros(n, 1), "done": torch.zeros(n, 1, dtype=torch.bool)},
+        ... }, [n])
+        >>> relabeler = GoalRelabeler({FutureGeometricGoals(0.3): 1.0},
+        ...     success_fn=ThresholdSuccess(0.5))
+        >>> idx = torch.arange(n)
+        >>> out = relabeler(data, idx)
+        >>> bool((out["desired_goal"] > out["achieved_goal"]).all())
+        True
+    """
+
+    def __init__(
+        self,
+        strategies: Mapping[GoalStrategy, float] | Sequence[tuple[GoalStrategy, float]],
+        *,
+        goal_keys: Mapping[NestedKey, NestedKey] | None = None,
+        success_fn: Callable[[TensorDictBase], torch.Tensor] | None = None,
+        reward_fn: Callable[[TensorDictBase], torch.Tensor] | None = None,
+        terminate_on_success: bool = False,
+        episode_key: NestedKey | None = "episode",
+        end_key: NestedKey = ("next", "done"),
+        pack: bool | None = None,
+    ) -> None:
+        self.strategies = _normalise_strategies(strategies)
+        self.pack = pack
+        self._packs: dict[torch.dtype, torch.Tensor] = {}
+        self._layout: list[tuple[NestedKey, torch.dtype, int, int, torch.Size]] = []
+        self.goal_keys = (
+            dict(goal_keys) if goal_keys is not None else {"desired_goal": "achieved_goal"}
+        )
+        if not self.goal_keys:
+            raise ValueError("goal_keys must name at least one (dest, src) pair.")
+        self.success_fn = success_fn if success_fn is not None else ThresholdSuccess(0.05)
+        self.reward_fn = reward_fn
+        self.terminate_on_success = terminate_on_success
+        self.episode_key = episode_key
+        self.end_key = end_key
+        self.bounds: EpisodeBounds | None = None
+        self._cache_key: tuple | None = None
+
+    # -- preparation -------------------------------------------------------------------------
+    def prepare(
+        self,
+        data: TensorDictBase,
+        *,
+        cache_key: tuple | None = None,
+        row_length: int | None = None,
+        cursor: int | None = None,
+    ) -> None:
+        """Computes episode bounds and strategy tables for ``data`` (flat, ``[N]``).
+
+        Skipped when ``cache_key`` equals the one of the previous call. Raises clear errors
+        when keys are missing or the data is empty.
+        """
+        if cache_key is not None and cache_key == self._cache_key:
+            return
+        if data.ndim != 1:
+            raise ValueError(f"GoalRelabeler needs flat data of batch size [N], got {data.shape}.")
+        if data.shape[0] == 0:
+            raise ValueError("Cannot relabel goals from an empty dataset.")
+        missing = [
+            (role, key)
+            for dest, src in self.goal_keys.items()
+            for role, key in (("goal source", src), ("goal source (next)", _next(src)))
+            if key not in data.keys(True, True)
+        ]
+        if missing:
+            raise KeyError(
+                "Goal relabelling needs these keys, absent from the data: "
+                + ", ".join(f"{role} {key!r}" for role, key in missing)
+                + f". Present keys: {sorted(map(str, data.keys(True, True)))}."
+            )
+        self.bounds = EpisodeBounds.from_data(
+            data,
+            episode_key=self.episode_key,
+            end_key=self.end_key,
+            row_length=row_length,
+            cursor=cursor,
+        )
+        for strategy, _ in self.strategies:
+            strategy.prepare(data, self.bounds)
+        self._build_packs(data)
+        self._cache_key = cache_key
+
+    def _build_packs(self, data: TensorDictBase) -> None:
+        leaves = [
+            (key, data.get(key))
+            for key in data.keys(
+                True, True, is_leaf=lambda cls: not issubclass(cls, TensorDictBase)
+            )
+        ]
+        nbytes = sum(v.numel() * v.element_size() for _, v in leaves)
+        pack = self.pack
+        if pack is None:
+            memmap = bool(getattr(data, "is_memmap", lambda: False)())
+            pack = not memmap and nbytes <= 4 * 2**30
+        self._packs, self._layout = {}, []
+        if not pack:
+            return
+        n = data.shape[0]
+        groups: dict[torch.dtype, list[torch.Tensor]] = {}
+        for key, value in leaves:
+            cols = groups.setdefault(value.dtype, [])
+            start = sum(c.shape[1] for c in cols)
+            flat = value.reshape(n, -1)
+            cols.append(flat)
+            self._layout.append((key, value.dtype, start, start + flat.shape[1], value.shape[1:]))
+        self._packs = {dtype: torch.cat(cols, 1) for dtype, cols in groups.items()}
+
+    def gather(self, data: TensorDictBase, index: torch.Tensor) -> TensorDictBase:
+        """Returns ``data[index]`` (a new TensorDict), from the packed copy when there is one.
+
+        Args:
+            data: the flat ``[N]`` TensorDict passed to :meth:`prepare`.
+            index: ``(B,)`` int64 flat indices.
+        """
+        if not self._packs:
+            return data[index]
+        rows = {dtype: pack.index_select(0, index) for dtype, pack in self._packs.items()}
+        out = TensorDict(batch_size=index.shape, device=data.device)
+        for key, dtype, start, stop, shape in self._layout:
+            out.set(
+                key,
+                rows[dtype][:, start:stop].unflatten(1, shape) if shape else rows[dtype][:, start],
+            )
+        return out
+
+    # -- relabelling -------------------------------------------------------------------------
+    def __call__(
+        self,
+        data: TensorDictBase,
+        index: torch.Tensor,
+        batch: TensorDictBase | None = None,
+        *,
+        generator: torch.Generator | None = None,
+    ) -> TensorDictBase:
+        """Relabels ``batch = data[index]`` (gathered here when not given) in place.
+
+        Args:
+            data: flat ``[N]`` TensorDict of stored transitions (read-only here).
+            index: ``(B,)`` int64 flat indices of the batch's transitions in ``data``.
+            batch: ``data[index]``, if already gathered.
+
+        Keyword Args:
+            generator: random generator for reproducible sampling.
+
+        Returns:
+            The relabelled batch.
+        """
+        if self.bounds is None or self.bounds.start.shape[0] != data.shape[0]:
+            self.prepare(data)
+        bounds = self.bounds
+        if batch is None:
+            batch = self.gather(data, index)
+        b = index.shape[0]
+        counts = _split_counts([f for _, f in self.strategies], b)
+        n_rel = sum(counts)
+        device = index.device
+        strategy_id = torch.full((b,), -1, dtype=torch.long, device=device)
+        goal_idx = torch.full_like(index, -1)
+        from_next = torch.zeros(b, dtype=torch.bool, device=device)
+        same_ep = torch.zeros(b, dtype=torch.bool, device=device)
+        start = 0
+        for sid, ((strategy, _), c) in enumerate(zip(self.strategies, counts, strict=True)):
+            if c == 0:
+                continue
+            sl = slice(start, start + c)
+            j, nxt = strategy.sample(index[sl], bounds, generator)
+            goal_idx[sl] = j
+            from_next[sl] = nxt
+            strategy_id[sl] = sid
+            same_ep[sl] = strategy.same_episode
+            start += c
+        rel = slice(0, n_rel)
+        gi, fn = goal_idx[rel], from_next[rel]
+        for dest, src in self.goal_keys.items():
+            cur = data.get(src)[gi]
+            nxt = data.get(_next(src))[gi]
+            goal = torch.where(fn.view(-1, *([1] * (cur.ndim - 1))), nxt, cur)
+            self._write(batch, dest, goal, rel)
+            if _next(dest) in batch.keys(True, True):
+                self._write(batch, _next(dest), goal, rel)
+        offset = torch.where(same_ep, goal_idx + from_next.long() - index, -1)
+        batch.set(
+            "goal_info",
+            TensorDict(
+                {
+                    "strategy": strategy_id,
+                    "index": goal_idx,
+                    "from_next": from_next,
+                    "offset": offset,
+                },
+                batch_size=batch.batch_size,
+                device=batch.device,
+            ),
+        )
+        self._recompute(batch, rel)
+        return batch
+
+    @staticmethod
+    def _write(batch: TensorDictBase, key: NestedKey, value: torch.Tensor, rel: slice) -> None:
+        old = batch.get(key, None)
+        if old is None:
+            full = value.new_zeros((batch.shape[0], *value.shape[1:]))
+            full[rel] = value
+            batch.set(key, full)
+        else:
+            old[rel] = value.to(old.dtype)
+
+    def _recompute(self, batch: TensorDictBase, rel: slice) -> None:
+        b = batch.shape[0]
+        if rel.stop == 0:
+            return
+        # success on the whole batch (cheaper than slicing a TensorDict), kept for ``rel`` only
+        success = self.success_fn(batch).reshape(b, 1).bool()
+        self._write(batch, ("next", "success"), success[rel], rel)
+        if self.reward_fn is None:
+            reward = success[rel].float()
+        else:
+            reward = self.reward_fn(batch).reshape(b, 1)[rel]
+        self._write(batch, ("next", "reward"), reward, rel)
+        if self.terminate_on_success:
+            self._write(batch, ("next", "terminated"), success[rel], rel)
+            trunc = batch.get(("next", "truncated"), None)
+            done = success[rel] if trunc is None else success[rel] | trunc[rel].bool()
+            self._write(batch, ("next", "done"), done, rel)
+
+
+class GoalRelabelReplayBuffer(TensorDictReplayBuffer):
+    """A TorchRL replay buffer that relabels goals at sample time with mixed strategies.
+
+    It is a :class:`~torchrl.data.TensorDictReplayBuffer` (any storage, sampler, writer and
+    transform; ``extend``, ``sample``, ``state_dict`` as usual) whose sampled batches pass through
+    a :class:`GoalRelabeler` *before* the buffer's transforms. Episodes must be stored
+    contiguously (as :func:`~torchrl_goalplan.data.load_lerobot_dataset` and TorchRL's
+    collectors do); the bounds and strategy tables (e.g. the negative-goal neighbours) are
+    recomputed only when the storage changes. Multi-dimensional storages (``ndim > 1``) are read
+    through a flat view whose rows are separate episodes. Why not
+    :class:`~torchrl.data.HERReplayBuffer`: see this module's docstring.
+
+    Args:
+        strategies: ``{strategy: fraction}``; see :class:`GoalRelabeler`.
+
+    Keyword Args:
+        goal_keys, success_fn, reward_fn, terminate_on_success, episode_key, end_key, pack:
+            see :class:`GoalRelabeler`.
+        sampler: the transition sampler; default :class:`~torchrl.data.RandomSampler`.
+        **kwargs: forwarded to :class:`~torchrl.data.TensorDictReplayBuffer` (``storage``,
+            ``batch_size``, ``transform``, ...).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import LazyTensorStorage
+        >>> n = 100
+        >>> data = TensorDict({
+        ...     "observation": torch.randn(n, 4), "proprio": torch.randn(n, 2),
+        ...     "achieved_goal": torch.randn(n, 3), "desired_goal": torch.zeros(n, 3),
+        ...     "action": torch.randn(n, 2), "episode": torch.arange(n) // 10,
+        ...     "next": {"achieved_goal": torch.randn(n, 3), "observation": torch.randn(n, 4),
+        ...              "reward": torch.zeros(n, 1), "done": torch.zeros(n, 1, dtype=torch.bool)},
+        ... }, [n])
+        >>> rb = GoalRelabelReplayBuffer(
+        ...     {FutureGeometricGoals(0.3): 0.5, ProprioNeighborGoals(1): 0.5},
+        ...     storage=LazyTensorStorage(n), batch_size=8)
+        >>> _ = rb.extend(data)
+        >>> batch = rb.sample()
+        >>> batch["goal_info", "strategy"].tolist()
+        [0, 0, 0, 0, 1, 1, 1, 1]
+    """
+
+    def __init__(
+        self,
+        strategies: Mapping[GoalStrategy, float] | Sequence[tuple[GoalStrategy, float]],
+        *,
+        goal_keys: Mapping[NestedKey, NestedKey] | None = None,
+        success_fn: Callable[[TensorDictBase], torch.Tensor] | None = None,
+        reward_fn: Callable[[TensorDictBase], torch.Tensor] | None = None,
+        terminate_on_success: bool = False,
+        episode_key: NestedKey | None = "episode",
+        end_key: NestedKey = ("next", "done"),
+        pack: bool | None = None,
+        sampler: Sampler | None = None,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(sampler=sampler if sampler is not None else RandomSampler(), **kwargs)
+        self.relabeler = GoalRelabeler(
+            strategies,
+            goal_keys=goal_keys,
+            success_fn=success_fn,
+            reward_fn=reward_fn,
+            terminate_on_success=terminate_on_success,
+            episode_key=episode_key,
+            end_key=end_key,
+            pack=pack,
+        )
+
+    def _flat_storage(self) -> tuple[TensorDictBase, int | None, int | None, tuple]:
+        """A flat ``[N]`` view of the stored data with its row length and write cursor.
+
+        A storage of ``ndim > 1`` holds time along its first dimension and parallel streams
+        (e.g. environments) along the others: streams are laid one after the other, each a run
+        of episodes ``row_length`` long.
+        """
+        storage = self._storage
+        if len(storage) == 0:
+            raise RuntimeError("Cannot sample goals from an empty replay buffer.")
+        full = storage._storage
+        ndim = getattr(storage, "ndim", 1)
+        filled = storage._len_along_dim0
+        cursor = None
+        if ndim > 1:
+            data = full[:filled]
+            flat = data.permute(*range(1, ndim), 0).contiguous().reshape(-1)
+            row_length = filled
+        else:
+            flat = full[:filled] if full.shape[0] != filled else full
+            row_length = None
+            if getattr(storage, "_is_full", False):
+                last = getattr(storage, "_last_cursor", None)
+                if isinstance(last, torch.Tensor):
+                    last = int(last.reshape(-1)[-1]) + 1
+                elif isinstance(last, slice):
+                    last = last.stop
+                cursor = last
+        key = (filled, str(getattr(storage, "_last_cursor", None)), id(full))
+        return flat, row_length, cursor, key
+
+    def _flat_index(self, index: torch.Tensor | tuple[torch.Tensor, ...]) -> torch.Tensor:
+        if not isinstance(index, tuple):
+            return torch.as_tensor(index)
+        # (time, stream_1, ...) -> stream-major flat index, matching _flat_storage
+        shape = self._storage._storage.shape
+        filled = self._storage._len_along_dim0
+        flat = torch.zeros_like(index[1])
+        for dim in range(1, len(index)):
+            flat = flat * shape[dim] + index[dim]
+        return flat * filled + index[0]
+
+    def _sample(self, batch_size: int) -> tuple[Any, dict]:
+        with self._replay_lock, self._write_lock:
+            index, info = self._sampler.sample(self._storage, batch_size)
+            info["index"] = index
+            flat, row_length, cursor, key = self._flat_storage()
+            self.relabeler.prepare(flat, cache_key=key, row_length=row_length, cursor=cursor)
+            flat_index = self._flat_index(index).to(flat.device or "cpu")
+            data = self.relabeler(flat, flat_index, generator=self._rng)
+        data = self._collate_fn(data)
+        if self._transform is not None and len(self._transform):
+            with data.unlock_():
+                data = self._transform(data)
+        return data, info

@@ -66,6 +66,7 @@ def cross_episode_neighbors(
 
     Example:
         >>> import torch
+        >>> from torchrl_goalplan.data import cross_episode_neighbors
         >>> keys = torch.tensor([[0.0], [0.1], [1.0], [1.05]])
         >>> episode = torch.tensor([0, 0, 1, 1])
         >>> index, dist = cross_episode_neighbors(keys, episode, 1)

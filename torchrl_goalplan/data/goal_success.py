@@ -42,6 +42,19 @@ class ThresholdSuccess:
         self.achieved_key = achieved_key
         self.goal_key = goal_key
 
+    @classmethod
+    def for_task(cls, name: str, **kwargs) -> ThresholdSuccess:
+        """The success test of a task of :mod:`torchrl_goalplan.envs`, at its threshold.
+
+        Example:
+            >>> from torchrl_goalplan.data import ThresholdSuccess
+            >>> ThresholdSuccess.for_task("drawer-open-v3").threshold
+            0.075
+        """
+        from torchrl_goalplan.envs.tasks import get_task
+
+        return cls(get_task(name).success_threshold, **kwargs)
+
     def __call__(self, td: TensorDictBase) -> torch.Tensor:
         """Returns a bool tensor of shape ``(*batch, 1)``."""
         diff = td.get(self.achieved_key) - td.get(self.goal_key)

@@ -1,0 +1,247 @@
+import functools
+
+import numpy as np
+import pytest
+import torch
+from torchrl.envs import ParallelEnv, SerialEnv
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_goalplan.envs import (
+    TASKS,
+    get_task,
+    list_tasks,
+    make_env,
+    make_goal_env,
+    success_fn,
+)
+from torchrl_goalplan.envs.test_goals import _correlated_noise
+
+KEYS = ("observation", "achieved_goal", "desired_goal", "proprio")
+PIXEL_TASKS = ("FetchPush-v4", "PointMaze_UMaze-v3", "push-v3")
+
+
+def _check_keys(td, spec, pixels=False, size=64):
+    for key in KEYS:
+        for k in (key, ("next", key)):
+            assert td[k].dtype == torch.float32, k
+    assert td["observation"].shape[-1] == spec.obs_dim
+    assert td["achieved_goal"].shape[-1] == spec.goal_dim
+    assert td["desired_goal"].shape[-1] == spec.goal_dim
+    assert td["proprio"].shape[-1] == spec.proprio_dim
+    assert td["action"].shape[-1] == spec.action_dim
+    assert td["next", "reward"].dtype == torch.float32
+    assert td["next", "reward"].shape[-1] == 1
+    for k in ("success", "done", "terminated", "truncated"):
+        assert td["next", k].dtype == torch.bool
+        assert td["next", k].shape[-1] == 1
+    assert "is_init" in td.keys()
+    # reward is the 0/1 success and success is the task's threshold test
+    assert torch.equal(td["next", "reward"], td["next", "success"].float())
+    expected = success_fn(spec.name, td["next", "achieved_goal"], td["next", "desired_goal"])
+    assert torch.equal(expected, td["next", "success"])
+    if pixels:
+        for k in ("pixels", "goal_pixels"):
+            assert td[k].dtype == torch.uint8
+            assert td[k].shape[-3:] == (size, size, 3)
+    else:
+        assert "pixels" not in td.keys()
+
+
+def test_task_table_consistent():
+    assert set(list_tasks()) == set(TASKS)
+    for name, spec in TASKS.items():
+        assert spec.name == name
+        assert all(0 <= i < spec.obs_dim for i in spec.proprio_indices)
+        assert spec.success_threshold > 0 and spec.max_episode_steps > 0
+    assert get_task("reach-v3").success_threshold == 0.05
+    assert get_task("push-v3").success_threshold == 0.05
+    assert get_task("drawer-open-v3").success_threshold == 0.075
+    assert get_task("FetchPush-v4").success_threshold == 0.05
+    assert get_task("PointMaze_Medium-v3").success_threshold == 0.45
+    # proprio never holds the Fetch block position (obs[3:6])
+    assert not set(get_task("FetchPush-v4").proprio_indices) & {3, 4, 5}
+
+
+def test_unknown_env_raises():
+    with pytest.raises(ValueError, match="Known ids: .*push-v3"):
+        make_env("NotAnEnv-v0")
+    with pytest.raises(ValueError, match="reset parameters"):
+        make_env("push-v3", not_a_param=1.0)
+
+
+@pytest.mark.parametrize("name", list(TASKS))
+def test_state_env_specs_and_keys(name):
+    env = make_env(name, seed=0)
+    check_env_specs(env)
+    td = env.rollout(4)
+    _check_keys(td, get_task(name))
+    a = env.action_spec
+    assert torch.all(a.space.low == -1) and torch.all(a.space.high == 1)
+    env.close()
+
+
+@pytest.mark.parametrize("name", PIXEL_TASKS)
+def test_pixel_env_specs_and_goal_image(name):
+    env = make_env(name, seed=0, from_pixels=True)
+    check_env_specs(env)
+    td = env.rollout(3)
+    _check_keys(td, get_task(name), pixels=True)
+    # the goal is away from the start: the goal image differs from the current image
+    assert (td["pixels"][0].int() - td["goal_pixels"][0].int()).abs().sum() > 0
+    # goal image is constant over the episode
+    assert torch.equal(td["goal_pixels"][0], td["next", "goal_pixels"][-1])
+    env.close()
+
+
+@pytest.mark.parametrize("name", ["push-v3", "reach-v3", "FetchPush-v4", "PointMaze_UMaze-v3"])
+def test_goal_rendering_restores_state_exactly(name):
+    """A pixel env and a state env with the same seed produce identical observations."""
+    a = make_goal_env(get_task(name), seed=5, from_pixels=True)
+    b = make_goal_env(get_task(name), seed=5)
+    oa, _ = a.reset()
+    ob, _ = b.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        act = rng.uniform(-1, 1, size=get_task(name).action_dim).astype(np.float32)
+        oa, *_ = a.step(act)
+        ob, *_ = b.step(act)
+    for key in KEYS:  # Meta-World / PointMaze: bit-exact; Fetch: equal up to ~1e-16 rounding
+        np.testing.assert_allclose(oa[key], ob[key], rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", list(TASKS))
+def test_success_threshold_flips(name):
+    spec = get_task(name)
+    env = make_goal_env(spec, seed=1)
+    env.reset()
+    zero = np.zeros(spec.action_dim, dtype=np.float32)
+    if spec.family == "pointmaze":
+        env.place_achieved_goal(env.achieved_goal())  # zero the ball velocity
+    for _ in range(3):
+        obs, *_ = env.step(zero)
+    eps = 5e-3 if name in ("reach-v3", "FetchReach-v4") else 1e-3
+    direction = np.zeros(spec.goal_dim)
+    direction[0] = 1.0
+    for offset, expected in (
+        (spec.success_threshold - eps, 1.0),
+        (spec.success_threshold + eps, 0.0),
+    ):
+        env.set_desired_goal(obs["achieved_goal"].astype(np.float64) + offset * direction)
+        obs, reward, _, _, info = env.step(zero)
+        assert reward == expected, (name, offset)
+        assert info["is_success"] == bool(expected)
+
+
+@pytest.mark.parametrize("name", ["push-v3", "FetchPush-v4"])
+def test_placing_object_at_goal_succeeds(name):
+    spec = get_task(name)
+    env = make_goal_env(spec, seed=2)
+    obs, _ = env.reset()
+    assert np.linalg.norm(obs["achieved_goal"] - obs["desired_goal"]) > spec.success_threshold
+    zero = np.zeros(spec.action_dim, dtype=np.float32)
+    direction = np.zeros(spec.goal_dim)
+    direction[1] = 1.0
+    env.place_achieved_goal(env.desired_goal + (spec.success_threshold - 0.01) * direction)
+    obs, reward, _, _, _ = env.step(zero)
+    assert reward == 1.0
+    env.place_achieved_goal(env.desired_goal + (spec.success_threshold + 0.01) * direction)
+    obs, reward, _, _, _ = env.step(zero)
+    assert reward == 0.0
+
+
+@pytest.mark.parametrize("name", ["push-v3", "reach-v3", "FetchPush-v4", "PointMaze_Medium-v3"])
+def test_reset_randomised_and_reproducible(name):
+    def episodes(seed):
+        env = make_env(name, seed=seed)
+        out = []
+        for _ in range(3):
+            td = env.reset()
+            out.append(torch.cat([td["achieved_goal"], td["desired_goal"], td["proprio"]]))
+        env.close()
+        return torch.stack(out)
+
+    a, b, c = episodes(3), episodes(3), episodes(4)
+    torch.testing.assert_close(a, b)
+    assert not torch.allclose(a, c)
+    goal_dim = get_task(name).goal_dim
+    starts, goals = a[:, :goal_dim], a[:, goal_dim : 2 * goal_dim]
+    assert (starts[0] - starts[1]).abs().max() > 1e-3
+    assert (goals[0] - goals[1]).abs().max() > 1e-3
+
+
+def test_metaworld_push_random_policy_moves_object():
+    env = make_goal_env(get_task("push-v3"), seed=123)
+    rng = np.random.default_rng(1)
+    moved = []
+    for _ in range(20):
+        obs, _ = env.reset()
+        start = obs["achieved_goal"].copy()
+        for a in _correlated_noise(rng, 30, np.array([0.6, 0.6, 0.3, 0.3]), 0.5):
+            obs, *_ = env.step(a.astype(np.float32))
+        moved.append(np.linalg.norm(obs["achieved_goal"] - start))
+    frac = float(np.mean(np.array(moved) > 0.02))
+    assert frac >= 0.15, frac  # 37% measured over 100 episodes (docs/envs.md)
+
+
+def test_metaworld_episode_length_configurable():
+    env = make_env("push-v3", seed=0, max_episode_steps=7)
+    td = env.rollout(100, break_when_any_done=True)
+    assert td.shape[0] == 7
+    assert bool(td["next", "truncated"][-1]) and not bool(td["next", "truncated"][:-1].any())
+
+
+def test_terminate_on_success():
+    env = make_env("PointMaze_UMaze-v3", seed=0, terminate_on_success=True)
+    adapter = env.base_env._env
+    td = env.reset()
+    adapter.set_desired_goal(adapter.achieved_goal())
+    td = env.rand_step(td)
+    assert bool(td["next", "terminated"]) and bool(td["next", "success"])
+
+
+def test_serial_env_batch_keys():
+    env = SerialEnv(2, lambda: make_env("FetchReach-v4", seed=0))
+    td = env.rollout(3)
+    assert td.batch_size == torch.Size([2, 3])
+    _check_keys(td, get_task("FetchReach-v4"))
+    env.close()
+
+
+def test_parallel_env_batch_keys_and_test_goal_slices():
+    from torchrl_goalplan.envs import generate_test_goals
+
+    goals = generate_test_goals("PointMaze_UMaze-v3", 4, seed=0)
+    goals["desired_goal"] += 0.05  # distinguishable from the seeded resets' own goals
+    makers = [
+        functools.partial(
+            make_env, "PointMaze_UMaze-v3", test_goals=goals, test_goal_offset=i, test_goal_stride=2
+        )
+        for i in range(2)
+    ]
+    env = ParallelEnv(2, makers, mp_start_method="fork")
+    td = env.rollout(3)
+    assert td.batch_size == torch.Size([2, 3])
+    _check_keys(td, get_task("PointMaze_UMaze-v3"))
+    torch.testing.assert_close(td["desired_goal"][:, 0], goals["desired_goal"][:2])
+    td = env.rollout(3)  # second reset of each worker: goals 2 and 3
+    torch.testing.assert_close(td["desired_goal"][:, 0], goals["desired_goal"][2:])
+    env.close()
+
+
+def test_serial_pixel_envs_render_their_own_scene():
+    """Several pixel envs in one process: each frame comes from its own scene (GL context)."""
+    env = SerialEnv(
+        2,
+        [
+            lambda: make_env("push-v3", seed=0, from_pixels=True),
+            lambda: make_env("FetchReach-v4", seed=0, from_pixels=True),
+        ],
+    )
+    td = env.rollout(2)
+    ref_a = make_env("push-v3", seed=0, from_pixels=True).reset()
+    ref_b = make_env("FetchReach-v4", seed=0, from_pixels=True).reset()
+    assert torch.equal(td["pixels"][0, 0], ref_a["pixels"])
+    assert torch.equal(td["pixels"][1, 0], ref_b["pixels"])
+    assert torch.equal(td["goal_pixels"][0, 0], ref_a["goal_pixels"])
+    assert td["pixels"].float().mean() > 10
+    env.close()

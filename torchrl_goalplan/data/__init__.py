@@ -1,0 +1,71 @@
+"""Offline data: behaviour policies, LeRobot writer and loader, collection, goal samplers.
+
+Everything public is re-exported here, flat (``from torchrl_goalplan.data import ...``).
+"""
+
+from torchrl_goalplan.data.collect import CollectionResult, collect_dataset
+
+# --- goal samplers (torchrl_goalplan.data.goals, written by the lead): add exports here ---
+from torchrl_goalplan.data.goal_strategies import (
+    EpisodeBounds,
+    EpisodeGoals,
+    FinalGoals,
+    FutureGeometricGoals,
+    FutureUniformGoals,
+    GoalStrategy,
+    ProprioNeighborGoals,
+    RandomGoals,
+)
+from torchrl_goalplan.data.goal_success import ExactMatchSuccess, ThresholdSuccess
+from torchrl_goalplan.data.goals import GoalRelabeler, GoalRelabelReplayBuffer
+from torchrl_goalplan.data.knn import cross_episode_neighbors
+from torchrl_goalplan.data.lerobot_io import (
+    DEFAULT_KEY_MAP,
+    SIDECAR_PATH,
+    LeRobotDatasetError,
+    LeRobotWriter,
+    features_from_tensordict,
+    load_lerobot_dataset,
+    make_replay_buffer,
+    normalize_key_map,
+    read_sidecar,
+)
+from torchrl_goalplan.data.policies import (
+    POLICY_NAMES,
+    CorrelatedNoisePolicy,
+    UniformRandomPolicy,
+    make_policy,
+)
+
+# --- end goal samplers ---
+
+__all__ = [
+    "EpisodeBounds",
+    "EpisodeGoals",
+    "ExactMatchSuccess",
+    "FinalGoals",
+    "FutureGeometricGoals",
+    "FutureUniformGoals",
+    "GoalRelabeler",
+    "GoalRelabelReplayBuffer",
+    "GoalStrategy",
+    "ProprioNeighborGoals",
+    "RandomGoals",
+    "ThresholdSuccess",
+    "cross_episode_neighbors",
+    "DEFAULT_KEY_MAP",
+    "POLICY_NAMES",
+    "SIDECAR_PATH",
+    "CollectionResult",
+    "CorrelatedNoisePolicy",
+    "LeRobotDatasetError",
+    "LeRobotWriter",
+    "UniformRandomPolicy",
+    "collect_dataset",
+    "features_from_tensordict",
+    "load_lerobot_dataset",
+    "make_policy",
+    "make_replay_buffer",
+    "normalize_key_map",
+    "read_sidecar",
+]

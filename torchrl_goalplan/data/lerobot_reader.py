@@ -1,0 +1,658 @@
+"""Load a LeRobot v3.0 dataset into one flat TensorDict of transitions (TorchRL layout).
+
+The parquet files are read column by column with :mod:`pyarrow` (no per-frame
+``LeRobotDataset.__getitem__``), PNG frames are decoded with :mod:`torchvision` and video
+features with PyAV, all into uint8 ``(H, W, C)`` tensors, TorchRL's ``"pixels"`` layout.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+
+from torchrl_goalplan.data.lerobot_schema import (
+    DEFAULT_KEY_MAP,
+    DONE_KEYS,
+    LEROBOT_DEFAULT_COLUMNS,
+    SIDECAR_PATH,
+    LeRobotDatasetError,
+    normalize_key_map,
+)
+
+__all__ = ["load_lerobot_dataset", "make_replay_buffer", "read_sidecar", "read_info"]
+
+_IMAGE_DTYPES = ("image", "video")
+
+
+# --------------------------------------------------------------------------- metadata
+
+
+def read_info(root: str | Path) -> dict[str, Any]:
+    """Read and check ``meta/info.json`` of a LeRobot v3.x dataset.
+
+    Args:
+        root: dataset root.
+
+    Returns:
+        The parsed ``info`` dict.
+
+    Raises:
+        FileNotFoundError: if ``root`` does not exist.
+        LeRobotDatasetError: if ``root`` is not a LeRobot dataset, ``info.json`` is malformed or
+            its codebase version is not 3.x.
+    """
+    root = Path(root)
+    if not root.exists():
+        raise FileNotFoundError(f"Dataset root {root} does not exist.")
+    if not root.is_dir():
+        raise LeRobotDatasetError(f"Dataset root {root} is not a directory.")
+    path = root / "meta" / "info.json"
+    if not path.is_file():
+        raise LeRobotDatasetError(f"{root} is not a LeRobot dataset: {path} is missing.")
+    try:
+        info = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise LeRobotDatasetError(f"{path} is not valid JSON ({err}).") from err
+    if not isinstance(info, dict):
+        raise LeRobotDatasetError(f"{path} does not hold a JSON object.")
+    missing = [k for k in ("codebase_version", "fps", "features", "data_path") if k not in info]
+    if missing:
+        raise LeRobotDatasetError(f"{path} lacks the fields {missing}.")
+    version = str(info["codebase_version"])
+    if not version.startswith("v3"):
+        raise LeRobotDatasetError(
+            f"{root} is a LeRobot {version} dataset; only v3.x is supported (convert it with "
+            "lerobot's convert_dataset_v21_to_v30)."
+        )
+    if not isinstance(info["features"], dict):
+        raise LeRobotDatasetError(f"{path}: 'features' is not an object.")
+    for name, ft in info["features"].items():
+        if not isinstance(ft, dict) or "dtype" not in ft or "shape" not in ft:
+            raise LeRobotDatasetError(f"{path}: feature {name!r} lacks 'dtype' or 'shape'.")
+    return info
+
+
+def read_sidecar(root: str | Path) -> dict[str, Any] | None:
+    """Return our ``meta/torchrl_goalplan.json`` (env, policy, seed, ...) or ``None``.
+
+    Args:
+        root: dataset root.
+
+    Returns:
+        The parsed sidecar, or ``None`` for datasets written by other tools.
+
+    Raises:
+        LeRobotDatasetError: if the file exists but is not valid JSON.
+    """
+    path = Path(root) / SIDECAR_PATH
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise LeRobotDatasetError(f"{path} is not valid JSON ({err}).") from err
+
+
+def _read_parquet(path: Path, columns: Sequence[str] | None = None):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    if not path.is_file():
+        raise LeRobotDatasetError(f"Missing file {path} (the dataset is incomplete).")
+    try:
+        return pq.read_table(path, columns=list(columns) if columns is not None else None)
+    except (pa.ArrowException, OSError, ValueError) as err:
+        raise LeRobotDatasetError(
+            f"Cannot read {path}: {err}. The file is corrupt or was not finalized "
+            "(LeRobotDataset.finalize() writes the parquet footers)."
+        ) from err
+
+
+def _read_episodes(root: Path) -> dict[str, np.ndarray]:
+    files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+    if not files:
+        raise LeRobotDatasetError(
+            f"{root} has no episodes (no meta/episodes/*/*.parquet): the dataset is empty or "
+            "was not finalized."
+        )
+    import pyarrow as pa
+
+    tables = [_read_parquet(f) for f in files]
+    names = set(tables[0].column_names)
+    for t in tables[1:]:
+        names &= set(t.column_names)
+    base = ("episode_index", "length", "dataset_from_index", "dataset_to_index")
+    wanted = [
+        c
+        for c in tables[0].column_names
+        if c in names and (c in base or c.startswith(("data/", "videos/")))
+    ]
+    table = pa.concat_tables([t.select(wanted) for t in tables])
+    out = {c: table.column(c).to_numpy() for c in wanted}
+    for col in ("episode_index", "length", "data/chunk_index", "data/file_index"):
+        if col not in out:
+            raise LeRobotDatasetError(f"{root}: episode metadata lacks the column {col!r}.")
+    order = np.argsort(out["episode_index"], kind="stable")
+    return {c: v[order] for c, v in out.items()}
+
+
+# --------------------------------------------------------------------------- columns
+
+
+def _column_to_numpy(column, n: int, shape: Sequence[int], name: str) -> np.ndarray:
+    import pyarrow as pa
+
+    arr = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    if arr.null_count:
+        raise LeRobotDatasetError(f"Feature {name!r} has {arr.null_count} missing values.")
+    while (
+        pa.types.is_list(arr.type)
+        or pa.types.is_large_list(arr.type)
+        or (pa.types.is_fixed_size_list(arr.type))
+    ):
+        arr = arr.flatten()
+    values = arr.to_numpy(zero_copy_only=False)
+    if not values.flags.writeable:
+        values = values.copy()
+    per_frame = math.prod(shape)
+    if values.size != n * per_frame:
+        raise LeRobotDatasetError(
+            f"Feature {name!r}: {values.size / max(n, 1):g} values per frame, but info.json "
+            f"declares shape {list(shape)} ({per_frame} values)."
+        )
+    return values.reshape(n, *shape)
+
+
+def _hwc_shape(ft: dict) -> tuple[int, int, int]:
+    shape = tuple(int(s) for s in ft["shape"])
+    names = ft.get("names") or []
+    if len(shape) != 3:
+        raise LeRobotDatasetError(f"An image feature has shape {list(shape)}; expected 3 dims.")
+    if list(names)[:1] == ["channels"] or (shape[0] in (1, 3, 4) and shape[-1] not in (1, 3, 4)):
+        return shape[1], shape[2], shape[0]
+    return shape
+
+
+def _decode_images(column, n: int, ft: dict, name: str, root: Path) -> torch.Tensor:
+    from torchvision.io import ImageReadMode, decode_image
+
+    h, w, c = _hwc_shape(ft)
+    mode = {1: ImageReadMode.GRAY, 3: ImageReadMode.RGB}.get(c, ImageReadMode.UNCHANGED)
+    arr = column.combine_chunks()
+    blobs = arr.field("bytes").to_pylist()
+    paths = arr.field("path").to_pylist() if arr.type.get_field_index("path") >= 0 else [None] * n
+    out = torch.empty((n, h, w, c), dtype=torch.uint8)
+    for i, (blob, path) in enumerate(zip(blobs, paths, strict=True)):
+        if blob is None:
+            if not path:
+                raise LeRobotDatasetError(f"Image feature {name!r}: frame {i} has no data.")
+            p = Path(path) if Path(path).is_absolute() else root / path
+            blob = p.read_bytes()
+        try:
+            img = decode_image(torch.frombuffer(bytearray(blob), dtype=torch.uint8), mode=mode)
+        except RuntimeError as err:
+            raise LeRobotDatasetError(f"Image feature {name!r}: frame {i} is corrupt.") from err
+        img = img.permute(1, 2, 0)
+        if tuple(img.shape) != (h, w, c):
+            raise LeRobotDatasetError(
+                f"Image feature {name!r}: frame {i} has shape {tuple(img.shape)}, info.json "
+                f"declares {(h, w, c)} (HWC)."
+            )
+        out[i] = img
+    return out
+
+
+class _VideoCache:
+    """Decode whole mp4 files once (PyAV) and hand out episodes' frames, uint8 HWC."""
+
+    def __init__(self, root: Path, info: dict, backend: str) -> None:
+        self.root = root
+        self.info = info
+        self.fps = float(info["fps"])
+        self.backend = backend
+        self._cache: dict[str, tuple[Path, torch.Tensor]] = {}
+
+    def _decode_file(self, path: Path) -> torch.Tensor:
+        import av
+
+        try:
+            with av.open(str(path)) as container:
+                stream = container.streams.video[0]
+                stream.thread_type = "AUTO"
+                frames = [
+                    (frame.pts if frame.pts is not None else i, frame.to_ndarray(format="rgb24"))
+                    for i, frame in enumerate(container.decode(stream))
+                ]
+        except (av.error.FFmpegError, IndexError, OSError) as err:
+            raise LeRobotDatasetError(f"Cannot decode video {path}: {err}.") from err
+        frames.sort(key=lambda x: x[0])
+        return torch.from_numpy(np.stack([f for _, f in frames]))
+
+    def frames(self, key: str, episode: dict[str, Any], length: int) -> torch.Tensor:
+        chunk = int(episode[f"videos/{key}/chunk_index"])
+        file = int(episode[f"videos/{key}/file_index"])
+        path = self.root / self.info["video_path"].format(
+            video_key=key, chunk_index=chunk, file_index=file
+        )
+        from_ts = float(episode[f"videos/{key}/from_timestamp"])
+        if self.backend != "pyav":
+            from lerobot.datasets.video_utils import decode_video_frames
+
+            ts = [from_ts + k / self.fps for k in range(length)]
+            out = decode_video_frames(path, ts, 1e-4, self.backend)
+            return (out * 255).round().to(torch.uint8).permute(0, 2, 3, 1)
+        cached = self._cache.get(key)
+        if cached is None or cached[0] != path:
+            if not path.is_file():
+                raise LeRobotDatasetError(f"Missing video file {path}.")
+            self._cache[key] = cached = (path, self._decode_file(path))
+        start = int(round(from_ts * self.fps))
+        video = cached[1]
+        if start + length > video.shape[0]:
+            raise LeRobotDatasetError(
+                f"Video {path} has {video.shape[0]} frames; episode needs frames "
+                f"{start}..{start + length - 1}."
+            )
+        return video[start : start + length]
+
+
+# --------------------------------------------------------------------------- key map
+
+
+def _resolve_key_map(
+    key_map: Mapping[str, NestedKey] | None, features: dict[str, dict]
+) -> dict[str, NestedKey]:
+    available = sorted(f for f in features if f not in LEROBOT_DEFAULT_COLUMNS)
+    if key_map is None:
+        return {f: k for f, k in DEFAULT_KEY_MAP.items() if f in features}
+    key_map = normalize_key_map(key_map)
+    missing = [f for f in key_map if f not in features]
+    if missing:
+        raise KeyError(
+            f"The key map names features {missing} that the dataset does not have; available "
+            f"features: {available}."
+        )
+    return key_map
+
+
+def _as_bool_col(t: torch.Tensor) -> torch.Tensor:
+    return t.reshape(t.shape[0], -1)[:, :1].to(torch.bool)
+
+
+# --------------------------------------------------------------------------- loader
+
+
+def load_lerobot_dataset(
+    root: str | Path,
+    *,
+    repo_id: str | None = None,
+    key_map: Mapping[str, NestedKey] | None = None,
+    storage: str = "memory",
+    scratch_dir: str | Path | None = None,
+    episodes: Sequence[int] | None = None,
+    device: torch.device | str | None = None,
+    video_backend: str = "pyav",
+    missing_next: str = "shift",
+    static_keys: Sequence[NestedKey] = ("desired_goal", "goal_pixels"),
+    check_finite: bool = True,
+) -> TensorDict:
+    """Load a LeRobot v3.0 dataset as one flat TensorDict of transitions.
+
+    The result has batch size ``[N]``, episodes stored contiguously in episode order, in TorchRL's
+    layout (docs/conventions.md): the key map's root keys for step ``t``, ``("next", ...)`` keys
+    for step ``t + 1``, plus ``"episode"`` (int64, LeRobot's ``episode_index``) and ``"step"``
+    (int64, ``frame_index``). ``("next", "done" / "terminated" / "truncated")`` are always there,
+    bool ``(1,)``. Images are uint8 ``(H, W, C)``, video frames included.
+
+    A LeRobot v3.0 dataset on disk (what this function reads)::
+
+        root/
+        ├── data/chunk-000/file-000.parquet      # one row per frame, columns = features
+        ├── meta/
+        │   ├── info.json                        # fps, features (dtype, shape, names), paths
+        │   ├── stats.json
+        │   ├── tasks.parquet
+        │   ├── episodes/chunk-000/file-000.parquet  # per episode: length, data/video file
+        │   └── torchrl_goalplan.json            # our sidecar: env, policy, seed (optional)
+        ├── images/                              # (temporary PNGs while recording)
+        └── videos/observation.image/chunk-000/file-000.mp4   # "video" features only
+
+    Rules for features a dataset does not have (e.g. one written with lerobot's API by another
+    tool):
+
+    * **next observations**: every root key mapped from an ``observation.*`` feature needs a
+      ``("next", key)``. When no feature maps to it and ``missing_next="shift"`` (default), it is
+      built by shifting within each episode, and each episode's **last frame is dropped** (it has
+      no successor); the new last transition of the episode is marked ``truncated`` (and
+      ``done``). With ``missing_next="skip"`` those ``("next", key)`` entries are left out and
+      every frame is kept. ``static_keys`` (per-episode goals) never trigger a shift: their next
+      value is left out when not stored. Our collector stores the low-dim next observations, so
+      its state datasets load with every frame; its image datasets do too unless ``next_images``
+      was off at collection time, in which case the shift applies to ``"pixels"``.
+    * **done** missing: ``True`` on each episode's last frame. **terminated** missing: ``False``.
+      **truncated** missing: ``done & ~terminated``.
+
+    Args:
+        root: the dataset folder (``LeRobotDataset.root``). Nothing is downloaded.
+
+    Keyword Args:
+        repo_id: informational only (the data are read from ``root``).
+        key_map: LeRobot feature -> TensorDict key (e.g. ``{"observation.images.cam": "pixels",
+            "next.reward": ("next", "reward")}``). ``None`` uses :data:`DEFAULT_KEY_MAP`, skipping
+            the features a dataset lacks; an explicit map must only name existing features.
+        storage: ``"memory"`` (regular tensors) or ``"memmap"`` (memory-mapped tensors in
+            ``scratch_dir``, for datasets bigger than RAM; filled one data file at a time).
+        scratch_dir: folder for the memory-mapped files (created; must be empty). ``None`` with
+            ``storage="memmap"`` creates a temporary folder (not removed automatically).
+        episodes: episode indices to load (default: all).
+        device: move the result there (``storage="memory"`` only).
+        video_backend: ``"pyav"`` (decoded here, needs no system FFmpeg) or another backend name
+            of lerobot's ``decode_video_frames`` (e.g. ``"torchcodec"``).
+        missing_next: ``"shift"`` or ``"skip"``, see above.
+        static_keys: TensorDict keys that are constant within an episode.
+        check_finite: raise on NaN or inf in float features.
+
+    Returns:
+        The transitions, a :class:`~tensordict.TensorDict` of batch size ``[N]``.
+
+    Raises:
+        FileNotFoundError: ``root`` does not exist.
+        LeRobotDatasetError: not a LeRobot v3 dataset, malformed ``info.json``, corrupt or
+            truncated parquet/video files, wrong shapes, NaNs, or an empty selection (also a
+            :class:`ValueError`).
+        KeyError: ``key_map`` names a feature the dataset lacks (the message lists the available
+            features), or ``episodes`` names unknown episodes.
+        ValueError: bad ``storage`` / ``missing_next`` values.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_goalplan.data import LeRobotWriter
+        >>> ep = TensorDict({"observation": torch.randn(5, 3), "action": torch.rand(5, 2),
+        ...                  ("next", "observation"): torch.randn(5, 3),
+        ...                  ("next", "reward"): torch.zeros(5, 1)}, [5])
+        >>> root = tempfile.mkdtemp() + "/ds"
+        >>> with LeRobotWriter(root, ep[0], fps=10, task="demo") as w:
+        ...     w.add_episode(ep)
+        ...     w.add_episode(ep)
+        >>> data = load_lerobot_dataset(root)
+        >>> data.batch_size, data["episode"].tolist()[4:6], data["next", "done"][4].item()
+        (torch.Size([10]), [0, 1], True)
+        >>> torch.equal(data["observation"][:5], ep["observation"])
+        True
+    """
+    if storage not in ("memory", "memmap"):
+        raise ValueError(f"storage must be 'memory' or 'memmap', got {storage!r}.")
+    if missing_next not in ("shift", "skip"):
+        raise ValueError(f"missing_next must be 'shift' or 'skip', got {missing_next!r}.")
+    root = Path(root)
+    info = read_info(root)
+    features: dict[str, dict] = info["features"]
+    kmap = _resolve_key_map(key_map, features)
+    if not kmap:
+        raise LeRobotDatasetError(
+            f"No feature of the default key map is in {root}; pass a key_map. Available "
+            f"features: {sorted(f for f in features if f not in LEROBOT_DEFAULT_COLUMNS)}."
+        )
+    static = {k if isinstance(k, str) else tuple(k) for k in static_keys}
+    mapped_keys = set(kmap.values())
+    obs_keys = [
+        k
+        for f, k in kmap.items()
+        if f.startswith("observation.") and isinstance(k, str) and ("next", k) not in mapped_keys
+    ]
+    to_shift = [k for k in obs_keys if k not in static] if missing_next == "shift" else []
+    drop_last = bool(to_shift)
+
+    ep_meta = _read_episodes(root)
+    all_eps = ep_meta["episode_index"]
+    if episodes is not None:
+        wanted = np.asarray(sorted(set(int(e) for e in episodes)), dtype=np.int64)
+        unknown = np.setdiff1d(wanted, all_eps)
+        if unknown.size:
+            raise KeyError(
+                f"Episodes {unknown.tolist()} are not in the dataset (it has "
+                f"{all_eps.size} episodes, indices {all_eps.min()}..{all_eps.max()})."
+            )
+        sel = np.isin(all_eps, wanted)
+        ep_meta = {c: v[sel] for c, v in ep_meta.items()}
+    lengths = ep_meta["length"].astype(np.int64)
+    if lengths.size == 0 or int(lengths.sum()) == 0:
+        raise LeRobotDatasetError(f"{root}: the dataset (or the selected episodes) is empty.")
+    if drop_last and bool((lengths < 2).any()):
+        raise LeRobotDatasetError(
+            "Episodes of length 1 have no transition once next observations are shifted in; "
+            "pass missing_next='skip'."
+        )
+    total = int(lengths.sum() - (lengths.size if drop_last else 0))
+
+    videos = _VideoCache(root, info, video_backend)
+    columns = [f for f, _ in kmap.items() if features[f]["dtype"] != "video"]
+    columns += ["episode_index", "frame_index", "index"]
+
+    out: TensorDict | None = None
+    chunks: list[TensorDict] = []
+    cursor = 0
+    file_ids = list(
+        dict.fromkeys(zip(ep_meta["data/chunk_index"], ep_meta["data/file_index"], strict=True))
+    )
+    for chunk_idx, file_idx in file_ids:
+        in_file = (ep_meta["data/chunk_index"] == chunk_idx) & (
+            ep_meta["data/file_index"] == file_idx
+        )
+        file_eps = {c: v[in_file] for c, v in ep_meta.items()}
+        path = root / info["data_path"].format(chunk_index=int(chunk_idx), file_index=int(file_idx))
+        td = _load_file(
+            path, columns, kmap, features, file_eps, videos, root, check_finite=check_finite
+        )
+        td = _complete_transitions(td, to_shift, drop_last)
+        if storage == "memory":
+            chunks.append(td)
+            continue
+        if out is None:
+            if scratch_dir is None:
+                scratch_dir = tempfile.mkdtemp(prefix="torchrl_goalplan_memmap_")
+            scratch = Path(scratch_dir)
+            if scratch.exists() and any(scratch.iterdir()):
+                raise FileExistsError(f"scratch_dir {scratch} is not empty.")
+            scratch.mkdir(parents=True, exist_ok=True)
+            out = td[:1].expand(total).memmap_like(prefix=str(scratch))
+        out[cursor : cursor + td.shape[0]] = td
+        cursor += td.shape[0]
+    if storage == "memory":
+        out = torch.cat(chunks) if len(chunks) > 1 else chunks[0]
+        if device is not None:
+            out = out.to(device)
+    assert out is not None and out.shape[0] == total, (out.shape, total)
+    return out
+
+
+def _load_file(
+    path: Path,
+    columns: list[str],
+    kmap: dict[str, NestedKey],
+    features: dict[str, dict],
+    file_eps: dict[str, np.ndarray],
+    videos: _VideoCache,
+    root: Path,
+    *,
+    check_finite: bool,
+) -> TensorDict:
+    """Read the selected episodes of one parquet data file into a TensorDict [n]."""
+    import pyarrow.compute as pc
+
+    table = _read_parquet(path)
+    missing = [c for c in columns if c not in table.column_names]
+    if missing:
+        raise LeRobotDatasetError(f"{path} lacks the columns {missing} declared in info.json.")
+    table = table.select(columns)
+    ep_ids = file_eps["episode_index"]
+    table = table.filter(pc.is_in(table.column("episode_index"), value_set=_pa_array(ep_ids)))
+    order = np.lexsort(
+        (table.column("frame_index").to_numpy(), table.column("episode_index").to_numpy())
+    )
+    table = table.take(order)
+    n = table.num_rows
+    expected = int(file_eps["length"].sum())
+    if n != expected:
+        raise LeRobotDatasetError(
+            f"{path} has {n} frames for episodes {ep_ids.tolist()}, the metadata says {expected}."
+        )
+    episode = torch.from_numpy(table.column("episode_index").to_numpy().astype(np.int64))
+    step = torch.from_numpy(table.column("frame_index").to_numpy().astype(np.int64))
+    expected_steps = np.concatenate([np.arange(int(length)) for length in file_eps["length"]])
+    if not np.array_equal(step.numpy(), expected_steps):
+        raise LeRobotDatasetError(f"{path}: frame indices are not 0..length-1 in every episode.")
+    td = TensorDict({"episode": episode, "step": step}, batch_size=[n])
+    for feature, key in kmap.items():
+        ft = features[feature]
+        if ft["dtype"] == "video":
+            value = torch.cat(
+                [
+                    videos.frames(feature, {c: v[i] for c, v in file_eps.items()}, int(length))
+                    for i, length in enumerate(file_eps["length"])
+                ]
+            )
+            h, w, c = _hwc_shape(ft)
+            if tuple(value.shape[1:]) != (h, w, c):
+                raise LeRobotDatasetError(
+                    f"Video feature {feature!r} decodes to {tuple(value.shape[1:])}, info.json "
+                    f"declares {(h, w, c)} (HWC)."
+                )
+        elif ft["dtype"] == "image":
+            value = _decode_images(table.column(feature), n, ft, feature, root)
+        elif ft["dtype"] == "string":
+            raise LeRobotDatasetError(f"Feature {feature!r} holds strings; drop it from key_map.")
+        else:
+            shape = [int(s) for s in ft["shape"]]
+            value = torch.from_numpy(_column_to_numpy(table.column(feature), n, shape, feature))
+            if check_finite and value.is_floating_point() and not bool(torch.isfinite(value).all()):
+                bad = (~torch.isfinite(value.reshape(n, -1))).any(-1).nonzero()[0].item()
+                raise LeRobotDatasetError(
+                    f"Feature {feature!r} has NaN/inf values (first at frame {bad} of "
+                    f"{path.name}, episode {int(episode[bad])} step {int(step[bad])})."
+                )
+        if key in DONE_KEYS:
+            value = _as_bool_col(value)
+        td.set(key, value)
+    return td
+
+
+def _pa_array(values: np.ndarray):
+    import pyarrow as pa
+
+    return pa.array(values.astype(np.int64))
+
+
+def _complete_transitions(td: TensorDict, to_shift: list[NestedKey], drop_last: bool) -> TensorDict:
+    """Fill in done flags and shifted next observations for whole episodes in ``td``."""
+    episode = td.get("episode")
+    n = episode.shape[0]
+    is_last = torch.ones(n, dtype=torch.bool)
+    is_last[:-1] = episode[1:] != episode[:-1]
+    nxt = ("next",)
+    if ("next", "done") not in td.keys(True):
+        td.set(nxt + ("done",), is_last.unsqueeze(-1).clone())
+    if ("next", "terminated") not in td.keys(True):
+        td.set(nxt + ("terminated",), torch.zeros(n, 1, dtype=torch.bool))
+    if ("next", "truncated") not in td.keys(True):
+        td.set(nxt + ("truncated",), td.get(nxt + ("done",)) & ~td.get(nxt + ("terminated",)))
+    if not drop_last:
+        return td
+    keep = ~is_last
+    new_last = torch.zeros(n, dtype=torch.bool)
+    new_last[:-1] = is_last[1:]
+    new_last &= keep
+    for key in to_shift:
+        value = td.get(key)
+        shifted = torch.empty_like(value)
+        shifted[:-1] = value[1:]
+        shifted[-1] = value[-1]
+        td.set(("next", key), shifted)
+    td = td[keep]
+    new_last = new_last[keep].unsqueeze(-1)
+    td.set(("next", "truncated"), td.get(("next", "truncated")) | new_last)
+    td.set(("next", "done"), td.get(("next", "done")) | new_last)
+    return td
+
+
+# --------------------------------------------------------------------------- replay buffer
+
+
+def make_replay_buffer(
+    data: TensorDictBase,
+    *,
+    batch_size: int,
+    sampler: Any = None,
+    slice_len: int | None = None,
+    num_slices: int | None = None,
+    strict_length: bool = True,
+    transform: Any = None,
+    prefetch: int | None = None,
+):
+    """Wrap a loaded dataset in a :class:`~torchrl.data.TensorDictReplayBuffer`, without copying.
+
+    The data become the buffer's :class:`~torchrl.data.TensorStorage` as they are (regular or
+    memory-mapped tensors), already full. Transitions are sampled uniformly unless ``sampler``
+    is given or ``slice_len`` / ``num_slices`` ask for a
+    :class:`~torchrl.data.SliceSampler` over ``"episode"`` (sub-trajectories of consecutive steps,
+    for sequence models such as TAP).
+
+    Args:
+        data: a TensorDict of batch size ``[N]`` (e.g. from :func:`load_lerobot_dataset`).
+
+    Keyword Args:
+        batch_size: transitions per sample.
+        sampler: any TorchRL sampler; overrides ``slice_len`` / ``num_slices``.
+        slice_len: length of the slices of a :class:`~torchrl.data.SliceSampler`.
+        num_slices: number of slices per batch (alternative to ``slice_len``).
+        strict_length: passed to :class:`~torchrl.data.SliceSampler`.
+        transform: optional replay-buffer transform.
+        prefetch: number of batches to prefetch in background threads.
+
+    Returns:
+        The replay buffer.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> data = TensorDict({"observation": torch.randn(20, 3),
+        ...                    "episode": torch.arange(20) // 10}, [20])
+        >>> rb = make_replay_buffer(data, batch_size=8)
+        >>> len(rb), rb.sample().shape
+        (20, torch.Size([8]))
+        >>> rb = make_replay_buffer(data, batch_size=8, slice_len=4)
+        >>> rb.sample()["episode"].view(2, 4).unique(dim=1).shape[1]
+        1
+    """
+    from torchrl.data import RandomSampler, SliceSampler, TensorDictReplayBuffer, TensorStorage
+
+    if data.batch_dims != 1:
+        raise ValueError(f"Expected a flat dataset of batch size [N], got {list(data.batch_size)}.")
+    if sampler is None:
+        if slice_len is not None or num_slices is not None:
+            sampler = SliceSampler(
+                slice_len=slice_len,
+                num_slices=num_slices,
+                traj_key="episode",
+                strict_length=strict_length,
+            )
+        else:
+            sampler = RandomSampler()
+    storage = TensorStorage(data, device="auto")
+    return TensorDictReplayBuffer(
+        storage=storage,
+        sampler=sampler,
+        batch_size=batch_size,
+        transform=transform,
+        prefetch=prefetch,
+    )

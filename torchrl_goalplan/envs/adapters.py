@@ -1,0 +1,726 @@
+"""Gymnasium-level goal-conditioned adapters, one per simulator family.
+
+Each adapter wraps a raw simulator env and exposes the same Dict observation (the keys of
+``docs/conventions.md``): float32 ``observation`` (goal excluded), ``achieved_goal``,
+``desired_goal``, ``proprio`` and, with pixels, uint8 ``pixels`` and ``goal_pixels``. The reward
+is 1.0 when the goal is reached and 0.0 otherwise, ``info["is_success"]`` says the same, and the
+adapter owns the episode length (inner time limits are lifted).
+
+The goal image is rendered once per episode: the simulator state is saved with
+``mujoco.mj_getState`` (``mjSTATE_INTEGRATION``), the scene is put into the goal configuration
+(object / ball moved to the goal, or the arm driven there through its mocap body), one frame is
+rendered, and the saved state is written back with ``mj_setState`` followed by ``mj_forward``,
+so the episode continues bit-for-bit as if nothing happened.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from torchrl_goalplan.envs.tasks import TaskSpec
+
+__all__ = [
+    "GoalEnvAdapter",
+    "MetaWorldGoalEnv",
+    "FetchGoalEnv",
+    "PointMazeGoalEnv",
+    "MetaWorldResetConfig",
+    "default_metaworld_reset_config",
+    "make_goal_env",
+]
+
+_BIG = 10**9
+#: Meta-World default view: a free camera in front of the table, looking at the workspace
+#: (the arm does not hide the objects, unlike Meta-World's fixed corner cameras).
+METAWORLD_CAMERA = {
+    "distance": 0.9,
+    "azimuth": 270.0,
+    "elevation": -40.0,
+    "lookat": np.array([0.0, 0.65, 0.05]),
+}
+#: Closer view than gymnasium-robotics' default, so the block is visible at 64x64.
+FETCH_CAMERA = {
+    "distance": 1.2,
+    "azimuth": 180.0,
+    "elevation": -35.0,
+    "lookat": np.array([1.3, 0.75, 0.45]),
+}
+_STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+
+
+def _lift_time_limits(env: gym.Env) -> None:
+    """Set every inner ``TimeLimit`` out of the way: the adapter owns the episode length."""
+    w = env
+    while isinstance(w, gym.Wrapper):
+        if isinstance(w, gym.wrappers.TimeLimit):
+            w._max_episode_steps = _BIG
+        w = w.env
+
+
+class GoalEnvAdapter(gym.Wrapper):
+    """Base class: goal-conditioned Dict observations, 0/1 reward, goal images, test goals.
+
+    Subclasses implement :meth:`_reset_sim`, :meth:`_raw_obs`, :meth:`_achieved` and
+    :meth:`place_achieved_goal` for their simulator.
+
+    Args:
+        env: the raw gymnasium env (created by :func:`make_goal_env`).
+        spec: the task's :class:`~torchrl_goalplan.envs.TaskSpec`.
+        from_pixels: add ``pixels`` and ``goal_pixels``.
+        image_size: side of the square images.
+        max_episode_steps: episode length (defaults to ``spec.max_episode_steps``).
+        terminate_on_success: terminate the episode when the goal is reached.
+        seed: seed of the first reset (later resets continue the random stream).
+        hide_goal_marker: make the simulator's goal marker site invisible in images, so that
+            ``pixels`` do not show the goal (it is in ``goal_pixels``).
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        spec: TaskSpec,
+        *,
+        from_pixels: bool = False,
+        image_size: int = 64,
+        max_episode_steps: int | None = None,
+        terminate_on_success: bool = False,
+        seed: int | None = None,
+        hide_goal_marker: bool = True,
+    ) -> None:
+        super().__init__(env)
+        _lift_time_limits(env)
+        self.spec_ = spec
+        self.from_pixels = from_pixels
+        self.image_size = image_size
+        self.max_episode_steps = int(max_episode_steps or spec.max_episode_steps)
+        self.terminate_on_success = terminate_on_success
+        self._pending_seed = seed
+        self._rng = np.random.default_rng(seed)
+        self._elapsed = 0
+        self._goal = np.zeros(spec.goal_dim)
+        self._goal_image: np.ndarray | None = None
+        self._goal_state: Mapping[str, np.ndarray] | None = None
+        self._test_goals: dict[str, np.ndarray] | None = None
+        self._test_offset = 0
+        self._test_stride = 1
+        self._num_resets = 0
+        box = {
+            "observation": spec.obs_dim,
+            "achieved_goal": spec.goal_dim,
+            "desired_goal": spec.goal_dim,
+            "proprio": spec.proprio_dim,
+        }
+        spaces: dict[str, gym.Space] = {
+            k: gym.spaces.Box(-np.inf, np.inf, (d,), np.float32) for k, d in box.items()
+        }
+        if from_pixels:
+            img = gym.spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)
+            spaces["pixels"] = img
+            spaces["goal_pixels"] = img
+        self.observation_space = gym.spaces.Dict(spaces)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (spec.action_dim,), np.float32)
+        if hide_goal_marker:
+            self._hide_goal_marker()
+        # No multisample anti-aliasing in the offscreen buffer: 3x faster frames on a CPU
+        # (llvmpipe) renderer, invisible at 64x64. Must be set before the first render.
+        self.model.vis.quality.offsamples = 0
+
+    # ------------------------------------------------------------------ simulator access
+    @property
+    def model(self) -> mujoco.MjModel:
+        """The MuJoCo model."""
+        return self.env.unwrapped.model
+
+    @property
+    def data(self) -> mujoco.MjData:
+        """The MuJoCo data."""
+        return self.env.unwrapped.data
+
+    def get_sim_state(self) -> np.ndarray:
+        """Full integration state of the simulator (``mj_getState``, ``mjSTATE_INTEGRATION``)."""
+        state = np.empty(mujoco.mj_stateSize(self.model, _STATE_SPEC))
+        mujoco.mj_getState(self.model, self.data, state, _STATE_SPEC)
+        return state
+
+    def set_sim_state(self, state: np.ndarray) -> None:
+        """Write back a state from :meth:`get_sim_state` and recompute derived quantities."""
+        mujoco.mj_setState(self.model, self.data, state, _STATE_SPEC)
+        mujoco.mj_forward(self.model, self.data)
+
+    def _site_id(self, name: str) -> int:
+        return mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, name)
+
+    def _hide_goal_marker(self) -> None:
+        for name in self._goal_sites:
+            sid = self._site_id(name)
+            if sid >= 0:
+                self.model.site_rgba[sid, 3] = 0.0
+
+    _goal_sites: tuple[str, ...] = ()
+
+    # ------------------------------------------------------------------ hooks
+    def _reset_sim(self, seed: int | None) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _raw_obs(self) -> np.ndarray:  # pragma: no cover - abstract
+        """Flat observation, goal excluded (``spec.obs_dim`` entries)."""
+        raise NotImplementedError
+
+    def _achieved(self, raw_obs: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def place_achieved_goal(self, goal: np.ndarray) -> None:  # pragma: no cover - abstract
+        """Put the simulator so that the achieved goal is (close to) ``goal``.
+
+        Used to render goal images (inside a save/restore of the state) and by tests.
+        """
+        raise NotImplementedError
+
+    def set_desired_goal(self, goal: np.ndarray) -> None:
+        """Replace the current episode's desired goal (the goal image is re-rendered)."""
+        self._goal = np.asarray(goal, dtype=np.float64).copy()
+        self._sync_goal_to_sim()
+        self._goal_state = None
+        if self.from_pixels:
+            self._goal_image = self._render_goal_image()
+
+    def _sync_goal_to_sim(self) -> None:
+        """Tell the inner env about the goal (marker site, its own reward bookkeeping)."""
+
+    # ------------------------------------------------------------------ test goals
+    def set_test_goals(
+        self, goals: Mapping[str, np.ndarray] | None, offset: int = 0, stride: int = 1
+    ) -> None:
+        """Make reset ``k`` use test goal ``offset + k * stride`` (wrapping around).
+
+        Args:
+            goals: mapping with at least ``reset_seed`` ``(N,)`` and ``desired_goal``
+                ``(N, goal_dim)``; optional ``goal_qpos`` / ``goal_qvel`` give the exact goal
+                state for the goal image. ``None`` switches test goals off.
+            offset: index of the first goal.
+            stride: step between the goals of consecutive resets.
+        """
+        if goals is not None:
+            goals = {k: np.asarray(v) for k, v in goals.items()}
+            n = len(goals["reset_seed"])
+            if n == 0:
+                raise ValueError("test_goals is empty")
+            if goals["desired_goal"].shape[-1] != self.spec_.goal_dim:
+                raise ValueError(
+                    f"test goals have goal dim {goals['desired_goal'].shape[-1]}, task "
+                    f"{self.spec_.name} has {self.spec_.goal_dim}"
+                )
+        if stride < 1:
+            raise ValueError(f"test_goal_stride must be >= 1, got {stride}")
+        self._test_goals = goals
+        self._test_offset = int(offset)
+        self._test_stride = int(stride)
+        self._num_resets = 0
+
+    # ------------------------------------------------------------------ gym API
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Reset; ``options`` may carry ``desired_goal`` (and ``goal_qpos``/``goal_qvel``)."""
+        options = dict(options or {})
+        if seed is None and self._pending_seed is not None:
+            seed = self._pending_seed
+        self._pending_seed = None
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+            self._num_resets = 0
+        if self._test_goals is not None and "desired_goal" not in options:
+            n = len(self._test_goals["reset_seed"])
+            idx = (self._test_offset + self._num_resets * self._test_stride) % n
+            seed = int(self._test_goals["reset_seed"][idx])
+            self._rng = np.random.default_rng(seed)
+            for key, value in self._test_goals.items():
+                if key != "reset_seed":
+                    options[key] = value[idx]
+            options["test_goal_index"] = idx
+        self._num_resets += 1
+        self._elapsed = 0
+        self._reset_sim(seed)
+        if "desired_goal" in options:
+            self._goal = np.asarray(options["desired_goal"], dtype=np.float64).copy()
+            self._sync_goal_to_sim()
+        if "goal_qpos" in options:
+            self._goal_state = {"qpos": options["goal_qpos"], "qvel": options["goal_qvel"]}
+        else:
+            self._goal_state = None
+        if self.from_pixels:
+            self._goal_image = self._render_goal_image()
+        obs, success = self._make_obs()
+        info = {"is_success": success}
+        if "test_goal_index" in options:
+            info["test_goal_index"] = options["test_goal_index"]
+        return obs, info
+
+    def step(
+        self, action: np.ndarray
+    ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        """Step with an action in ``[-1, 1]``; reward 1.0 iff the goal is reached."""
+        action = np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
+        self._inner_step(action)
+        self._elapsed += 1
+        obs, success = self._make_obs()
+        terminated = bool(success and self.terminate_on_success)
+        truncated = self._elapsed >= self.max_episode_steps
+        return obs, float(success), terminated, truncated, {"is_success": success}
+
+    def _inner_step(self, action: np.ndarray) -> None:
+        self.env.step(action)
+
+    def _make_gl_current(self) -> None:
+        """Make this env's OpenGL context current before rendering.
+
+        gymnasium's ``MujocoRenderer`` makes its context current only when it is created, so
+        with several pixel envs in one process (``SerialEnv``), or after another renderer was
+        freed (its ``eglReleaseThread`` drops the current context), frames come out black or
+        from the wrong scene. Re-binding the context on every render avoids both.
+        """
+        u = self.env.unwrapped
+        renderer = getattr(getattr(u, "point_env", u), "mujoco_renderer", None)
+        if renderer is not None:
+            renderer._get_viewer(render_mode="rgb_array").make_context_current()
+
+    def _render_raw(self) -> np.ndarray:
+        self._make_gl_current()
+        return self.env.render()
+
+    def render(self) -> np.ndarray:
+        """Render the current scene (``rgb_array``)."""
+        return np.ascontiguousarray(self._render_raw(), dtype=np.uint8)
+
+    # ------------------------------------------------------------------ helpers
+    def _make_obs(self) -> tuple[dict[str, np.ndarray], bool]:
+        raw = self._raw_obs()
+        achieved = self._achieved(raw)
+        success = bool(np.linalg.norm(achieved - self._goal) <= self.spec_.success_threshold)
+        obs = {
+            "observation": raw.astype(np.float32),
+            "achieved_goal": achieved.astype(np.float32),
+            "desired_goal": self._goal.astype(np.float32),
+            "proprio": raw[list(self.spec_.proprio_indices)].astype(np.float32),
+        }
+        if self.from_pixels:
+            obs["pixels"] = self.render()
+            obs["goal_pixels"] = self._goal_image.copy()
+        return obs, success
+
+    def _render_goal_image(self) -> np.ndarray:
+        saved = self.get_sim_state()
+        try:
+            if self._goal_state is not None:
+                qpos = np.asarray(self._goal_state["qpos"], dtype=np.float64)
+                qvel = np.asarray(self._goal_state["qvel"], dtype=np.float64)
+                self.data.qpos[:] = qpos
+                self.data.qvel[:] = qvel
+                mujoco.mj_forward(self.model, self.data)
+            else:
+                self.place_achieved_goal(self._goal)
+            image = self.render()
+        finally:
+            self.set_sim_state(saved)
+        return image
+
+    def achieved_goal(self) -> np.ndarray:
+        """Achieved goal of the current simulator state."""
+        return self._achieved(self._raw_obs())
+
+    @property
+    def desired_goal(self) -> np.ndarray:
+        """The current episode's desired goal."""
+        return self._goal.copy()
+
+
+# ====================================================================== Meta-World
+@dataclass
+class MetaWorldResetConfig:
+    """Reset distribution of the Meta-World tasks (MBOLD's setting, not Meta-World's default).
+
+    Meta-World's own resets start the hand 18 cm above the puck, and a random policy then
+    never touches it (``shared/notes/metaworld-random-data.md``); these parameters put the hand
+    near table height with the object in reach, so random data contains interaction.
+
+    Attributes:
+        hand_low: lower corner of the uniform box of initial hand positions (x, y, z), metres.
+        hand_high: upper corner of that box.
+        obj_offset: push: puck xy uniform within ``+-obj_offset`` of the hand's initial xy.
+        obj_min_dist: push: minimum xy distance between the hand and the puck at reset (so the
+            puck does not start inside the fingers).
+        obj_low: push: lower xy bound of puck positions (clipped into).
+        obj_high: push: upper xy bound of puck positions.
+        goal_low: reach / push: lower corner of the uniform box of desired goals (x, y, z); for
+            push the goal's z is the puck's height.
+        goal_high: upper corner of that box.
+        drawer_init_open: drawer: range of the initial opening, metres (0 = closed).
+        drawer_goal_open: drawer: range of the goal opening, metres (the joint allows 0.16).
+    """
+
+    hand_low: tuple[float, float, float] = (-0.1, 0.55, 0.05)
+    hand_high: tuple[float, float, float] = (0.1, 0.7, 0.05)
+    obj_offset: float = 0.05
+    obj_min_dist: float = 0.025
+    obj_low: tuple[float, float] = (-0.25, 0.45)
+    obj_high: tuple[float, float] = (0.25, 0.85)
+    goal_low: tuple[float, float, float] = (-0.15, 0.5, 0.05)
+    goal_high: tuple[float, float, float] = (0.15, 0.8, 0.05)
+    drawer_init_open: tuple[float, float] = (0.0, 0.0)
+    drawer_goal_open: tuple[float, float] = (0.08, 0.16)
+
+    @classmethod
+    def from_kwargs(
+        cls, base: MetaWorldResetConfig, kwargs: dict[str, Any]
+    ) -> MetaWorldResetConfig:
+        """Copy of ``base`` with the fields in ``kwargs`` replaced (unknown names raise)."""
+        names = {f.name for f in fields(cls)}
+        unknown = set(kwargs) - names
+        if unknown:
+            raise ValueError(
+                f"Unknown Meta-World reset parameters {sorted(unknown)}; known: {sorted(names)}"
+            )
+        values = {f.name: getattr(base, f.name) for f in fields(cls)}
+        values.update(kwargs)
+        return cls(**values)
+
+
+def default_metaworld_reset_config(name: str) -> MetaWorldResetConfig:
+    """Default reset parameters of a Meta-World task.
+
+    Args:
+        name: ``"reach-v3"``, ``"push-v3"`` or ``"drawer-open-v3"``.
+
+    Returns:
+        The task's :class:`MetaWorldResetConfig`.
+
+    Examples:
+        >>> default_metaworld_reset_config("push-v3").hand_low[2]
+        0.05
+    """
+    if name == "reach-v3":
+        return MetaWorldResetConfig(
+            hand_low=(-0.15, 0.5, 0.05),
+            hand_high=(0.15, 0.75, 0.25),
+            goal_low=(-0.15, 0.5, 0.05),
+            goal_high=(0.15, 0.75, 0.25),
+        )
+    if name == "drawer-open-v3":
+        return MetaWorldResetConfig(hand_low=(-0.05, 0.6, 0.09), hand_high=(0.05, 0.65, 0.12))
+    return MetaWorldResetConfig()
+
+
+class MetaWorldGoalEnv(GoalEnvAdapter):
+    """Goal-conditioned Meta-World (Sawyer) task with MBOLD-style randomised resets.
+
+    Observation: Meta-World's 39-d vector without the goal (``obs[:36]``: hand xyz, gripper
+    opening, object pos + quat, padding, then the previous frame's copy). Proprio: hand xyz +
+    gripper (4-d).
+
+    Args:
+        env: ``gymnasium.make("Meta-World/MT1", env_name=...)``.
+        spec: the task spec.
+        reset_config: reset distribution (defaults to :func:`default_metaworld_reset_config`).
+        flip_frames: flip rendered frames vertically (needed for Meta-World's named cameras).
+        **kwargs: see :class:`GoalEnvAdapter`.
+    """
+
+    _goal_sites = ("goal",)
+
+    def __init__(
+        self,
+        env: gym.Env,
+        spec: TaskSpec,
+        *,
+        reset_config: MetaWorldResetConfig | None = None,
+        flip_frames: bool = False,
+        **kwargs: Any,
+    ) -> None:
+        self.flip_frames = flip_frames
+        self.reset_config = reset_config or default_metaworld_reset_config(spec.name)
+        super().__init__(env, spec, **kwargs)
+        self.env.unwrapped.max_path_length = _BIG
+        self._last_obs = np.zeros(39)
+
+    def _reset_sim(self, seed: int | None) -> None:
+        cfg = self.reset_config
+        u = self.env.unwrapped
+        rng = self._rng
+        hand = rng.uniform(cfg.hand_low, cfg.hand_high)
+        u.hand_init_pos = hand.copy()
+        self.env.reset(seed=seed)
+        name = self.spec_.name
+        if name == "push-v3":
+            obj_z = float(u.data.qpos[11])
+            for _ in range(100):
+                xy = hand[:2] + rng.uniform(-cfg.obj_offset, cfg.obj_offset, size=2)
+                xy = np.clip(xy, cfg.obj_low, cfg.obj_high)
+                if np.linalg.norm(xy - hand[:2]) >= cfg.obj_min_dist:
+                    break
+            u._set_obj_xyz(np.array([xy[0], xy[1], obj_z]))
+            u.obj_init_pos = np.array([xy[0], xy[1], obj_z])
+            goal = rng.uniform(cfg.goal_low, cfg.goal_high)
+            goal[2] = u.get_body_com("obj")[2]
+        elif name == "drawer-open-v3":
+            q0 = rng.uniform(*cfg.drawer_init_open)
+            self._set_drawer(-q0)
+            closed = self._handle_closed()
+            goal = closed - np.array([0.0, rng.uniform(*cfg.drawer_goal_open), 0.0])
+        else:  # reach
+            goal = rng.uniform(cfg.goal_low, cfg.goal_high)
+        self._goal = goal.astype(np.float64)
+        self._sync_goal_to_sim()
+        mujoco.mj_forward(u.model, u.data)
+        curr = u._get_curr_obs_combined_no_goal()
+        u._prev_obs = curr.copy()
+        self._last_obs = np.concatenate([curr, curr, self._goal])
+
+    def _set_drawer(self, qpos: float) -> None:
+        u = self.env.unwrapped
+        q = u.data.qpos.flat.copy()
+        v = u.data.qvel.flat.copy()
+        q[9] = np.clip(qpos, -0.16, 0.0)
+        v[9] = 0.0
+        u.set_state(q, v)
+
+    def _handle_closed(self) -> np.ndarray:
+        u = self.env.unwrapped
+        handle = u._get_pos_objects().copy()
+        handle[1] -= u.data.qpos[9]
+        return handle
+
+    def _sync_goal_to_sim(self) -> None:
+        u = self.env.unwrapped
+        u._target_pos = self._goal.copy()
+        u._set_pos_site("goal", self._goal)
+
+    def _inner_step(self, action: np.ndarray) -> None:
+        obs, *_ = self.env.step(action)
+        self._last_obs = obs
+
+    def render(self) -> np.ndarray:
+        """Render the current scene; Meta-World's named cameras give upside-down frames."""
+        frame = self._render_raw()
+        if self.flip_frames:
+            frame = np.flipud(frame)
+        return np.ascontiguousarray(frame, dtype=np.uint8)
+
+    def _raw_obs(self) -> np.ndarray:
+        return np.asarray(self._last_obs[:36], dtype=np.float64)
+
+    def _achieved(self, raw_obs: np.ndarray) -> np.ndarray:
+        if self.spec_.name == "reach-v3":
+            return raw_obs[0:3].copy()
+        return raw_obs[4:7].copy()
+
+    def place_achieved_goal(self, goal: np.ndarray) -> None:
+        """Move the hand (reach, via the mocap body), the puck (push) or the drawer."""
+        u = self.env.unwrapped
+        goal = np.asarray(goal, dtype=np.float64)
+        name = self.spec_.name
+        if name == "push-v3":
+            u._set_obj_xyz(goal.copy())
+        elif name == "drawer-open-v3":
+            self._set_drawer(goal[1] - self._handle_closed()[1])
+        else:
+            mocap_id = u.model.body_mocapid[u.data.body("mocap").id]
+            ctrl = u.data.ctrl.copy()
+            for _ in range(60):
+                u.data.mocap_pos[mocap_id][:] = goal
+                u.data.ctrl[:] = ctrl
+                mujoco.mj_step(u.model, u.data, nstep=u.frame_skip)
+        mujoco.mj_forward(u.model, u.data)
+        curr = u._get_curr_obs_combined_no_goal()
+        self._last_obs = np.concatenate([curr, curr, self._goal])
+
+
+# ====================================================================== Fetch
+class FetchGoalEnv(GoalEnvAdapter):
+    """Goal-conditioned Fetch task (``FetchReach/Push/PickAndPlace/Slide-v4``).
+
+    Observation: the env's own ``observation`` (10-d reach, 25-d with an object); proprio:
+    gripper position, finger state, gripper velocity, finger velocity (10-d). Start and goal are
+    the env's own samples from its seeded ``np_random``.
+    """
+
+    _goal_sites = ("target0",)
+
+    def __init__(self, env: gym.Env, spec: TaskSpec, **kwargs: Any) -> None:
+        super().__init__(env, spec, **kwargs)
+        self._last = None
+
+    def _reset_sim(self, seed: int | None) -> None:
+        obs, _ = self.env.reset(seed=seed)
+        self._last = obs
+        self._goal = np.asarray(self.env.unwrapped.goal, dtype=np.float64).copy()
+
+    def _sync_goal_to_sim(self) -> None:
+        self.env.unwrapped.goal = self._goal.copy()
+
+    def _inner_step(self, action: np.ndarray) -> None:
+        obs, *_ = self.env.step(action)
+        self._last = obs
+
+    def _raw_obs(self) -> np.ndarray:
+        return np.asarray(self._last["observation"], dtype=np.float64)
+
+    def _achieved(self, raw_obs: np.ndarray) -> np.ndarray:
+        if self.spec_.name == "FetchReach-v4":
+            return raw_obs[0:3].copy()
+        return raw_obs[3:6].copy()
+
+    def place_achieved_goal(self, goal: np.ndarray) -> None:
+        """Move the block to ``goal`` (object tasks) or drive the gripper there (reach)."""
+        u = self.env.unwrapped
+        goal = np.asarray(goal, dtype=np.float64)
+        if self.spec_.name == "FetchReach-v4":
+            u._utils.set_mocap_pos(u.model, u.data, "robot0:mocap", goal)
+            for _ in range(10):
+                mujoco.mj_step(u.model, u.data, nstep=u.n_substeps)
+        else:
+            q = u._utils.get_joint_qpos(u.model, u.data, "object0:joint").copy()
+            q[:3] = goal
+            u._utils.set_joint_qpos(u.model, u.data, "object0:joint", q)
+            u._utils.set_joint_qvel(u.model, u.data, "object0:joint", np.zeros(6))
+        mujoco.mj_forward(u.model, u.data)
+        self._last = u._get_obs()
+
+
+# ====================================================================== PointMaze
+class PointMazeGoalEnv(GoalEnvAdapter):
+    """Goal-conditioned PointMaze (``PointMaze_UMaze-v3``, ``PointMaze_Medium-v3``).
+
+    Observation and proprio: the ball's 4-d (x, y, vx, vy). The env is created with
+    ``continuing_task=True, reset_target=False``: the goal stays fixed for the episode and the
+    episode ends on time (or on success with ``terminate_on_success``).
+    """
+
+    _goal_sites = ("target",)
+
+    def __init__(self, env: gym.Env, spec: TaskSpec, **kwargs: Any) -> None:
+        super().__init__(env, spec, **kwargs)
+        self._last = None
+
+    def _reset_sim(self, seed: int | None) -> None:
+        obs, _ = self.env.reset(seed=seed)
+        self._last = obs
+        self._goal = np.asarray(self.env.unwrapped.goal, dtype=np.float64).copy()
+
+    def _sync_goal_to_sim(self) -> None:
+        u = self.env.unwrapped
+        u.goal = self._goal.copy()
+        u.update_target_site_pos()
+
+    def _inner_step(self, action: np.ndarray) -> None:
+        obs, *_ = self.env.step(action)
+        self._last = obs
+
+    def _raw_obs(self) -> np.ndarray:
+        return np.asarray(self._last["observation"], dtype=np.float64)
+
+    def _achieved(self, raw_obs: np.ndarray) -> np.ndarray:
+        return raw_obs[0:2].copy()
+
+    def place_achieved_goal(self, goal: np.ndarray) -> None:
+        """Put the ball at ``goal`` with zero velocity."""
+        u = self.env.unwrapped
+        d = u.point_env.data
+        d.qpos[:2] = np.asarray(goal, dtype=np.float64)
+        d.qvel[:] = 0.0
+        mujoco.mj_forward(u.point_env.model, d)
+        self._last = {"observation": np.concatenate([d.qpos, d.qvel]).ravel()}
+
+
+# ====================================================================== construction
+def make_goal_env(
+    spec: TaskSpec,
+    *,
+    from_pixels: bool = False,
+    image_size: int = 64,
+    seed: int | None = None,
+    max_episode_steps: int | None = None,
+    terminate_on_success: bool = False,
+    camera_name: str | None = None,
+    hide_goal_marker: bool = True,
+    **task_kwargs: Any,
+) -> GoalEnvAdapter:
+    """Build the raw simulator and wrap it in its family's adapter (gymnasium level).
+
+    Args:
+        spec: task spec from :func:`~torchrl_goalplan.envs.get_task`.
+        from_pixels: add ``pixels`` / ``goal_pixels``.
+        image_size: image side.
+        seed: seed of the first reset.
+        max_episode_steps: episode length (default: the task table's).
+        terminate_on_success: terminate when the goal is reached.
+        camera_name: Meta-World named camera (e.g. ``"corner3"``); default: the free camera
+            :data:`METAWORLD_CAMERA` in front of the table. Ignored by other families.
+        hide_goal_marker: hide the goal marker site in the images.
+        **task_kwargs: Meta-World: fields of :class:`MetaWorldResetConfig`; PointMaze / Fetch:
+            passed to ``gymnasium.make``.
+
+    Returns:
+        The adapter (a ``gymnasium.Wrapper``).
+
+    Examples:
+        >>> from torchrl_goalplan.envs import get_task
+        >>> env = make_goal_env(get_task("PointMaze_UMaze-v3"), seed=0)
+        >>> obs, info = env.reset()
+        >>> sorted(obs)
+        ['achieved_goal', 'desired_goal', 'observation', 'proprio']
+    """
+    common = dict(
+        from_pixels=from_pixels,
+        image_size=image_size,
+        max_episode_steps=max_episode_steps,
+        terminate_on_success=terminate_on_success,
+        seed=seed,
+        hide_goal_marker=hide_goal_marker,
+    )
+    render = (
+        dict(render_mode="rgb_array", width=image_size, height=image_size) if from_pixels else {}
+    )
+    if spec.family == "metaworld":
+        import metaworld  # noqa: F401  (registers Meta-World/MT1)
+
+        reset_config = MetaWorldResetConfig.from_kwargs(
+            default_metaworld_reset_config(spec.name), task_kwargs
+        )
+        if from_pixels and camera_name is not None:
+            render["camera_name"] = camera_name
+        env = gym.make(
+            "Meta-World/MT1",
+            env_name=spec.env_id,
+            seed=0 if seed is None else int(seed),
+            disable_env_checker=True,
+            **render,
+        )
+        env.unwrapped.model.vis.quality.shadowsize = 0  # ~4x faster frames, see notes
+        if from_pixels and camera_name is None:
+            renderer = env.unwrapped.mujoco_renderer
+            renderer.camera_id, renderer.camera_name = -1, None
+            renderer.default_cam_config = dict(METAWORLD_CAMERA)
+        return MetaWorldGoalEnv(
+            env,
+            spec,
+            reset_config=reset_config,
+            flip_frames=from_pixels and camera_name is not None,
+            **common,
+        )
+    import gymnasium_robotics  # noqa: F401  (registers Fetch / PointMaze)
+
+    gym.register_envs(gymnasium_robotics)
+    if spec.family == "fetch":
+        if from_pixels:
+            render["default_camera_config"] = dict(FETCH_CAMERA)
+        env = gym.make(spec.env_id, disable_env_checker=True, **render, **task_kwargs)
+        return FetchGoalEnv(env, spec, **common)
+    kwargs = {"continuing_task": True, "reset_target": False, **task_kwargs}
+    env = gym.make(spec.env_id, disable_env_checker=True, **render, **kwargs)
+    return PointMazeGoalEnv(env, spec, **common)

@@ -1,0 +1,183 @@
+"""Goal-conditioned state value V(s, g) of GOPlan, and the input standardisation its nets share.
+
+GOPlan (Wang et al., "GOPlan: Goal-conditioned Offline Reinforcement Learning by Planning with
+Learned Models", TMLR 2024, https://arxiv.org/abs/2310.20025) learns a value function
+``V(s, g)`` by TD learning (Eq. 6) and uses it only to compute the advantage
+``A = r + (1 - r) * gamma * V(s', g) - V(s, g)`` that weights the conditional GAN (Eqs. 5, 7).
+
+The original code feeds every network standardised states and goals (``StandardScaler`` fitted on
+the dataset). :class:`Standardize` keeps those statistics as buffers inside the network, so that
+raw observations (from the env, the data or a dynamics model) can be passed everywhere; it is the
+identity until :meth:`Standardize.fit` or :meth:`Standardize.set_stats` is called.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torch import Tensor, nn
+from torchrl.modules import MLP
+
+__all__ = ["Standardize", "GoalValueNet", "GoalValue"]
+
+
+class Standardize(nn.Module):
+    """Affine standardisation ``(x - loc) / scale`` with the statistics kept as buffers.
+
+    Identity (``loc = 0``, ``scale = 1``) until fitted. The buffers travel with ``state_dict`` and
+    ``.to(device)``.
+
+    Args:
+        dim: size of the last dimension of the inputs.
+        eps: lower bound on ``scale``.
+
+    Examples:
+        >>> import torch
+        >>> norm = Standardize(2)
+        >>> norm.fit(torch.tensor([[0.0, 10.0], [2.0, 30.0]]))
+        >>> norm(torch.tensor([[1.0, 20.0]]))
+        tensor([[0., 0.]])
+        >>> norm.inverse(torch.zeros(1, 2))
+        tensor([[ 1., 20.]])
+    """
+
+    loc: Tensor
+    scale: Tensor
+
+    def __init__(self, dim: int, eps: float = 1e-6) -> None:
+        super().__init__()
+        self.eps = eps
+        self.register_buffer("loc", torch.zeros(dim))
+        self.register_buffer("scale", torch.ones(dim))
+
+    @torch.no_grad()
+    def set_stats(self, loc: Tensor | float, scale: Tensor | float) -> None:
+        """Sets ``loc`` and ``scale`` (broadcast to ``(dim,)``; ``scale`` clamped to ``eps``)."""
+        self.loc.copy_(torch.as_tensor(loc, dtype=self.loc.dtype).expand_as(self.loc))
+        scale = torch.as_tensor(scale, dtype=self.scale.dtype).expand_as(self.scale)
+        self.scale.copy_(scale.clamp_min(self.eps))
+
+    @torch.no_grad()
+    def fit(self, data: Tensor, noise_std: float = 0.0) -> None:
+        """Fits mean and standard deviation over all leading dimensions of ``data``.
+
+        Args:
+            data: samples ``(..., dim)``.
+            noise_std: the original code fits its ``StandardScaler`` on ``data + noise_std *
+                N(0, I)`` (0.05 for states and goals, 0.01 for state differences); the same
+                effect, without sampling, is ``scale = sqrt(var + noise_std ** 2)``, a floor on
+                the scale of (nearly) constant dimensions.
+        """
+        flat = data.reshape(-1, data.shape[-1]).to(self.loc.dtype)
+        var = flat.var(dim=0, unbiased=False) if flat.shape[0] > 1 else torch.zeros_like(self.loc)
+        self.set_stats(flat.mean(dim=0), (var + noise_std**2).sqrt())
+
+    def forward(self, x: Tensor) -> Tensor:
+        """Returns ``(x - loc) / scale``."""
+        return (x - self.loc) / self.scale
+
+    def inverse(self, x: Tensor) -> Tensor:
+        """Returns ``x * scale + loc``."""
+        return x * self.scale + self.loc
+
+
+class GoalValueNet(nn.Module):
+    """MLP ``V(s, g)`` on standardised, concatenated observation and goal.
+
+    Args:
+        observation_dim: size of the observation.
+        goal_dim: size of the goal.
+        num_cells: hidden layer sizes (original code: 512 x 512).
+        activation_class: hidden activation (original code: ReLU).
+
+    Examples:
+        >>> import torch
+        >>> net = GoalValueNet(4, 2, num_cells=(8,))
+        >>> net(torch.randn(5, 4), torch.randn(5, 2)).shape
+        torch.Size([5, 1])
+    """
+
+    def __init__(
+        self,
+        observation_dim: int,
+        goal_dim: int,
+        num_cells: Sequence[int] = (512, 512),
+        activation_class: type[nn.Module] = nn.ReLU,
+    ) -> None:
+        super().__init__()
+        self.observation_norm = Standardize(observation_dim)
+        self.goal_norm = Standardize(goal_dim)
+        self.mlp = MLP(
+            in_features=observation_dim + goal_dim,
+            out_features=1,
+            num_cells=list(num_cells),
+            activation_class=activation_class,
+        )
+
+    def forward(self, observation: Tensor, goal: Tensor) -> Tensor:
+        """``V(s, g)``: ``(*B, obs_dim), (*B, goal_dim) -> (*B, 1)``."""
+        x = torch.cat([self.observation_norm(observation), self.goal_norm(goal)], dim=-1)
+        return self.mlp(x)
+
+
+class GoalValue(TensorDictModule):
+    """Goal-conditioned state value ``V(s, g)`` of GOPlan as a TensorDictModule.
+
+    Reads ``observation_key`` and ``goal_key``, writes ``out_key`` (``(*B, 1)``).
+
+    Args:
+        observation_dim: size of the observation.
+        goal_dim: size of the goal.
+
+    Keyword Args:
+        num_cells: hidden layer sizes (default 512 x 512, as the original code).
+        activation_class: hidden activation (default ReLU).
+        observation_key: input key of the observation (default ``"observation"``).
+        goal_key: input key of the goal (default ``"desired_goal"``).
+        out_key: output key (default ``"state_value"``, TorchRL's key for ``V``).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> value = GoalValue(4, 2, num_cells=(8,))
+        >>> td = TensorDict(
+        ...     {"observation": torch.randn(3, 4), "desired_goal": torch.randn(3, 2)}, [3])
+        >>> value(td)["state_value"].shape
+        torch.Size([3, 1])
+    """
+
+    def __init__(
+        self,
+        observation_dim: int,
+        goal_dim: int,
+        *,
+        num_cells: Sequence[int] = (512, 512),
+        activation_class: type[nn.Module] = nn.ReLU,
+        observation_key: NestedKey = "observation",
+        goal_key: NestedKey = "desired_goal",
+        out_key: NestedKey = "state_value",
+    ) -> None:
+        net = GoalValueNet(observation_dim, goal_dim, num_cells, activation_class)
+        super().__init__(net, in_keys=[observation_key, goal_key], out_keys=[out_key])
+
+    def fit_normalization(
+        self,
+        observation: Tensor,
+        goal: Tensor,
+        *,
+        observation_noise: float = 0.05,
+        goal_noise: float = 0.05,
+    ) -> None:
+        """Fits the input standardisation on dataset observations and goals.
+
+        Args:
+            observation: dataset observations ``(..., obs_dim)``.
+            goal: dataset goals ``(..., goal_dim)``.
+            observation_noise: scale floor, see :meth:`Standardize.fit` (original code: 0.05).
+            goal_noise: scale floor for the goals (original code: 0.05).
+        """
+        self.module.observation_norm.fit(observation, observation_noise)
+        self.module.goal_norm.fit(goal, goal_noise)

@@ -59,8 +59,7 @@ def make_data(n: int, episode_len: int = 50) -> TensorDict:
 
 
 def bench(rb, batch: int, iters: int) -> float:
-    for _ in range(3):
-        rb.sample(batch)
+    rb.sample(batch)
     t0 = time.perf_counter()
     for _ in range(iters):
         rb.sample(batch)
@@ -71,7 +70,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--size", type=int, default=1_000_000)
     parser.add_argument("--batch", type=int, default=4096)
-    parser.add_argument("--iters", type=int, default=50)
+    parser.add_argument("--iters", type=int, default=20, help="batches per timing")
+    parser.add_argument("--repeats", type=int, default=5, help="interleaved repeats (best kept)")
     args = parser.parse_args()
     torch.manual_seed(0)
     data = make_data(args.size)
@@ -80,7 +80,7 @@ def main() -> None:
     def her_reward(td):
         return success(td).float()
 
-    rows = []
+    buffers = []
     her = HERReplayBuffer(
         reward_fn=her_reward,
         her_ratio=1.0,
@@ -90,9 +90,7 @@ def main() -> None:
     her.extend(data)
     t0 = time.perf_counter()
     her.sample(args.batch)  # builds its episode cache
-    her_build = time.perf_counter() - t0
-    her_rate = bench(her, args.batch, args.iters)
-    rows.append(("torchrl HERReplayBuffer (future)", her_rate, her_build))
+    buffers.append(("torchrl HERReplayBuffer (future)", her, time.perf_counter() - t0))
 
     configs = [
         ("ours: future-uniform", {FutureUniformGoals(): 1.0}),
@@ -108,12 +106,19 @@ def main() -> None:
         )
         rb.extend(data)
         t0 = time.perf_counter()
-        rb.sample(args.batch)  # builds bounds (and the neighbour table)
-        build = time.perf_counter() - t0
-        rows.append((name, bench(rb, args.batch, args.iters), build))
+        rb.sample(args.batch)  # builds bounds, packed copy (and the neighbour table)
+        buffers.append((name, rb, time.perf_counter() - t0))
+
+    best = [0.0] * len(buffers)
+    for _ in range(args.repeats):
+        for i, (_, rb, _) in enumerate(buffers):
+            best[i] = max(best[i], bench(rb, args.batch, args.iters))
+    her_rate = best[0]
+    rows = [(name, rate, build) for (name, _, build), rate in zip(buffers, best, strict=True)]
 
     print(
-        f"storage {args.size:,} transitions, batch {args.batch}, {args.iters} batches, "
+        f"storage {args.size:,} transitions, batch {args.batch}, best of {args.repeats} x "
+        f"{args.iters} batches, "
         f"torch {torch.__version__}, {torch.get_num_threads()} threads"
     )
     print("| sampler | samples/s | x TorchRL HER | first-sample set-up (s) |")

@@ -31,3 +31,4 @@ nitpicky = False
 # Stored objects.inv files are unreachable offline: cross-links to torch/torchrl stay plain text.
 intersphinx_mapping = {}
 suppress_warnings = ["myst.header"]
+napoleon_use_ivar = True

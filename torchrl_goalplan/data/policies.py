@@ -101,7 +101,7 @@ class CorrelatedNoisePolicy(_RandomPolicyBase):
 
     The filter of Nagabandi et al., "Deep Dynamics Models for Learning Dexterous Manipulation"
     (CoRL 2019/2020, https://arxiv.org/abs/1909.11652), used by MBOLD
-    (https://arxiv.org/abs/2012.11547) to collect its random datasets:
+    (https://arxiv.org/abs/2012.15373) to collect its random datasets:
 
     .. math::
 

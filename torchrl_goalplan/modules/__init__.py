@@ -1,8 +1,18 @@
-"""Networks: goal-conditioned critics and actors (state and image inputs).
+"""Networks of MBOLD, TAP and GOPlan.
+
+Goal-conditioned critics and actors (MBOLD), trajectory VQ-VAE and latent prior (TAP),
+conditional GAN, goal value and dynamics ensemble (GOPlan).
 
 Everything public is re-exported here, flat (``from torchrl_goalplan.modules import ...``).
 """
 
+from torchrl_goalplan.modules.cgan import (
+    CGANDiscriminator,
+    CGANDiscriminatorNet,
+    CGANGenerator,
+    CGANGeneratorNet,
+)
+from torchrl_goalplan.modules.dynamics_ensemble import DynamicsEnsemble, EnsembleLinear, EnsembleMLP
 from torchrl_goalplan.modules.gc_networks import (
     GCConvEncoder,
     GCImageActor,
@@ -12,13 +22,38 @@ from torchrl_goalplan.modules.gc_networks import (
     make_gc_actor,
     make_gc_qvalue,
 )
+from torchrl_goalplan.modules.goal_value import GoalValue, GoalValueNet, Standardize
+from torchrl_goalplan.modules.latent_prior import LatentPrior
+from torchrl_goalplan.modules.trajectory_vqvae import (
+    CausalSelfAttention,
+    GPTBlock,
+    TrajectoryVQVAE,
+    VectorQuantizerEMA,
+    init_gpt_weights,
+)
 
 __all__ = [
+    "CGANDiscriminator",
+    "CGANDiscriminatorNet",
+    "CGANGenerator",
+    "CGANGeneratorNet",
+    "CausalSelfAttention",
+    "DynamicsEnsemble",
+    "EnsembleLinear",
+    "EnsembleMLP",
     "GCConvEncoder",
     "GCImageActor",
     "GCImageQValue",
     "GCStateActor",
     "GCStateQValue",
+    "GPTBlock",
+    "GoalValue",
+    "GoalValueNet",
+    "LatentPrior",
+    "Standardize",
+    "TrajectoryVQVAE",
+    "VectorQuantizerEMA",
+    "init_gpt_weights",
     "make_gc_actor",
     "make_gc_qvalue",
 ]

@@ -3,6 +3,29 @@
 ``from torchrl_goalplan.objectives import GCDistanceLoss``.
 """
 
+from torchrl_goalplan.objectives.awcgan import (
+    AdvantageWeightedCGANLoss,
+    exponential_advantage_weight,
+)
+from torchrl_goalplan.objectives.dynamics import DynamicsEnsembleLoss
 from torchrl_goalplan.objectives.gc_distance import GCDistanceLoss, qvalue_to_distance
+from torchrl_goalplan.objectives.goal_value import GoalValueLoss
+from torchrl_goalplan.objectives.latent_prior import LatentPriorLoss
+from torchrl_goalplan.objectives.vqvae import (
+    TrajectoryVQVAELoss,
+    codebook_statistics,
+    compute_returns_to_go,
+)
 
-__all__ = ["GCDistanceLoss", "qvalue_to_distance"]
+__all__ = [
+    "AdvantageWeightedCGANLoss",
+    "DynamicsEnsembleLoss",
+    "GCDistanceLoss",
+    "GoalValueLoss",
+    "LatentPriorLoss",
+    "TrajectoryVQVAELoss",
+    "codebook_statistics",
+    "compute_returns_to_go",
+    "exponential_advantage_weight",
+    "qvalue_to_distance",
+]

@@ -309,7 +309,7 @@ def test_buffer_applies_transforms_after_relabelling_and_memmap(tmp_path):
     assert (batch["desired_goal"][:, 0] == 2 * ep.float()).all()
     assert (batch["desired_goal"][:, 1] == 2 * torch.tensor(LENGTHS)[ep].float()).all()
     assert torch.equal(batch["index"], batch["index"])  # index key present
-    assert not rb.relabeler._packs  # memory-mapped data is read per key, never copied
+    assert rb.relabeler._pack is None  # memory-mapped data is read per key, never copied
 
 
 def test_multidimensional_storage_rows_are_episodes():

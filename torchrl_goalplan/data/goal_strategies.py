@@ -174,7 +174,7 @@ class FutureGeometricGoals(GoalStrategy):
             # inverse CDF of Geometric(p) on {1, 2, ...}
             delta = (torch.log1p(-u) / math.log1p(-self.p)).floor().long() + 1
         # s_{t+delta} is ("next", key) at transition t + delta - 1, at most the episode's last
-        j = torch.minimum(idx + delta - 1, bounds.end[idx])
+        j = torch.minimum(idx + delta - 1, bounds.end.index_select(0, idx))
         return j, torch.ones_like(idx, dtype=torch.bool)
 
     def __repr__(self) -> str:
@@ -195,7 +195,7 @@ class FutureUniformGoals(GoalStrategy):
     """
 
     def sample(self, idx, bounds, generator=None):  # noqa: D102
-        span = bounds.end[idx] - idx + 1  # number of future states
+        span = bounds.end.index_select(0, idx) - idx + 1  # number of future states
         u = torch.rand(idx.shape, device=idx.device, generator=generator)
         j = idx + (u * span).long().clamp_max(span - 1)
         return j, torch.ones_like(idx, dtype=torch.bool)
@@ -208,7 +208,7 @@ class FinalGoals(GoalStrategy):
     """The episode's final state ``s_T``."""
 
     def sample(self, idx, bounds, generator=None):  # noqa: D102
-        return bounds.end[idx], torch.ones_like(idx, dtype=torch.bool)
+        return bounds.end.index_select(0, idx), torch.ones_like(idx, dtype=torch.bool)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"
@@ -218,8 +218,8 @@ class EpisodeGoals(GoalStrategy):
     """A state drawn uniformly from the whole episode, ``s_0 ... s_T`` (HER's "episode")."""
 
     def sample(self, idx, bounds, generator=None):  # noqa: D102
-        start = bounds.start[idx]
-        span = bounds.end[idx] - start + 2  # T + 1 states
+        start = bounds.start.index_select(0, idx)
+        span = bounds.end.index_select(0, idx) - start + 2  # T + 1 states
         u = torch.rand(idx.shape, device=idx.device, generator=generator)
         k = (u * span).long().clamp_max(span - 1)  # state index s_k inside the episode
         from_next = k > 0

@@ -112,8 +112,8 @@ class GoalRelabeler:
         terminate_on_success: make reaching the relabelled goal terminal.
         episode_key: episode id key (``None``: use ``end_key``).
         end_key: done key used when ``episode_key`` is absent.
-        pack: keep a packed copy of the stored transitions (one ``(N, F)`` tensor per dtype) so
-            that :meth:`gather` reads a batch with one ``index_select`` per dtype instead of
+        pack: keep a packed copy of the stored transitions (one ``(N, row_bytes)`` uint8
+            tensor) so that :meth:`gather` reads a batch with one ``index_select`` instead of
             one per key (about 10x faster for 1M transitions of ~20 keys; it doubles the
             memory of the data). ``None`` (default) packs in-memory data up to 4 GiB and never
             memory-mapped data.
@@ -152,7 +152,8 @@ class GoalRelabeler:
     ) -> None:
         self.strategies = _normalise_strategies(strategies)
         self.pack = pack
-        self._packs: dict[torch.dtype, torch.Tensor] = {}
+        self._pack: torch.Tensor | None = None
+        self._goal_packs: dict[NestedKey, torch.Tensor] = {}
         self._layout: list[tuple[NestedKey, torch.dtype, int, int, torch.Size]] = []
         self.goal_keys = (
             dict(goal_keys) if goal_keys is not None else {"desired_goal": "achieved_goal"}
@@ -212,29 +213,47 @@ class GoalRelabeler:
         self._cache_key = cache_key
 
     def _build_packs(self, data: TensorDictBase) -> None:
-        leaves = [
-            (key, data.get(key))
-            for key in data.keys(
-                True, True, is_leaf=lambda cls: not issubclass(cls, TensorDictBase)
-            )
-        ]
-        nbytes = sum(v.numel() * v.element_size() for _, v in leaves)
+        """Copies every stored leaf, as raw bytes, into one ``(N, row_bytes)`` uint8 tensor.
+
+        One ``index_select`` of whole rows then reads a batch: on 1M transitions of ~20 keys it
+        is about 10x faster than one gather per key (and far faster than one per dtype, as
+        ``index_select`` of narrow bool / int64 columns is slow on CPU). Each leaf's bytes start
+        at a multiple of 8, so the gathered rows can be viewed back as their dtypes.
+        """
+        self._pack, self._layout, self._goal_packs = None, [], {}
+        leaves = [(key, data.get(key)) for key in data.keys(True, True)]
         pack = self.pack
         if pack is None:
+            nbytes = sum(v.numel() * v.element_size() for _, v in leaves)
             memmap = bool(getattr(data, "is_memmap", lambda: False)())
             pack = not memmap and nbytes <= 4 * 2**30
-        self._packs, self._layout = {}, []
-        if not pack:
+        if not pack or not all(type(v) is torch.Tensor for _, v in leaves):
             return
         n = data.shape[0]
-        groups: dict[torch.dtype, list[torch.Tensor]] = {}
+        offset = 0
+        columns = []
         for key, value in leaves:
-            cols = groups.setdefault(value.dtype, [])
-            start = sum(c.shape[1] for c in cols)
-            flat = value.reshape(n, -1)
-            cols.append(flat)
-            self._layout.append((key, value.dtype, start, start + flat.shape[1], value.shape[1:]))
-        self._packs = {dtype: torch.cat(cols, 1) for dtype, cols in groups.items()}
+            raw = value.reshape(n, -1).contiguous().view(torch.uint8)
+            columns.append((offset, raw))
+            self._layout.append((key, value.dtype, offset, offset + raw.shape[1], value.shape[1:]))
+            offset += -(-raw.shape[1] // 8) * 8
+        # the goal sources of the current and the next state side by side: one small gather
+        for src in self.goal_keys.values():
+            cur, nxt = data.get(src).reshape(n, -1), data.get(_next(src)).reshape(n, -1)
+            if cur.dtype == nxt.dtype and cur.shape == nxt.shape:
+                self._goal_packs[src] = torch.cat([cur, nxt], 1)
+        packed = torch.zeros(n, max(offset, 8), dtype=torch.uint8, device=data.device)
+        for start, raw in columns:
+            packed[:, start : start + raw.shape[1]] = raw
+        self._pack = packed
+        # nested layout for building batches without per-key validation
+        self._tree: dict = {}
+        for i, (key, *_rest) in enumerate(self._layout):
+            key = (key,) if isinstance(key, str) else key
+            node = self._tree
+            for part in key[:-1]:
+                node = node.setdefault(part, {})
+            node[key[-1]] = i
 
     def gather(self, data: TensorDictBase, index: torch.Tensor) -> TensorDictBase:
         """Returns ``data[index]`` (a new TensorDict), from the packed copy when there is one.
@@ -243,16 +262,24 @@ class GoalRelabeler:
             data: the flat ``[N]`` TensorDict passed to :meth:`prepare`.
             index: ``(B,)`` int64 flat indices.
         """
-        if not self._packs:
+        if self._pack is None:
             return data[index]
-        rows = {dtype: pack.index_select(0, index) for dtype, pack in self._packs.items()}
-        out = TensorDict(batch_size=index.shape, device=data.device)
-        for key, dtype, start, stop, shape in self._layout:
-            out.set(
-                key,
-                rows[dtype][:, start:stop].unflatten(1, shape) if shape else rows[dtype][:, start],
-            )
-        return out
+        rows = self._pack.index_select(0, index)
+        values = [
+            rows[:, start:stop].view(dtype).reshape(index.shape[0], *shape)
+            for _, dtype, start, stop, shape in self._layout
+        ]
+        batch_size = index.shape
+        device = data.device
+
+        def build(node: dict) -> TensorDict:
+            source = {
+                name: build(child) if isinstance(child, dict) else values[child]
+                for name, child in node.items()
+            }
+            return TensorDict._new_unsafe(source, batch_size=batch_size, device=device)
+
+        return build(self._tree)
 
     # -- relabelling -------------------------------------------------------------------------
     def __call__(
@@ -285,34 +312,39 @@ class GoalRelabeler:
         counts = _split_counts([f for _, f in self.strategies], b)
         n_rel = sum(counts)
         device = index.device
-        strategy_id = torch.full((b,), -1, dtype=torch.long, device=device)
-        goal_idx = torch.full_like(index, -1)
-        from_next = torch.zeros(b, dtype=torch.bool, device=device)
-        same_ep = torch.zeros(b, dtype=torch.bool, device=device)
-        start = 0
-        for sid, ((strategy, _), c) in enumerate(zip(self.strategies, counts, strict=True)):
-            if c == 0:
-                continue
-            sl = slice(start, start + c)
-            j, nxt = strategy.sample(index[sl], bounds, generator)
-            goal_idx[sl] = j
-            from_next[sl] = nxt
-            strategy_id[sl] = sid
-            same_ep[sl] = strategy.same_episode
-            start += c
+        if len(self.strategies) == 1 and n_rel == b:  # one strategy for the whole batch
+            strategy = self.strategies[0][0]
+            goal_idx, from_next = strategy.sample(index, bounds, generator)
+            strategy_id = torch.zeros_like(index)
+            same_ep = torch.full_like(from_next, strategy.same_episode)
+        else:
+            strategy_id = torch.full((b,), -1, dtype=torch.long, device=device)
+            goal_idx = torch.full_like(index, -1)
+            from_next = torch.zeros(b, dtype=torch.bool, device=device)
+            same_ep = torch.zeros(b, dtype=torch.bool, device=device)
+            start = 0
+            for sid, ((strategy, _), c) in enumerate(zip(self.strategies, counts, strict=True)):
+                if c == 0:
+                    continue
+                sl = slice(start, start + c)
+                j, nxt = strategy.sample(index[sl], bounds, generator)
+                goal_idx[sl] = j
+                from_next[sl] = nxt
+                strategy_id[sl] = sid
+                same_ep[sl] = strategy.same_episode
+                start += c
         rel = slice(0, n_rel)
         gi, fn = goal_idx[rel], from_next[rel]
         for dest, src in self.goal_keys.items():
-            cur = data.get(src)[gi]
-            nxt = data.get(_next(src))[gi]
+            cur, nxt = self._gather_goal_states(data, src, gi)
             goal = torch.where(fn.view(-1, *([1] * (cur.ndim - 1))), nxt, cur)
             self._write(batch, dest, goal, rel)
-            if _next(dest) in batch.keys(True, True):
+            if batch.get(_next(dest), None) is not None:
                 self._write(batch, _next(dest), goal, rel)
         offset = torch.where(same_ep, goal_idx + from_next.long() - index, -1)
         batch.set(
             "goal_info",
-            TensorDict(
+            TensorDict._new_unsafe(
                 {
                     "strategy": strategy_id,
                     "index": goal_idx,
@@ -328,13 +360,29 @@ class GoalRelabeler:
 
     @staticmethod
     def _write(batch: TensorDictBase, key: NestedKey, value: torch.Tensor, rel: slice) -> None:
+        # replaces the entry (cheaper than writing into a strided view of the gathered rows)
         old = batch.get(key, None)
         if old is None:
-            full = value.new_zeros((batch.shape[0], *value.shape[1:]))
-            full[rel] = value
-            batch.set(key, full)
+            rest = value.new_zeros((batch.shape[0] - rel.stop, *value.shape[1:]))
         else:
-            old[rel] = value.to(old.dtype)
+            value = value.to(old.dtype)
+            rest = old[rel.stop :]
+        batch.set(key, torch.cat([value, rest]) if rest.shape[0] else value)
+
+    def _gather_goal_states(
+        self, data: TensorDictBase, src: NestedKey, index: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(data[src][index], data["next", src][index])``, from one gather when packed."""
+        pack = self._goal_packs.get(src)
+        if pack is None:
+            return (
+                data.get(src).index_select(0, index),
+                data.get(_next(src)).index_select(0, index),
+            )
+        rows = pack.index_select(0, index)
+        shape = data.get(src).shape[1:]
+        cur, nxt = rows.chunk(2, dim=1)
+        return cur.reshape(-1, *shape), nxt.reshape(-1, *shape)
 
     def _recompute(self, batch: TensorDictBase, rel: slice) -> None:
         b = batch.shape[0]
@@ -454,7 +502,7 @@ class GoalRelabelReplayBuffer(TensorDictReplayBuffer):
                 elif isinstance(last, slice):
                     last = last.stop
                 cursor = last
-        key = (filled, str(getattr(storage, "_last_cursor", None)), id(full))
+        key = (filled, self.write_count, id(full))
         return flat, row_length, cursor, key
 
     def _flat_index(self, index: torch.Tensor | tuple[torch.Tensor, ...]) -> torch.Tensor:

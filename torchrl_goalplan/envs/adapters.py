@@ -540,16 +540,12 @@ class MetaWorldGoalEnv(GoalEnvAdapter):
         self._last_obs = np.concatenate([curr, curr, self._goal])
 
 
-# ====================================================================== Fetch
-class FetchGoalEnv(GoalEnvAdapter):
-    """Goal-conditioned Fetch task (``FetchReach/Push/PickAndPlace/Slide-v4``).
+# ============================================================ gymnasium-robotics
+class _RoboticsGoalEnv(GoalEnvAdapter):
+    """Shared plumbing of the gymnasium-robotics families (Fetch, PointMaze).
 
-    Observation: the env's own ``observation`` (10-d reach, 25-d with an object); proprio:
-    gripper position, finger state, gripper velocity, finger velocity (10-d). Start and goal are
-    the env's own samples from its seeded ``np_random``.
+    Their envs return a dict observation and keep the goal in ``env.unwrapped.goal``.
     """
-
-    _goal_sites = ("target0",)
 
     def __init__(self, env: gym.Env, spec: TaskSpec, **kwargs: Any) -> None:
         super().__init__(env, spec, **kwargs)
@@ -560,15 +556,27 @@ class FetchGoalEnv(GoalEnvAdapter):
         self._last = obs
         self._goal = np.asarray(self.env.unwrapped.goal, dtype=np.float64).copy()
 
-    def _sync_goal_to_sim(self) -> None:
-        self.env.unwrapped.goal = self._goal.copy()
-
     def _inner_step(self, action: np.ndarray) -> None:
         obs, *_ = self.env.step(action)
         self._last = obs
 
     def _raw_obs(self) -> np.ndarray:
         return np.asarray(self._last["observation"], dtype=np.float64)
+
+
+# ====================================================================== Fetch
+class FetchGoalEnv(_RoboticsGoalEnv):
+    """Goal-conditioned Fetch task (``FetchReach/Push/PickAndPlace/Slide-v4``).
+
+    Observation: the env's own ``observation`` (10-d reach, 25-d with an object); proprio:
+    gripper position, finger state, gripper velocity, finger velocity (10-d). Start and goal are
+    the env's own samples from its seeded ``np_random``.
+    """
+
+    _goal_sites = ("target0",)
+
+    def _sync_goal_to_sim(self) -> None:
+        self.env.unwrapped.goal = self._goal.copy()
 
     def _achieved(self, raw_obs: np.ndarray) -> np.ndarray:
         if self.spec_.name == "FetchReach-v4":
@@ -593,7 +601,7 @@ class FetchGoalEnv(GoalEnvAdapter):
 
 
 # ====================================================================== PointMaze
-class PointMazeGoalEnv(GoalEnvAdapter):
+class PointMazeGoalEnv(_RoboticsGoalEnv):
     """Goal-conditioned PointMaze (``PointMaze_UMaze-v3``, ``PointMaze_Medium-v3``).
 
     Observation and proprio: the ball's 4-d (x, y, vx, vy). The env is created with
@@ -603,26 +611,10 @@ class PointMazeGoalEnv(GoalEnvAdapter):
 
     _goal_sites = ("target",)
 
-    def __init__(self, env: gym.Env, spec: TaskSpec, **kwargs: Any) -> None:
-        super().__init__(env, spec, **kwargs)
-        self._last = None
-
-    def _reset_sim(self, seed: int | None) -> None:
-        obs, _ = self.env.reset(seed=seed)
-        self._last = obs
-        self._goal = np.asarray(self.env.unwrapped.goal, dtype=np.float64).copy()
-
     def _sync_goal_to_sim(self) -> None:
         u = self.env.unwrapped
         u.goal = self._goal.copy()
         u.update_target_site_pos()
-
-    def _inner_step(self, action: np.ndarray) -> None:
-        obs, *_ = self.env.step(action)
-        self._last = obs
-
-    def _raw_obs(self) -> np.ndarray:
-        return np.asarray(self._last["observation"], dtype=np.float64)
 
     def _achieved(self, raw_obs: np.ndarray) -> np.ndarray:
         return raw_obs[0:2].copy()

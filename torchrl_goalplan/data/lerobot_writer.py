@@ -164,6 +164,20 @@ def _fast_embed_images():
         lerobot_dataset.embed_images = original
 
 
+@contextlib.contextmanager
+def _quiet_datasets_progress():
+    """Hide the ``datasets`` library's per-episode "Map" progress bars (ours shows episodes)."""
+    from datasets.utils import logging as ds_logging
+
+    was_enabled = ds_logging.is_progress_bar_enabled()
+    ds_logging.disable_progress_bar()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            ds_logging.enable_progress_bar()
+
+
 def _is_lerobot_root(root: Path) -> bool:
     return (root / "meta" / "info.json").is_file()
 
@@ -354,7 +368,7 @@ class LeRobotWriter:
                 frame: dict[str, Any] = {feature: arr[t] for feature, arr in arrays.items()}
                 frame["task"] = task
                 ds.add_frame(frame)
-            with warnings.catch_warnings(), _fast_embed_images():
+            with warnings.catch_warnings(), _fast_embed_images(), _quiet_datasets_progress():
                 # lerobot's stats cast bool features to uint8 for histograms, and says so
                 warnings.filterwarnings("ignore", message="Converting input from bool")
                 ds.save_episode(parallel_encoding=False)

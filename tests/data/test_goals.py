@@ -386,3 +386,26 @@ def test_matches_torchrl_her_final_strategy():
     assert torch.equal(ours["desired_goal"][:, 0], b["desired_goal"][:, 0])
     assert torch.equal(ours["desired_goal"][:, 1], b["desired_goal"][:, 1] + 1)
     assert isinstance(her, TensorDictReplayBuffer)
+
+
+def test_goal_shape_and_dtype_mismatch_raise():
+    data = make_data(LENGTHS)
+    bad = data.clone()
+    bad["desired_goal"] = torch.zeros(bad.shape[0], 3)
+    with pytest.raises(ValueError, match="desired_goal"):
+        GoalRelabeler({FinalGoals(): 1.0}).prepare(bad)
+    bad = data.clone()
+    bad["achieved_goal"] = bad["achieved_goal"].double()
+    with pytest.raises(ValueError, match="must match"):
+        GoalRelabeler({FinalGoals(): 1.0}).prepare(bad)
+
+
+def test_sequence_buffer_rejects_episodes_shorter_than_slices():
+    from torchrl_goalplan.data import make_replay_buffer
+
+    data = make_data([3, 4, 5])
+    with pytest.raises(ValueError, match="shorter than slice_len=8"):
+        make_replay_buffer(data, batch_size=8, slice_len=8)
+    with pytest.warns(UserWarning, match="2 of 3 episodes are shorter"):
+        rb = make_replay_buffer(data, batch_size=10, slice_len=5)
+    assert (rb.sample()["episode"] == 2).all()

@@ -200,6 +200,19 @@ class GoalRelabeler:
                 + ", ".join(f"{role} {key!r}" for role, key in missing)
                 + f". Present keys: {sorted(map(str, data.keys(True, True)))}."
             )
+        for dest, src in self.goal_keys.items():
+            cur, nxt, old = data.get(src), data.get(_next(src)), data.get(dest, None)
+            if cur.shape[1:] != nxt.shape[1:] or cur.dtype != nxt.dtype:
+                raise ValueError(
+                    f"Goal source {src!r} is {cur.dtype} {tuple(cur.shape[1:])} but "
+                    f"{_next(src)!r} is {nxt.dtype} {tuple(nxt.shape[1:])}: they must match."
+                )
+            if old is not None and (old.shape[1:] != cur.shape[1:] or old.dtype != cur.dtype):
+                raise ValueError(
+                    f"Goal {dest!r} is stored as {old.dtype} {tuple(old.shape[1:])} but its "
+                    f"source {src!r} is {cur.dtype} {tuple(cur.shape[1:])}: relabelled goals "
+                    "must have the shape and dtype of the stored ones."
+                )
         self.bounds = EpisodeBounds.from_data(
             data,
             episode_key=self.episode_key,

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import tempfile
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -588,6 +589,30 @@ def _complete_transitions(td: TensorDict, to_shift: list[NestedKey], drop_last: 
 # --------------------------------------------------------------------------- replay buffer
 
 
+def _check_episode_lengths(data: TensorDictBase, slice_len: int) -> None:
+    """Raise when no episode can hold a slice; warn about the episodes that will be skipped."""
+    episode = data.get("episode", None)
+    if episode is None:
+        raise KeyError(
+            "Sequence sampling needs the 'episode' key (episode index per transition); keys are "
+            f"{sorted(map(str, data.keys(True, True)))}."
+        )
+    _, lengths = torch.unique_consecutive(episode.reshape(-1), return_counts=True)
+    short = lengths < slice_len
+    if bool(short.all()):
+        raise ValueError(
+            f"Every episode is shorter than slice_len={slice_len} (longest: "
+            f"{int(lengths.max())} transitions): no slice can be sampled. Use a shorter "
+            "slice_len or strict_length=False (padded slices)."
+        )
+    if bool(short.any()):
+        warnings.warn(
+            f"{int(short.sum())} of {lengths.numel()} episodes are shorter than "
+            f"slice_len={slice_len} and will never be sampled (strict_length=True).",
+            stacklevel=3,
+        )
+
+
 def make_replay_buffer(
     data: TensorDictBase,
     *,
@@ -622,6 +647,10 @@ def make_replay_buffer(
     Returns:
         The replay buffer.
 
+    Raises:
+        ValueError: if ``data`` is not flat, or (with ``strict_length``) every episode is
+            shorter than ``slice_len``; a warning names how many episodes are too short.
+
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
@@ -639,6 +668,8 @@ def make_replay_buffer(
     if data.batch_dims != 1:
         raise ValueError(f"Expected a flat dataset of batch size [N], got {list(data.batch_size)}.")
     if sampler is None:
+        if slice_len is not None and strict_length:
+            _check_episode_lengths(data, slice_len)
         if slice_len is not None or num_slices is not None:
             sampler = SliceSampler(
                 slice_len=slice_len,

@@ -24,6 +24,7 @@ from torchrl_goalplan.modules.gc_networks import (
 )
 from torchrl_goalplan.modules.goal_value import GoalValue, GoalValueNet, Standardize
 from torchrl_goalplan.modules.latent_prior import LatentPrior
+from torchrl_goalplan.modules.state_predictor import ResidualStatePredictor
 from torchrl_goalplan.modules.trajectory_vqvae import (
     CausalSelfAttention,
     GPTBlock,
@@ -50,6 +51,7 @@ __all__ = [
     "GoalValue",
     "GoalValueNet",
     "LatentPrior",
+    "ResidualStatePredictor",
     "Standardize",
     "TrajectoryVQVAE",
     "VectorQuantizerEMA",

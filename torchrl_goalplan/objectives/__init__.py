@@ -11,6 +11,7 @@ from torchrl_goalplan.objectives.dynamics import DynamicsEnsembleLoss
 from torchrl_goalplan.objectives.gc_distance import GCDistanceLoss, qvalue_to_distance
 from torchrl_goalplan.objectives.goal_value import GoalValueLoss
 from torchrl_goalplan.objectives.latent_prior import LatentPriorLoss
+from torchrl_goalplan.objectives.prediction import MultiStepPredictionLoss
 from torchrl_goalplan.objectives.vqvae import (
     TrajectoryVQVAELoss,
     codebook_statistics,
@@ -23,6 +24,7 @@ __all__ = [
     "GCDistanceLoss",
     "GoalValueLoss",
     "LatentPriorLoss",
+    "MultiStepPredictionLoss",
     "TrajectoryVQVAELoss",
     "codebook_statistics",
     "compute_returns_to_go",

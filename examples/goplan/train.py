@@ -1,0 +1,663 @@
+"""GOPlan on FetchReach-v4, end to end: data, pretraining, reanalysis + finetuning, evaluation.
+
+GOPlan (Wang et al., "GOPlan: Goal-conditioned Offline Reinforcement Learning by Planning with
+Learned Models", TMLR 2024, https://arxiv.org/abs/2310.20025) in one script that reads top to
+bottom:
+
+1. collect (or load, if its folder exists) a LeRobot dataset of 50-step FetchReach episodes;
+2. pretrain the dynamics ensemble, the goal value ``V(s, g)`` and the advantage-weighted CGAN
+   prior on hindsight-relabelled batches (uniform future goals, probability 1, 0/1 rewards,
+   discount 0.98), plus a goal-conditioned behaviour-cloning (GCBC) baseline;
+3. finetune: rounds of intra/inter-trajectory reanalysis with the planner into the reanalysis
+   buffer, then value / discriminator / generator steps on that buffer;
+4. evaluate GCBC, the prior policy, the finetuned policy (GOPlan) and the planner with the
+   finetuned policy as proposal (GOPlan2) on fixed test goals: average undiscounted 0/1 return
+   over 50-step episodes (max 50) and the final success rate, mean / std / 95% CI.
+
+Every stage checkpoints (models, optimisers, stage, step, RNG; temp file then rename) and a re-run
+with the same ``--run-dir`` resumes from the latest checkpoint. ``--quick`` runs everything in a
+few minutes on a CPU::
+
+    MUJOCO_GL=egl python examples/goplan/train.py --quick --run-dir outputs/goplan_quick
+"""
+
+from __future__ import annotations
+
+import os
+
+# One thread for every OpenMP / BLAS pool (set before numpy and torch load them): with more, the
+# pools' idle threads spin against torch's on a small shared CPU and the run slows down ~10x.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import argparse
+import copy
+import csv
+import dataclasses
+import json
+import math
+import random
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch  # import torch before MuJoCo creates a GL context
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.data import LazyTensorStorage
+from torchrl.envs import SerialEnv
+from torchrl.objectives import SoftUpdate
+from torchrl.record.loggers import CSVLogger
+from tqdm.auto import tqdm
+
+from torchrl_goalplan.data import (
+    FutureUniformGoals,
+    GoalRelabelReplayBuffer,
+    ThresholdSuccess,
+    load_lerobot_dataset,
+    read_sidecar,
+)
+from torchrl_goalplan.envs import (
+    generate_test_goals,
+    get_task,
+    load_test_goals,
+    make_env,
+    save_test_goals,
+)
+from torchrl_goalplan.modules.cgan import CGANDiscriminator, CGANGenerator
+from torchrl_goalplan.modules.dynamics_ensemble import DynamicsEnsemble
+from torchrl_goalplan.modules.goal_value import GoalValue
+from torchrl_goalplan.objectives.awcgan import AdvantageWeightedCGANLoss
+from torchrl_goalplan.objectives.dynamics import DynamicsEnsembleLoss
+from torchrl_goalplan.objectives.goal_value import GoalValueLoss
+from torchrl_goalplan.planners.goplan import AchievedGoalThresholdReward, GOPlanPlanner
+from torchrl_goalplan.reanalysis import GOPlanReanalysis, make_reanalysis_buffer
+
+CHECKPOINT_FORMAT = "torchrl_goalplan.examples.goplan.checkpoint.v1"
+STAGES = ("pretrain", "bc", "finetune", "eval", "done")
+METHODS = ("GCBC", "prior (AW-CGAN)", "GOPlan", "GOPlan2")
+# What this script writes before its first checkpoint (a run stopped that early may be re-run).
+OWN_FILES = ("dataset", "config.json", "logs")
+
+
+# ----------------------------------------------------------------------------------- config
+@dataclass
+class Config:
+    """Every setting of the recipe; the defaults follow GOPlan's code where a CPU allows it."""
+
+    # --- run
+    run_dir: str = "outputs/goplan_fetchreach"  # checkpoints, logs, test goals, results
+    seed: int = 0  # seeds torch / numpy / random and the data collection
+    threads: int = 1  # torch intra-op threads (1: no spinning when the CPU is shared)
+    checkpoint_every: int = 500  # gradient steps between checkpoints inside a stage
+    # --- data
+    env_name: str = "FetchReach-v4"  # task of torchrl_goalplan.envs
+    dataset_root: str = ""  # LeRobot dataset folder; "" = <run_dir>/dataset; loaded if present
+    policy: str = "correlated_noise"  # behaviour policy: correlated_noise, uniform or scripted
+    noise_std: float = -1.0  # behaviour noise std (scripted expert: 0.2); < 0: policy default
+    num_episodes: int = 400  # episodes collected (paper: 1e5 transitions = 2000 episodes)
+    episode_steps: int = 50  # episode length, as in the paper and WGCSL's data
+    collect_envs: int = 2  # envs stepped together while collecting
+    # --- networks (GOPlan code: 512x512 GAN and value, 256x256 x N dynamics, 64-d noise)
+    gan_cells: int = 512  # hidden width of the generator and discriminator (2 layers)
+    value_cells: int = 512  # hidden width of V(s, g) (2 layers)
+    dyn_cells: int = 256  # hidden width of each dynamics member (2 layers)
+    dyn_members: int = 5  # ensemble size N (paper default 5)
+    noise_dim: int = 64  # CGAN noise z dimension
+    bc_cells: int = 256  # hidden width of the GCBC baseline actor (2 layers)
+    # --- pretraining (paper: 500k steps, batch 512)
+    pretrain_steps: int = 20_000  # gradient steps of dynamics, value, D and G
+    bc_steps: int = 10_000  # gradient steps of the GCBC baseline
+    batch_size: int = 512  # relabelled transitions per step
+    lr_generator: float = 1e-4  # Adam lr of the generator
+    lr_discriminator: float = 1e-4  # Adam lr of the discriminator
+    lr_value: float = 1e-3  # Adam lr of V(s, g)
+    lr_dynamics: float = 1e-3  # Adam lr of the dynamics ensemble
+    lr_bc: float = 1e-3  # Adam lr of the GCBC actor
+    gamma: float = 0.98  # discount of V and of the advantage
+    tau: float = 0.005  # polyak rate of the target value network
+    target_update_every: int = 2  # steps between target updates
+    beta: float = 60.0  # advantage temperature, w = clamp(exp(beta * A), 0, M)
+    max_weight: float = 10.0  # clip M of the advantage weight
+    # --- finetuning (paper: 40 rounds x (1000 intra + 1000 inter reanalyses, 1000 steps))
+    finetune_rounds: int = 10  # reanalysis + finetuning rounds
+    num_intra: int = 200  # intra-trajectory reanalyses per round
+    num_inter: int = 200  # inter-trajectory reanalyses per round
+    finetune_steps: int = 500  # gradient steps on the reanalysis buffer per round
+    reanalysis_actor: str = "planner"  # "planner" (paper) or "policy" (the policy alone, cheaper)
+    reanalysis_capacity: int = 2_000_000  # reanalysis buffer size (paper: 2M)
+    uncertainty_threshold: float = 0.1  # truncate imagination above this disagreement (u)
+    # --- planner (paper: C = 20 candidates x 10 copies, K = 20 steps, kappa = 2)
+    num_candidates: int = 20  # C, candidate first actions
+    num_copies: int = 10  # copies rolled out per candidate
+    horizon: int = 20  # K, rollout steps
+    kappa: float = 2.0  # softmax temperature over candidate returns
+    # --- evaluation (paper: 25 episodes x 50 steps per seed)
+    num_test_goals: int = 50  # test episodes, one fixed goal each
+    test_goal_seed: int = 1000  # seed of generate_test_goals (saved in the run dir, reused)
+    eval_envs: int = 5  # envs evaluated together (SerialEnv)
+    eval_deterministic: bool = True  # CGAN policies act with z = 0 (the original code)
+    quick: bool = False  # the --quick preset (set before the other flags apply)
+
+    def __post_init__(self) -> None:
+        """Validate the values that would fail late."""
+        if self.policy not in ("correlated_noise", "uniform", "scripted"):
+            raise ValueError(f"policy must be correlated_noise, uniform or scripted: {self.policy}")
+        if self.reanalysis_actor not in ("planner", "policy"):
+            raise ValueError(f"reanalysis_actor must be planner or policy: {self.reanalysis_actor}")
+        for name in ("num_episodes", "batch_size", "eval_envs", "num_test_goals", "episode_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.num_test_goals % self.eval_envs:
+            raise ValueError(
+                f"num_test_goals ({self.num_test_goals}) must be a multiple of eval_envs "
+                f"({self.eval_envs})"
+            )
+
+
+# The --quick preset: every stage on, about 4.5 minutes alone on 2 CPU cores (7.5 when shared).
+QUICK = dict(
+    num_episodes=200,
+    gan_cells=128,
+    value_cells=128,
+    dyn_cells=128,
+    bc_cells=128,
+    noise_dim=16,
+    pretrain_steps=6000,
+    bc_steps=3000,
+    batch_size=256,
+    finetune_rounds=5,
+    num_intra=100,
+    num_inter=100,
+    finetune_steps=400,
+    num_candidates=10,
+    num_copies=5,
+    horizon=10,
+    num_test_goals=10,
+    checkpoint_every=1000,
+)
+
+
+def parse_config(argv: list[str] | None = None) -> Config:
+    """Command line -> Config: one ``--flag`` per field; ``--quick`` first, then the flags."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    for f in dataclasses.fields(Config):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type in ("bool", bool):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None)
+        else:
+            kind = {"int": int, "float": float, "str": str}[str(f.type)]
+            parser.add_argument(flag, type=kind, default=None, help=f"default {f.default}")
+    args = vars(parser.parse_args(argv))
+    values = dict(QUICK) if args.get("quick") else {}
+    values.update({k: v for k, v in args.items() if v is not None})
+    return Config(**values)
+
+
+# ----------------------------------------------------------------------------------- helpers
+def rng_state() -> dict:
+    """Every RNG the run draws from."""
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": np.random.get_state(),
+        "random": random.getstate(),
+    }
+
+
+def set_rng_state(state: dict) -> None:
+    """Restore :func:`rng_state`."""
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["random"])
+
+
+def atomic_save(obj, path: Path) -> None:
+    """torch.save to a temp file in the same folder, then rename (never a half-written file)."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def atomic_write_text(text: str, path: Path) -> None:
+    """Write a text file through a temp file and a rename."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def update(optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> None:
+    """One gradient step."""
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+
+
+class GCBCActor(nn.Module):
+    """Goal-conditioned behaviour cloning: ``a = tanh(MLP([norm(s), norm(g)]))``."""
+
+    def __init__(self, obs_dim: int, goal_dim: int, act_dim: int, cells: int) -> None:
+        super().__init__()
+        self.register_buffer("loc", torch.zeros(obs_dim + goal_dim))
+        self.register_buffer("scale", torch.ones(obs_dim + goal_dim))
+        self.mlp = nn.Sequential(
+            nn.Linear(obs_dim + goal_dim, cells),
+            nn.ReLU(),
+            nn.Linear(cells, cells),
+            nn.ReLU(),
+            nn.Linear(cells, act_dim),
+        )
+
+    def fit_normalization(self, observation: torch.Tensor, goal: torch.Tensor) -> None:
+        """Input standardisation from dataset states and goals (scale floored at 0.05)."""
+        x = torch.cat([observation, goal], -1)
+        self.loc.copy_(x.mean(0))
+        self.scale.copy_((x.var(0) + 0.05**2).sqrt())
+
+    def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """``(*B, D), (*B, G) -> (*B, A)`` in ``[-1, 1]``."""
+        x = (torch.cat([observation, goal], -1) - self.loc) / self.scale
+        return torch.tanh(self.mlp(x))
+
+
+# ----------------------------------------------------------------------------------- main
+def main(argv: list[str] | None = None) -> dict:
+    """Run (or resume) the recipe; returns the results rows."""
+    cfg = parse_config(argv)
+    torch.set_num_threads(cfg.threads)
+    run_dir = Path(cfg.run_dir)
+    ckpt_path = run_dir / "checkpoint.pt"
+    t_start = time.perf_counter()
+
+    # Resume or start. A run dir that holds files but no checkpoint of ours is not touched.
+    ckpt = None
+    if ckpt_path.exists():
+        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+            sys.exit(f"{ckpt_path} is not a checkpoint of this script; refusing to touch it")
+        print(f"resuming from {ckpt_path}: stage {ckpt['stage']!r}, step {ckpt['step']}")
+        saved = ckpt["config"]
+        changed = {k: (saved[k], v) for k, v in dataclasses.asdict(cfg).items() if saved[k] != v}
+        if changed:
+            print(f"warning: config differs from the checkpoint's: {changed}")
+    elif run_dir.exists() and any(p.name not in OWN_FILES for p in run_dir.iterdir()):
+        sys.exit(f"{run_dir} holds files but no checkpoint of this script; choose a new --run-dir")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if ckpt is None:
+        atomic_write_text(json.dumps(dataclasses.asdict(cfg), indent=2), run_dir / "config.json")
+        torch.manual_seed(cfg.seed)
+        np.random.seed(cfg.seed)
+        random.seed(cfg.seed)
+    logger = CSVLogger(exp_name="logs", log_dir=str(run_dir))
+    task = get_task(cfg.env_name)
+
+    # ---------------------------------------------------------------- 1. dataset (LeRobot)
+    root = Path(cfg.dataset_root or run_dir / "dataset")
+    if root.exists():
+        sidecar = read_sidecar(root) or {}
+        if sidecar.get("complete") is False:
+            sys.exit(f"{root} is an interrupted collection; remove it or pass another root")
+        print(f"stage data: loading the existing dataset {root}")
+    else:
+        # The collector's own command line, in a subprocess: training in the process that
+        # collected ran ~50x slower on this CPU (see docs/goplan_example.md).
+        cmd = [
+            sys.executable, "-m", "torchrl_goalplan.data.collect", "--env", cfg.env_name,
+            "--episodes", str(cfg.num_episodes), "--episode-steps", str(cfg.episode_steps),
+            "--policy", cfg.policy, "--num-envs", str(cfg.collect_envs), "--root", str(root),
+            "--seed", str(cfg.seed),
+        ]  # fmt: skip
+        if cfg.noise_std >= 0:
+            cmd += ["--noise-std", str(cfg.noise_std)]
+        print("stage data: " + " ".join(cmd))
+        subprocess.run(cmd, check=True)
+    data = load_lerobot_dataset(root)
+    lengths = torch.bincount(data["episode"] - data["episode"].min())
+    lengths = lengths[lengths > 0]
+    if not bool((lengths == lengths[0]).all()):
+        sys.exit("reanalysis needs episodes of equal length; collect with a fixed episode length")
+    episode_len = int(lengths[0])
+    trajectories = data.reshape(-1, episode_len)  # [num_episodes, T] for the reanalysis
+    obs_dim = data["observation"].shape[-1]
+    goal_dim = data["achieved_goal"].shape[-1]
+    act_dim = data["action"].shape[-1]
+    # FetchReach: the achieved goal is the gripper position, observation[0:3] (phi of the paper).
+    goal_indices = slice(0, goal_dim)
+    if not torch.allclose(data["observation"][:, goal_indices], data["achieved_goal"]):
+        sys.exit("this recipe needs achieved_goal == observation[:goal_dim] (Fetch tasks)")
+    print(
+        f"dataset: {data.shape[0]} transitions, {trajectories.shape[0]} episodes of "
+        f"{episode_len} steps, obs {obs_dim}, goal {goal_dim}, action {act_dim}; "
+        f"stored-goal success {data['next', 'success'].float().mean():.3f}"
+    )
+    success_fn = ThresholdSuccess(task.success_threshold)
+    rb = GoalRelabelReplayBuffer(
+        {FutureUniformGoals(): 1.0},  # GOPlan / WGCSL: relabel every goal to a future state
+        success_fn=success_fn,  # 0/1 reward = success at the task's threshold
+        storage=LazyTensorStorage(data.shape[0]),
+        batch_size=cfg.batch_size,
+    )
+    rb.extend(data)
+
+    # ---------------------------------------------------------------- models and losses
+    generator = CGANGenerator(
+        obs_dim, goal_dim, act_dim, noise_dim=cfg.noise_dim, num_cells=(cfg.gan_cells,) * 2
+    )
+    discriminator = CGANDiscriminator(obs_dim, goal_dim, act_dim, num_cells=(cfg.gan_cells,) * 2)
+    value = GoalValue(obs_dim, goal_dim, num_cells=(cfg.value_cells,) * 2)
+    dynamics = DynamicsEnsemble(
+        obs_dim, act_dim, num_members=cfg.dyn_members, num_cells=(cfg.dyn_cells,) * 2
+    )
+    bc_actor = GCBCActor(obs_dim, goal_dim, act_dim, cfg.bc_cells)
+    for net in (generator, discriminator, value):  # goals are achieved goals after relabelling
+        net.fit_normalization(data["observation"], data["achieved_goal"])
+    dynamics.fit_normalization(data["observation"], data["next", "observation"])
+    bc_actor.fit_normalization(data["observation"], data["achieved_goal"])
+    finetuned = copy.deepcopy(generator)  # GOPlan's policy; overwritten after pretraining
+
+    value_loss = GoalValueLoss(value, gamma=cfg.gamma)
+    target_updater = SoftUpdate(value_loss, tau=cfg.tau)
+    prior_loss = AdvantageWeightedCGANLoss(
+        generator, discriminator, value, beta=cfg.beta, max_weight=cfg.max_weight, gamma=cfg.gamma
+    )
+    finetune_loss = AdvantageWeightedCGANLoss(
+        finetuned, discriminator, value, beta=cfg.beta, max_weight=cfg.max_weight, gamma=cfg.gamma
+    )
+    dynamics_loss = DynamicsEnsembleLoss(dynamics)
+    optimizers = {
+        "generator": torch.optim.Adam(generator.parameters(), lr=cfg.lr_generator),
+        "discriminator": torch.optim.Adam(discriminator.parameters(), lr=cfg.lr_discriminator),
+        "value": torch.optim.Adam(value.parameters(), lr=cfg.lr_value),
+        "dynamics": torch.optim.Adam(dynamics.parameters(), lr=cfg.lr_dynamics),
+        "bc": torch.optim.Adam(bc_actor.parameters(), lr=cfg.lr_bc),
+        "finetuned": torch.optim.Adam(finetuned.parameters(), lr=cfg.lr_generator),
+    }
+    models = {
+        "generator": generator,
+        "finetuned": finetuned,
+        "discriminator": discriminator,
+        "dynamics": dynamics,
+        "bc": bc_actor,
+        "value_loss": value_loss,  # V and its target network
+    }
+    reward_fn = AchievedGoalThresholdReward(goal_indices, task.success_threshold)
+    reanalysis_buffer = make_reanalysis_buffer(cfg.reanalysis_capacity, batch_size=cfg.batch_size)
+
+    state = {"stage": STAGES[0], "step": 0, "results": {}, "timings": {}}
+    if ckpt is not None:
+        for name, module in models.items():
+            module.load_state_dict(ckpt["models"][name])
+        for name, opt in optimizers.items():
+            opt.load_state_dict(ckpt["optimizers"][name])
+        if ckpt.get("reanalysis") is not None:
+            reanalysis_buffer.extend(ckpt["reanalysis"])
+        set_rng_state(ckpt["rng"])
+        state = {k: ckpt[k] for k in ("stage", "step", "results", "timings")}
+
+    def save(stage: str, step: int) -> None:
+        """Checkpoint everything; ``stage``/``step`` say where to resume."""
+        state.update(stage=stage, step=step)
+        n = len(reanalysis_buffer)
+        atomic_save(
+            {
+                "format": CHECKPOINT_FORMAT,
+                "config": dataclasses.asdict(cfg),
+                **state,
+                "models": {k: m.state_dict() for k, m in models.items()},
+                "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
+                "reanalysis": reanalysis_buffer[:n].clone() if n else None,
+                "rng": rng_state(),
+            },
+            ckpt_path,
+        )
+
+    def stage_done(stage: str) -> bool:
+        done = STAGES.index(state["stage"]) > STAGES.index(stage)
+        if done:
+            print(f"stage {stage}: done (checkpoint), skipping")
+        return done
+
+    # ---------------------------------------------------------------- 2a. pretraining
+    if not stage_done("pretrain"):
+        start = state["step"] if state["stage"] == "pretrain" else 0
+        t0 = time.perf_counter()
+        for m in (generator, discriminator, value, dynamics):
+            m.train()
+        bar = tqdm(range(start, cfg.pretrain_steps), desc="pretrain", initial=start,
+                   total=cfg.pretrain_steps)  # fmt: skip
+        for step in bar:
+            batch = rb.sample()  # relabelled goals, 0/1 rewards
+            dyn_out = dynamics_loss(batch)
+            update(optimizers["dynamics"], dyn_out["loss_dynamics"])
+            loss_d, info_d = prior_loss.discriminator_loss(batch)
+            update(optimizers["discriminator"], loss_d)
+            loss_g, _ = prior_loss.generator_loss(batch)  # with the updated D, as the code
+            update(optimizers["generator"], loss_g)
+            val_out = value_loss(batch)
+            update(optimizers["value"], val_out["loss_value"])
+            if step % cfg.target_update_every == 0:
+                target_updater.step()
+            if step % 100 == 0 or step == cfg.pretrain_steps - 1:
+                scalars = {
+                    "pretrain/loss_dynamics": dyn_out["loss_dynamics"],
+                    "pretrain/loss_discriminator": loss_d,
+                    "pretrain/loss_generator": loss_g,
+                    "pretrain/loss_value": val_out["loss_value"],
+                    "pretrain/value": val_out["value"].mean(),
+                    "pretrain/weight": info_d["weight"].mean(),
+                    "pretrain/relabelled_reward": batch["next", "reward"].mean(),
+                }
+                for k, v in scalars.items():
+                    logger.log_scalar(k, float(torch.as_tensor(v).detach()), step=step)
+                bar.set_postfix(v=f"{float(val_out['value'].mean()):.2f}",
+                                dyn=f"{float(dyn_out['loss_dynamics']):.3g}")  # fmt: skip
+            if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.pretrain_steps:
+                save("pretrain", step + 1)
+        bar.close()
+        # GOPlan's policy starts from the prior (and its optimiser state).
+        finetuned.load_state_dict(generator.state_dict())
+        optimizers["finetuned"].load_state_dict(optimizers["generator"].state_dict())
+        state["timings"]["pretrain_s"] = state["timings"].get("pretrain_s", 0.0) + (
+            time.perf_counter() - t0
+        )
+        save("bc", 0)
+
+    # ---------------------------------------------------------------- 2b. GCBC baseline
+    if not stage_done("bc"):
+        start = state["step"] if state["stage"] == "bc" else 0
+        bc_actor.train()
+        bar = tqdm(range(start, cfg.bc_steps), desc="gcbc", initial=start, total=cfg.bc_steps)
+        for step in bar:
+            batch = rb.sample()
+            pred = bc_actor(batch["observation"], batch["desired_goal"])
+            loss = (pred - batch["action"]).pow(2).sum(-1).mean()
+            update(optimizers["bc"], loss)
+            if step % 100 == 0:
+                logger.log_scalar("bc/loss", float(loss.detach()), step=step)
+                bar.set_postfix(loss=f"{float(loss):.3g}")
+            if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.bc_steps:
+                save("bc", step + 1)
+        bar.close()
+        save("finetune", 0)
+
+    # ---------------------------------------------------------------- 3. reanalysis + finetuning
+    probe_env = make_env(cfg.env_name)
+    action_spec = probe_env.action_spec  # [-1, 1]^4, shared by every env
+    probe_env.close()
+
+    def make_planner(policy: CGANGenerator) -> GOPlanPlanner:
+        return GOPlanPlanner(
+            policy,
+            dynamics,
+            reward_fn,
+            action_spec=action_spec,
+            num_candidates=cfg.num_candidates,
+            num_copies=cfg.num_copies,
+            horizon=cfg.horizon,
+            kappa=cfg.kappa,
+        )
+
+    if not stage_done("finetune"):
+        start = state["step"] if state["stage"] == "finetune" else 0  # rounds done
+        planner = make_planner(finetuned)  # proposals from the policy being finetuned
+        reanalysis = GOPlanReanalysis(
+            planner if cfg.reanalysis_actor == "planner" else finetuned,
+            dynamics,
+            reward_fn,
+            uncertainty_fn=dynamics.disagreement,  # Eq. 4 on standardised states (code's u)
+            uncertainty_threshold=cfg.uncertainty_threshold,
+            buffer=reanalysis_buffer,
+        )
+        t0 = time.perf_counter()
+        bar = tqdm(range(start, cfg.finetune_rounds), desc="finetune rounds", initial=start,
+                   total=cfg.finetune_rounds)  # fmt: skip
+        for rnd in bar:
+            finetuned.eval()  # batch norm: evaluation statistics while planning
+            finetuned.deterministic = False
+            dynamics.eval()
+            with torch.no_grad():
+                counts = reanalysis.reanalyse(trajectories, cfg.num_intra, cfg.num_inter)
+            for k, v in counts.items():
+                logger.log_scalar(f"reanalysis/{k}", float(v), step=rnd)
+            finetuned.train()
+            for step in range(cfg.finetune_steps):
+                batch = reanalysis_buffer.sample()  # no relabelling (authors' her_prob = 0)
+                val_out = value_loss(batch)
+                update(optimizers["value"], val_out["loss_value"])
+                loss_d, info_d = finetune_loss.discriminator_loss(batch)
+                update(optimizers["discriminator"], loss_d)
+                loss_g, _ = finetune_loss.generator_loss(batch)
+                update(optimizers["finetuned"], loss_g)
+                if step % cfg.target_update_every == 0:
+                    target_updater.step()
+            scalars = {
+                "finetune/loss_value": val_out["loss_value"],
+                "finetune/loss_discriminator": loss_d,
+                "finetune/loss_generator": loss_g,
+                "finetune/weight": info_d["weight"].mean(),
+                "finetune/buffer_size": len(reanalysis_buffer),
+            }
+            for k, v in scalars.items():
+                logger.log_scalar(k, float(torch.as_tensor(v).detach()), step=rnd)
+            bar.set_postfix(buffer=len(reanalysis_buffer), a1=counts["a-1"], b1=counts["b-1"])
+            state["timings"]["finetune_s"] = state["timings"].get("finetune_s", 0.0) + (
+                time.perf_counter() - t0
+            )
+            t0 = time.perf_counter()
+            save("finetune" if rnd + 1 < cfg.finetune_rounds else "eval", rnd + 1)
+        bar.close()
+        if start >= cfg.finetune_rounds:  # nothing left to do in this stage
+            save("eval", 0)
+
+    # ---------------------------------------------------------------- 4. evaluation
+    goals_path = run_dir / "test_goals.pt"
+    if goals_path.exists():
+        test_goals = load_test_goals(goals_path, task=cfg.env_name)
+        if test_goals.shape[0] != cfg.num_test_goals:
+            sys.exit(f"{goals_path} holds {test_goals.shape[0]} goals, not {cfg.num_test_goals}")
+    else:
+        test_goals = generate_test_goals(cfg.env_name, cfg.num_test_goals, seed=cfg.test_goal_seed)
+        save_test_goals(test_goals, goals_path, task=cfg.env_name)
+
+    def evaluate(policy) -> dict:
+        """Run every test goal once: returns per-episode 0/1 returns and final successes."""
+        m = cfg.eval_envs
+        env = SerialEnv(
+            m,
+            [
+                lambda i=i: make_env(
+                    cfg.env_name,
+                    max_episode_steps=cfg.episode_steps,
+                    test_goals=test_goals,
+                    test_goal_offset=i,
+                    test_goal_stride=m,
+                )
+                for i in range(m)
+            ],
+        )
+        returns, success, t0 = [], [], time.perf_counter()
+        with torch.no_grad():
+            for k in range(cfg.num_test_goals // m):  # rollout k uses goals k*m ... k*m + m - 1
+                td = env.rollout(cfg.episode_steps, policy, break_when_any_done=False)
+                expected = test_goals["desired_goal"][k * m : (k + 1) * m]
+                assert torch.allclose(td["desired_goal"][:, 0], expected), "goal order"
+                returns.append(td["next", "reward"].sum((1, 2)))
+                success.append(td["next", "success"][:, -1, 0].float())
+        env.close()
+        seconds = time.perf_counter() - t0
+        return {
+            "returns": torch.cat(returns).tolist(),
+            "success": torch.cat(success).tolist(),
+            "decisions_per_s": cfg.num_test_goals * cfg.episode_steps / seconds,
+        }
+
+    if not stage_done("eval"):
+        for m in (generator, finetuned, dynamics, bc_actor):
+            m.eval()
+        bc_policy = TensorDictModule(
+            bc_actor, in_keys=["observation", "desired_goal"], out_keys=["action"]
+        )
+        for method in tqdm(METHODS, desc="evaluate"):
+            if method in state["results"]:
+                print(f"evaluate {method}: done (checkpoint), skipping")
+                continue
+            if method == "GCBC":
+                policy = bc_policy
+            elif method == "GOPlan2":
+                finetuned.deterministic = False  # stochastic proposals for the planner
+                policy = make_planner(finetuned)
+            else:
+                policy = generator if method.startswith("prior") else finetuned
+                policy.deterministic = cfg.eval_deterministic
+            state["results"][method] = evaluate(policy)
+            save("eval", 0)
+        save("done", 0)
+
+    # ---------------------------------------------------------------- results table
+    rows = []
+    for method in METHODS:
+        res = state["results"][method]
+        row = {"method": method, "episodes": len(res["returns"])}
+        for name, values in (("return", res["returns"]), ("success", res["success"])):
+            x = torch.tensor(values, dtype=torch.float64)
+            std = float(x.std(unbiased=True)) if x.numel() > 1 else 0.0
+            row[f"{name}_mean"] = float(x.mean())
+            row[f"{name}_std"] = std
+            row[f"{name}_ci95"] = 1.96 * std / math.sqrt(x.numel())  # normal approximation
+        row["decisions_per_s"] = res["decisions_per_s"]
+        rows.append(row)
+    with open(run_dir / "results.csv.tmp", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(run_dir / "results.csv.tmp", run_dir / "results.csv")
+    lines = [
+        f"{cfg.env_name}, {cfg.num_test_goals} test goals (seed {cfg.test_goal_seed}), "
+        f"{cfg.episode_steps}-step episodes, dataset {root} ({data.shape[0]} transitions), "
+        f"seed {cfg.seed}",
+        "",
+        "| method | episodes | return (max 50) | std | 95% CI | final success | std | 95% CI "
+        "| decisions/s |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['method']} | {r['episodes']} | {r['return_mean']:.2f} | {r['return_std']:.2f} "
+            f"| ±{r['return_ci95']:.2f} | {r['success_mean']:.2f} | {r['success_std']:.2f} "
+            f"| ±{r['success_ci95']:.2f} | {r['decisions_per_s']:.0f} |"
+        )
+    table = "\n".join(lines) + "\n"
+    atomic_write_text(table, run_dir / "results.md")
+    print(table)
+    print(
+        f"timings: {json.dumps({k: round(v, 1) for k, v in state['timings'].items()})}; "
+        f"this invocation {time.perf_counter() - t_start:.1f} s; results in {run_dir}"
+    )
+    return {r["method"]: r for r in rows}
+
+
+if __name__ == "__main__":
+    main()

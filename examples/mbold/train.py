@@ -1,0 +1,616 @@
+"""MBOLD on Meta-World ``reach-v3`` from states: collect, train, plan, evaluate.
+
+One script, top to bottom (MBOLD: Tian et al., ICLR 2021, https://arxiv.org/abs/2012.15373):
+
+1. **data**: a random correlated-noise LeRobot dataset of 30-step episodes (collected once into
+   ``dataset_root``; loaded when that folder exists);
+2. **training**: the CQL-TD3 dynamical distance (``GCDistanceLoss``; goals: 50% geometric
+   future states (p = 0.3), 50% proprio-neighbour negatives; reaching the goal is terminal,
+   success by the task's threshold) and the residual multi-step state predictor (Eq. 1), with
+   tqdm, a TorchRL ``CSVLogger`` in the run dir and checkpoints every ``checkpoint_every`` steps
+   (re-running with the same run dir resumes from the latest checkpoint);
+3. **evaluation** on fixed test goals (``generate_test_goals``, saved in the run dir and reused):
+   CEM + learned distance, CEM + end-effector MSE, and the TD3 actor alone, batched over
+   ``eval_envs`` envs; success rates with 95% Wilson intervals into ``results.md`` /
+   ``results.csv``.
+
+Usage::
+
+    MUJOCO_GL=egl HF_HUB_OFFLINE=1 python examples/mbold/train.py --quick
+    MUJOCO_GL=egl HF_HUB_OFFLINE=1 python examples/mbold/train.py --run-dir outputs/mbold_full
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import math
+import os
+import random
+import time
+from dataclasses import dataclass, field
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+import torch  # before MuJoCo creates a GL context (torchrl_goalplan.envs imports it first too)
+from tensordict import TensorDict
+from torch import nn
+from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
+from torchrl.envs import SerialEnv
+from torchrl.objectives import SoftUpdate
+from torchrl.record.loggers import CSVLogger
+from tqdm import tqdm
+
+from torchrl_goalplan.data import (
+    ExactMatchSuccess,
+    FutureGeometricGoals,
+    GoalRelabelReplayBuffer,
+    ProprioNeighborGoals,
+    ThresholdSuccess,
+    collect_dataset,
+    load_lerobot_dataset,
+)
+from torchrl_goalplan.envs import generate_test_goals, get_task, load_test_goals, make_env
+from torchrl_goalplan.envs.test_goals import save_test_goals
+from torchrl_goalplan.modules import GCStateActor, GCStateQValue, make_gc_actor, make_gc_qvalue
+from torchrl_goalplan.modules.state_predictor import ResidualStatePredictor
+from torchrl_goalplan.objectives import GCDistanceLoss
+from torchrl_goalplan.objectives.prediction import MultiStepPredictionLoss
+from torchrl_goalplan.planners import CallableCost, GoalConditionedCEMPlanner, LastStateMSECost
+
+METHODS = ("cem_distance", "cem_state_mse", "actor")
+
+
+@dataclass
+class Config:
+    """Every setting of the recipe; defaults are MBOLD's where it has one (see the README)."""
+
+    # --- run ---
+    run_dir: str = "outputs/mbold_reach"  # logs, checkpoints, test goals, results
+    seed: int = 0  # seeds torch / numpy / random, the collection and the eval envs
+    device: str = "cpu"  # device of the networks (envs and data stay on CPU)
+    num_threads: int = 1  # torch intra-op threads (1: small nets, shared 2-core CPUs)
+    # --- data ---
+    task: str = "reach-v3"  # task of torchrl_goalplan.envs
+    dataset_root: str = ""  # LeRobot dataset folder; "" -> <run_dir>/dataset
+    num_episodes: int = 2000  # episodes collected if the dataset does not exist (MBOLD: 10,000)
+    episode_steps: int = 30  # episode length (MBOLD: 30)
+    collect_envs: int = 1  # envs stepped together while collecting
+    # --- distance (GCDistanceLoss, MBOLD appendix A.1) ---
+    distance_cells: tuple[int, ...] = (256, 256)  # hidden widths of critic and actor (MLPs)
+    distance_batch_size: int = 64  # transitions per update (MBOLD: 64)
+    distance_lr: float = 3e-4  # Adam lr of critics and actor (MBOLD: 3e-4)
+    alpha_lr: float = 1e-3  # Adam lr of the CQL log-alpha (MBOLD: 1e-3)
+    gamma: float = 0.8  # discount (MBOLD: 0.8)
+    cql_tau: float = 3.0  # Lagrangian CQL slack (MBOLD: 3.0)
+    polyak: float = 0.995  # SoftUpdate eps of the target networks (MBOLD: 0.995)
+    policy_delay: int = 1  # actor update every N critic updates (MBOLD's code: 1)
+    geometric_p: float = 0.3  # p of the geometric future offset of positive goals
+    # goal indicator of the relabelled transitions: "exact" = s_{t+1}'s hand position equals the
+    # goal (MBOLD's 1[s_{t+1} = g], its code's "goal index == t + 1"); "threshold" = within the
+    # task's success threshold (0.05 m: on random reach data ~97% of all relabelled goals, the
+    # negatives included, count as reached, and the distance learns nothing)
+    train_success: str = "exact"
+    # standardise s and g (dataset mean / std) before the critic and actor MLPs: raw positions
+    # differ by mm-cm, which the MLPs resolve badly (Q then ignores the goal)
+    distance_input_norm: bool = True
+    # also feed (g - s[0:3]) / 1 cm, the goal relative to the hand, to the critic and actor:
+    # without it the critic ignores the goal (it would have to resolve mm-scale differences of
+    # two inputs; measured: the same Q for goals 0-16 cm away, after 3k and 15k steps)
+    distance_relative_goal: bool = True
+    negative_fraction: float = 0.5  # fraction of proprio-neighbour negative goals per batch
+    # --- predictor (ResidualStatePredictor + MultiStepPredictionLoss, Eq. 1) ---
+    predictor_cells: tuple[int, ...] = (256, 256)  # hidden widths of the residual MLP
+    predictor_batch_size: int = 64  # windows of horizon + 1 steps per update
+    predictor_lr: float = 1e-3  # Adam lr of the predictor
+    # per-dim divisor of the Eq. 1 errors: "delta" = std of the one-step residual s' - s (so the
+    # hand's mm-scale motion is not drowned by the puck quaternion's sign flips), "none" = raw l2
+    predictor_error_scale: str = "delta"
+    # feed s[0:18] - s[18:36] (current minus previous frame of Meta-World's stacked observation:
+    # the velocity, which the hand's lagged mocap dynamics need) to the MLP as extra inputs
+    predictor_velocity_features: bool = True
+    # --- schedule ---
+    steps: int = 20_000  # training steps (one distance and one predictor update each)
+    log_every: int = 100  # steps between logger writes
+    checkpoint_every: int = 2000  # steps between checkpoints (and at the end)
+    keep_checkpoints: int = 2  # newest checkpoints kept on disk
+    # --- evaluation ---
+    num_goals: int = 100  # fixed test goals (MBOLD: 100)
+    goal_seed: int = 1234  # seed of generate_test_goals
+    eval_envs: int = 10  # envs stepped together (SerialEnv)
+    eval_steps: int = 30  # steps per test episode (MBOLD: the 30-step episodes)
+    methods: tuple[str, ...] = METHODS  # subset of METHODS to evaluate
+    # --- CEM (MBOLD table 3) ---
+    cem_candidates: int = 200  # samples per iteration
+    cem_iterations: int = 3  # CEM iterations
+    cem_elites: int = 10  # elites
+    cem_horizon: int = 13  # planned actions = predictor horizon
+    cem_replan_every: int = 6  # actions executed per plan
+    cem_beta: float = 0.5  # correlated-noise coefficient
+    cem_warm_start: bool = True  # start from the shifted previous mean (False: MBOLD's restart)
+    extra: dict = field(default_factory=dict)  # free-form notes stored in the checkpoint
+
+    def __post_init__(self) -> None:
+        """Validates the settings."""
+        bad = [m for m in self.methods if m not in METHODS]
+        if bad:
+            raise ValueError(f"unknown methods {bad}; choose from {METHODS}")
+        if self.steps < 0 or self.checkpoint_every < 1 or self.log_every < 1:
+            raise ValueError(
+                f"need steps >= 0 and checkpoint_every, log_every >= 1, got {self.steps}, "
+                f"{self.checkpoint_every}, {self.log_every}"
+            )
+        if self.train_success not in ("exact", "threshold"):
+            raise ValueError(
+                f"train_success must be 'exact' or 'threshold', got {self.train_success!r}"
+            )
+        if self.predictor_error_scale not in ("delta", "none"):
+            raise ValueError(
+                "predictor_error_scale must be 'delta' or 'none', got "
+                f"{self.predictor_error_scale!r}"
+            )
+        if not 0.0 <= self.negative_fraction <= 1.0:
+            raise ValueError(f"negative_fraction must be in [0, 1], got {self.negative_fraction}")
+        if self.cem_horizon + 1 > self.episode_steps:
+            raise ValueError(
+                f"cem_horizon + 1 = {self.cem_horizon + 1} windows do not fit in "
+                f"{self.episode_steps}-step episodes"
+            )
+
+    @property
+    def dataset_path(self) -> Path:
+        """Dataset folder."""
+        return Path(self.dataset_root) if self.dataset_root else Path(self.run_dir) / "dataset"
+
+
+QUICK = {  # ~3-5 min on 2 CPU cores
+    "run_dir": "outputs/mbold_reach_quick",
+    "num_episodes": 200,
+    "steps": 3000,
+    "checkpoint_every": 1000,
+    "num_goals": 20,
+}
+
+
+# ----------------------------------------------------------------------------- helpers
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a binomial proportion."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def seed_everything(seed: int) -> None:
+    """Seeds python, numpy and torch."""
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def rng_state() -> dict:
+    """Every RNG state needed to resume bit-for-bit on CPU."""
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": np.random.get_state(),
+        "python": random.getstate(),
+    }
+
+
+def set_rng_state(state: dict) -> None:
+    """Restores :func:`rng_state`."""
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+
+
+def latest_checkpoint(ckpt_dir: Path) -> Path | None:
+    """The checkpoint with the highest step, or None."""
+    found = sorted(ckpt_dir.glob("step_*.pt"))
+    return found[-1] if found else None
+
+
+def save_checkpoint(ckpt_dir: Path, step: int, payload: dict, keep: int) -> Path:
+    """Writes ``step_<step>.pt`` through a temp file + rename, then prunes old ones."""
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    path = ckpt_dir / f"step_{step:09d}.pt"
+    tmp = path.with_suffix(".pt.tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)  # atomic: the old checkpoints stay until the new one exists
+    for old in sorted(ckpt_dir.glob("step_*.pt"))[:-keep]:
+        old.unlink()
+    return path
+
+
+# ----------------------------------------------------------------------------- data
+def load_or_collect(cfg: Config) -> TensorDict:
+    """Loads the dataset, collecting it first if its folder does not exist."""
+    root = cfg.dataset_path
+    if not root.exists():
+        print(f"collecting {cfg.num_episodes} random episodes of {cfg.task} into {root}")
+        collect_dataset(
+            cfg.task,
+            "correlated_noise",
+            root=root,
+            num_episodes=cfg.num_episodes,
+            episode_steps=cfg.episode_steps,
+            num_envs=cfg.collect_envs,
+            seed=cfg.seed,
+        )
+    data = load_lerobot_dataset(root)
+    n_eps = int(data["episode"].unique().numel())
+    print(f"dataset {root}: {n_eps} episodes, {data.shape[0]} transitions")
+    return data
+
+
+def make_buffers(cfg: Config, data: TensorDict) -> tuple:
+    """Goal-relabelling buffer for the distance, slice buffer for the predictor."""
+    n = data.shape[0]
+    neg = cfg.negative_fraction
+    distance_rb = GoalRelabelReplayBuffer(
+        {FutureGeometricGoals(cfg.geometric_p): 1.0 - neg, ProprioNeighborGoals(1): neg},
+        success_fn=ThresholdSuccess.for_task(cfg.task)
+        if cfg.train_success == "threshold"
+        else ExactMatchSuccess(),
+        terminate_on_success=True,
+        storage=LazyTensorStorage(n),
+        batch_size=cfg.distance_batch_size,
+    )
+    distance_rb.extend(data)
+    window = cfg.cem_horizon + 1
+    predictor_rb = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(n),
+        sampler=SliceSampler(slice_len=window, traj_key="episode", strict_length=True),
+        batch_size=cfg.predictor_batch_size * window,
+    )
+    predictor_rb.extend(data.select("observation", "action", "episode"))
+    return distance_rb, predictor_rb
+
+
+# ----------------------------------------------------------------------------- models
+class StandardizedInputs(nn.Module):
+    """Calls ``net((s - mu_s) / sigma_s, (g - mu_g) / sigma_g, *rest)`` (goal-conditioned nets)."""
+
+    def __init__(
+        self, net: nn.Module, observation: torch.Tensor, goal: torch.Tensor, relative: bool = False
+    ) -> None:
+        super().__init__()
+        self.net = net
+        self.relative = relative
+        self.default_in_keys = net.default_in_keys
+        for name, x in (("obs", observation), ("goal", goal)):
+            std = x.std(0)
+            self.register_buffer(f"{name}_loc", x.mean(0))
+            self.register_buffer(
+                f"{name}_scale", torch.where(std > 1e-6, std, torch.ones_like(std))
+            )
+
+    def forward(self, observation, goal, *rest):
+        """Standardises the state and goal, then calls the wrapped network."""
+        s = (observation - self.obs_loc) / self.obs_scale
+        g = (goal - self.goal_loc) / self.goal_scale
+        if self.relative:  # goal minus hand position, in cm
+            s = torch.cat([s, (goal - observation[..., : goal.shape[-1]]) / 0.01], -1)
+        return self.net(s, g, *rest)
+
+
+def make_models(cfg: Config, data: TensorDict) -> dict:
+    """Networks, losses, optimisers and the target updater."""
+    spec = get_task(cfg.task)
+    obs_dim, goal_dim, act_dim = spec.obs_dim, spec.goal_dim, spec.action_dim
+    rel = cfg.distance_relative_goal
+    in_dim = obs_dim + (goal_dim if rel else 0)
+    actor_net = GCStateActor(in_dim, goal_dim, act_dim, num_cells=cfg.distance_cells)
+    qvalue_net = GCStateQValue(in_dim, goal_dim, act_dim, num_cells=cfg.distance_cells)
+    if cfg.distance_input_norm or rel:
+        obs, goal = data["observation"], data["achieved_goal"]
+        actor_net = StandardizedInputs(actor_net, obs, goal, relative=rel)
+        qvalue_net = StandardizedInputs(qvalue_net, obs, goal, relative=rel)
+    actor = make_gc_actor(actor_net)
+    qvalue = make_gc_qvalue(qvalue_net)
+    dist_loss = GCDistanceLoss(actor, qvalue, gamma=cfg.gamma, cql_tau=cfg.cql_tau).to(cfg.device)
+    updater = SoftUpdate(dist_loss, eps=cfg.polyak)
+    diff = None
+    if cfg.predictor_velocity_features and spec.family == "metaworld":
+        half = obs_dim // 2  # Meta-World: [frame t (18), frame t-1 (18)]
+        diff = (range(half), range(half, obs_dim))
+    predictor = ResidualStatePredictor(
+        obs_dim, act_dim, num_cells=cfg.predictor_cells, difference_indices=diff
+    )
+    predictor.fit_normalization(data["observation"], data["next", "observation"])
+    predictor = predictor.to(cfg.device)
+    pred_loss = MultiStepPredictionLoss(
+        predictor,
+        horizon=cfg.cem_horizon,
+        error_scale=predictor.delta_scale.clone() if cfg.predictor_error_scale == "delta" else None,
+    ).to(cfg.device)
+    optims = {
+        "critic": torch.optim.Adam(
+            dist_loss.qvalue_network_params.values(True, True), lr=cfg.distance_lr
+        ),
+        "actor": torch.optim.Adam(
+            dist_loss.actor_network_params.values(True, True), lr=cfg.distance_lr
+        ),
+        "alpha": torch.optim.Adam([dist_loss.log_alpha], lr=cfg.alpha_lr),
+        "predictor": torch.optim.Adam(predictor.parameters(), lr=cfg.predictor_lr),
+    }
+    return {
+        "distance_loss": dist_loss,
+        "updater": updater,
+        "predictor": predictor,
+        "prediction_loss": pred_loss,
+        "optims": optims,
+    }
+
+
+# ----------------------------------------------------------------------------- training
+def train(cfg: Config, m: dict, distance_rb, predictor_rb, run_dir: Path) -> int:
+    """Trains (or resumes) for ``cfg.steps`` steps; returns the number of steps run now."""
+    ckpt_dir = run_dir / "checkpoints"
+    dist_loss, pred_loss, optims = m["distance_loss"], m["prediction_loss"], m["optims"]
+    start = 0
+    ckpt = latest_checkpoint(ckpt_dir)
+    if ckpt is not None:
+        state = torch.load(ckpt, map_location=cfg.device, weights_only=False)
+        dist_loss.load_state_dict(state["distance_loss"])
+        m["predictor"].load_state_dict(state["predictor"])
+        for name, opt in optims.items():
+            opt.load_state_dict(state["optims"][name])
+        set_rng_state(state["rng"])
+        start = int(state["step"])
+        print(f"resumed from {ckpt} (step {start})")
+    if start >= cfg.steps:
+        print(f"training already finished ({start} >= {cfg.steps} steps)")
+        return 0
+    logger = CSVLogger(exp_name="logs", log_dir=str(run_dir))
+
+    def checkpoint(step: int) -> None:
+        payload = {
+            "step": step,
+            "config": dataclasses.asdict(cfg),
+            "distance_loss": dist_loss.state_dict(),
+            "predictor": m["predictor"].state_dict(),
+            "optims": {k: o.state_dict() for k, o in optims.items()},
+            "rng": rng_state(),
+        }
+        save_checkpoint(ckpt_dir, step, payload, cfg.keep_checkpoints)
+
+    dist_loss.train()
+    bar = tqdm(range(start, cfg.steps), desc="train", initial=start, total=cfg.steps)
+    t0 = time.time()
+    for step in bar:
+        # distance: TD3 + Lagrangian CQL (MBOLD appendix A.1)
+        batch = distance_rb.sample().to(cfg.device)
+        out = dist_loss(batch)
+        update_actor = step % cfg.policy_delay == 0
+        total = out["loss_qvalue"] + out["loss_cql"] + out["loss_alpha"]
+        if update_actor:
+            total = total + out["loss_actor"]
+        for name in ("critic", "actor", "alpha"):
+            optims[name].zero_grad()
+        total.backward()
+        optims["critic"].step()
+        optims["alpha"].step()
+        if update_actor:
+            optims["actor"].step()
+        m["updater"].step()
+        # predictor: multi-step l2 (Eq. 1) on [B, h + 1] windows
+        windows = predictor_rb.sample().to(cfg.device).reshape(-1, cfg.cem_horizon + 1)
+        pout = pred_loss(windows)
+        optims["predictor"].zero_grad()
+        pout["loss_prediction"].backward()
+        optims["predictor"].step()
+        done = step + 1
+        if done % cfg.log_every == 0 or done == cfg.steps:
+            scalars = {
+                "loss_qvalue": out["loss_qvalue"],
+                "loss_cql": out["loss_cql"],
+                "loss_actor": out["loss_actor"],
+                "alpha": out["alpha"],
+                "cql_penalty": out["cql_penalty"],
+                "q_data": out["pred_value"].mean(),
+                "success_fraction": batch["next", "success"].float().mean(),
+                "loss_prediction": pout["loss_prediction"],
+                "prediction_error_first": pout["error_per_step"][0],
+                "prediction_error_last": pout["error_last"],
+            }
+            for k, v in scalars.items():
+                logger.log_scalar(k, float(v.detach()), step=done)
+            logger.log_scalar("steps_per_second", (done - start) / (time.time() - t0), done)
+            bar.set_postfix(
+                q=f"{float(out['loss_qvalue']):.3f}",
+                cql=f"{float(out['cql_penalty']):.2f}",
+                pred=f"{float(pout['error_last']):.2e}",
+            )
+        if done % cfg.checkpoint_every == 0 or done == cfg.steps:
+            checkpoint(done)
+    bar.close()
+    return cfg.steps - start
+
+
+# ----------------------------------------------------------------------------- evaluation
+def test_goals_for(cfg: Config, run_dir: Path) -> TensorDict:
+    """Loads the run's test goals, generating and saving them on first use."""
+    path = run_dir / f"test_goals_{cfg.task}_n{cfg.num_goals}_seed{cfg.goal_seed}.pt"
+    if path.exists():
+        return load_test_goals(path, task=cfg.task)
+    goals = generate_test_goals(cfg.task, cfg.num_goals, seed=cfg.goal_seed)
+    save_test_goals(goals, path, task=cfg.task)
+    return goals
+
+
+def make_policy(cfg: Config, method: str, m: dict, env) -> object:
+    """The controller of one evaluated method."""
+    dist_loss = m["distance_loss"]
+    if method == "actor":
+        actor = dist_loss.actor_network
+        params = dist_loss.actor_network_params
+
+        def policy(td):
+            with params.to_module(actor):
+                return actor(td)
+
+        return policy
+    if method == "cem_distance":
+
+        def distance(state, goal):  # learned steps-to-goal, MBOLD Eq. 3 (min of twin Q)
+            td = TensorDict(observation=state, desired_goal=goal, batch_size=state.shape[:1])
+            return dist_loss.distance(td)
+
+        cost = CallableCost(distance)
+    else:
+        cost = LastStateMSECost(indices=list(range(get_task(cfg.task).goal_dim)))
+    return GoalConditionedCEMPlanner(
+        m["predictor"],
+        cost,
+        env=env,
+        num_candidates=cfg.cem_candidates,
+        num_iterations=cfg.cem_iterations,
+        num_elites=cfg.cem_elites,
+        horizon=cfg.cem_horizon,
+        replan_every=cfg.cem_replan_every,
+        beta=cfg.cem_beta,
+        warm_start=cfg.cem_warm_start,
+    )
+
+
+@torch.no_grad()
+def evaluate(cfg: Config, m: dict, goals: TensorDict) -> list[dict]:
+    """Success rate of every method on the test goals (final distance <= threshold)."""
+    spec = get_task(cfg.task)
+    n_goals = goals.shape[0]
+    n_envs = min(cfg.eval_envs, n_goals)
+    rounds = math.ceil(n_goals / n_envs)
+    m["distance_loss"].eval()
+    m["predictor"].eval()
+    rows = []
+    for method in cfg.methods:
+        torch.manual_seed(cfg.seed)
+        env = SerialEnv(
+            n_envs,
+            [
+                partial(
+                    make_env,
+                    cfg.task,
+                    seed=cfg.seed + i,
+                    max_episode_steps=cfg.eval_steps,
+                    test_goals=goals,
+                    test_goal_offset=i,
+                    test_goal_stride=n_envs,
+                )
+                for i in range(n_envs)
+            ],
+        )
+        policy = make_policy(cfg, method, m, env)
+        final_dist: dict[int, float] = {}
+        t0 = time.time()
+        for _ in tqdm(range(rounds), desc=f"eval {method}", leave=False):
+            ro = env.rollout(cfg.eval_steps, policy, break_when_any_done=False)
+            desired = ro["desired_goal"][:, 0]
+            achieved = ro["next", "achieved_goal"][:, -1]
+            # which test goal each env ran (resets cycle through offset + k * stride)
+            idx = torch.cdist(desired, goals["desired_goal"]).argmin(-1)
+            for j, d in zip(idx.tolist(), (achieved - desired).norm(dim=-1).tolist(), strict=True):
+                final_dist.setdefault(j, d)
+        env.close()
+        n = len(final_dist)
+        succ = sum(d <= spec.success_threshold for d in final_dist.values())
+        lo, hi = wilson_interval(succ, n)
+        rows.append(
+            {
+                "method": method,
+                "successes": succ,
+                "episodes": n,
+                "success_rate": succ / max(n, 1),
+                "ci95_low": lo,
+                "ci95_high": hi,
+                "mean_final_distance": float(np.mean(list(final_dist.values()))),
+                "eval_seconds": time.time() - t0,
+            }
+        )
+    return rows
+
+
+def write_results(rows: list[dict], run_dir: Path, cfg: Config, train_seconds: float) -> str:
+    """Writes results.csv and results.md; returns the markdown table."""
+    with open(run_dir / "results.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    lines = [
+        f"task {cfg.task}, {rows[0]['episodes']} test goals, seed {cfg.seed}, "
+        f"{cfg.steps} training steps (this invocation trained for {train_seconds:.0f} s)",
+        "",
+        "| method | success | rate | 95% CI (Wilson) | mean final distance (m) |",
+        "|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['method']} | {r['successes']}/{r['episodes']} | {r['success_rate']:.1%} | "
+            f"[{r['ci95_low']:.1%}, {r['ci95_high']:.1%}] | {r['mean_final_distance']:.3f} |"
+        )
+    table = "\n".join(lines) + "\n"
+    (run_dir / "results.md").write_text(table)
+    return table
+
+
+# ----------------------------------------------------------------------------- main
+def parse_args(argv: list[str] | None = None) -> Config:
+    """Builds the config: defaults, then ``--quick``, then explicit flags."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="small end-to-end preset (~3-5 min)")
+    p.add_argument("--run-dir")
+    p.add_argument("--dataset-root")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--steps", type=int, help="training steps")
+    p.add_argument("--episodes", type=int, dest="num_episodes", help="episodes to collect")
+    p.add_argument("--goals", type=int, dest="num_goals", help="test goals")
+    p.add_argument("--goal-seed", type=int)
+    p.add_argument("--eval-envs", type=int)
+    p.add_argument("--checkpoint-every", type=int)
+    p.add_argument("--cem-candidates", type=int)
+    p.add_argument("--methods", nargs="+", choices=METHODS)
+    p.add_argument("--train-success", choices=("exact", "threshold"))
+    p.add_argument("--negative-fraction", type=float)
+    p.add_argument("--no-relative-goal", dest="distance_relative_goal", action="store_false")
+    p.set_defaults(distance_relative_goal=None)
+    p.add_argument("--no-distance-input-norm", dest="distance_input_norm", action="store_false")
+    p.set_defaults(distance_input_norm=None)
+    args = vars(p.parse_args(argv))
+    values = dict(QUICK) if args.pop("quick") else {}
+    for key, value in args.items():
+        if value is not None:
+            values[key] = tuple(value) if isinstance(value, list) else value
+    return Config(**values)
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    """Runs the recipe; returns the result rows."""
+    cfg = parse_args(argv)
+    t_start = time.time()
+    torch.set_num_threads(cfg.num_threads)
+    torch.set_flush_denormal(True)  # converged CEM stds underflow; denormals are ~100x slower
+    run_dir = Path(cfg.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    seed_everything(cfg.seed)
+    data = load_or_collect(cfg)
+    distance_rb, predictor_rb = make_buffers(cfg, data)
+    models = make_models(cfg, data)
+    t0 = time.time()
+    train(cfg, models, distance_rb, predictor_rb, run_dir)
+    train_seconds = time.time() - t0
+    goals = test_goals_for(cfg, run_dir)
+    rows = evaluate(cfg, models, goals)
+    table = write_results(rows, run_dir, cfg, train_seconds)
+    print(table)
+    print(f"results in {run_dir / 'results.md'}; total wall time {time.time() - t_start:.0f} s")
+    return rows
+
+
+if __name__ == "__main__":
+    main()

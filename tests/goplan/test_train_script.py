@@ -1,0 +1,113 @@
+"""The GOPlan example end to end in a subprocess, with a tiny budget, then resumed."""
+
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[2]
+SCRIPT = REPO / "examples" / "goplan" / "train.py"
+
+TINY = [
+    "--quick",
+    "--num-episodes", "6",
+    "--collect-envs", "1",
+    "--gan-cells", "32",
+    "--value-cells", "32",
+    "--dyn-cells", "32",
+    "--bc-cells", "32",
+    "--dyn-members", "2",
+    "--noise-dim", "4",
+    "--batch-size", "32",
+    "--pretrain-steps", "25",
+    "--bc-steps", "15",
+    "--checkpoint-every", "10",
+    "--finetune-rounds", "2",
+    "--num-intra", "4",
+    "--num-inter", "4",
+    "--finetune-steps", "5",
+    "--num-candidates", "3",
+    "--num-copies", "2",
+    "--horizon", "3",
+    "--num-test-goals", "2",
+    "--eval-envs", "2",
+]  # fmt: skip
+
+
+def _run(run_dir: Path, *extra: str) -> subprocess.CompletedProcess:
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), HF_HUB_OFFLINE="1")
+    return subprocess.run(
+        [sys.executable, str(SCRIPT), *TINY, "--run-dir", str(run_dir), *extra],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=REPO,
+        timeout=300,
+    )
+
+
+@pytest.mark.timeout(600)
+def test_train_script_writes_results_and_resumes(tmp_path):
+    run_dir = tmp_path / "run"
+    first = _run(run_dir)
+    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+
+    # results table (markdown + CSV), checkpoint, test goals, logs
+    table = (run_dir / "results.md").read_text()
+    for method in ("GCBC", "prior (AW-CGAN)", "GOPlan", "GOPlan2"):
+        assert f"| {method} |" in table
+        assert f"| {method} |" in first.stdout  # the table is printed
+    with open(run_dir / "results.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["method"] for r in rows] == ["GCBC", "prior (AW-CGAN)", "GOPlan", "GOPlan2"]
+    for r in rows:
+        assert int(r["episodes"]) == 2
+        assert 0.0 <= float(r["return_mean"]) <= 50.0
+        assert 0.0 <= float(r["success_mean"]) <= 1.0
+    ckpt = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=False)
+    assert ckpt["stage"] == "done"
+    assert set(ckpt["results"]) == {"GCBC", "prior (AW-CGAN)", "GOPlan", "GOPlan2"}
+    assert {"generator", "finetuned", "dynamics", "value_loss"} <= set(ckpt["models"])
+    assert {"generator", "discriminator", "value", "dynamics"} <= set(ckpt["optimizers"])
+    assert ckpt["reanalysis"] is not None and ckpt["reanalysis"].shape[0] > 0
+    assert (run_dir / "test_goals.pt").is_file()
+    assert not list(run_dir.glob("*.tmp"))
+    assert list((run_dir / "logs").rglob("*.csv")), "CSVLogger wrote nothing"
+
+    # second invocation: every stage is skipped, the dataset is loaded, the same table comes out
+    second = _run(run_dir)
+    assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-3000:]
+    assert "resuming from" in second.stdout
+    assert "loading the existing dataset" in second.stdout
+    for stage in ("pretrain", "bc", "finetune", "eval"):
+        assert f"stage {stage}: done (checkpoint), skipping" in second.stdout
+    assert (run_dir / "results.md").read_text() == table
+
+
+def test_train_script_resumes_inside_a_stage(tmp_path):
+    """A checkpoint in the middle of pretraining continues from its step, not from 0."""
+    run_dir = tmp_path / "run"
+    first = _run(run_dir, "--pretrain-steps", "20", "--bc-steps", "0", "--finetune-rounds", "0")
+    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+    ckpt = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=False)
+    # rewind the checkpoint to the middle of pretraining (step 10)
+    ckpt.update(stage="pretrain", step=10, results={})
+    torch.save(ckpt, run_dir / "checkpoint.pt")
+    second = _run(run_dir, "--pretrain-steps", "20", "--bc-steps", "0", "--finetune-rounds", "0")
+    assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-3000:]
+    assert "stage 'pretrain', step 10" in second.stdout
+    assert "10/20" in second.stderr  # tqdm starts at the checkpoint's step
+
+
+def test_train_script_refuses_foreign_run_dir(tmp_path):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "notes.txt").write_text("a user file")
+    out = _run(run_dir)
+    assert out.returncode != 0
+    assert "no checkpoint of this script" in out.stderr
+    assert (run_dir / "notes.txt").read_text() == "a user file"

@@ -1,0 +1,68 @@
+"""End-to-end smoke test of examples/mbold/train.py: results table, checkpoint, resume."""
+
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[2] / "examples" / "mbold" / "train.py"
+TINY = [
+    "--quick",
+    "--steps",
+    "40",
+    "--episodes",
+    "6",
+    "--goals",
+    "2",
+    "--eval-envs",
+    "2",
+    "--cem-candidates",
+    "20",
+    "--checkpoint-every",
+    "20",
+]
+
+
+def _run(run_dir: Path, *extra: str) -> str:
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), HF_HUB_OFFLINE="1")
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), *TINY, "--run-dir", str(run_dir), *extra],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc.stdout
+
+
+@pytest.mark.timeout(600)
+def test_train_script_writes_results_and_resumes(tmp_path):
+    run_dir = tmp_path / "run"
+    out = _run(run_dir)
+    assert "| method | success |" in out
+    results = run_dir / "results.md"
+    assert results.is_file()
+    rows = list(csv.DictReader(open(run_dir / "results.csv")))
+    assert [r["method"] for r in rows] == ["cem_distance", "cem_state_mse", "actor"]
+    assert all(int(r["episodes"]) == 2 for r in rows)
+    assert all(0.0 <= float(r["ci95_low"]) <= float(r["ci95_high"]) <= 1.0 for r in rows)
+    ckpts = sorted((run_dir / "checkpoints").glob("step_*.pt"))
+    assert ckpts and ckpts[-1].name == "step_000000040.pt"
+    assert not list((run_dir / "checkpoints").glob("*.tmp"))
+    assert list(run_dir.glob("test_goals_*.pt"))
+    assert list((run_dir / "logs").rglob("*.csv"))
+
+    # same run dir, more steps: resumes at step 40 (the finished steps are skipped), reuses the
+    # dataset and the test goals
+    out2 = _run(run_dir, "--steps", "60", "--methods", "actor")
+    assert "resumed from" in out2 and "(step 40)" in out2
+    assert "collecting" not in out2
+    ckpts = sorted((run_dir / "checkpoints").glob("step_*.pt"))
+    assert [c.name for c in ckpts] == ["step_000000040.pt", "step_000000060.pt"]
+    logs = (run_dir / "logs").rglob("loss_qvalue.csv")
+    steps = [int(line.split(",")[0]) for f in logs for line in open(f) if line.strip()]
+    assert steps == sorted(steps) and len(steps) == len(set(steps))  # no step trained twice

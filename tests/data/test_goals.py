@@ -409,3 +409,20 @@ def test_sequence_buffer_rejects_episodes_shorter_than_slices():
     with pytest.warns(UserWarning, match="2 of 3 episodes are shorter"):
         rb = make_replay_buffer(data, batch_size=10, slice_len=5)
     assert (rb.sample()["episode"] == 2).all()
+
+
+def test_buffer_sees_data_written_after_the_first_sample():
+    first, second = make_data([5, 6]), make_data([4, 7], seed=1)
+    second["episode"] += 2
+    second["achieved_goal"][:, 0] += 2  # goals encode the episode id
+    second["next", "achieved_goal"][:, 0] += 2
+    rb = GoalRelabelReplayBuffer(
+        {FinalGoals(): 1.0}, storage=LazyTensorStorage(first.shape[0] + second.shape[0])
+    )
+    rb.extend(first)
+    assert set(goal_state(rb.sample(200))[0].tolist()) == {0, 1}
+    rb.extend(second)
+    batch = rb.sample(400)
+    ep, k = goal_state(batch)
+    assert set(ep.tolist()) == {0, 1, 2, 3}
+    assert (k == torch.tensor([5, 6, 4, 7])[ep]).all()

@@ -500,6 +500,10 @@ class GoalRelabelReplayBuffer(TensorDictReplayBuffer):
         full = storage._storage
         ndim = getattr(storage, "ndim", 1)
         filled = storage._len_along_dim0
+        key = (filled, self.write_count, id(full))
+        cached = getattr(self, "_flat_cache", None)
+        if cached is not None and cached[-1] == key:
+            return cached  # the flat view (a copy for ndim > 1) is rebuilt only on writes
         cursor = None
         if ndim > 1:
             data = full[:filled]
@@ -515,8 +519,8 @@ class GoalRelabelReplayBuffer(TensorDictReplayBuffer):
                 elif isinstance(last, slice):
                     last = last.stop
                 cursor = last
-        key = (filled, self.write_count, id(full))
-        return flat, row_length, cursor, key
+        self._flat_cache = (flat, row_length, cursor, key)
+        return self._flat_cache
 
     def _flat_index(self, index: torch.Tensor | tuple[torch.Tensor, ...]) -> torch.Tensor:
         if not isinstance(index, tuple):

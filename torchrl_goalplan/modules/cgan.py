@@ -29,7 +29,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.modules import MLP
 
-from torchrl_goalplan.modules.goal_value import Standardize
+from torchrl_goalplan.modules.goal_value import GoalNormalizationMixin, Standardize
 
 __all__ = [
     "CGANGeneratorNet",
@@ -224,7 +224,7 @@ class CGANDiscriminatorNet(nn.Module):
         return torch.sigmoid(self.mlp(x)).clamp(self.clip[0], self.clip[1])
 
 
-class CGANGenerator(TensorDictModule):
+class CGANGenerator(GoalNormalizationMixin, TensorDictModule):
     """GOPlan's generator ``pi(a | s, g, z)`` as a TensorDictModule.
 
     Reads ``observation_key`` and ``goal_key``, samples ``z`` inside and writes ``action_key``.
@@ -318,20 +318,8 @@ class CGANGenerator(TensorDictModule):
         obs, goal = (tensordict[k] for k in self.in_keys)
         return self.sample(obs, goal, num_samples, generator=generator)
 
-    def fit_normalization(
-        self,
-        observation: Tensor,
-        goal: Tensor,
-        *,
-        observation_noise: float = 0.05,
-        goal_noise: float = 0.05,
-    ) -> None:
-        """Fits the input standardisation (see :meth:`GoalValue.fit_normalization`)."""
-        self.module.observation_norm.fit(observation, observation_noise)
-        self.module.goal_norm.fit(goal, goal_noise)
 
-
-class CGANDiscriminator(TensorDictModule):
+class CGANDiscriminator(GoalNormalizationMixin, TensorDictModule):
     """GOPlan's discriminator ``D(s, a, g)`` as a TensorDictModule.
 
     Reads ``observation_key``, ``action_key``, ``goal_key``; writes ``out_key`` (probability of
@@ -380,15 +368,3 @@ class CGANDiscriminator(TensorDictModule):
             observation_dim, goal_dim, action_dim, num_cells, activation_class, clip
         )
         super().__init__(net, in_keys=[observation_key, action_key, goal_key], out_keys=[out_key])
-
-    def fit_normalization(
-        self,
-        observation: Tensor,
-        goal: Tensor,
-        *,
-        observation_noise: float = 0.05,
-        goal_noise: float = 0.05,
-    ) -> None:
-        """Fits the input standardisation (see :meth:`GoalValue.fit_normalization`)."""
-        self.module.observation_norm.fit(observation, observation_noise)
-        self.module.goal_norm.fit(goal, goal_noise)

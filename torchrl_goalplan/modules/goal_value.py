@@ -123,7 +123,34 @@ class GoalValueNet(nn.Module):
         return self.mlp(x)
 
 
-class GoalValue(TensorDictModule):
+class GoalNormalizationMixin:
+    """``fit_normalization`` for TensorDict modules whose network standardises ``(s, g)``.
+
+    The wrapped ``module`` must hold ``observation_norm`` and ``goal_norm``
+    (:class:`Standardize`), as :class:`GoalValueNet` and the CGAN networks do.
+    """
+
+    def fit_normalization(
+        self,
+        observation: Tensor,
+        goal: Tensor,
+        *,
+        observation_noise: float = 0.05,
+        goal_noise: float = 0.05,
+    ) -> None:
+        """Fits the input standardisation on dataset observations and goals.
+
+        Args:
+            observation: dataset observations ``(..., obs_dim)``.
+            goal: dataset goals ``(..., goal_dim)``.
+            observation_noise: scale floor, see :meth:`Standardize.fit` (original code: 0.05).
+            goal_noise: scale floor for the goals (original code: 0.05).
+        """
+        self.module.observation_norm.fit(observation, observation_noise)
+        self.module.goal_norm.fit(goal, goal_noise)
+
+
+class GoalValue(GoalNormalizationMixin, TensorDictModule):
     """Goal-conditioned state value ``V(s, g)`` of GOPlan as a TensorDictModule.
 
     Reads ``observation_key`` and ``goal_key``, writes ``out_key`` (``(*B, 1)``).
@@ -162,22 +189,3 @@ class GoalValue(TensorDictModule):
     ) -> None:
         net = GoalValueNet(observation_dim, goal_dim, num_cells, activation_class)
         super().__init__(net, in_keys=[observation_key, goal_key], out_keys=[out_key])
-
-    def fit_normalization(
-        self,
-        observation: Tensor,
-        goal: Tensor,
-        *,
-        observation_noise: float = 0.05,
-        goal_noise: float = 0.05,
-    ) -> None:
-        """Fits the input standardisation on dataset observations and goals.
-
-        Args:
-            observation: dataset observations ``(..., obs_dim)``.
-            goal: dataset goals ``(..., goal_dim)``.
-            observation_noise: scale floor, see :meth:`Standardize.fit` (original code: 0.05).
-            goal_noise: scale floor for the goals (original code: 0.05).
-        """
-        self.module.observation_norm.fit(observation, observation_noise)
-        self.module.goal_norm.fit(goal, goal_noise)

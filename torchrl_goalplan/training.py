@@ -1,0 +1,210 @@
+# SPDX-License-Identifier: MIT
+"""Helpers shared by the example trainers.
+
+Seeding, resumable RNG state, atomic checkpoints and confidence intervals for
+reported numbers.
+
+They are deliberately plain functions: the trainers in ``examples/`` own their
+loops, these only make "stop and resume bit for bit" and "report a number with
+its interval" one line each.
+
+Example:
+    >>> import tempfile, pathlib, torch
+    >>> from torchrl_goalplan.training import save_checkpoint, latest_checkpoint
+    >>> d = pathlib.Path(tempfile.mkdtemp())
+    >>> _ = save_checkpoint(d, 10, {"w": torch.ones(2)}, keep=2)
+    >>> _ = save_checkpoint(d, 20, {"w": torch.zeros(2)}, keep=2)
+    >>> latest_checkpoint(d).name
+    'step_000000020.pt'
+    >>> lo, hi = wilson_interval(19, 20)
+    >>> round(lo, 3), round(hi, 3)
+    (0.764, 0.991)
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = [
+    "atomic_save",
+    "atomic_write_text",
+    "latest_checkpoint",
+    "mean_confidence_interval",
+    "rng_state",
+    "save_checkpoint",
+    "seed_everything",
+    "set_rng_state",
+    "wilson_interval",
+]
+
+
+def seed_everything(seed: int) -> None:
+    """Seeds Python's ``random``, NumPy's global RNG and torch.
+
+    Args:
+        seed: the seed.
+
+    Example:
+        >>> seed_everything(0); a = torch.rand(1); seed_everything(0)
+        >>> bool(torch.equal(a, torch.rand(1)))
+        True
+    """
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def rng_state() -> dict[str, Any]:
+    """Every global RNG state a trainer draws from (torch CPU/CUDA, NumPy, Python).
+
+    Returns:
+        a dict to store in a checkpoint and give back to :func:`set_rng_state`.
+
+    Example:
+        >>> s = rng_state(); a = torch.rand(2); set_rng_state(s)
+        >>> bool(torch.equal(a, torch.rand(2)))
+        True
+    """
+    state: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy": np.random.get_state(),
+        "python": random.getstate(),
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    """Restores a state saved by :func:`rng_state`.
+
+    Args:
+        state: the dict :func:`rng_state` returned.
+    """
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def atomic_save(obj: Any, path: str | Path) -> Path:
+    """``torch.save`` through a temporary file in the same folder and a rename.
+
+    A crash while writing never leaves a half-written file at ``path``, and the
+    previous file at ``path`` survives until the new one is complete.
+
+    Args:
+        obj: anything ``torch.save`` accepts.
+        path: destination.
+
+    Returns:
+        the destination path.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def atomic_write_text(text: str, path: str | Path) -> Path:
+    """Writes a text file through a temporary file and a rename.
+
+    Args:
+        text: the content.
+        path: destination.
+
+    Returns:
+        the destination path.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+    return path
+
+
+def latest_checkpoint(ckpt_dir: str | Path) -> Path | None:
+    """The ``step_*.pt`` file with the highest step in ``ckpt_dir``, or ``None``."""
+    found = sorted(Path(ckpt_dir).glob("step_*.pt"))
+    return found[-1] if found else None
+
+
+def save_checkpoint(ckpt_dir: str | Path, step: int, payload: dict, keep: int = 2) -> Path:
+    """Writes ``step_<step>.pt`` atomically, then prunes all but the newest ``keep``.
+
+    Args:
+        ckpt_dir: checkpoint folder (created if missing).
+        step: the step number, zero-padded in the file name so names sort by step.
+        payload: what to save.
+        keep: how many checkpoints to keep (>= 1).
+
+    Returns:
+        the path written.
+    """
+    if keep < 1:
+        raise ValueError(f"keep must be >= 1, got {keep}")
+    ckpt_dir = Path(ckpt_dir)
+    path = atomic_save(payload, ckpt_dir / f"step_{step:09d}.pt")
+    for old in sorted(ckpt_dir.glob("step_*.pt"))[:-keep]:
+        old.unlink()
+    return path
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95% for ``z=1.96``).
+
+    Args:
+        successes: number of successes.
+        n: number of trials (``0`` gives the uninformative ``(0, 1)``).
+        z: normal quantile.
+
+    Returns:
+        ``(low, high)`` in [0, 1].
+    """
+    if n == 0:
+        return 0.0, 1.0
+    if not 0 <= successes <= n:
+        raise ValueError(f"successes must be in [0, n={n}], got {successes}")
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def mean_confidence_interval(
+    values: Sequence[float], z: float = 1.96
+) -> tuple[float, float, float]:
+    """Mean and normal-approximation interval ``mean +- z * std / sqrt(n)``.
+
+    Args:
+        values: samples (for example per-episode returns or per-seed scores).
+        z: normal quantile.
+
+    Returns:
+        ``(mean, low, high)``; with one value the interval collapses to the mean.
+
+    Example:
+        >>> mean_confidence_interval([1.0, 2.0, 3.0])[0]
+        2.0
+    """
+    x = np.asarray(values, dtype=np.float64)
+    if x.size == 0:
+        raise ValueError("mean_confidence_interval needs at least one value")
+    mean = float(x.mean())
+    if x.size == 1:
+        return mean, mean, mean
+    half = z * float(x.std(ddof=1)) / math.sqrt(x.size)
+    return mean, mean - half, mean + half

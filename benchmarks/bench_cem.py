@@ -1,25 +1,31 @@
 """Speed of the goal-conditioned CEM planner at MBOLD's setting, against TorchRL's CEMPlanner.
 
-Setting (MBOLD appendix A.2): 200 samples, 3 iterations, 10 elites, horizon 13, 4-d actions.
-Model: a residual MLP on a 39-d state (Meta-World's size), ``s' = s + f([s, a])`` with
-``f`` = 43 -> 256 -> 256 -> 39 (ReLU), rolled 13 steps inside the model. Cost: MBOLD's
-``-Q(s_h, pi(s_h, g), g)`` with an actor 78 -> 256 -> 256 -> 4 (tanh) and a critic
-82 -> 256 -> 256 -> 1, on the last predicted state.
+Setting (MBOLD appendix A.2): 200 samples, 3 iterations, 10 elites, horizon 13, 4-d actions,
+with the parts ``examples/mbold/train.py`` plans with on Meta-World ``reach-v3``:
 
-Compared, in one run on the same networks:
+* model: :class:`~torchrl_goalplan.modules.state_predictor.ResidualStatePredictor` on the 36-d
+  state (velocity features on, 256 x 256), rolled 13 steps inside the model;
+* cost: the learned distance of :class:`~torchrl_goalplan.objectives.GCDistanceLoss`
+  (``loss.distance``: actor, twin critics in one ``vmap`` call, min, Q -> steps) on the last
+  predicted state, through :class:`~torchrl_goalplan.planners.CallableCost`.
+
+Compared, in one run, interleaved, on the same networks:
 
 * ``ours``: :class:`torchrl_goalplan.planners.GoalConditionedCEMPlanner` called as a policy on
-  a TensorDict (``replan_every=1`` so every call optimises);
+  a TensorDict (``replan_every=1`` so every call optimises); ``ours+bf16`` with
+  ``autocast_dtype=torch.bfloat16`` (model and cost matmuls in bfloat16, the state sum and the
+  CEM statistics in float32); ``+compile`` variants with ``compile=True`` (``--compile``);
 * ``torchrl``: :class:`torchrl.modules.CEMPlanner` on a
-  :class:`~torchrl.envs.model_based.ModelBasedEnvBase` whose world model is one step of the same
-  residual MLP and whose reward is ``-cost`` at the final step (0 before: a step counter is
-  part of the state); its reward module runs at every step, as TorchRL's summed-reward design
-  needs;
-* ``floor``: the raw forward passes alone (3 x model + cost at batch ``B * 200``), i.e. the
-  matmul throughput this machine reaches at those shapes; ``overhead = ours / floor - 1``.
+  :class:`~torchrl.envs.model_based.ModelBasedEnvBase` whose world model is one
+  ``ResidualStatePredictor.step`` and whose reward is ``-distance`` at the final step (0 before:
+  a step counter is part of the state); its reward module runs at every step, as TorchRL's
+  summed-reward design needs;
+* ``floor``: the model and cost forward passes alone (3 x model + cost at batch ``B * 200``);
+  ``matmul fp32`` / ``matmul bf16``: only the ``nn.Linear`` matmuls of those passes, as plain
+  ``x @ W`` chains at the same shapes: the throughput this machine reaches at those shapes.
 
 Run: ``.venv/bin/python benchmarks/bench_cem.py`` (``--repeats``, ``--calls``, ``--compile``,
-``--threads``). Prints a markdown table.
+``--threads``, ``--batches``). Prints a markdown table.
 """
 
 from __future__ import annotations
@@ -35,77 +41,41 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 from torchrl.modules import CEMPlanner
 
-from torchrl_goalplan.planners import GoalConditionedCEMPlanner, QValueCost
+from torchrl_goalplan.modules import GCStateActor, GCStateQValue, make_gc_actor, make_gc_qvalue
+from torchrl_goalplan.modules.state_predictor import ResidualStatePredictor
+from torchrl_goalplan.objectives import GCDistanceLoss
+from torchrl_goalplan.planners import CallableCost, GoalConditionedCEMPlanner
 
-OBS, ACT, HIDDEN = 39, 4, 256
+OBS, GOAL, ACT, HIDDEN = 36, 3, 4, 256
 N, ITERS, ELITES, H = 200, 3, 10, 13
 
 
-def mlp(i, o, act_last=None):
-    layers = [nn.Linear(i, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, HIDDEN), nn.ReLU()]
-    layers.append(nn.Linear(HIDDEN, o))
-    if act_last is not None:
-        layers.append(act_last)
-    return nn.Sequential(*layers)
+class Distance(nn.Module):
+    """``distance(s, g)`` of a :class:`GCDistanceLoss` on tensors (MBOLD's Eq. 3 cost)."""
 
-
-class ResidualStep(nn.Module):
-    def __init__(self):
+    def __init__(self, loss: GCDistanceLoss):
         super().__init__()
-        self.net = mlp(OBS + ACT, OBS)
+        self.loss = loss
 
-    def forward(self, s, a):
-        return s + self.net(torch.cat([s, a], -1))
-
-
-class StateModel(nn.Module):
-    """Predicts h future states at once: (M, D), (M, h, A) -> (M, h, D)."""
-
-    def __init__(self, step: ResidualStep):
-        super().__init__()
-        self.step = step
-
-    def forward(self, obs, actions):
-        out = []
-        s = obs
-        for t in range(actions.shape[1]):
-            s = self.step(s, actions[:, t])
-            out.append(s)
-        return torch.stack(out, 1)
-
-
-class Actor(nn.Module):
-    def __init__(self):
-        super().__init__()
-        self.net = mlp(2 * OBS, ACT, nn.Tanh())
-
-    def forward(self, s, g):
-        return self.net(torch.cat([s, g], -1))
-
-
-class Critic(nn.Module):
-    def __init__(self):
-        super().__init__()
-        self.net = mlp(2 * OBS + ACT, 1)
-
-    def forward(self, s, a, g):
-        return self.net(torch.cat([s, a, g], -1))
+    def forward(self, state, goal):
+        td = TensorDict(observation=state, desired_goal=goal, batch_size=state.shape[:1])
+        return self.loss.distance(td)
 
 
 class WorldStep(nn.Module):
     """One TorchRL env step: next state, goal copied, step count + 1, reward at the last step."""
 
-    def __init__(self, step: ResidualStep, cost: QValueCost, horizon: int):
+    def __init__(self, model: ResidualStatePredictor, cost: CallableCost, horizon: int):
         super().__init__()
-        self.step = step
+        self.model = model
         self.cost = cost
         self.horizon = horizon
 
     def forward(self, obs, goal, count, action):
-        nxt = self.step(obs, action)
+        nxt = self.model.step(obs, action)
         count = count + 1
         flat = nxt.reshape(-1, OBS)
-        c = self.cost(flat.unsqueeze(1), goal.reshape(-1, OBS)).reshape(*nxt.shape[:-1], 1)
+        c = self.cost(flat.unsqueeze(1), goal.reshape(-1, GOAL)).reshape(*nxt.shape[:-1], 1)
         reward = torch.where(count == self.horizon, -c, torch.zeros_like(c))
         return nxt, goal, count, reward
 
@@ -115,7 +85,7 @@ class GoalMBEnv(ModelBasedEnvBase):
         super().__init__(world_model, device=device, batch_size=batch_size)
         self.observation_spec = Composite(
             observation=Unbounded((OBS,)),
-            desired_goal=Unbounded((OBS,)),
+            desired_goal=Unbounded((GOAL,)),
             step_count=Unbounded((1,), dtype=torch.int64),
         )
         self.state_spec = self.observation_spec.clone()
@@ -127,16 +97,16 @@ class GoalMBEnv(ModelBasedEnvBase):
         return TensorDict(
             {
                 "observation": torch.randn(*bs, OBS),
-                "desired_goal": torch.randn(*bs, OBS),
+                "desired_goal": torch.randn(*bs, GOAL),
                 "step_count": torch.zeros(*bs, 1, dtype=torch.int64),
             },
             bs,
         )
 
 
-def linear_macs(module: nn.Module) -> int:
-    """Multiply-accumulates per input row of all ``nn.Linear`` layers of ``module``."""
-    return sum(m.in_features * m.out_features for m in module.modules() if isinstance(m, nn.Linear))
+def linear_shapes(module: nn.Module) -> list[tuple[int, int]]:
+    """``(in, out)`` of every ``nn.Linear`` of ``module``."""
+    return [(m.in_features, m.out_features) for m in module.modules() if isinstance(m, nn.Linear)]
 
 
 def best_times(fns: dict, calls: int, repeats: int) -> dict:
@@ -147,6 +117,7 @@ def best_times(fns: dict, calls: int, repeats: int) -> dict:
     """
     for fn in fns.values():
         fn()  # warm-up (and compilation)
+        fn()
     best = dict.fromkeys(fns, float("inf"))
     for _ in range(repeats):
         for name, fn in fns.items():
@@ -168,66 +139,96 @@ def main():
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)
     torch.manual_seed(0)
 
-    step = ResidualStep()
-    model = StateModel(step)
-    cost = QValueCost(Critic(), Actor())
-    for p in list(model.parameters()) + list(cost.parameters()):
-        p.requires_grad_(False)
+    half = OBS // 2
+    model = ResidualStatePredictor(
+        OBS, ACT, num_cells=(HIDDEN, HIDDEN), difference_indices=(range(half), range(half, OBS))
+    )
+    nn.init.normal_(model.net[-1].weight, std=0.01)  # an untrained model predicts s' = s
+    actor = make_gc_actor(GCStateActor(OBS, GOAL, ACT, num_cells=(HIDDEN, HIDDEN)))
+    qvalue = make_gc_qvalue(GCStateQValue(OBS, GOAL, ACT, num_cells=(HIDDEN, HIDDEN)))
+    loss = GCDistanceLoss(actor, qvalue).eval()
+    cost = CallableCost(Distance(loss))
     spec = Bounded(-1.0, 1.0, shape=(ACT,))
     common = dict(num_candidates=N, num_iterations=ITERS, num_elites=ELITES, horizon=H)
-    ours = GoalConditionedCEMPlanner(model, cost, spec, replan_every=1, **common)
-    variants = {"ours": ours}
+    variants = {
+        "ours": GoalConditionedCEMPlanner(model, cost, spec, replan_every=1, **common),
+        "ours+bf16": GoalConditionedCEMPlanner(
+            model, cost, spec, replan_every=1, autocast_dtype=torch.bfloat16, **common
+        ),
+    }
     if args.compile:
-        variants["ours+compile"] = GoalConditionedCEMPlanner(
-            model, cost, spec, replan_every=1, compile=True, **common
-        )
+        for name, dt in (("ours+compile", None), ("ours+compile+bf16", torch.bfloat16)):
+            variants[name] = GoalConditionedCEMPlanner(
+                model, cost, spec, replan_every=1, compile=True, autocast_dtype=dt, **common
+            )
     world = TensorDictModule(
-        WorldStep(step, cost, H),
+        WorldStep(model, cost, H),
         in_keys=["observation", "desired_goal", "step_count", "action"],
         out_keys=["observation", "desired_goal", "step_count", "reward"],
     )
-    env = GoalMBEnv(world)
-    theirs = CEMPlanner(env, planning_horizon=H, optim_steps=ITERS, num_candidates=N, top_k=ELITES)
+    theirs = CEMPlanner(
+        GoalMBEnv(world), planning_horizon=H, optim_steps=ITERS, num_candidates=N, top_k=ELITES
+    )
 
-    # FLOPs of one decision per env: I iterations x N rows x (h model steps + one cost call)
-    flops_per_env = 2 * ITERS * N * (H * linear_macs(step) + linear_macs(cost))
-    rows = []
-    results = {}
+    # FLOPs of one decision per env: I iterations x N rows x (h model steps + one cost call,
+    # the cost = actor + two critics)
+    model_shapes = linear_shapes(model)
+    cost_shapes = linear_shapes(actor) + 2 * linear_shapes(qvalue)
+    per_row = H * sum(i * o for i, o in model_shapes) + sum(i * o for i, o in cost_shapes)
+    flops_per_env = 2 * ITERS * N * per_row
+    rows, results = [], {}
     with torch.no_grad():
         for b in args.batches:
             td = TensorDict(
                 {
                     "observation": torch.randn(b, OBS),
-                    "desired_goal": torch.randn(b, OBS),
+                    "desired_goal": torch.randn(b, GOAL),
                     "step_count": torch.zeros(b, 1, dtype=torch.int64),
                 },
                 [b],
             )
-            obs_rep = torch.randn(b * N, OBS)
-            goal_rep = torch.randn(b * N, OBS)
+            obs_rep, goal_rep = torch.randn(b * N, OBS), torch.randn(b * N, GOAL)
             acts = torch.rand(b * N, H, ACT) * 2 - 1
 
             def floor(o=obs_rep, a=acts, g=goal_rep):
                 for _ in range(ITERS):
                     cost(model(o, a), g)
 
-            fns = {"floor": floor}
+            def matmuls(dtype, m=b * N):
+                xs = {i: torch.randn(m, i, dtype=dtype) for i, _ in model_shapes + cost_shapes}
+                ws = [torch.randn(i, o, dtype=dtype) for i, o in model_shapes]
+                wc = [torch.randn(i, o, dtype=dtype) for i, o in cost_shapes]
+                shapes_m, shapes_c = [i for i, _ in model_shapes], [i for i, _ in cost_shapes]
+
+                def run():
+                    for _ in range(ITERS):
+                        for _ in range(H):
+                            for i, w in zip(shapes_m, ws, strict=True):
+                                xs[i] @ w
+                        for i, w in zip(shapes_c, wc, strict=True):
+                            xs[i] @ w
+
+                return run
+
+            fns = {
+                "floor": floor,
+                "matmul fp32": matmuls(torch.float32),
+                "matmul bf16": matmuls(torch.bfloat16),
+            }
             for name, planner in variants.items():
                 fns[name] = lambda p=planner, x=td: p(x.clone())
             if not args.skip_torchrl:
                 fns["torchrl"] = lambda x=td: theirs(x.clone())
             times = best_times(fns, args.calls, args.repeats)
-            t_floor = times.pop("floor")
             results[b] = times
             for name, t in times.items():
-                over = f"{t / t_floor - 1:+.0%}" if name.startswith("ours") else "-"
                 speed = f"{times['torchrl'] / t:.1f}x" if "torchrl" in times else "-"
                 rows.append(
-                    f"| {name} | {b} | {t * 1e3:.1f} | {b / t:.1f} | {t_floor * 1e3:.1f} | "
-                    f"{b * flops_per_env / t_floor / 1e9:.0f} | {over} | "
-                    f"{speed if name != 'torchrl' else '1.0x'} |"
+                    f"| {name} | {b} | {t * 1e3:.1f} | {b / t:.1f} | "
+                    f"{b * flops_per_env / t / 1e9:.0f} | {t / times['floor']:.2f} | {speed} |"
                 )
 
     print(
@@ -237,10 +238,10 @@ def main():
     )
     print()
     print(
-        "| planner | envs B | ms / call | env decisions / s | floor ms | floor GFLOP/s "
-        "| overhead vs floor | speed-up vs torchrl |"
+        "| variant | envs B | ms / call | env decisions / s | GFLOP/s (useful) "
+        "| time / floor | speed-up vs torchrl |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|")
     for r in rows:
         print(r)
     if 1 in results and 16 in results:

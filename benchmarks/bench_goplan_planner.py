@@ -15,6 +15,12 @@ GFLOP/s both reach. Two ensemble evaluations:
 * ``grouped``: rows are randomly permuted and split into 5 equal groups, one member per group,
   so each row is computed once (balanced random assignment).
 
+``lib-grouped`` / ``lib-sample``: the package's own modules instead of the stand-ins above,
+a :class:`~torchrl_goalplan.modules.cgan.CGANGenerator` (512x512, batch norm, eval mode) and a
+:class:`~torchrl_goalplan.modules.dynamics_ensemble.DynamicsEnsemble` (5 x 256x256) with
+``mode="grouped"`` (:meth:`predict_grouped`) or ``mode="sample"`` (every member, then gather);
+their raw rate is the stand-ins' ``grouped`` / ``gather`` one (float32 only).
+
 ``bfloat16`` stores the two networks' weights in bfloat16 (inputs cast at their entry, outputs
 cast back): the planner's states, rewards and weights stay float32.
 
@@ -32,9 +38,12 @@ import torch
 from torch import nn
 from torchrl.data import Bounded
 
+from torchrl_goalplan.modules.cgan import CGANGenerator
+from torchrl_goalplan.modules.dynamics_ensemble import DynamicsEnsemble
 from torchrl_goalplan.planners.goplan import AchievedGoalThresholdReward, GOPlanPlanner
 
 OBS, GOAL, ACT, NOISE = 25, 3, 4, 64
+RAW_MODE = {"lib-grouped": "grouped", "lib-sample": "gather"}  # library mode -> stand-in
 
 
 class Generator(nn.Module):
@@ -150,7 +159,9 @@ def best_times(fns, repeats, min_time=0.2):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--envs", type=int, nargs="+", default=[1, 16])
-    parser.add_argument("--modes", nargs="+", default=["grouped", "gather"])
+    parser.add_argument(
+        "--modes", nargs="+", default=["grouped", "gather", "lib-grouped", "lib-sample"]
+    )
     parser.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"])
     parser.add_argument("--repeats", type=int, default=10, help="timing rounds")
     parser.add_argument("--candidates", type=int, default=20)
@@ -166,10 +177,17 @@ def main():
     for dtype in args.dtypes:
         policy = Generator(dtype=getattr(torch, dtype)).eval()
         for mode in args.modes:
-            ens = Ensemble(mode=mode, dtype=getattr(torch, dtype)).eval()
+            raw_mode = RAW_MODE.get(mode, mode)
+            ens = Ensemble(mode=raw_mode, dtype=getattr(torch, dtype)).eval()
+            plan_policy, plan_ens = policy, ens
+            if mode.startswith("lib-"):
+                if dtype != "float32":
+                    continue
+                plan_policy = CGANGenerator(OBS, GOAL, ACT, noise_dim=NOISE).eval()
+                plan_ens = DynamicsEnsemble(OBS, ACT, mode=mode[4:]).eval()
             planner = GOPlanPlanner(
-                policy,
-                ens,
+                plan_policy,
+                plan_ens,
                 AchievedGoalThresholdReward(goal_indices=slice(3, 6), threshold=0.05),
                 num_candidates=c,
                 num_copies=h,
@@ -190,7 +208,7 @@ def main():
     with torch.inference_mode():
         times = best_times(fns, args.repeats)
     rows = [
-        (*cfg, times[2 * i], times[2 * i + 1], flops(cfg[2], c, h, k, cfg[1]))
+        (*cfg, times[2 * i], times[2 * i + 1], flops(cfg[2], c, h, k, RAW_MODE.get(cfg[1], cfg[1])))
         for i, cfg in enumerate(configs)
     ]
     print(

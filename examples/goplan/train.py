@@ -7,12 +7,13 @@ bottom:
 1. collect (or load, if its folder exists) a LeRobot dataset of 50-step FetchReach episodes;
 2. pretrain the dynamics ensemble, the goal value ``V(s, g)`` and the advantage-weighted CGAN
    prior on hindsight-relabelled batches (uniform future goals, probability 1, 0/1 rewards,
-   discount 0.98), plus a goal-conditioned behaviour-cloning (GCBC) baseline;
+   discount 0.98), plus the GCSL and WGCSL baselines on the same relabelled batches;
 3. finetune: rounds of intra/inter-trajectory reanalysis with the planner into the reanalysis
    buffer, then value / discriminator / generator steps on that buffer;
-4. evaluate GCBC, the prior policy, the finetuned policy (GOPlan) and the planner with the
-   finetuned policy as proposal (GOPlan2) on fixed test goals: average undiscounted 0/1 return
-   over 50-step episodes (max 50) and the final success rate, mean / std / 95% CI.
+4. evaluate GCSL, WGCSL, the prior policy, the finetuned policy (GOPlan) and the planner with
+   the finetuned policy as proposal (GOPlan2) on fixed test goals: average undiscounted 0/1
+   return over 50-step episodes (max 50) and the final success rate, mean / std / 95% CI; the
+   finetuned policy is also evaluated after every finetuning round (``learning_curve.png``).
 
 Every stage checkpoints (models, optimisers, stage, step, RNG; temp file then rename) and a re-run
 with the same ``--run-dir`` resumes from the latest checkpoint. ``--quick`` runs everything in a
@@ -36,18 +37,13 @@ import copy
 import csv
 import dataclasses
 import json
-import math
-import random
 import subprocess
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch  # import torch before MuJoCo creates a GL context
-from tensordict.nn import TensorDictModule
-from torch import nn
 from torchrl.data import LazyTensorStorage
 from torchrl.envs import SerialEnv
 from torchrl.objectives import SoftUpdate
@@ -70,16 +66,27 @@ from torchrl_goalplan.envs import (
 )
 from torchrl_goalplan.modules.cgan import CGANDiscriminator, CGANGenerator
 from torchrl_goalplan.modules.dynamics_ensemble import DynamicsEnsemble
+from torchrl_goalplan.modules.gc_actor import GCActor
 from torchrl_goalplan.modules.goal_value import GoalValue
 from torchrl_goalplan.objectives.awcgan import AdvantageWeightedCGANLoss
 from torchrl_goalplan.objectives.dynamics import DynamicsEnsembleLoss
+from torchrl_goalplan.objectives.gcsl import GCSLLoss, WGCSLLoss
 from torchrl_goalplan.objectives.goal_value import GoalValueLoss
 from torchrl_goalplan.planners.goplan import AchievedGoalThresholdReward, GOPlanPlanner
 from torchrl_goalplan.reanalysis import GOPlanReanalysis, make_reanalysis_buffer
+from torchrl_goalplan.training import (
+    atomic_save,
+    atomic_write_text,
+    mean_confidence_interval,
+    rng_state,
+    seed_everything,
+    set_rng_state,
+    wilson_interval,
+)
 
-CHECKPOINT_FORMAT = "torchrl_goalplan.examples.goplan.checkpoint.v1"
+CHECKPOINT_FORMAT = "torchrl_goalplan.examples.goplan.checkpoint.v2"
 STAGES = ("pretrain", "bc", "finetune", "eval", "done")
-METHODS = ("GCBC", "prior (AW-CGAN)", "GOPlan", "GOPlan2")
+METHODS = ("GCSL", "WGCSL", "prior (AW-CGAN)", "GOPlan", "GOPlan2")
 # What this script writes before its first checkpoint (a run stopped that early may be re-run).
 OWN_FILES = ("dataset", "config.json", "logs")
 
@@ -108,16 +115,19 @@ class Config:
     dyn_cells: int = 256  # hidden width of each dynamics member (2 layers)
     dyn_members: int = 5  # ensemble size N (paper default 5)
     noise_dim: int = 64  # CGAN noise z dimension
-    bc_cells: int = 256  # hidden width of the GCBC baseline actor (2 layers)
+    bc_cells: int = 256  # hidden width of the GCSL / WGCSL actors (2 layers)
     # --- pretraining (paper: 500k steps, batch 512)
     pretrain_steps: int = 20_000  # gradient steps of dynamics, value, D and G
-    bc_steps: int = 10_000  # gradient steps of the GCBC baseline
+    bc_steps: int = 10_000  # gradient steps of the GCSL and WGCSL baselines
     batch_size: int = 512  # relabelled transitions per step
     lr_generator: float = 1e-4  # Adam lr of the generator
     lr_discriminator: float = 1e-4  # Adam lr of the discriminator
     lr_value: float = 1e-3  # Adam lr of V(s, g)
     lr_dynamics: float = 1e-3  # Adam lr of the dynamics ensemble
-    lr_bc: float = 1e-3  # Adam lr of the GCBC actor
+    lr_bc: float = 5e-4  # Adam lr of the GCSL / WGCSL actors (WGCSL's code: 5e-4)
+    # WGCSL's exp(A) uses returns of -1/0 rewards (scale ~1 / (1 - gamma) = 50); our V is in
+    # [0, 1], so A is multiplied by 50 to give the same weights (see docs/goplan_example.md).
+    wgcsl_beta: float = 50.0
     gamma: float = 0.98  # discount of V and of the advantage
     tau: float = 0.005  # polyak rate of the target value network
     target_update_every: int = 2  # steps between target updates
@@ -129,6 +139,7 @@ class Config:
     num_inter: int = 200  # inter-trajectory reanalyses per round
     finetune_steps: int = 500  # gradient steps on the reanalysis buffer per round
     reanalysis_actor: str = "planner"  # "planner" (paper) or "policy" (the policy alone, cheaper)
+    reanalysis: str = "both"  # which reanalysis runs: "both" (paper), "intra" or "inter"
     reanalysis_capacity: int = 2_000_000  # reanalysis buffer size (paper: 2M)
     uncertainty_threshold: float = 0.1  # truncate imagination above this disagreement (u)
     # --- planner (paper: C = 20 candidates x 10 copies, K = 20 steps, kappa = 2)
@@ -141,12 +152,15 @@ class Config:
     test_goal_seed: int = 1000  # seed of generate_test_goals (saved in the run dir, reused)
     eval_envs: int = 5  # envs evaluated together (SerialEnv)
     eval_deterministic: bool = True  # CGAN policies act with z = 0 (the original code)
+    curve: bool = True  # evaluate the finetuned policy after every round (learning curve)
     quick: bool = False  # the --quick preset (set before the other flags apply)
 
     def __post_init__(self) -> None:
         """Validate the values that would fail late."""
         if self.policy not in ("correlated_noise", "uniform", "scripted"):
             raise ValueError(f"policy must be correlated_noise, uniform or scripted: {self.policy}")
+        if self.reanalysis not in ("both", "intra", "inter"):
+            raise ValueError(f"reanalysis must be both, intra or inter: {self.reanalysis}")
         if self.reanalysis_actor not in ("planner", "policy"):
             raise ValueError(f"reanalysis_actor must be planner or policy: {self.reanalysis_actor}")
         for name in ("num_episodes", "batch_size", "eval_envs", "num_test_goals", "episode_steps"):
@@ -199,36 +213,6 @@ def parse_config(argv: list[str] | None = None) -> Config:
 
 
 # ----------------------------------------------------------------------------------- helpers
-def rng_state() -> dict:
-    """Every RNG the run draws from."""
-    return {
-        "torch": torch.get_rng_state(),
-        "numpy": np.random.get_state(),
-        "random": random.getstate(),
-    }
-
-
-def set_rng_state(state: dict) -> None:
-    """Restore :func:`rng_state`."""
-    torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["random"])
-
-
-def atomic_save(obj, path: Path) -> None:
-    """torch.save to a temp file in the same folder, then rename (never a half-written file)."""
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def atomic_write_text(text: str, path: Path) -> None:
-    """Write a text file through a temp file and a rename."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def update(optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> None:
     """One gradient step."""
     optimizer.zero_grad(set_to_none=True)
@@ -236,31 +220,42 @@ def update(optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> None:
     optimizer.step()
 
 
-class GCBCActor(nn.Module):
-    """Goal-conditioned behaviour cloning: ``a = tanh(MLP([norm(s), norm(g)]))``."""
+def evaluate_policy(cfg: Config, test_goals, policy) -> dict:
+    """Run every test goal once with ``policy`` in ``cfg.eval_envs`` batched envs.
 
-    def __init__(self, obs_dim: int, goal_dim: int, act_dim: int, cells: int) -> None:
-        super().__init__()
-        self.register_buffer("loc", torch.zeros(obs_dim + goal_dim))
-        self.register_buffer("scale", torch.ones(obs_dim + goal_dim))
-        self.mlp = nn.Sequential(
-            nn.Linear(obs_dim + goal_dim, cells),
-            nn.ReLU(),
-            nn.Linear(cells, cells),
-            nn.ReLU(),
-            nn.Linear(cells, act_dim),
-        )
-
-    def fit_normalization(self, observation: torch.Tensor, goal: torch.Tensor) -> None:
-        """Input standardisation from dataset states and goals (scale floored at 0.05)."""
-        x = torch.cat([observation, goal], -1)
-        self.loc.copy_(x.mean(0))
-        self.scale.copy_((x.var(0) + 0.05**2).sqrt())
-
-    def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        """``(*B, D), (*B, G) -> (*B, A)`` in ``[-1, 1]``."""
-        x = (torch.cat([observation, goal], -1) - self.loc) / self.scale
-        return torch.tanh(self.mlp(x))
+    Returns:
+        ``{"returns": [...], "success": [...], "decisions_per_s": float}``: per-episode
+        undiscounted 0/1 returns, final-step successes and env decisions per second.
+    """
+    m = cfg.eval_envs
+    env = SerialEnv(
+        m,
+        [
+            lambda i=i: make_env(
+                cfg.env_name,
+                max_episode_steps=cfg.episode_steps,
+                test_goals=test_goals,
+                test_goal_offset=i,
+                test_goal_stride=m,
+            )
+            for i in range(m)
+        ],
+    )
+    returns, success, t0 = [], [], time.perf_counter()
+    with torch.no_grad():
+        for k in range(cfg.num_test_goals // m):  # rollout k uses goals k*m ... k*m + m - 1
+            td = env.rollout(cfg.episode_steps, policy, break_when_any_done=False)
+            expected = test_goals["desired_goal"][k * m : (k + 1) * m]
+            assert torch.allclose(td["desired_goal"][:, 0], expected), "goal order"
+            returns.append(td["next", "reward"].sum((1, 2)))
+            success.append(td["next", "success"][:, -1, 0].float())
+    env.close()
+    seconds = time.perf_counter() - t0
+    return {
+        "returns": torch.cat(returns).tolist(),
+        "success": torch.cat(success).tolist(),
+        "decisions_per_s": cfg.num_test_goals * cfg.episode_steps / seconds,
+    }
 
 
 # ----------------------------------------------------------------------------------- main
@@ -288,9 +283,7 @@ def main(argv: list[str] | None = None) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     if ckpt is None:
         atomic_write_text(json.dumps(dataclasses.asdict(cfg), indent=2), run_dir / "config.json")
-        torch.manual_seed(cfg.seed)
-        np.random.seed(cfg.seed)
-        random.seed(cfg.seed)
+        seed_everything(cfg.seed)
     logger = CSVLogger(exp_name="logs", log_dir=str(run_dir))
     task = get_task(cfg.env_name)
 
@@ -351,11 +344,13 @@ def main(argv: list[str] | None = None) -> dict:
     dynamics = DynamicsEnsemble(
         obs_dim, act_dim, num_members=cfg.dyn_members, num_cells=(cfg.dyn_cells,) * 2
     )
-    bc_actor = GCBCActor(obs_dim, goal_dim, act_dim, cfg.bc_cells)
+    gcsl_actor = GCActor(obs_dim, goal_dim, act_dim, num_cells=(cfg.bc_cells,) * 2)
+    wgcsl_actor = GCActor(obs_dim, goal_dim, act_dim, num_cells=(cfg.bc_cells,) * 2)
     for net in (generator, discriminator, value):  # goals are achieved goals after relabelling
         net.fit_normalization(data["observation"], data["achieved_goal"])
     dynamics.fit_normalization(data["observation"], data["next", "observation"])
-    bc_actor.fit_normalization(data["observation"], data["achieved_goal"])
+    for actor in (gcsl_actor, wgcsl_actor):
+        actor.fit_normalization(data["observation"], data["achieved_goal"])
     finetuned = copy.deepcopy(generator)  # GOPlan's policy; overwritten after pretraining
 
     value_loss = GoalValueLoss(value, gamma=cfg.gamma)
@@ -367,12 +362,15 @@ def main(argv: list[str] | None = None) -> dict:
         finetuned, discriminator, value, beta=cfg.beta, max_weight=cfg.max_weight, gamma=cfg.gamma
     )
     dynamics_loss = DynamicsEnsembleLoss(dynamics)
+    gcsl_loss = GCSLLoss(gcsl_actor)  # GCSL (= GCBC offline): relabelled regression
+    wgcsl_loss = WGCSLLoss(wgcsl_actor, value, gamma=cfg.gamma, beta=cfg.wgcsl_beta)
     optimizers = {
         "generator": torch.optim.Adam(generator.parameters(), lr=cfg.lr_generator),
         "discriminator": torch.optim.Adam(discriminator.parameters(), lr=cfg.lr_discriminator),
         "value": torch.optim.Adam(value.parameters(), lr=cfg.lr_value),
         "dynamics": torch.optim.Adam(dynamics.parameters(), lr=cfg.lr_dynamics),
-        "bc": torch.optim.Adam(bc_actor.parameters(), lr=cfg.lr_bc),
+        "gcsl": torch.optim.Adam(gcsl_actor.parameters(), lr=cfg.lr_bc),
+        "wgcsl": torch.optim.Adam(wgcsl_actor.parameters(), lr=cfg.lr_bc),
         "finetuned": torch.optim.Adam(finetuned.parameters(), lr=cfg.lr_generator),
     }
     models = {
@@ -380,13 +378,14 @@ def main(argv: list[str] | None = None) -> dict:
         "finetuned": finetuned,
         "discriminator": discriminator,
         "dynamics": dynamics,
-        "bc": bc_actor,
+        "gcsl": gcsl_actor,
+        "wgcsl_loss": wgcsl_loss,  # the WGCSL actor and its filter schedule
         "value_loss": value_loss,  # V and its target network
     }
     reward_fn = AchievedGoalThresholdReward(goal_indices, task.success_threshold)
     reanalysis_buffer = make_reanalysis_buffer(cfg.reanalysis_capacity, batch_size=cfg.batch_size)
 
-    state = {"stage": STAGES[0], "step": 0, "results": {}, "timings": {}}
+    state = {"stage": STAGES[0], "step": 0, "results": {}, "timings": {}, "curve": []}
     if ckpt is not None:
         for name, module in models.items():
             module.load_state_dict(ckpt["models"][name])
@@ -395,7 +394,7 @@ def main(argv: list[str] | None = None) -> dict:
         if ckpt.get("reanalysis") is not None:
             reanalysis_buffer.extend(ckpt["reanalysis"])
         set_rng_state(ckpt["rng"])
-        state = {k: ckpt[k] for k in ("stage", "step", "results", "timings")}
+        state = {k: ckpt[k] for k in ("stage", "step", "results", "timings", "curve")}
 
     def save(stage: str, step: int) -> None:
         """Checkpoint everything; ``stage``/``step`` say where to resume."""
@@ -465,29 +464,68 @@ def main(argv: list[str] | None = None) -> dict:
         )
         save("bc", 0)
 
-    # ---------------------------------------------------------------- 2b. GCBC baseline
+    # ---------------------------------------------------------------- 2b. GCSL and WGCSL
     if not stage_done("bc"):
         start = state["step"] if state["stage"] == "bc" else 0
-        bc_actor.train()
-        bar = tqdm(range(start, cfg.bc_steps), desc="gcbc", initial=start, total=cfg.bc_steps)
+        gcsl_actor.train()
+        wgcsl_loss.train()
+        value.eval()  # WGCSL's advantage comes from the pretrained V (not trained here)
+        bar = tqdm(range(start, cfg.bc_steps), desc="gcsl+wgcsl", initial=start,
+                   total=cfg.bc_steps)  # fmt: skip
         for step in bar:
-            batch = rb.sample()
-            pred = bc_actor(batch["observation"], batch["desired_goal"])
-            loss = (pred - batch["action"]).pow(2).sum(-1).mean()
-            update(optimizers["bc"], loss)
+            batch = rb.sample()  # the same relabelled batch for both baselines
+            out_gcsl = gcsl_loss(batch)
+            update(optimizers["gcsl"], out_gcsl["loss_actor"])
+            out_wgcsl = wgcsl_loss(batch)
+            update(optimizers["wgcsl"], out_wgcsl["loss_actor"])
             if step % 100 == 0:
-                logger.log_scalar("bc/loss", float(loss.detach()), step=step)
-                bar.set_postfix(loss=f"{float(loss):.3g}")
+                logger.log_scalar("bc/loss_gcsl", float(out_gcsl["loss_actor"]), step=step)
+                logger.log_scalar("bc/loss_wgcsl", float(out_wgcsl["loss_actor"]), step=step)
+                logger.log_scalar("bc/wgcsl_weight", float(out_wgcsl["weight"]), step=step)
+                bar.set_postfix(gcsl=f"{float(out_gcsl['loss_actor']):.3g}",
+                                wgcsl=f"{float(out_wgcsl['loss_actor']):.3g}")  # fmt: skip
             if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.bc_steps:
                 save("bc", step + 1)
         bar.close()
         save("finetune", 0)
 
-    # ---------------------------------------------------------------- 3. reanalysis + finetuning
+    # ---------------------------------------------------------------- test goals, evaluation
     probe_env = make_env(cfg.env_name)
     action_spec = probe_env.action_spec  # [-1, 1]^4, shared by every env
     probe_env.close()
+    goals_path = run_dir / "test_goals.pt"
+    if goals_path.exists():
+        test_goals = load_test_goals(goals_path, task=cfg.env_name)
+        if test_goals.shape[0] != cfg.num_test_goals:
+            sys.exit(f"{goals_path} holds {test_goals.shape[0]} goals, not {cfg.num_test_goals}")
+    else:
+        test_goals = generate_test_goals(cfg.env_name, cfg.num_test_goals, seed=cfg.test_goal_seed)
+        save_test_goals(test_goals, goals_path, task=cfg.env_name)
 
+    def evaluate(policy) -> dict:
+        """Run every test goal once: per-episode 0/1 returns and final successes."""
+        return evaluate_policy(cfg, test_goals, policy)
+
+    def curve_point(rnd: int) -> None:
+        """Learning curve: the finetuned policy (z = 0) on the test goals after round ``rnd``."""
+        if not cfg.curve or any(p["round"] == rnd for p in state["curve"]):
+            return
+        was_training = finetuned.training
+        finetuned.eval()
+        finetuned.deterministic = cfg.eval_deterministic
+        res = evaluate(finetuned)
+        finetuned.deterministic = False
+        finetuned.train(was_training)
+        point = {
+            "round": rnd,
+            "return": sum(res["returns"]) / len(res["returns"]),
+            "success": sum(res["success"]) / len(res["success"]),
+        }
+        state["curve"].append(point)
+        logger.log_scalar("curve/return", point["return"], step=rnd)
+        logger.log_scalar("curve/success", point["success"], step=rnd)
+
+    # ---------------------------------------------------------------- 3. reanalysis + finetuning
     def make_planner(policy: CGANGenerator) -> GOPlanPlanner:
         return GOPlanPlanner(
             policy,
@@ -511,6 +549,8 @@ def main(argv: list[str] | None = None) -> dict:
             uncertainty_threshold=cfg.uncertainty_threshold,
             buffer=reanalysis_buffer,
         )
+        dynamics.eval()
+        curve_point(0)  # the pretrained prior = round 0
         t0 = time.perf_counter()
         bar = tqdm(range(start, cfg.finetune_rounds), desc="finetune rounds", initial=start,
                    total=cfg.finetune_rounds)  # fmt: skip
@@ -519,7 +559,11 @@ def main(argv: list[str] | None = None) -> dict:
             finetuned.deterministic = False
             dynamics.eval()
             with torch.no_grad():
-                counts = reanalysis.reanalyse(trajectories, cfg.num_intra, cfg.num_inter)
+                counts = reanalysis.reanalyse(
+                    trajectories,
+                    cfg.num_intra if cfg.reanalysis in ("both", "intra") else 0,
+                    cfg.num_inter if cfg.reanalysis in ("both", "inter") else 0,
+                )
             for k, v in counts.items():
                 logger.log_scalar(f"reanalysis/{k}", float(v), step=rnd)
             finetuned.train()
@@ -542,7 +586,10 @@ def main(argv: list[str] | None = None) -> dict:
             }
             for k, v in scalars.items():
                 logger.log_scalar(k, float(torch.as_tensor(v).detach()), step=rnd)
-            bar.set_postfix(buffer=len(reanalysis_buffer), a1=counts["a-1"], b1=counts["b-1"])
+            curve_point(rnd + 1)
+            last = state["curve"][-1]["return"] if state["curve"] else float("nan")
+            bar.set_postfix(buffer=len(reanalysis_buffer), a1=counts.get("a-1", 0),
+                            b1=counts.get("b-1", 0), ret=f"{last:.1f}")  # fmt: skip
             state["timings"]["finetune_s"] = state["timings"].get("finetune_s", 0.0) + (
                 time.perf_counter() - t0
             )
@@ -553,59 +600,17 @@ def main(argv: list[str] | None = None) -> dict:
             save("eval", 0)
 
     # ---------------------------------------------------------------- 4. evaluation
-    goals_path = run_dir / "test_goals.pt"
-    if goals_path.exists():
-        test_goals = load_test_goals(goals_path, task=cfg.env_name)
-        if test_goals.shape[0] != cfg.num_test_goals:
-            sys.exit(f"{goals_path} holds {test_goals.shape[0]} goals, not {cfg.num_test_goals}")
-    else:
-        test_goals = generate_test_goals(cfg.env_name, cfg.num_test_goals, seed=cfg.test_goal_seed)
-        save_test_goals(test_goals, goals_path, task=cfg.env_name)
-
-    def evaluate(policy) -> dict:
-        """Run every test goal once: returns per-episode 0/1 returns and final successes."""
-        m = cfg.eval_envs
-        env = SerialEnv(
-            m,
-            [
-                lambda i=i: make_env(
-                    cfg.env_name,
-                    max_episode_steps=cfg.episode_steps,
-                    test_goals=test_goals,
-                    test_goal_offset=i,
-                    test_goal_stride=m,
-                )
-                for i in range(m)
-            ],
-        )
-        returns, success, t0 = [], [], time.perf_counter()
-        with torch.no_grad():
-            for k in range(cfg.num_test_goals // m):  # rollout k uses goals k*m ... k*m + m - 1
-                td = env.rollout(cfg.episode_steps, policy, break_when_any_done=False)
-                expected = test_goals["desired_goal"][k * m : (k + 1) * m]
-                assert torch.allclose(td["desired_goal"][:, 0], expected), "goal order"
-                returns.append(td["next", "reward"].sum((1, 2)))
-                success.append(td["next", "success"][:, -1, 0].float())
-        env.close()
-        seconds = time.perf_counter() - t0
-        return {
-            "returns": torch.cat(returns).tolist(),
-            "success": torch.cat(success).tolist(),
-            "decisions_per_s": cfg.num_test_goals * cfg.episode_steps / seconds,
-        }
-
     if not stage_done("eval"):
-        for m in (generator, finetuned, dynamics, bc_actor):
+        for m in (generator, finetuned, dynamics, gcsl_actor, wgcsl_actor):
             m.eval()
-        bc_policy = TensorDictModule(
-            bc_actor, in_keys=["observation", "desired_goal"], out_keys=["action"]
-        )
         for method in tqdm(METHODS, desc="evaluate"):
             if method in state["results"]:
                 print(f"evaluate {method}: done (checkpoint), skipping")
                 continue
-            if method == "GCBC":
-                policy = bc_policy
+            if method == "GCSL":
+                policy = gcsl_actor
+            elif method == "WGCSL":
+                policy = wgcsl_actor
             elif method == "GOPlan2":
                 finetuned.deterministic = False  # stochastic proposals for the planner
                 policy = make_planner(finetuned)
@@ -616,19 +621,28 @@ def main(argv: list[str] | None = None) -> dict:
             save("eval", 0)
         save("done", 0)
 
-    # ---------------------------------------------------------------- results table
+    # ---------------------------------------------------------------- results table, curve
     rows = []
     for method in METHODS:
         res = state["results"][method]
-        row = {"method": method, "episodes": len(res["returns"])}
-        for name, values in (("return", res["returns"]), ("success", res["success"])):
-            x = torch.tensor(values, dtype=torch.float64)
-            std = float(x.std(unbiased=True)) if x.numel() > 1 else 0.0
-            row[f"{name}_mean"] = float(x.mean())
-            row[f"{name}_std"] = std
-            row[f"{name}_ci95"] = 1.96 * std / math.sqrt(x.numel())  # normal approximation
-        row["decisions_per_s"] = res["decisions_per_s"]
-        rows.append(row)
+        n = len(res["returns"])
+        ret_mean, ret_lo, ret_hi = mean_confidence_interval(res["returns"])
+        succ = round(sum(res["success"]))
+        succ_lo, succ_hi = wilson_interval(succ, n)
+        rows.append(
+            {
+                "method": method,
+                "episodes": n,
+                "return_mean": ret_mean,
+                "return_std": float(torch.tensor(res["returns"]).std()) if n > 1 else 0.0,
+                "return_ci95_low": ret_lo,
+                "return_ci95_high": ret_hi,
+                "success_mean": succ / n,
+                "success_ci95_low": succ_lo,
+                "success_ci95_high": succ_hi,
+                "decisions_per_s": res["decisions_per_s"],
+            }
+        )
     with open(run_dir / "results.csv.tmp", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
@@ -639,24 +653,56 @@ def main(argv: list[str] | None = None) -> dict:
         f"{cfg.episode_steps}-step episodes, dataset {root} ({data.shape[0]} transitions), "
         f"seed {cfg.seed}",
         "",
-        "| method | episodes | return (max 50) | std | 95% CI | final success | std | 95% CI "
-        "| decisions/s |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| method | episodes | return (max 50) | std | 95% CI of the mean | final success "
+        "| 95% CI (Wilson) | decisions/s |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['method']} | {r['episodes']} | {r['return_mean']:.2f} | {r['return_std']:.2f} "
-            f"| ±{r['return_ci95']:.2f} | {r['success_mean']:.2f} | {r['success_std']:.2f} "
-            f"| ±{r['success_ci95']:.2f} | {r['decisions_per_s']:.0f} |"
+            f"| [{r['return_ci95_low']:.2f}, {r['return_ci95_high']:.2f}] "
+            f"| {r['success_mean']:.2f} | [{r['success_ci95_low']:.2f}, "
+            f"{r['success_ci95_high']:.2f}] | {r['decisions_per_s']:.0f} |"
         )
     table = "\n".join(lines) + "\n"
     atomic_write_text(table, run_dir / "results.md")
+    atomic_write_text(json.dumps(state["curve"], indent=1), run_dir / "learning_curve.json")
+    plot_learning_curve(state["curve"], rows, run_dir / "learning_curve.png")
     print(table)
     print(
         f"timings: {json.dumps({k: round(v, 1) for k, v in state['timings'].items()})}; "
         f"this invocation {time.perf_counter() - t_start:.1f} s; results in {run_dir}"
     )
     return {r["method"]: r for r in rows}
+
+
+def plot_learning_curve(curve: list[dict], rows: list[dict], path: Path) -> None:
+    """GOPlan's policy return per finetuning round, with the baselines as horizontal lines."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:  # matplotlib is in the dev extra
+        print("matplotlib is not installed: no learning-curve plot")
+        return
+    fig, ax = plt.subplots(figsize=(5.5, 3.5))
+    if curve:
+        pts = sorted(curve, key=lambda p: p["round"])
+        ax.plot([p["round"] for p in pts], [p["return"] for p in pts], "o-", label="GOPlan policy")
+    styles = {"GCSL": "C1", "WGCSL": "C2", "GOPlan2": "C3"}
+    for r in rows:
+        if r["method"] in styles:
+            ax.axhline(r["return_mean"], ls="--", color=styles[r["method"]], label=r["method"])
+    ax.set_xlabel("finetuning round (0 = pretrained prior)")
+    ax.set_ylabel("return (max 50)")
+    ax.set_ylim(0, 50)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, path)
 
 
 if __name__ == "__main__":

@@ -26,8 +26,6 @@ import argparse
 import csv
 import dataclasses
 import math
-import os
-import random
 import time
 from dataclasses import dataclass, field
 from functools import partial
@@ -36,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch  # before MuJoCo creates a GL context (torchrl_goalplan.envs imports it first too)
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 from torchrl.envs import SerialEnv
@@ -46,6 +45,7 @@ from tqdm import tqdm
 from torchrl_goalplan.data import (
     ExactMatchSuccess,
     FutureGeometricGoals,
+    FutureUniformGoals,
     GoalRelabelReplayBuffer,
     ProprioNeighborGoals,
     ThresholdSuccess,
@@ -58,9 +58,27 @@ from torchrl_goalplan.modules import GCStateActor, GCStateQValue, make_gc_actor,
 from torchrl_goalplan.modules.state_predictor import ResidualStatePredictor
 from torchrl_goalplan.objectives import GCDistanceLoss
 from torchrl_goalplan.objectives.prediction import MultiStepPredictionLoss
+from torchrl_goalplan.objectives.temporal_distance import TemporalDistanceLoss
 from torchrl_goalplan.planners import CallableCost, GoalConditionedCEMPlanner, LastStateMSECost
+from torchrl_goalplan.training import (
+    latest_checkpoint,
+    rng_state,
+    save_checkpoint,
+    seed_everything,
+    set_rng_state,
+    wilson_interval,
+)
 
-METHODS = ("cem_distance", "cem_state_mse", "actor")
+METHODS = ("cem_distance", "cem_state_mse", "actor", "q_shooting", "cem_temporal", "random")
+DEFAULT_METHODS = ("cem_distance", "cem_state_mse", "actor", "q_shooting")
+# where the achieved goal sits in the Meta-World state (hand xyz for reach, the object otherwise)
+ACHIEVED = {"reach-v3": (0, 3), "push-v3": (4, 7), "drawer-open-v3": (4, 7)}
+
+
+def achieved_slice(task: str) -> slice:
+    """Indices of the achieved goal inside the flat state of ``task``."""
+    lo, hi = ACHIEVED.get(task, (0, get_task(task).goal_dim))
+    return slice(lo, hi)
 
 
 @dataclass
@@ -121,7 +139,10 @@ class Config:
     goal_seed: int = 1234  # seed of generate_test_goals
     eval_envs: int = 10  # envs stepped together (SerialEnv)
     eval_steps: int = 30  # steps per test episode (MBOLD: the 30-step episodes)
-    methods: tuple[str, ...] = METHODS  # subset of METHODS to evaluate
+    methods: tuple[str, ...] = DEFAULT_METHODS  # subset of METHODS to evaluate
+    # --- temporal-distance regression baseline (MBOLD C.2; trained only for "cem_temporal") ---
+    temporal_maxdist: float = 10.0  # clip of the regression target (MBOLD: 10)
+    temporal_cells: tuple[int, ...] = (256,) * 5  # 5 FC layers of 256 (MBOLD C.2)
     # --- CEM (MBOLD table 3) ---
     cem_candidates: int = 200  # samples per iteration
     cem_iterations: int = 3  # CEM iterations
@@ -130,6 +151,9 @@ class Config:
     cem_replan_every: int = 6  # actions executed per plan
     cem_beta: float = 0.5  # correlated-noise coefficient
     cem_warm_start: bool = True  # start from the shifted previous mean (False: MBOLD's restart)
+    cem_bf16: bool = False  # model and cost matmuls in bfloat16 (planner autocast_dtype)
+    shooting_actions: int = 100  # random actions of the Q-only shooting baseline (MBOLD C.3)
+    heatmap_half_width: float = 0.1  # half width (m) of the x-y grid of the distance heatmap
     extra: dict = field(default_factory=dict)  # free-form notes stored in the checkpoint
 
     def __post_init__(self) -> None:
@@ -172,59 +196,6 @@ QUICK = {  # ~3-5 min on 2 CPU cores
     "checkpoint_every": 1000,
     "num_goals": 20,
 }
-
-
-# ----------------------------------------------------------------------------- helpers
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a binomial proportion."""
-    if n == 0:
-        return 0.0, 1.0
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
-def seed_everything(seed: int) -> None:
-    """Seeds python, numpy and torch."""
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-
-
-def rng_state() -> dict:
-    """Every RNG state needed to resume bit-for-bit on CPU."""
-    return {
-        "torch": torch.get_rng_state(),
-        "numpy": np.random.get_state(),
-        "python": random.getstate(),
-    }
-
-
-def set_rng_state(state: dict) -> None:
-    """Restores :func:`rng_state`."""
-    torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
-
-
-def latest_checkpoint(ckpt_dir: Path) -> Path | None:
-    """The checkpoint with the highest step, or None."""
-    found = sorted(ckpt_dir.glob("step_*.pt"))
-    return found[-1] if found else None
-
-
-def save_checkpoint(ckpt_dir: Path, step: int, payload: dict, keep: int) -> Path:
-    """Writes ``step_<step>.pt`` through a temp file + rename, then prunes old ones."""
-    ckpt_dir.mkdir(parents=True, exist_ok=True)
-    path = ckpt_dir / f"step_{step:09d}.pt"
-    tmp = path.with_suffix(".pt.tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)  # atomic: the old checkpoints stay until the new one exists
-    for old in sorted(ckpt_dir.glob("step_*.pt"))[:-keep]:
-        old.unlink()
-    return path
 
 
 # ----------------------------------------------------------------------------- data
@@ -272,16 +243,54 @@ def make_buffers(cfg: Config, data: TensorDict) -> tuple:
     return distance_rb, predictor_rb
 
 
+def make_temporal_buffer(cfg: Config, data: TensorDict) -> GoalRelabelReplayBuffer:
+    """Pairs (s_t, goal of s_{t'}), t' uniform after t, with ``("goal_info", "offset")``."""
+    rb = GoalRelabelReplayBuffer(
+        {FutureUniformGoals(): 1.0},
+        storage=LazyTensorStorage(data.shape[0]),
+        batch_size=cfg.distance_batch_size,
+    )
+    rb.extend(data)
+    return rb
+
+
 # ----------------------------------------------------------------------------- models
+class PairMLP(nn.Module):
+    """``d(s, g) = MLP([s, g])`` with batch-norm + ReLU after each hidden layer (MBOLD C.2)."""
+
+    default_in_keys = ("observation", "desired_goal")
+
+    def __init__(self, obs_dim: int, goal_dim: int, cells: tuple[int, ...]) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        width = obs_dim + goal_dim
+        for c in cells:
+            layers += [nn.Linear(width, c), nn.BatchNorm1d(c), nn.ReLU()]
+            width = c
+        layers.append(nn.Linear(width, 1))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """Returns ``(*B, 1)`` distances."""
+        x = torch.cat([observation, goal], -1)
+        return self.net(x.reshape(-1, x.shape[-1])).reshape(*x.shape[:-1], 1)
+
+
 class StandardizedInputs(nn.Module):
     """Calls ``net((s - mu_s) / sigma_s, (g - mu_g) / sigma_g, *rest)`` (goal-conditioned nets)."""
 
     def __init__(
-        self, net: nn.Module, observation: torch.Tensor, goal: torch.Tensor, relative: bool = False
+        self,
+        net: nn.Module,
+        observation: torch.Tensor,
+        goal: torch.Tensor,
+        relative: bool = False,
+        goal_slice: slice = slice(0, 3),
     ) -> None:
         super().__init__()
         self.net = net
         self.relative = relative
+        self.goal_slice = goal_slice
         self.default_in_keys = net.default_in_keys
         for name, x in (("obs", observation), ("goal", goal)):
             std = x.std(0)
@@ -294,8 +303,8 @@ class StandardizedInputs(nn.Module):
         """Standardises the state and goal, then calls the wrapped network."""
         s = (observation - self.obs_loc) / self.obs_scale
         g = (goal - self.goal_loc) / self.goal_scale
-        if self.relative:  # goal minus hand position, in cm
-            s = torch.cat([s, (goal - observation[..., : goal.shape[-1]]) / 0.01], -1)
+        if self.relative:  # goal minus its achieved counterpart in the state, in cm
+            s = torch.cat([s, (goal - observation[..., self.goal_slice]) / 0.01], -1)
         return self.net(s, g, *rest)
 
 
@@ -309,8 +318,9 @@ def make_models(cfg: Config, data: TensorDict) -> dict:
     qvalue_net = GCStateQValue(in_dim, goal_dim, act_dim, num_cells=cfg.distance_cells)
     if cfg.distance_input_norm or rel:
         obs, goal = data["observation"], data["achieved_goal"]
-        actor_net = StandardizedInputs(actor_net, obs, goal, relative=rel)
-        qvalue_net = StandardizedInputs(qvalue_net, obs, goal, relative=rel)
+        sl = achieved_slice(cfg.task)
+        actor_net = StandardizedInputs(actor_net, obs, goal, relative=rel, goal_slice=sl)
+        qvalue_net = StandardizedInputs(qvalue_net, obs, goal, relative=rel, goal_slice=sl)
     actor = make_gc_actor(actor_net)
     qvalue = make_gc_qvalue(qvalue_net)
     dist_loss = GCDistanceLoss(actor, qvalue, gamma=cfg.gamma, cql_tau=cfg.cql_tau).to(cfg.device)
@@ -339,17 +349,33 @@ def make_models(cfg: Config, data: TensorDict) -> dict:
         "alpha": torch.optim.Adam([dist_loss.log_alpha], lr=cfg.alpha_lr),
         "predictor": torch.optim.Adam(predictor.parameters(), lr=cfg.predictor_lr),
     }
-    return {
+    out = {
         "distance_loss": dist_loss,
         "updater": updater,
         "predictor": predictor,
         "prediction_loss": pred_loss,
         "optims": optims,
     }
+    if "cem_temporal" in cfg.methods:
+        net = PairMLP(in_dim, goal_dim, cfg.temporal_cells)
+        net = StandardizedInputs(
+            net,
+            data["observation"],
+            data["achieved_goal"],
+            relative=rel,
+            goal_slice=achieved_slice(cfg.task),
+        )
+        module = TensorDictModule(net, ["observation", "desired_goal"], ["distance"])
+        tloss = TemporalDistanceLoss(module, maxdist=cfg.temporal_maxdist).to(cfg.device)
+        out["temporal_loss"] = tloss
+        optims["temporal"] = torch.optim.Adam(
+            tloss.distance_network_params.values(True, True), lr=cfg.distance_lr
+        )
+    return out
 
 
 # ----------------------------------------------------------------------------- training
-def train(cfg: Config, m: dict, distance_rb, predictor_rb, run_dir: Path) -> int:
+def train(cfg: Config, m: dict, distance_rb, predictor_rb, run_dir: Path, temporal_rb=None) -> int:
     """Trains (or resumes) for ``cfg.steps`` steps; returns the number of steps run now."""
     ckpt_dir = run_dir / "checkpoints"
     dist_loss, pred_loss, optims = m["distance_loss"], m["prediction_loss"], m["optims"]
@@ -359,6 +385,13 @@ def train(cfg: Config, m: dict, distance_rb, predictor_rb, run_dir: Path) -> int
         state = torch.load(ckpt, map_location=cfg.device, weights_only=False)
         dist_loss.load_state_dict(state["distance_loss"])
         m["predictor"].load_state_dict(state["predictor"])
+        if "temporal_loss" in m:
+            if "temporal" not in state:
+                raise ValueError(
+                    f"{ckpt} has no temporal-regression model: evaluate cem_temporal only in a "
+                    "run dir trained with it"
+                )
+            m["temporal_loss"].load_state_dict(state["temporal"])
         for name, opt in optims.items():
             opt.load_state_dict(state["optims"][name])
         set_rng_state(state["rng"])
@@ -375,6 +408,7 @@ def train(cfg: Config, m: dict, distance_rb, predictor_rb, run_dir: Path) -> int
             "config": dataclasses.asdict(cfg),
             "distance_loss": dist_loss.state_dict(),
             "predictor": m["predictor"].state_dict(),
+            **({"temporal": m["temporal_loss"].state_dict()} if "temporal_loss" in m else {}),
             "optims": {k: o.state_dict() for k, o in optims.items()},
             "rng": rng_state(),
         }
@@ -405,6 +439,11 @@ def train(cfg: Config, m: dict, distance_rb, predictor_rb, run_dir: Path) -> int
         optims["predictor"].zero_grad()
         pout["loss_prediction"].backward()
         optims["predictor"].step()
+        if temporal_rb is not None:  # temporal-distance regression baseline (MBOLD C.2)
+            tout = m["temporal_loss"](temporal_rb.sample().to(cfg.device))
+            optims["temporal"].zero_grad()
+            tout["loss_distance"].backward()
+            optims["temporal"].step()
         done = step + 1
         if done % cfg.log_every == 0 or done == cfg.steps:
             scalars = {
@@ -419,6 +458,8 @@ def train(cfg: Config, m: dict, distance_rb, predictor_rb, run_dir: Path) -> int
                 "prediction_error_first": pout["error_per_step"][0],
                 "prediction_error_last": pout["error_last"],
             }
+            if temporal_rb is not None:
+                scalars["loss_temporal"] = tout["loss_distance"]
             for k, v in scalars.items():
                 logger.log_scalar(k, float(v.detach()), step=done)
             logger.log_scalar("steps_per_second", (done - start) / (time.time() - t0), done)
@@ -444,6 +485,31 @@ def test_goals_for(cfg: Config, run_dir: Path) -> TensorDict:
     return goals
 
 
+class QShootingPolicy:
+    """MBOLD's "Q-function only" random shooting (appendix C.3).
+
+    At every step: ``argmax_a min_i Q_i(s, a, g)`` over ``num_actions`` uniform random actions.
+    """
+
+    def __init__(self, loss: GCDistanceLoss, action_spec, num_actions: int = 100) -> None:
+        self.loss = loss
+        self.num_actions = num_actions
+        a = action_spec.shape[-1]
+        self.low = action_spec.space.low.reshape(-1, a)[0]
+        self.high = action_spec.space.high.reshape(-1, a)[0]
+
+    def __call__(self, td: TensorDict) -> TensorDict:
+        """Writes ``"action"`` for every env of ``td`` (batch ``[B]``)."""
+        b, n = td.shape[0], self.num_actions
+        cand = td.select("observation", "desired_goal").unsqueeze(1).expand(b, n).clone(False)
+        u = torch.rand(b, n, self.low.numel(), device=self.low.device)
+        cand["action"] = self.low + (self.high - self.low) * u  # (B, N, A)
+        q = self.loss.action_value(cand)  # (B, N)
+        best = q.argmax(1)
+        td["action"] = cand["action"][torch.arange(b), best]
+        return td
+
+
 def make_policy(cfg: Config, method: str, m: dict, env) -> object:
     """The controller of one evaluated method."""
     dist_loss = m["distance_loss"]
@@ -456,7 +522,24 @@ def make_policy(cfg: Config, method: str, m: dict, env) -> object:
                 return actor(td)
 
         return policy
-    if method == "cem_distance":
+    if method == "random":  # uniform random actions: the chance level of the test goals
+
+        def random_policy(td):
+            td["action"] = env.action_spec.rand()
+            return td
+
+        return random_policy
+    if method == "q_shooting":
+        return QShootingPolicy(dist_loss, env.action_spec, cfg.shooting_actions)
+    if method == "cem_temporal":
+        tloss = m["temporal_loss"]
+
+        def temporal(state, goal):  # regressed min(steps, maxdist) (MBOLD C.2)
+            td = TensorDict(observation=state, desired_goal=goal, batch_size=state.shape[:1])
+            return tloss.distance(td)
+
+        cost = CallableCost(temporal)
+    elif method == "cem_distance":
 
         def distance(state, goal):  # learned steps-to-goal, MBOLD Eq. 3 (min of twin Q)
             td = TensorDict(observation=state, desired_goal=goal, batch_size=state.shape[:1])
@@ -464,7 +547,8 @@ def make_policy(cfg: Config, method: str, m: dict, env) -> object:
 
         cost = CallableCost(distance)
     else:
-        cost = LastStateMSECost(indices=list(range(get_task(cfg.task).goal_dim)))
+        sl = achieved_slice(cfg.task)
+        cost = LastStateMSECost(indices=list(range(sl.start, sl.stop)))
     return GoalConditionedCEMPlanner(
         m["predictor"],
         cost,
@@ -476,6 +560,7 @@ def make_policy(cfg: Config, method: str, m: dict, env) -> object:
         replan_every=cfg.cem_replan_every,
         beta=cfg.cem_beta,
         warm_start=cfg.cem_warm_start,
+        autocast_dtype=torch.bfloat16 if cfg.cem_bf16 else None,
     )
 
 
@@ -488,6 +573,8 @@ def evaluate(cfg: Config, m: dict, goals: TensorDict) -> list[dict]:
     rounds = math.ceil(n_goals / n_envs)
     m["distance_loss"].eval()
     m["predictor"].eval()
+    if "temporal_loss" in m:
+        m["temporal_loss"].eval()
     rows = []
     for method in cfg.methods:
         torch.manual_seed(cfg.seed)
@@ -559,6 +646,103 @@ def write_results(rows: list[dict], run_dir: Path, cfg: Config, train_seconds: f
     return table
 
 
+def plot_results(rows: list[dict], path: Path, title: str) -> None:
+    """Bar chart of the success rates with their 95% Wilson intervals (matplotlib, Agg)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [r["method"] for r in rows]
+    rate = np.array([r["success_rate"] for r in rows])
+    err = np.array(
+        [
+            [r["success_rate"] - r["ci95_low"] for r in rows],
+            [r["ci95_high"] - r["success_rate"] for r in rows],
+        ]
+    )
+    fig, ax = plt.subplots(figsize=(1.6 * len(rows) + 1.5, 3.2))
+    ax.bar(names, 100 * rate, yerr=100 * err, capsize=4, color="tab:blue")
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 105)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+@torch.no_grad()
+def distance_heatmap(cfg: Config, m: dict, data: TensorDict, goals: TensorDict, run_dir: Path):
+    """MBOLD figure 6: the distances as the end effector (reach) or object (push) moves.
+
+    The goal is test goal 0; the state is the first dataset state with the achieved-goal part
+    (hand for reach, puck for push; current and previous frame, i.e. at rest) moved to each
+    point of an x-y grid at the goal's height. One panel per distance: the learned (CQL-TD3)
+    distance, the temporal regression when trained, and the state MSE. Writes
+    ``distance_heatmap.png`` and ``distance_heatmap.pt`` (grid, distances, goal).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    spec = get_task(cfg.task)
+    if spec.family != "metaworld":
+        return None
+    sl = achieved_slice(cfg.task)
+    goal = goals["desired_goal"][0].to(cfg.device)
+    w, n = cfg.heatmap_half_width, 41
+    xs = torch.linspace(-w, w, n) + float(goal[0])
+    ys = torch.linspace(-w, w, n) + float(goal[1])
+    gx, gy = torch.meshgrid(xs, ys, indexing="xy")  # (n, n): rows are y, columns x
+    pos = torch.stack([gx, gy, torch.full_like(gx, float(goal[2]))], -1).reshape(-1, 3)
+    pos = pos.to(cfg.device)
+    obs = data["observation"][0].to(cfg.device).expand(pos.shape[0], -1).clone()
+    half = spec.obs_dim // 2
+    obs[:, sl] = pos
+    obs[:, half + sl.start : half + sl.stop] = pos
+    td = TensorDict(
+        observation=obs, desired_goal=goal.expand(pos.shape[0], -1), batch_size=obs.shape[:1]
+    )
+    m["distance_loss"].eval()
+    panels = {"learned distance (CQL-TD3)": m["distance_loss"].distance(td)}
+    if "temporal_loss" in m:
+        m["temporal_loss"].eval()
+        panels["temporal regression"] = m["temporal_loss"].distance(td)
+    panels["state MSE (x 1e4)"] = 1e4 * (pos - goal).pow(2).mean(-1)
+    maps = {k: v.reshape(n, n).cpu() for k, v in panels.items()}
+    torch.save(
+        {
+            "x": xs,
+            "y": ys,
+            "distance": maps["learned distance (CQL-TD3)"],
+            "maps": maps,
+            "goal": goal.cpu(),
+        },
+        run_dir / "distance_heatmap.pt",
+    )
+    what = "hand" if sl.start == 0 else "object"
+    fig, axes = plt.subplots(1, len(maps), figsize=(4.2 * len(maps), 3.6), squeeze=False)
+    for ax, (name, dist) in zip(axes[0], maps.items(), strict=True):
+        log = name.startswith("learned")
+        im = ax.imshow(
+            dist.clamp_min(1.0 if log else 0.0).numpy(),
+            origin="lower",
+            cmap="viridis",
+            norm=matplotlib.colors.LogNorm() if log else None,
+            extent=[float(xs[0]), float(xs[-1]), float(ys[0]), float(ys[-1])],
+        )
+        ax.plot(float(goal[0]), float(goal[1]), marker="*", color="red", markersize=12)
+        ax.set_xlabel(f"{what} x (m)")
+        ax.set_ylabel(f"{what} y (m)")
+        ax.set_title(name + (" (log)" if log else ""), fontsize=9)
+        fig.colorbar(im, ax=ax)
+    fig.tight_layout()
+    fig.savefig(run_dir / "distance_heatmap.png", dpi=120)
+    plt.close(fig)
+    return maps["learned distance (CQL-TD3)"]
+
+
 # ----------------------------------------------------------------------------- main
 def parse_args(argv: list[str] | None = None) -> Config:
     """Builds the config: defaults, then ``--quick``, then explicit flags."""
@@ -575,6 +759,8 @@ def parse_args(argv: list[str] | None = None) -> Config:
     p.add_argument("--checkpoint-every", type=int)
     p.add_argument("--cem-candidates", type=int)
     p.add_argument("--methods", nargs="+", choices=METHODS)
+    p.add_argument("--task", choices=tuple(ACHIEVED))
+    p.add_argument("--cem-bf16", dest="cem_bf16", action="store_true", default=None)
     p.add_argument("--train-success", choices=("exact", "threshold"))
     p.add_argument("--negative-fraction", type=float)
     p.add_argument("--no-relative-goal", dest="distance_relative_goal", action="store_false")
@@ -602,11 +788,14 @@ def main(argv: list[str] | None = None) -> list[dict]:
     distance_rb, predictor_rb = make_buffers(cfg, data)
     models = make_models(cfg, data)
     t0 = time.time()
-    train(cfg, models, distance_rb, predictor_rb, run_dir)
+    temporal_rb = make_temporal_buffer(cfg, data) if "temporal_loss" in models else None
+    train(cfg, models, distance_rb, predictor_rb, run_dir, temporal_rb)
     train_seconds = time.time() - t0
     goals = test_goals_for(cfg, run_dir)
     rows = evaluate(cfg, models, goals)
     table = write_results(rows, run_dir, cfg, train_seconds)
+    plot_results(rows, run_dir / "results.png", f"{cfg.task}, seed {cfg.seed}, {cfg.steps} steps")
+    distance_heatmap(cfg, models, data, goals, run_dir)
     print(table)
     print(f"results in {run_dir / 'results.md'}; total wall time {time.time() - t_start:.0f} s")
     return rows

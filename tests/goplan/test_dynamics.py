@@ -248,3 +248,25 @@ def test_training_on_linear_system_reduces_error(single_thread):
     assert final < 0.02 * initial
     raw_error = (pred - test["next", "observation"]).pow(2).mean()
     assert raw_error < 1e-2
+
+
+@pytest.mark.parametrize("rows", [10, 12])
+def test_grouped_prediction_one_balanced_member_per_row(rows):
+    torch.manual_seed(0)
+    model = DynamicsEnsemble(3, 2, num_members=4, num_cells=(16,))
+    s, a = torch.randn(rows, 3), torch.rand(rows, 2)
+    all_preds = model.predict_all(s, a)  # (4, rows, 3)
+    used = torch.zeros(4, rows)
+    for seed in range(40):
+        out = model.predict_grouped(s, a, generator=torch.Generator().manual_seed(seed))
+        match = (all_preds - out).abs().amax(-1) < 1e-5  # (4, rows)
+        assert bool((match.sum(0) == 1).all())  # every row is one member's prediction
+        counts = match.sum(1)
+        assert int(counts.max() - counts.min()) <= 1  # balanced groups (padding: +-1)
+        used += match
+    assert bool((used > 0).all())  # over draws every member serves every row
+    # batch dims, the TensorDict mode and the planner's direct path agree in shape
+    assert model.predict_grouped(torch.randn(2, 5, 3), torch.rand(2, 5, 2)).shape == (2, 5, 3)
+    model.mode = "grouped"
+    td = model(TensorDict({"observation": s, "action": a}, [rows]))
+    assert td["next", "observation"].shape == (rows, 3)

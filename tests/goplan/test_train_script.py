@@ -58,20 +58,29 @@ def test_train_script_writes_results_and_resumes(tmp_path):
 
     # results table (markdown + CSV), checkpoint, test goals, logs
     table = (run_dir / "results.md").read_text()
-    for method in ("GCBC", "prior (AW-CGAN)", "GOPlan", "GOPlan2"):
+    methods = ["GCSL", "WGCSL", "prior (AW-CGAN)", "GOPlan", "GOPlan2"]
+    for method in methods:
         assert f"| {method} |" in table
         assert f"| {method} |" in first.stdout  # the table is printed
     with open(run_dir / "results.csv") as f:
         rows = list(csv.DictReader(f))
-    assert [r["method"] for r in rows] == ["GCBC", "prior (AW-CGAN)", "GOPlan", "GOPlan2"]
+    assert [r["method"] for r in rows] == methods
     for r in rows:
         assert int(r["episodes"]) == 2
         assert 0.0 <= float(r["return_mean"]) <= 50.0
         assert 0.0 <= float(r["success_mean"]) <= 1.0
+        assert (
+            float(r["return_ci95_low"]) <= float(r["return_mean"]) <= float(r["return_ci95_high"])
+        )
     ckpt = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=False)
     assert ckpt["stage"] == "done"
-    assert set(ckpt["results"]) == {"GCBC", "prior (AW-CGAN)", "GOPlan", "GOPlan2"}
-    assert {"generator", "finetuned", "dynamics", "value_loss"} <= set(ckpt["models"])
+    assert set(ckpt["results"]) == set(methods)
+    # learning curve: the prior (round 0) and one point per finetuning round
+    assert [p["round"] for p in ckpt["curve"]] == [0, 1, 2]
+    assert (run_dir / "learning_curve.png").stat().st_size > 0
+    assert {"generator", "finetuned", "dynamics", "value_loss", "gcsl", "wgcsl_loss"} <= set(
+        ckpt["models"]
+    )
     assert {"generator", "discriminator", "value", "dynamics"} <= set(ckpt["optimizers"])
     assert ckpt["reanalysis"] is not None and ckpt["reanalysis"].shape[0] > 0
     assert (run_dir / "test_goals.pt").is_file()

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 SCRIPT = Path(__file__).resolve().parents[2] / "examples" / "mbold" / "train.py"
 TINY = [
@@ -47,13 +48,19 @@ def test_train_script_writes_results_and_resumes(tmp_path):
     results = run_dir / "results.md"
     assert results.is_file()
     rows = list(csv.DictReader(open(run_dir / "results.csv")))
-    assert [r["method"] for r in rows] == ["cem_distance", "cem_state_mse", "actor"]
+    assert [r["method"] for r in rows] == ["cem_distance", "cem_state_mse", "actor", "q_shooting"]
     assert all(int(r["episodes"]) == 2 for r in rows)
     assert all(0.0 <= float(r["ci95_low"]) <= float(r["ci95_high"]) <= 1.0 for r in rows)
     ckpts = sorted((run_dir / "checkpoints").glob("step_*.pt"))
     assert ckpts and ckpts[-1].name == "step_000000040.pt"
     assert not list((run_dir / "checkpoints").glob("*.tmp"))
     assert list(run_dir.glob("test_goals_*.pt"))
+    # the plot and MBOLD's figure-6 heatmap: distances over the x-y grid, finite, >= 0
+    assert (run_dir / "results.png").stat().st_size > 0
+    assert (run_dir / "distance_heatmap.png").stat().st_size > 0
+    heat = torch.load(run_dir / "distance_heatmap.pt")
+    assert heat["distance"].shape == (heat["y"].numel(), heat["x"].numel())
+    assert torch.isfinite(heat["distance"]).all() and (heat["distance"] >= 0).all()
     assert list((run_dir / "logs").rglob("*.csv"))
 
     # same run dir, more steps: resumes at step 40 (the finished steps are skipped), reuses the

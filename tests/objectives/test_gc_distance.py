@@ -402,6 +402,30 @@ def test_distance_uses_min_of_twin_critics():
         assert loss.distance(data, target=True).shape == (8,)
 
 
+def test_action_value_is_min_of_twin_critics_on_the_given_action():
+    loss = make_loss()
+    data = make_data(8)
+    with torch.no_grad():
+        qs = []
+        for params in loss.qvalue_network_params.unbind(0):
+            with params.to_module(loss.qvalue_network, preserve_module_state=False):
+                sel = data.select("observation", "desired_goal", "action")
+                qs.append(loss.qvalue_network(sel)["state_action_value"].squeeze(-1))
+        torch.testing.assert_close(loss.action_value(data), torch.stack(qs).min(0).values)
+        # the actor is not called: a different action gives a different value
+        other = data.clone()
+        other["action"] = -other["action"]
+        assert not torch.allclose(loss.action_value(other), loss.action_value(data))
+        assert loss.action_value(data, target=True).shape == (8,)
+        # leading batch dims (the shooting baseline scores (B, N) candidates at once)
+        wide = data.unsqueeze(1).expand(8, 5).clone()
+        torch.testing.assert_close(
+            loss.action_value(wide), loss.action_value(data).unsqueeze(1).expand(8, 5)
+        )
+    with pytest.raises(KeyError, match="action"):
+        loss.action_value(data.exclude("action"))
+
+
 # ---------------------------------------------------------------- images
 def test_image_networks_in_the_loss():
     torch.manual_seed(0)

@@ -176,6 +176,28 @@ def test_plans_the_known_optimal_actions():
     torch.testing.assert_close(res.actions, optimum.expand(2, 5, 2), atol=0.1, rtol=0)
 
 
+def test_bfloat16_autocast_finds_the_optimum_and_ranks_in_float32():
+    # The model and cost run under autocast (bf16 matmuls); a model that keeps its state in
+    # float32 (like ResidualStatePredictor) still reaches a goal reachable in h steps.
+    torch.manual_seed(0)
+    lin = nn.Linear(2, 2)
+    with torch.no_grad():
+        lin.weight.copy_(torch.eye(2))
+        lin.bias.zero_()
+
+    def model(obs, actions):  # s + W a, W = I through a matmul (bf16 under autocast)
+        return obs.unsqueeze(1) + lin(actions).float().cumsum(1)
+
+    obs = torch.tensor([[0.0, 0.0], [0.5, -0.5]])
+    goal = obs + torch.tensor([[2.0, -1.5], [-2.5, 0.5]])
+    planner = make_planner(model=model, horizon=5, autocast_dtype=torch.bfloat16)
+    res = planner.plan(obs, goal)
+    assert res.best_cost.dtype == torch.float32 and res.actions.dtype == torch.float32
+    assert (point_mass(obs, res.actions)[:, -1] - goal).norm(dim=-1).max() < 0.15
+    with pytest.raises(ValueError, match="autocast_dtype"):
+        make_planner(autocast_dtype=torch.int8)
+
+
 def test_cost_decreases_over_iterations():
     torch.manual_seed(1)
     obs = torch.zeros(8, 2)

@@ -318,3 +318,113 @@ def test_rollout_with_real_models():
     assert env.action_spec.is_in(rollout["action"][0])
     assert (rollout["action"].abs() <= 2.0).all()
     env.close()
+
+
+# --------------------------------------------------------------------------- cached decoding
+def small_real_models(k=8, latent_step=2, num_latents=3, obs_dim=3, act_dim=2, seed=0):
+    torch.manual_seed(seed)
+    vqvae = TrajectoryVQVAE(
+        obs_dim,
+        act_dim,
+        horizon=latent_step * num_latents,
+        latent_step=latent_step,
+        num_codes=k,
+        code_dim=4,
+        embed_dim=16,
+        num_layers=2,
+        num_heads=2,
+    ).eval()
+    prior = LatentPrior(
+        obs_dim, k, max_codes=num_latents, embed_dim=16, num_layers=2, num_heads=2
+    ).eval()
+    with torch.no_grad():  # spread rewards and codes so that plans differ clearly
+        vqvae.head.weight.mul_(20.0)
+        prior.head.weight.mul_(20.0)
+    return vqvae, prior
+
+
+def test_decode_step_with_groups_equals_full_decoding():
+    vqvae, _ = small_real_models()
+    state = torch.randn(2, 3)
+    codes = torch.randint(0, 8, (2, 3))
+    # beam row b continues with 3 different last codes: rows 3 b .. 3 b + 2
+    last = torch.randint(0, 8, (2, 3))
+    first, cache1 = vqvae.decode_step(codes[:, 0], state)
+    second, kv2 = vqvae.decode_step(codes[:, 1], state, cache1)
+    cache2 = torch.cat([cache1, kv2], dim=4)
+    third, kv3 = vqvae.decode_step(last.reshape(-1), state.repeat_interleave(3, 0), cache2, 3)
+    assert third.shape == (6, 2, 3 + 2 + 2) and kv3.shape[2:5] == (6, 2, 2)
+    for g in range(3):
+        seq = torch.cat([codes[:, :2], last[:, g : g + 1]], dim=1)
+        full = vqvae.decode(vqvae.quantizer.lookup(seq), state)
+        got = torch.cat([first, second, third.reshape(2, 3, 2, -1)[:, g]], dim=1)
+        torch.testing.assert_close(got, full, atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="cached rows"):
+        vqvae.decode_step(last.reshape(-1), state.repeat_interleave(3, 0), cache2, 2)
+    with pytest.raises(ValueError, match="horizon"):
+        vqvae.decode_step(codes[:, 0], state, torch.cat([cache2, kv2], dim=4))
+
+
+def test_prior_step_equals_next_log_prob():
+    _, prior = small_real_models()
+    state, codes = torch.randn(4, 3), torch.randint(0, 8, (4, 2))
+    lp, cache = prior.next_log_prob_step(None, state)
+    torch.testing.assert_close(lp, prior.next_log_prob(codes[:, :0], state))
+    for t in range(2):
+        lp, cache = prior.next_log_prob_step(codes[:, t], state, cache)
+        torch.testing.assert_close(lp, prior.next_log_prob(codes[:, : t + 1], state))
+    assert cache.shape[4] == 3
+    with pytest.raises(ValueError, match="at most"):
+        prior.next_log_prob_step(codes[:, 0], state, cache)
+    with pytest.raises(ValueError, match="first call"):
+        prior.next_log_prob_step(codes[:, 0], state)
+
+
+@pytest.mark.parametrize("exhaustive", [True, False])
+def test_cached_beam_search_equals_uncached(exhaustive):
+    vqvae, prior = small_real_models(k=4 if exhaustive else 8)
+    kw = dict(horizon=6, replacement=False, prob_weight=0.5, prob_threshold=0.3)
+    if exhaustive:  # K = 4, M = 3: B = K^2 and E = K enumerate every plan
+        kw.update(beam_width=16, expansion=4)
+    else:  # a real (pruning) search; identical random draws from the same seed
+        kw.update(beam_width=3, expansion=2)
+    cached = LatentBeamPlanner(vqvae, prior, use_cache=True, **kw)
+    uncached = LatentBeamPlanner(vqvae, prior, use_cache=False, **kw)
+    assert cached.use_cache and not uncached.use_cache
+    assert LatentBeamPlanner(vqvae, prior, **kw).use_cache  # the default with real models
+    states = torch.randn(5, 3)
+    torch.manual_seed(1)
+    a = cached.plan(states)
+    torch.manual_seed(1)
+    b = uncached.plan(states)
+    assert torch.equal(a["codes"], b["codes"])
+    torch.testing.assert_close(a["objective"], b["objective"], rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(a["log_prob"], b["log_prob"], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(a["trajectory"], b["trajectory"], rtol=1e-5, atol=1e-4)
+    if exhaustive:  # and both agree with the brute-force optimum of the real models
+        traj = vqvae.decode_indices(a["codes"], states)
+        ret = DiscountedReturnScore(0.99)(traj)
+        logp = prior.log_prob(a["codes"], states)
+        expected = ret + 0.5 * logp.clamp(max=3 * math.log(0.3))
+        torch.testing.assert_close(a["objective"], expected, rtol=1e-5, atol=1e-4)
+
+
+def test_cached_shooting_and_bf16_autocast():
+    vqvae, prior = small_real_models()
+    kw = dict(horizon=6, mode="prior_shooting", num_samples=32)
+    states = torch.randn(3, 3)
+    torch.manual_seed(2)
+    a = LatentBeamPlanner(vqvae, prior, use_cache=True, **kw).plan(states)
+    torch.manual_seed(2)
+    b = LatentBeamPlanner(vqvae, prior, use_cache=False, **kw).plan(states)
+    assert torch.equal(a["codes"], b["codes"])
+    torch.testing.assert_close(a["objective"], b["objective"], rtol=1e-5, atol=1e-4)
+    # bf16 autocast: full-precision outputs, close to the fp32 plan's decoded values
+    fast = LatentBeamPlanner(vqvae, prior, horizon=6, autocast_dtype=torch.bfloat16)
+    out = fast.plan(states)
+    assert out["trajectory"]["action"].dtype == torch.float32
+    exact = vqvae.decode_indices(out["codes"], states)
+    torch.testing.assert_close(out["trajectory"]["action"], exact["action"], rtol=0.1, atol=0.5)
+    with pytest.raises(ValueError, match="use_cache"):
+        decoder, toy_prior = ood_problem()
+        LatentBeamPlanner(decoder, toy_prior, horizon=2, use_cache=True)

@@ -135,10 +135,11 @@ class DynamicsEnsemble(TensorDictModuleBase):
 
     As a TensorDictModule it reads ``observation_key`` and ``action_key`` and writes the
     predicted next observation to ``next_observation_key``, with one randomly chosen member per
-    row (``mode="sample"``, the planner's rollouts) or the member average (``mode="mean"``, the
-    original code's reanalysis rollouts). The tensor methods expose every form:
-    :meth:`predict_all` ``(N, *B, D)``, :meth:`predict_sampled`, :meth:`predict_mean`,
-    :meth:`disagreement` and :meth:`trajectory_uncertainty`.
+    row (``mode="sample"``, the planner's rollouts), a balanced random member per row
+    (``mode="grouped"``, 1/N of the compute, see :meth:`predict_grouped`) or the member average
+    (``mode="mean"``, the original code's reanalysis rollouts). The tensor methods expose every
+    form: :meth:`predict_all` ``(N, *B, D)``, :meth:`predict_sampled`, :meth:`predict_grouped`,
+    :meth:`predict_mean`, :meth:`disagreement` and :meth:`trajectory_uncertainty`.
 
     Args:
         observation_dim: size ``D`` of the observation.
@@ -152,7 +153,7 @@ class DynamicsEnsemble(TensorDictModuleBase):
         observation_key: default ``"observation"``.
         action_key: default ``"action"``.
         next_observation_key: output key, default ``("next", "observation")``.
-        mode: what :meth:`forward` writes, ``"sample"`` (default) or ``"mean"``.
+        mode: what :meth:`forward` writes, ``"sample"`` (default), ``"grouped"`` or ``"mean"``.
 
     Examples:
         >>> import torch
@@ -181,13 +182,13 @@ class DynamicsEnsemble(TensorDictModuleBase):
         observation_key: NestedKey = "observation",
         action_key: NestedKey = "action",
         next_observation_key: NestedKey = ("next", "observation"),
-        mode: Literal["sample", "mean"] = "sample",
+        mode: Literal["sample", "grouped", "mean"] = "sample",
     ) -> None:
         super().__init__()
         if num_members < 1:
             raise ValueError(f"num_members must be >= 1, got {num_members}.")
-        if mode not in ("sample", "mean"):
-            raise ValueError(f"mode must be 'sample' or 'mean', got {mode!r}.")
+        if mode not in ("sample", "grouped", "mean"):
+            raise ValueError(f"mode must be 'sample', 'grouped' or 'mean', got {mode!r}.")
         self.in_keys = [observation_key, action_key]
         self.out_keys = [next_observation_key]
         self.mode = mode
@@ -344,6 +345,48 @@ class DynamicsEnsemble(TensorDictModuleBase):
         index = member_index.unsqueeze(0).unsqueeze(-1).expand(1, *preds.shape[1:])
         return preds.gather(0, index).squeeze(0)
 
+    def predict_grouped(
+        self, observation: Tensor, action: Tensor, *, generator: torch.Generator | None = None
+    ) -> Tensor:
+        """Next observation with a balanced random member per row, ``(*B, D)``, at 1/N the cost.
+
+        The rows are randomly permuted and dealt to the ``N`` members in turn (the first rows of
+        the permutation are repeated to pad to a multiple of ``N``), each member predicts its
+        rows only, and the rows are put back in order. Each row's member is uniform, as in
+        :meth:`predict_sampled`, but the members' row counts are equal instead of multinomial;
+        every row is computed by one member instead of all ``N`` (the planner's rollouts do not
+        need the others). No host synchronisation.
+
+        Args:
+            observation: ``(*B, D)``.
+            action: ``(*B, A)``.
+            generator: RNG of the permutation.
+
+        Examples:
+            >>> import torch
+            >>> model = DynamicsEnsemble(3, 2, num_members=4, num_cells=(16,))
+            >>> s, a = torch.randn(10, 3), torch.rand(10, 2)
+            >>> out = model.predict_grouped(s, a)
+            >>> all_ = model.predict_all(s, a)  # (4, 10, 3): each row is one member's output
+            >>> bool(((all_ - out).abs().amax(-1) < 1e-5).any(0).all())
+            True
+        """
+        batch_shape = observation.shape[:-1]
+        obs = observation.reshape(-1, observation.shape[-1])
+        act = action.reshape(-1, action.shape[-1]).to(obs.dtype)
+        m, n = obs.shape[0], self.num_members
+        perm = torch.randperm(m, generator=generator, device=obs.device)
+        pad = (-m) % n
+        idx = torch.cat([perm, perm[:pad]]) if pad else perm
+        # slot k of the permutation goes to member k % N: the padding spreads over members
+        obs_g = obs.index_select(0, idx).reshape(-1, n, obs.shape[-1]).transpose(0, 1)
+        act_g = act.index_select(0, idx).reshape(-1, n, act.shape[-1]).transpose(0, 1)
+        loc, scale = self._delta_loc_scale()
+        pred = obs_g + self.normalized_residual_per_member(obs_g, act_g) * scale + loc
+        pred = pred.transpose(0, 1).reshape(-1, obs.shape[-1])[:m]  # back in slot order
+        out = torch.empty_like(obs).index_copy_(0, perm, pred)
+        return out.reshape(*batch_shape, obs.shape[-1])
+
     def predict_mean(self, observation: Tensor, action: Tensor) -> Tensor:
         """Member-averaged next observation, ``(*B, D)``."""
         return self.predict_all(observation, action).mean(0)
@@ -352,18 +395,20 @@ class DynamicsEnsemble(TensorDictModuleBase):
         self,
         observation: Tensor,
         action: Tensor,
-        mode: Literal["sample", "mean", "all"] = "sample",
+        mode: Literal["sample", "grouped", "mean", "all"] = "sample",
         *,
         generator: torch.Generator | None = None,
     ) -> Tensor:
-        """Dispatches to :meth:`predict_sampled`, :meth:`predict_mean` or :meth:`predict_all`."""
+        """Dispatches to the ``predict_*`` method named by ``mode``."""
         if mode == "sample":
             return self.predict_sampled(observation, action, generator=generator)
+        if mode == "grouped":
+            return self.predict_grouped(observation, action, generator=generator)
         if mode == "mean":
             return self.predict_mean(observation, action)
         if mode == "all":
             return self.predict_all(observation, action)
-        raise ValueError(f"mode must be 'sample', 'mean' or 'all', got {mode!r}.")
+        raise ValueError(f"mode must be 'sample', 'grouped', 'mean' or 'all', got {mode!r}.")
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Writes the predicted next observation (``self.mode``) to ``next_observation_key``."""

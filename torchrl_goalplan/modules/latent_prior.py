@@ -113,6 +113,55 @@ class LatentPrior(nn.Module):
         """
         return F.log_softmax(self(codes, state)[:, -1], dim=-1)
 
+    def next_log_prob_step(
+        self, last_code: Tensor | None, state: Tensor, cache: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Incremental :meth:`next_log_prob`: feeds one more token, reusing cached keys/values.
+
+        With ``cache`` holding the transformer's keys and values for the tokens
+        ``[e(s_1), z_1, ..., z_{t-1}]`` of each row, this runs the transformer on the token of
+        ``z_t`` only and returns ``log p(z_{t+1} | z_<=t, s_1)``, equal to
+        ``next_log_prob(z_1..z_t, s_1)`` up to floating-point rounding. The first call
+        (``cache=None``, ``last_code=None``) feeds the state token and gives ``log p(z_1 | s_1)``.
+        Rows of the returned cache can be reordered with ``cache.index_select(2, rows)``.
+
+        Args:
+            last_code: ``(M,)`` int64 code ``z_t`` of every row, ``None`` on the first call.
+            state: ``(M, S)`` conditioning states.
+            cache: ``(num_layers, 2, M, H, t, E / H)`` cache from the previous call, or ``None``.
+
+        Returns:
+            A tuple ``(log_prob, cache)``: ``(M, K)`` normalised log-probabilities of the next code
+            and the ``(num_layers, 2, M, H, t + 1, E / H)`` cache.
+
+        Examples:
+            >>> prior = LatentPrior(state_dim=3, num_codes=8, max_codes=4, embed_dim=16,
+            ...                     num_layers=1, num_heads=2).eval()
+            >>> codes, state = torch.randint(0, 8, (5, 2)), torch.randn(5, 3)
+            >>> lp, cache = prior.next_log_prob_step(None, state)
+            >>> lp, cache = prior.next_log_prob_step(codes[:, 0], state, cache)
+            >>> lp, cache = prior.next_log_prob_step(codes[:, 1], state, cache)
+            >>> torch.allclose(lp, prior.next_log_prob(codes, state), atol=1e-5)
+            True
+        """
+        t = 0 if cache is None else cache.shape[4]
+        if (last_code is None) != (t == 0):
+            raise ValueError("last_code must be None exactly on the first call (cache=None)")
+        if t >= self.max_codes:
+            raise ValueError(f"got {t} codes, the prior models at most {self.max_codes}")
+        s = self.state_mlp(state.to(self.pos_emb.dtype))  # (M, E)
+        token = torch.zeros_like(s) if last_code is None else self.tok_emb(last_code)
+        x = (token + s)[:, None] + self.pos_emb[:, t : t + 1]  # (M, 1, E)
+        new_kv = []
+        for i, block in enumerate(self.blocks):
+            x, kv = block.forward_cached(x, None if cache is None else cache[i])
+            new_kv.append(kv)
+        logits = self.head(self.ln_f(x[:, 0])).to(self.pos_emb.dtype)
+        new_cache = torch.stack(new_kv)  # (layers, 2, M, H, 1, E / H)
+        if cache is not None:
+            new_cache = torch.cat([cache.to(new_cache.dtype), new_cache], dim=4)
+        return F.log_softmax(logits, dim=-1), new_cache
+
     def log_prob(self, codes: Tensor, state: Tensor) -> Tensor:
         """Log-likelihood ``sum_t log p(z_t | z_<t, s_1)`` of whole code sequences.
 

@@ -101,6 +101,55 @@ class CausalSelfAttention(nn.Module):
         y = y.transpose(1, 2).reshape(b, t, e)
         return self.resid_dropout(self.proj(y))
 
+    def forward_cached(
+        self, x: Tensor, past: Tensor | None = None, group: int = 1
+    ) -> tuple[Tensor, Tensor]:
+        """Attends from new tokens over cached keys/values of earlier tokens (incremental decoding).
+
+        The ``t`` new tokens of a row come after the ``P`` cached tokens of its parent row: new
+        token ``i`` attends to the ``P`` cached tokens and to the new tokens ``<= i``, so the
+        outputs equal those of :meth:`forward` on the whole sequence, at the new positions. Rows
+        ``g * group .. (g + 1) * group - 1`` of ``x`` share the cached row ``g`` (the
+        continuations of one beam), which is read without being copied ``group`` times.
+
+        Args:
+            x: ``(B * group, t, E)`` new tokens.
+            past: ``(2, B, H, P, E / H)`` cached keys and values of the earlier tokens, or
+                ``None`` (``P = 0``).
+            group: rows of ``x`` per cached row.
+
+        Returns:
+            A tuple ``(y, kv)``: ``(B * group, t, E)`` outputs and the ``(2, B * group, H, t,
+            E / H)`` keys and values of the new tokens. The cache of the next call is
+            ``torch.cat([past.index_select(1, rows // group), kv], dim=3)``.
+        """
+        b, t, e = x.shape
+        h = self.num_heads
+        dh = e // h
+        qkv = self.qkv(x).view(b, t, 3, h, dh).permute(2, 0, 3, 1, 4)  # (3, B G, H, t, dh)
+        q, k, v = qkv[0], qkv[1], qkv[2]
+        scale = dh**-0.5
+        causal = torch.ones(t, t, dtype=torch.bool, device=x.device).tril()
+        att_new = (q @ k.transpose(-1, -2)).mul_(scale).masked_fill_(~causal, float("-inf"))
+        if past is None:
+            att = F.dropout(att_new.softmax(-1), self.attn_dropout, self.training)
+            y = att @ v  # (B G, H, t, dh)
+        else:
+            nb, p = past.shape[1], past.shape[3]
+            past = past.to(q.dtype)
+            # (B, H, G t, dh): the queries of a beam's continuations against its cached keys
+            qg = q.reshape(nb, group, h, t, dh).transpose(1, 2).reshape(nb, h, group * t, dh)
+            att_past = (qg @ past[0].transpose(-1, -2)).mul_(scale)  # (B, H, G t, P)
+            att_past = att_past.reshape(nb, h, group, t, p).transpose(1, 2).reshape(b, h, t, p)
+            att = torch.cat([att_past, att_new], dim=-1).softmax(-1)  # (B G, H, t, P + t)
+            att = F.dropout(att, self.attn_dropout, self.training)
+            ap = att[..., :p].reshape(nb, group, h, t, p).transpose(1, 2)
+            y_past = ap.reshape(nb, h, group * t, p) @ past[1]  # (B, H, G t, dh)
+            y_past = y_past.reshape(nb, h, group, t, dh).transpose(1, 2).reshape(b, h, t, dh)
+            y = y_past + att[..., p:] @ v
+        y = y.transpose(1, 2).reshape(b, t, e)
+        return self.resid_dropout(self.proj(y)), qkv[1:]
+
 
 class GPTBlock(nn.Module):
     """Pre-norm GPT-2 block: ``x + attn(ln(x))``, then ``x + mlp(ln(x))`` (``E -> 4E -> E``, GELU).
@@ -138,6 +187,24 @@ class GPTBlock(nn.Module):
         """
         x = x + self.attn(self.ln1(x))
         return x + self.mlp(self.ln2(x))
+
+    def forward_cached(
+        self, x: Tensor, past: Tensor | None = None, group: int = 1
+    ) -> tuple[Tensor, Tensor]:
+        """Applies the block to new tokens with cached keys/values of earlier ones.
+
+        Args:
+            x: ``(B * group, t, E)`` new tokens.
+            past: ``(2, B, H, P, E / H)`` cache of this block, or ``None``.
+            group: rows of ``x`` per cached row.
+
+        Returns:
+            ``(B * group, t, E)`` outputs and the ``(2, B * group, H, t, E / H)`` keys and values
+            of the new tokens (see :meth:`CausalSelfAttention.forward_cached`).
+        """
+        y, kv = self.attn.forward_cached(self.ln1(x), past, group)
+        x = x + y
+        return x + self.mlp(self.ln2(x)), kv
 
 
 class VectorQuantizerEMA(nn.Module):
@@ -514,6 +581,65 @@ class TrajectoryVQVAE(nn.Module):
         pred = self.head(self.ln_f(x))
         s = self.observation_dim
         return torch.cat([pred[..., :s] + state[:, None], pred[..., s:]], dim=-1)
+
+    def decode_step(
+        self, indices: Tensor, state: Tensor, cache: Tensor | None = None, group: int = 1
+    ) -> tuple[Tensor, Tensor]:
+        """Decodes one more code per row, reusing the decoder's cache of the earlier codes.
+
+        Incremental (key/value-cached) decoding: with ``cache`` holding the decoder's keys and
+        values for the codes ``z_1..z_m`` of a row, this runs the decoder on the ``L`` new steps
+        of ``z_{m+1}`` only. Because the decoder is causal and conditioned on ``s_1`` only, the
+        result equals steps ``m L .. (m + 1) L - 1`` of :meth:`decode` on ``z_1..z_{m+1}`` (up to
+        floating-point rounding). With ``group > 1``, rows ``g * group .. (g + 1) * group - 1``
+        continue the cached row ``g`` (the ``E`` continuations of a beam).
+
+        Args:
+            indices: ``(M,)`` int64 index of the next code of every row, ``M = B * group``.
+            state: ``(M, S)`` first states ``s_1``.
+            cache: ``(num_layers, 2, B, H, m L, E / H)`` keys and values of the earlier steps,
+                or ``None`` for the first code.
+            group: rows per cached row.
+
+        Returns:
+            A tuple ``(tokens, kv)``: the ``(M, L, S + A + 2)`` predicted tokens of the new steps
+            (states as ``s_1 + delta``, in the dtype of ``state``) and the
+            ``(num_layers, 2, M, H, L, E / H)`` keys and values of the new steps. The cache of
+            the next call for rows ``r`` is
+            ``torch.cat([cache.index_select(2, r // group), kv.index_select(2, r)], dim=4)``.
+
+        Examples:
+            >>> model = TrajectoryVQVAE(3, 2, horizon=6, num_codes=8, code_dim=4, embed_dim=8,
+            ...                         num_layers=1, num_heads=2).eval()
+            >>> codes, state = torch.randint(0, 8, (5, 2)), torch.randn(5, 3)
+            >>> first, cache = model.decode_step(codes[:, 0], state)
+            >>> second, kv = model.decode_step(codes[:, 1], state, cache)
+            >>> full = model.decode(model.quantizer.lookup(codes), state)
+            >>> torch.allclose(torch.cat([first, second], 1), full, atol=1e-5), kv.shape
+            (True, torch.Size([1, 2, 5, 2, 3, 4]))
+        """
+        past = 0 if cache is None else cache.shape[4]
+        lstep = self.latent_step
+        if past + lstep > self.horizon:
+            raise ValueError(
+                f"decoding a code after {past} cached steps exceeds the horizon {self.horizon}"
+            )
+        if cache is not None and cache.shape[2] * group != indices.shape[0]:
+            raise ValueError(
+                f"{indices.shape[0]} codes do not match {cache.shape[2]} cached rows x {group}"
+            )
+        x = self.latent_proj(self.quantizer.lookup(indices).to(self.latent_proj.weight.dtype))
+        if self.state_conditional:
+            x = x + self.state_emb(state.to(self.state_emb.weight.dtype))  # (M, E)
+        x = x[:, None] + self.pos_emb[:, past : past + lstep]  # (M, L, E)
+        new_kv = []
+        for i, block in enumerate(self.decoder):
+            x, kv = block.forward_cached(x, None if cache is None else cache[i], group)
+            new_kv.append(kv)
+        pred = self.head(self.ln_f(x)).to(state.dtype)  # full-precision tokens under autocast
+        s = self.observation_dim
+        tokens = torch.cat([pred[..., :s] + state[:, None], pred[..., s:]], dim=-1)
+        return tokens, torch.stack(new_kv)
 
     def decode_indices(self, indices: Tensor, state: Tensor) -> TensorDict:
         """Decodes code indices into a trajectory TensorDict (the planners' entry point).

@@ -503,6 +503,45 @@ class GCDistanceLoss(TD3Loss):
         ).get(self.tensor_keys.state_action_value)
         return qvalues.squeeze(-1).min(0)[0]
 
+    def action_value(self, tensordict: TensorDictBase, *, target: bool = False) -> torch.Tensor:
+        """``min_i Q_i(s, a, g)`` for the action stored in ``tensordict`` (no actor call).
+
+        The score of MBOLD's "Q-function only" random-shooting controller (appendix C.3: the
+        argmax over 100 random actions). Runs under the module's mode; gradients flow unless
+        called under ``torch.no_grad()``.
+
+        Args:
+            tensordict: states, goals and actions, batch shape ``B``.
+
+        Keyword Args:
+            target: use the target critics. Default ``False``.
+
+        Returns:
+            ``(*B)`` values.
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from torchrl_goalplan.modules import (
+            ...     GCStateActor, GCStateQValue, make_gc_actor, make_gc_qvalue)
+            >>> loss = GCDistanceLoss(make_gc_actor(GCStateActor(4, 2, 2, num_cells=(8,))),
+            ...                       make_gc_qvalue(GCStateQValue(4, 2, 2, num_cells=(8,))))
+            >>> td = TensorDict(observation=torch.zeros(5, 4), desired_goal=torch.zeros(5, 2),
+            ...                 action=torch.zeros(5, 2), batch_size=[5])
+            >>> loss.action_value(td).shape
+            torch.Size([5])
+        """
+        qvalue_params = self.target_qvalue_network_params if target else self.qvalue_network_params
+        keys = self.qvalue_network.in_keys
+        missing = [k for k in keys if k not in tensordict.keys(include_nested=True)]
+        if missing:
+            raise KeyError(f"action_value needs the critic's in_keys {keys}; missing {missing}")
+        td = tensordict.select(*keys)
+        qvalues = self._vmap_qvalue_network00(
+            td.expand(self.num_qvalue_nets, *td.batch_size), qvalue_params
+        ).get(self.tensor_keys.state_action_value)
+        return qvalues.squeeze(-1).min(0)[0]
+
     def distance(self, tensordict: TensorDictBase, *, target: bool = False) -> torch.Tensor:
         """Distance in steps from ``s`` to ``g``: :meth:`qvalue_to_distance` of :meth:`state_value`.
 

@@ -162,16 +162,17 @@ class MultiStepPredictionLoss(LossModule):
         """
         k = self.tensor_keys
         td = self._windows(tensordict)
-        obs = td.get(k.observation)  # (*B, h + 1, D)
+        obs = td.get(k.observation)  # (*B, h + 1, *obs_shape): a state (D,) or an image
         action = td.get(k.action)  # (*B, h + 1, A)
+        t = td.ndim - 1  # the time dimension
         with self.predictor_network_params.to_module(
             self.predictor_network, preserve_module_state=False
         ):
-            pred = self.predictor_network(obs[..., 0, :], action[..., :-1, :])  # (*B, h, D)
-        err = pred - obs[..., 1:, :]
+            pred = self.predictor_network(obs.select(t, 0), action[..., :-1, :])  # (*B, h, ...)
+        err = pred - obs.narrow(t, 1, obs.shape[t] - 1).to(pred.dtype)
         if self.error_scale is not None:
             err = err / self.error_scale
-        sq = err.pow(2).sum(-1)  # (*B, h)
+        sq = err.pow(2).flatten(td.ndim).sum(-1)  # (*B, h)
         episode = td.get(k.episode, None)
         if episode is None:
             mask = torch.ones_like(sq, dtype=torch.bool)

@@ -183,6 +183,14 @@ class GoalConditionedCEMPlanner(MPCPlannerBase):
         is_init_key: key of the reset flag; absent keys are ignored (use :meth:`reset`).
         compile: ``False``, ``True`` or a dict of :func:`torch.compile` kwargs for the
             optimisation core.
+        autocast_dtype: if given (e.g. ``torch.bfloat16``), the model and cost calls run under
+            :func:`torch.autocast` with this dtype on the observation's device: their matmuls
+            run in low precision (on CPUs with AMX / AVX-512 BF16, or GPUs, 3-5x the float32
+            matmul throughput) while the sampling, the elite refit and whatever the model keeps
+            in float32 (e.g. the residual state sum of
+            :class:`~torchrl_goalplan.modules.state_predictor.ResidualStatePredictor`) stay in
+            float32; costs are cast back to float32 before ranking. Default ``None`` (float32
+            throughout, MBOLD's setting).
 
     Examples:
         >>> import torch
@@ -223,6 +231,7 @@ class GoalConditionedCEMPlanner(MPCPlannerBase):
         action_key: NestedKey = "action",
         is_init_key: NestedKey = "is_init",
         compile: bool | dict = False,
+        autocast_dtype: torch.dtype | None = None,
     ):
         if num_elites < 2 or num_elites > num_candidates:
             raise ValueError(
@@ -238,6 +247,10 @@ class GoalConditionedCEMPlanner(MPCPlannerBase):
             raise ValueError(f"return_mode must be 'best' or 'mean', got {return_mode!r}")
         if min_std < 0:
             raise ValueError(f"min_std must be >= 0, got {min_std}")
+        if autocast_dtype is not None and not (
+            isinstance(autocast_dtype, torch.dtype) and autocast_dtype.is_floating_point
+        ):
+            raise ValueError(f"autocast_dtype must be a floating torch.dtype, got {autocast_dtype}")
         spec = _action_spec_from(env, action_spec, action_key)
         action_dim = spec.shape[-1] if len(spec.shape) else 1
         pieces = _PlanningPieces(as_tensor_callable(model), as_tensor_callable(cost))
@@ -266,6 +279,7 @@ class GoalConditionedCEMPlanner(MPCPlannerBase):
         self.goal_key = goal_key
         self.action_key = action_key
         self.is_init_key = is_init_key
+        self.autocast_dtype = autocast_dtype
         low, high = _flat_bounds(spec, action_dim)
         self.register_buffer("low", low, persistent=False)
         self.register_buffer("high", high, persistent=False)
@@ -351,8 +365,14 @@ class GoalConditionedCEMPlanner(MPCPlannerBase):
         for i in range(self.num_iterations):
             noise = torch.matmul(filt, eps[:, i] * std.unsqueeze(1))  # (B, N, h, A)
             actions = torch.clamp(mean.unsqueeze(1) + noise, low, high)  # (B, N, h, A)
-            pred = self.model(obs_rep, actions.reshape(b * n, h, a))  # (B*N, h, *obs_shape)
-            cost = self.cost(pred, goal_rep).reshape(b, n).to(eps.dtype)  # (B, N)
+            with torch.autocast(
+                eps.device.type,
+                dtype=self.autocast_dtype or torch.bfloat16,
+                enabled=self.autocast_dtype is not None,
+            ):
+                pred = self.model(obs_rep, actions.reshape(b * n, h, a))  # (B*N, h, *obs_shape)
+                cost = self.cost(pred, goal_rep)
+            cost = cost.reshape(b, n).to(eps.dtype)  # (B, N)
             cost = torch.where(torch.isnan(cost), torch.full_like(cost, float("inf")), cost)
             elite_cost, idx = cost.topk(self.num_elites, dim=1, largest=False)  # (B, K) sorted
             elites = actions.gather(1, idx[:, :, None, None].expand(b, self.num_elites, h, a))

@@ -211,6 +211,33 @@ class FunctionEnsemble(nn.Module):
         return preds.gather(0, idx.view(1, -1, 1).expand(1, *preds.shape[1:])).squeeze(0)
 
 
+class _EnsemblePredict(nn.Module):
+    """``ensemble.predict(s, a, ensemble.mode)`` on tensors, without a TensorDict per call.
+
+    Used for ensembles such as :class:`~torchrl_goalplan.modules.dynamics_ensemble.
+    DynamicsEnsemble` that expose ``predict(observation, action, mode)`` and a ``mode``
+    attribute (``"grouped"`` evaluates each row with one member only).
+    """
+
+    def __init__(self, ensemble: TensorDictModuleBase) -> None:
+        super().__init__()
+        self.module = ensemble
+
+    def forward(self, observation: Tensor, action: Tensor) -> Tensor:
+        return self.module.predict(observation, action, self.module.mode)
+
+    def predict_all(self, observation: Tensor, action: Tensor) -> Tensor:
+        return self.module.predict_all(observation, action)
+
+
+def _as_dynamics_fn(dynamics: Callable | TensorDictModuleBase) -> Callable:
+    if isinstance(dynamics, TensorDictModuleBase) and all(
+        hasattr(dynamics, name) for name in ("predict", "predict_all", "mode")
+    ):
+        return _EnsemblePredict(dynamics)
+    return as_tensor_callable(dynamics)
+
+
 class _PolicyFromModule(nn.Module):
     def __init__(self, module: TensorDictModuleBase, obs_key, goal_key, action_key):
         super().__init__()
@@ -351,7 +378,7 @@ class GOPlanPlanner(TensorDictModuleBase):
         if not 0 < discount <= 1:
             raise ValueError(f"discount must be in (0, 1], got {discount}.")
         self.policy = as_policy_fn(policy, observation_key, goal_key, action_key)
-        self.dynamics = as_tensor_callable(dynamics)
+        self.dynamics = _as_dynamics_fn(dynamics)
         self.reward = as_tensor_callable(reward)
         self.action_spec = action_spec
         bounds = _bounds_from_spec(action_spec) if action_spec is not None else None

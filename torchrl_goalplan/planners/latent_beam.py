@@ -26,6 +26,16 @@ first action of the best decoded trajectory is returned, and the planner replans
 the likelihood term (the "uniform sampling" ablation). All environments, beams and candidates go
 through the prior and the decoder in one batch; the only Python loop is over the ``M`` codes.
 
+Incremental decoding (``use_cache``, on by default for models that support it): the decoder is
+causal and conditioned on ``s_1`` only, and the prior is causal, so a beam's keys and values do
+not change when a code is appended. The planner keeps both models' key/value caches per beam
+(:meth:`~torchrl_goalplan.modules.trajectory_vqvae.TrajectoryVQVAE.decode_step`,
+:meth:`~torchrl_goalplan.modules.latent_prior.LatentPrior.next_log_prob_step`) and the decoded
+tokens of each beam, so step ``m`` runs the decoder on the ``L`` new steps of each candidate
+and the prior on one token per beam, instead of re-decoding the ``m L``-step prefixes. The
+result equals the uncached search up to floating-point rounding (tested). The original code
+re-decodes whole prefixes.
+
 Goal-conditioned planning: pass ``goal_key``; the goal is concatenated to the observation to form
 the state the models are conditioned on (TAP's AntMaze setting), and the decoded trajectory
 handed to the score function carries the goal under ``"goal"``, so a learned goal distance can
@@ -60,12 +70,20 @@ class DiscountedReturnScore(nn.Module):
         discount: ``gamma``.
         reward_key: key of the ``(M, T, 1)`` predicted rewards.
         return_key: key of the ``(M, T, 1)`` predicted returns-to-go.
+        reward_loc: the models predict normalised rewards ``(r - loc) / scale``: this undoes
+            it (``r = loc + scale * r_pred``) before scoring, as the original code denormalises
+            rewards and values before adding the likelihood term.
+        reward_scale: see ``reward_loc``.
+        return_loc: the same for the returns-to-go.
+        return_scale: see ``return_loc``.
 
     Examples:
         >>> traj = TensorDict({"reward": torch.ones(2, 3, 1),
         ...                    "return_to_go": torch.full((2, 3, 1), 10.0)}, batch_size=[2, 3])
         >>> DiscountedReturnScore(0.5)(traj)   # 1 + 0.5 + 0.25 * 10
         tensor([4., 4.])
+        >>> DiscountedReturnScore(0.5, reward_scale=2.0, return_loc=-10.0)(traj)  # 2 + 1 + 0
+        tensor([3., 3.])
     """
 
     def __init__(
@@ -74,11 +92,17 @@ class DiscountedReturnScore(nn.Module):
         *,
         reward_key: NestedKey = "reward",
         return_key: NestedKey = "return_to_go",
+        reward_loc: float = 0.0,
+        reward_scale: float = 1.0,
+        return_loc: float = 0.0,
+        return_scale: float = 1.0,
     ):
         super().__init__()
         self.discount = float(discount)
         self.reward_key = reward_key
         self.return_key = return_key
+        self.reward_loc, self.reward_scale = float(reward_loc), float(reward_scale)
+        self.return_loc, self.return_scale = float(return_loc), float(return_scale)
 
     def forward(self, trajectory: TensorDictBase) -> Tensor:
         """Scores trajectories.
@@ -89,8 +113,10 @@ class DiscountedReturnScore(nn.Module):
         Returns:
             ``(M,)`` predicted returns.
         """
-        reward = trajectory.get(self.reward_key)[..., 0]  # (M, T)
-        last_return = trajectory.get(self.return_key)[:, -1, 0]  # (M,)
+        reward = self.reward_loc + self.reward_scale * trajectory.get(self.reward_key)[..., 0]
+        last_return = (
+            self.return_loc + self.return_scale * trajectory.get(self.return_key)[:, -1, 0]
+        )
         t = reward.shape[-1]
         disc = self.discount ** torch.arange(t, device=reward.device, dtype=reward.dtype)
         return (reward[:, :-1] * disc[:-1]).sum(-1) + disc[-1] * last_return
@@ -136,6 +162,13 @@ class LatentBeamPlanner(TensorDictModuleBase):
         observation_key: the observation key.
         goal_key: the goal key; ``None`` (default) for a non-goal-conditioned planner.
         action_key: where the action is written.
+        use_cache: incremental decoding with key/value caches (see the module docstring);
+            ``None`` (default) uses it when the models provide ``decode_step``,
+            ``split_tokens`` and ``next_log_prob_step``.
+        autocast_dtype: run the transformers under :func:`torch.autocast` with this dtype
+            (e.g. ``torch.bfloat16``, fast on CPUs with AMX/AVX512-BF16); scores, likelihoods
+            and decoded tokens stay in full precision. ``None`` (default): no autocast. A
+            speed option not in the original code: low-precision decoding perturbs scores.
 
     Examples:
         >>> from torchrl_goalplan.modules.latent_prior import LatentPrior
@@ -170,6 +203,8 @@ class LatentBeamPlanner(TensorDictModuleBase):
         observation_key: NestedKey = "observation",
         goal_key: NestedKey | None = None,
         action_key: NestedKey = "action",
+        use_cache: bool | None = None,
+        autocast_dtype: torch.dtype | None = None,
     ):
         super().__init__()
         if mode not in ("beam", "prior_shooting", "uniform"):
@@ -206,6 +241,16 @@ class LatentBeamPlanner(TensorDictModuleBase):
         self.observation_key = observation_key
         self.goal_key = goal_key
         self.action_key = action_key
+        can_cache = all(hasattr(vqvae, a) for a in ("decode_step", "split_tokens")) and (
+            prior is None or hasattr(prior, "next_log_prob_step")
+        )
+        if use_cache and not can_cache:
+            raise ValueError(
+                "use_cache=True needs vqvae.decode_step, vqvae.split_tokens and "
+                "prior.next_log_prob_step"
+            )
+        self.use_cache = can_cache if use_cache is None else bool(use_cache)
+        self.autocast_dtype = autocast_dtype
         self.in_keys = [observation_key] + ([goal_key] if goal_key is not None else [])
         self.out_keys = [action_key]
 
@@ -225,14 +270,29 @@ class LatentBeamPlanner(TensorDictModuleBase):
         u = torch.rand_like(log_prob).clamp_(1e-20, 1.0 - 1e-7)
         return (log_prob - torch.log(-torch.log(u))).topk(n, dim=-1).indices
 
+    def _autocast(self, device: torch.device):
+        return torch.autocast(
+            device.type,
+            dtype=self.autocast_dtype or torch.bfloat16,
+            enabled=self.autocast_dtype is not None,
+        )
+
     def _evaluate(
         self, codes: Tensor, state: Tensor, goal: Tensor | None, log_prob: Tensor
     ) -> tuple[Tensor, TensorDictBase]:
         """Decodes ``(N, C, m)`` codes and returns ``(objective (N, C), trajectory [N, C, T])``."""
         n, c, m = codes.shape
-        traj = self.vqvae.decode_indices(codes.reshape(n * c, m), state.repeat_interleave(c, 0))
+        with self._autocast(state.device):
+            traj = self.vqvae.decode_indices(codes.reshape(n * c, m), state.repeat_interleave(c, 0))
+        traj = traj.to(state.dtype)
+        return self._objective(traj, n, c, goal, log_prob)
+
+    def _objective(
+        self, traj: TensorDictBase, n: int, c: int, goal: Tensor | None, log_prob: Tensor
+    ) -> tuple[Tensor, TensorDictBase]:
+        """Scores ``[N * C, T]`` decoded trajectories -> ``(objective (N, C), traj [N, C, T])``."""
         if goal is not None:
-            obs_dim = state.shape[-1] - goal.shape[-1]
+            obs_dim = traj.get("observation").shape[-1] - goal.shape[-1]
             traj.set("observation", traj.get("observation")[..., :obs_dim])
             t = traj.batch_size[1]
             traj.set("goal", goal.repeat_interleave(c, 0)[:, None].expand(-1, t, -1))
@@ -242,9 +302,70 @@ class LatentBeamPlanner(TensorDictModuleBase):
             objective = objective + self.prob_weight * log_prob.clamp(-1e5, bound)
         return objective, traj.reshape(n, c, -1)
 
+    def _beam_cached(
+        self, state: Tensor, goal: Tensor | None
+    ) -> tuple[Tensor, Tensor, Tensor, TensorDictBase]:
+        """Beam search with key/value caches: per step, L new decoder steps per candidate."""
+        n, k, dev = state.shape[0], self.num_codes, state.device
+        big_m = self.num_plan_codes
+        prefix = torch.zeros(n, 1, 0, dtype=torch.long, device=dev)  # (N, beams, m)
+        acc = torch.zeros(n, 1, device=dev, dtype=state.dtype)  # (N, beams)
+        dec_cache: Tensor | None = None  # (layers, 2, N * beams, H, m L, E / H)
+        prior_cache: Tensor | None = None  # (layers, 2, N * beams, H, m, E / H)
+        last: Tensor | None = None  # (N * beams,) last code of every beam
+        tokens = torch.zeros(n, 0, 0, device=dev, dtype=state.dtype)  # (N * beams, m L, dim)
+        rows = torch.arange(n, device=dev)
+        for m in range(big_m):
+            nb = prefix.shape[1]
+            n_new = self.beam_width * self.expansion if m == 0 else self.expansion
+            if not self.replacement:
+                n_new = min(n_new, k)
+            c = nb * n_new
+            with self._autocast(dev):
+                logp, prior_cache = self.prior.next_log_prob_step(
+                    last, state.repeat_interleave(nb, 0), prior_cache
+                )
+            logp = logp.to(acc.dtype).reshape(n, nb, k)
+            new = self._draw(logp, n_new)  # (N, nb, n_new)
+            cand_logp = (acc[..., None] + logp.gather(-1, new)).reshape(n, c)
+            cand = torch.cat(
+                [prefix[:, :, None].expand(n, nb, n_new, m), new[..., None]], dim=-1
+            ).reshape(n, c, m + 1)
+            # parent beam of every candidate, as a row of the (N * nb) beam caches
+            parent = (rows[:, None] * nb + torch.arange(c, device=dev)[None] // n_new).reshape(-1)
+            with self._autocast(dev):
+                new_tokens, new_kv = self.vqvae.decode_step(
+                    new.reshape(-1), state.repeat_interleave(c, 0), dec_cache, n_new
+                )
+            new_tokens = new_tokens.to(state.dtype)
+            if m == 0:
+                cand_tokens = new_tokens
+            else:
+                cand_tokens = torch.cat([tokens.index_select(0, parent), new_tokens], dim=1)
+            traj = self.vqvae.split_tokens(cand_tokens)  # [N * C, (m + 1) L]
+            objective, traj = self._objective(traj, n, c, goal, cand_logp)
+            keep = min(self.beam_width if m < big_m - 1 else 1, c)
+            top = objective.topk(keep, dim=1)  # (N, keep)
+            prefix = cand.gather(1, top.indices[..., None].expand(-1, -1, m + 1))
+            acc = cand_logp.gather(1, top.indices)
+            if m < big_m - 1:
+                sel = (rows[:, None] * c + top.indices).reshape(-1)  # rows of the candidates
+                kept_kv = new_kv.index_select(2, sel)
+                if dec_cache is None:
+                    dec_cache = kept_kv
+                else:
+                    past = dec_cache.index_select(2, parent.index_select(0, sel))
+                    dec_cache = torch.cat([past, kept_kv.to(past.dtype)], dim=4)
+                prior_cache = prior_cache.index_select(2, parent.index_select(0, sel))
+                tokens = cand_tokens.index_select(0, sel)
+                last = new.reshape(-1).index_select(0, sel)
+        return prefix[:, 0], acc[:, 0], top.values[:, 0], traj[rows, top.indices[:, 0]]
+
     def _beam(
         self, state: Tensor, goal: Tensor | None
     ) -> tuple[Tensor, Tensor, Tensor, TensorDictBase]:
+        if self.use_cache:
+            return self._beam_cached(state, goal)
         n, k = state.shape[0], self.num_codes
         big_m = self.num_plan_codes
         prefix = torch.zeros(n, 1, 0, dtype=torch.long, device=state.device)  # (N, beams, m)
@@ -254,9 +375,11 @@ class LatentBeamPlanner(TensorDictModuleBase):
             n_new = self.beam_width * self.expansion if m == 0 else self.expansion
             if not self.replacement:
                 n_new = min(n_new, k)
-            logp = self.prior.next_log_prob(
-                prefix.reshape(n * nb, m), state.repeat_interleave(nb, 0)
-            ).reshape(n, nb, k)
+            with self._autocast(state.device):
+                logp = self.prior.next_log_prob(
+                    prefix.reshape(n * nb, m), state.repeat_interleave(nb, 0)
+                )
+            logp = logp.to(acc.dtype).reshape(n, nb, k)
             new = self._draw(logp, n_new)  # (N, nb, n_new)
             cand_logp = (acc[..., None] + logp.gather(-1, new).to(acc.dtype)).reshape(n, -1)
             cand = torch.cat(
@@ -281,8 +404,16 @@ class LatentBeamPlanner(TensorDictModuleBase):
             rep = state.repeat_interleave(s, 0)  # (N * S, state_dim)
             codes = torch.zeros(n * s, 0, dtype=torch.long, device=state.device)
             logp = torch.zeros(n * s, device=state.device, dtype=state.dtype)
+            cache, z = None, None
             for _ in range(big_m):
-                lp = self.prior.next_log_prob(codes, rep)  # (N * S, K)
+                with self._autocast(state.device):
+                    if self.use_cache:
+                        lp, cache = self.prior.next_log_prob_step(
+                            None if z is None else z[:, 0], rep, cache
+                        )
+                    else:
+                        lp = self.prior.next_log_prob(codes, rep)  # (N * S, K)
+                lp = lp.to(logp.dtype)
                 z = torch.multinomial(lp.exp(), 1)  # (N * S, 1)
                 logp = logp + lp.gather(-1, z)[:, 0].to(logp.dtype)
                 codes = torch.cat([codes, z], dim=1)

@@ -1,0 +1,86 @@
+"""Speed of TAP's latent beam search: uncached (re-decode prefixes) vs key/value-cached decoding.
+
+Models at the original code's sizes (4 layers, 4 heads, embedding 128, K = 512 codes of
+dimension 512, latent step 3, 24-step chunks), Hopper's dimensions (11-d states, 3-d actions),
+random weights (the speed does not depend on them). Planning at the original setting: beam 64,
+expansion 4, horizon 15 steps = 5 codes. Variants are interleaved in one run and the best of
+``--repeats`` is kept (timings on a shared machine are fragile)::
+
+    OMP_NUM_THREADS=1 python benchmarks/bench_tap_planner.py --threads 1
+
+Prints a table of decisions per second (one decision = one call planning for every env) and the
+cost of 16 envs relative to one env.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import torch
+
+from torchrl_goalplan.modules.latent_prior import LatentPrior
+from torchrl_goalplan.modules.trajectory_vqvae import TrajectoryVQVAE
+from torchrl_goalplan.planners.latent_beam import LatentBeamPlanner
+
+
+def main() -> None:
+    """Runs the benchmark and prints the table."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--envs", type=int, nargs="+", default=[1, 16])
+    parser.add_argument("--old-repeats", type=int, default=2, help="repeats of the slow variant")
+    parser.add_argument("--skip-old-above", type=int, default=16, help="old variant up to N envs")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    obs_dim, act_dim = 11, 3
+    vqvae = TrajectoryVQVAE(obs_dim, act_dim).eval()
+    prior = LatentPrior(obs_dim, 512, max_codes=vqvae.num_latents).eval()
+    variants = {
+        "old (uncached)": dict(use_cache=False),
+        "cached fp32": dict(use_cache=True),
+        "cached bf16": dict(use_cache=True, autocast_dtype=torch.bfloat16),
+    }
+    planners = {
+        name: LatentBeamPlanner(vqvae, prior, horizon=15, beam_width=64, expansion=4, **kw)
+        for name, kw in variants.items()
+    }
+    best: dict[tuple[str, int], float] = {}
+    for n_env in args.envs:
+        obs = torch.randn(n_env, obs_dim)
+        for p in planners.values():  # warm-up
+            if p.use_cache or n_env <= args.skip_old_above:
+                p.plan(obs)
+        for r in range(args.repeats):
+            for name, p in planners.items():
+                if not p.use_cache and (r >= args.old_repeats or n_env > args.skip_old_above):
+                    continue
+                t0 = time.perf_counter()
+                p.plan(obs)
+                dt = time.perf_counter() - t0
+                best[name, n_env] = min(best.get((name, n_env), float("inf")), dt)
+    load = os.getloadavg()
+    print(f"threads={args.threads} load average={load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+    print("| variant | envs | best s / decision | decisions / s | vs 1 env |")
+    print("|---|---|---|---|---|")
+    for name in planners:
+        for n_env in args.envs:
+            if (name, n_env) not in best:
+                continue
+            dt = best[name, n_env]
+            rel = dt / best[name, args.envs[0]] if (name, args.envs[0]) in best else float("nan")
+            print(f"| {name} | {n_env} | {dt:.4f} | {1.0 / dt:.1f} | {rel:.1f}x |")
+    for n_env in args.envs:
+        if ("old (uncached)", n_env) in best:
+            print(
+                f"speed-up cached fp32 / bf16 vs old at {n_env} envs: "
+                f"{best['old (uncached)', n_env] / best['cached fp32', n_env]:.1f}x / "
+                f"{best['old (uncached)', n_env] / best['cached bf16', n_env]:.1f}x"
+            )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,732 @@
+"""TAP on a gymnasium MuJoCo reward task, end to end: data, VQ-VAE, prior, BC, planning.
+
+The Trajectory Autoencoding Planner (Jiang et al. 2022, "Efficient Planning in a Compact Latent
+Action Space", https://arxiv.org/abs/2208.10291) in one script that reads top to bottom:
+
+1. load (or make, if its folder does not exist) a LeRobot dataset of mixed quality: the replay
+   of a short TorchRL SAC run plus random episodes (:mod:`torchrl_goalplan.data.reward_tasks`,
+   run in a subprocess);
+2. compute discounted returns-to-go (termination penalty -100 on terminal transitions, as the
+   original code), standardise the tokens ``(s, a, r, R)`` with the dataset's mean and std, and
+   sample 24-step chunks (chunks may run past a *terminal* step into an absorbing padding:
+   terminal state repeated, zero action, reward and return);
+3. train the trajectory VQ-VAE, then the latent prior on its frozen codes;
+4. train a behaviour-cloning baseline on the same transitions (:class:`GCSLLoss` with
+   ``goal_key=None``, a deterministic tanh MLP);
+5. evaluate the planner (beam search, and the ablations: prior random shooting, uniform
+   sampling, no out-of-distribution penalty) and BC for ``eval_episodes`` episodes each, and
+   write ``results.md`` / ``results.csv`` (mean return, std, 95% interval, decisions per second;
+   the dataset's own average return for reference) and ``training.png`` (losses and codebook
+   usage / perplexity).
+
+Every stage checkpoints (models, optimisers, stage, step, RNG) and a re-run with the same
+``--run-dir`` resumes from the latest checkpoint. ``--quick`` runs everything in a few minutes
+on this CPU::
+
+    MUJOCO_GL=egl python examples/tap/train.py --quick --run-dir outputs/tap_quick
+
+The latent-step ablation (L = 1) is a second run with ``--latent-step 1``.
+"""
+
+from __future__ import annotations
+
+import os
+
+# One thread for every OpenMP / BLAS pool (set before numpy and torch load them): on a small
+# shared CPU the idle threads of extra pools spin against torch's and slow a run down ~10-50x.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import subprocess
+import sys
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch  # import torch before MuJoCo creates a GL context
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import SerialEnv
+from torchrl.record.loggers import CSVLogger
+from tqdm.auto import tqdm
+
+from torchrl_goalplan.data.lerobot_reader import load_lerobot_dataset, read_sidecar
+from torchrl_goalplan.data.reward_tasks import make_reward_env
+from torchrl_goalplan.modules.gc_actor import GCActor
+from torchrl_goalplan.modules.latent_prior import LatentPrior
+from torchrl_goalplan.modules.trajectory_vqvae import TrajectoryVQVAE
+from torchrl_goalplan.objectives.gcsl import GCSLLoss
+from torchrl_goalplan.objectives.latent_prior import LatentPriorLoss
+from torchrl_goalplan.objectives.vqvae import TrajectoryVQVAELoss, compute_returns_to_go
+from torchrl_goalplan.planners.latent_beam import DiscountedReturnScore, LatentBeamPlanner
+from torchrl_goalplan.training import (
+    atomic_write_text,
+    latest_checkpoint,
+    mean_confidence_interval,
+    rng_state,
+    save_checkpoint,
+    seed_everything,
+    set_rng_state,
+)
+
+CHECKPOINT_FORMAT = "torchrl_goalplan/examples/tap/train.py v1"
+STAGES = ("vqvae", "prior", "bc", "eval", "done")
+
+
+@dataclass
+class Config:
+    """Every setting of the recipe; defaults are the original code's where it has one."""
+
+    # --- run
+    run_dir: str = "outputs/tap_hopper"  # checkpoints, logs, results
+    seed: int = 0  # training / evaluation seed
+    threads: int = 1  # torch threads
+    checkpoint_every: int = 500  # gradient steps between checkpoints
+    quick: bool = False  # the --quick preset (applied before the other flags)
+    # --- data (a LeRobot dataset; made by torchrl_goalplan.data.reward_tasks when missing)
+    env_name: str = "Hopper-v5"  # gymnasium MuJoCo reward task
+    dataset_root: str = ""  # default: outputs/tap_<env>_mixed_s<data_seed>
+    data_seed: int = 0  # seed of the SAC run that makes the dataset
+    sac_steps: int = 30_000  # env steps of the SAC run (its whole replay is kept)
+    sac_init_random_steps: int = 5_000  # random warm-up steps of SAC
+    random_episodes: int = 100  # uniformly random episodes added to the replay
+    discount: float = 0.99  # returns-to-go and planning discount (TAP: 0.99)
+    termination_penalty: float = -100.0  # added to terminal rewards (TAP locomotion: -100)
+    # --- trajectory VQ-VAE (TAP config/vqvae.py)
+    horizon: int = 24  # chunk length T (sequence length 25 -> 24 steps)
+    latent_step: int = 3  # L: steps per code
+    num_codes: int = 512  # K
+    code_dim: int = 512  # D ("trajectory embedding")
+    embed_dim: int = 128  # transformer width
+    num_layers: int = 4  # blocks in the encoder, decoder and prior (each)
+    num_heads: int = 4
+    dropout: float = 0.1
+    action_weight: float = 5.0  # action reconstruction weight
+    batch_size: int = 512  # chunks per step (TAP: 512)
+    lr: float = 2e-4  # AdamW (TAP: 2e-4)
+    weight_decay: float = 0.1  # on weight matrices only (as the original's per-parameter groups)
+    train_bf16: bool = False  # bfloat16 autocast for the VQ-VAE and prior updates (not TAP's)
+    vqvae_steps: int = 20_000  # gradient steps of the VQ-VAE
+    prior_steps: int = 20_000  # gradient steps of the prior
+    # --- behaviour cloning baseline
+    bc_steps: int = 20_000
+    bc_batch_size: int = 256
+    bc_lr: float = 3e-4
+    bc_cells: int = 256  # two hidden layers
+    # --- planner (TAP: horizon 15 = 5 codes, beam 64, expansion 4, beta 0.05, alpha 500)
+    plan_horizon: int = 15
+    beam_width: int = 64
+    expansion: int = 4
+    prob_threshold: float = 0.05
+    prob_weight: float = 500.0
+    no_ood_threshold: float = 1e-5  # beta of the "no OOD penalty" ablation (paper: 1e-5)
+    bf16: bool = False  # plan under bfloat16 autocast (faster on AMX CPUs)
+    methods: str = "TAP,BC"  # comma-separated; also TAP-prior-shooting, TAP-uniform, TAP-no-OOD
+    # --- evaluation
+    eval_episodes: int = 10  # episodes per method, run as one batch of envs
+    eval_max_steps: int = 1000  # cap on episode length (the env's limit is 1000)
+    eval_seed: int = 1000  # seed of the evaluation envs
+
+    def __post_init__(self) -> None:
+        """Validates the values that would fail late."""
+        if self.horizon % self.latent_step or self.plan_horizon % self.latent_step:
+            raise ValueError(
+                f"horizon={self.horizon} and plan_horizon={self.plan_horizon} must be multiples "
+                f"of latent_step={self.latent_step}"
+            )
+        if self.plan_horizon > self.horizon:
+            raise ValueError(f"plan_horizon={self.plan_horizon} > horizon={self.horizon}")
+        unknown = set(self.method_list) - set(METHODS)
+        if unknown:
+            raise ValueError(f"unknown methods {sorted(unknown)}; choose from {METHODS}")
+        for name in ("batch_size", "eval_episodes", "beam_width", "expansion", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+    @property
+    def method_list(self) -> list[str]:
+        """The methods to evaluate, in order."""
+        return [m.strip() for m in self.methods.split(",") if m.strip()]
+
+
+METHODS = ("TAP", "TAP-prior-shooting", "TAP-uniform", "TAP-no-OOD", "BC")
+
+# The --quick preset: small models and a short SAC run; a few minutes on this CPU.
+QUICK = dict(
+    sac_steps=3000,
+    sac_init_random_steps=1000,
+    random_episodes=20,
+    num_codes=64,
+    code_dim=32,
+    embed_dim=32,
+    num_layers=2,
+    num_heads=2,
+    batch_size=64,
+    lr=1e-3,
+    vqvae_steps=400,
+    prior_steps=300,
+    bc_steps=500,
+    beam_width=16,
+    expansion=4,
+    eval_episodes=4,
+    eval_max_steps=150,
+    checkpoint_every=200,
+)
+
+
+def parse_config(argv: list[str] | None = None) -> Config:
+    """Command line -> Config: one ``--flag`` per field; ``--quick`` first, then the flags."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    for f in dataclasses.fields(Config):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type in ("bool", bool):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None)
+        else:
+            kind = {"int": int, "float": float, "str": str}[str(f.type)]
+            parser.add_argument(flag, type=kind, default=None, help=f"default {f.default}")
+    args = vars(parser.parse_args(argv))
+    values = dict(QUICK) if args.get("quick") else {}
+    values.update({k: v for k, v in args.items() if v is not None})
+    return Config(**values)
+
+
+# ----------------------------------------------------------------------------------- data
+class ChunkSampler:
+    """Samples standardised ``[B, T]`` trajectory chunks from a flat transition dataset.
+
+    A chunk starts at any step whose next ``T - 1`` steps are in the same episode; in an episode
+    that ended by termination it may also run past the last step, into an absorbing padding
+    (terminal next-state repeated, zero action, reward and return-to-go), which lets the model
+    see what termination looks like, as the original code's padded sequences do. Episodes cut by
+    the time limit are never padded (their future is unknown). Vectorised: one gather per batch.
+    """
+
+    def __init__(self, data: TensorDictBase, horizon: int, stats: dict[str, torch.Tensor]):
+        n = data.shape[0]
+        episode = data["episode"]
+        idx = torch.arange(n)
+        new = torch.ones(n, dtype=torch.bool)
+        new[1:] = episode[1:] != episode[:-1]
+        seg = new.long().cumsum(0) - 1
+        ends = torch.zeros(int(seg[-1]) + 1, dtype=torch.long).scatter_reduce_(
+            0, seg, idx, reduce="amax", include_self=False
+        )
+        self.end = ends[seg]  # (N,) last index of each step's episode
+        terminal = data["next", "terminated"].reshape(-1)[self.end]  # episode ended terminally
+        self.starts = idx[(idx + horizon - 1 <= self.end) | terminal]
+        if self.starts.numel() == 0:
+            raise ValueError(f"no chunk of {horizon} steps fits in the dataset")
+        self.horizon = horizon
+
+        def norm(x: torch.Tensor, key: str) -> torch.Tensor:
+            return (x - stats[key + "_mean"]) / stats[key + "_std"]
+
+        self.obs = norm(data["observation"], "obs")
+        self.act = norm(data["action"], "act")
+        self.rew = norm(data["reward_tok"], "rew")
+        self.rtg = norm(data["return_to_go"], "rtg")
+        self.pad_obs = norm(data["next", "observation"], "obs")[self.end]  # (N, S)
+        self.pad_act = norm(torch.zeros_like(data["action"][:1]), "act")
+        self.pad_rew = norm(torch.zeros(1, 1), "rew")
+        self.pad_rtg = norm(torch.zeros(1, 1), "rtg")
+
+    def sample(self, batch_size: int) -> TensorDict:
+        """Standardised ``[B, T]`` chunks.
+
+        Args:
+            batch_size: ``B``.
+
+        Returns:
+            ``observation``, ``action``, ``("next", "reward")`` and ``return_to_go``.
+        """
+        s = self.starts[torch.randint(0, self.starts.numel(), (batch_size,))]
+        idx = s[:, None] + torch.arange(self.horizon)  # (B, T)
+        end = self.end[s][:, None]
+        pad = (idx > end)[..., None]  # (B, T, 1)
+        idx = torch.minimum(idx, end)
+        obs = torch.where(pad, self.pad_obs[idx], self.obs[idx])
+        return TensorDict(
+            {
+                "observation": obs,
+                "action": torch.where(pad, self.pad_act, self.act[idx]),
+                ("next", "reward"): torch.where(pad, self.pad_rew, self.rew[idx]),
+                "return_to_go": torch.where(pad, self.pad_rtg, self.rtg[idx]),
+            },
+            batch_size=[batch_size, self.horizon],
+        )
+
+
+class NormalizedPlanner(TensorDictModuleBase):
+    """The latent planner as a TorchRL policy on raw observations.
+
+    Standardises ``"observation"`` with the dataset statistics, plans, and writes the first
+    planned action, de-standardised and clipped to ``[low, high]``.
+    """
+
+    def __init__(self, planner: LatentBeamPlanner, stats: dict, low: torch.Tensor, high):
+        super().__init__()
+        self.planner = planner
+        self.stats = stats
+        self.low, self.high = low, high
+        self.in_keys, self.out_keys = ["observation"], ["action"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Plans for every env of ``tensordict``."""
+        st = self.stats
+        obs = (tensordict["observation"] - st["obs_mean"]) / st["obs_std"]
+        act = self.planner.plan(obs)["action"] * st["act_std"] + st["act_mean"]
+        tensordict.set("action", act.clamp(self.low, self.high))
+        return tensordict
+
+
+# ----------------------------------------------------------------------------------- helpers
+def make_optimizer(model: torch.nn.Module, lr: float, weight_decay: float) -> torch.optim.AdamW:
+    """AdamW with weight decay on weight matrices only (not biases, norms, embeddings)."""
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        is_matrix = p.dim() >= 2 and "pos_emb" not in name and "tok_emb" not in name
+        (decay if is_matrix else no_decay).append(p)
+    groups = [
+        {"params": decay, "weight_decay": weight_decay},
+        {"params": no_decay, "weight_decay": 0.0},
+    ]
+    return torch.optim.AdamW(groups, lr=lr, betas=(0.9, 0.95))
+
+
+def update(optimizer: torch.optim.Optimizer, loss: torch.Tensor, params, clip: float = 1.0):
+    """One gradient step with norm clipping (the original code clips at 1)."""
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(params, clip)
+    optimizer.step()
+
+
+def evaluate(policy, cfg: Config, n_eval: int) -> dict:
+    """Runs ``n_eval`` episodes in one batch of envs; returns per-episode returns and lengths."""
+    env = SerialEnv(n_eval, lambda: make_reward_env(cfg.env_name))
+    env.set_seed(cfg.eval_seed)
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        ro = env.rollout(
+            cfg.eval_max_steps, policy, break_when_any_done=False, break_when_all_done=True
+        )
+    wall = time.perf_counter() - t0
+    env.close()
+    done = ro["next", "done"][..., 0]  # (n, T)
+    # count every step up to and including the first done of each env
+    alive = (done.long().cumsum(1) - done.long()) == 0
+    rewards = ro["next", "reward"][..., 0] * alive
+    steps = int(ro.shape[1])
+    return {
+        "returns": rewards.sum(1).tolist(),
+        "lengths": alive.sum(1).tolist(),
+        "decisions_per_s": steps / wall,
+        "wall_s": wall,
+    }
+
+
+def plot_training(curves: dict, path: Path) -> None:
+    """Losses, codebook usage and perplexity, prior loss against steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.5))
+    v = curves.get("vqvae", [])
+    p = curves.get("prior", [])
+    if v:
+        steps = [r["step"] for r in v]
+        axes[0].plot(steps, [r["recon"] for r in v], label="reconstruction")
+        axes[0].plot(steps, [r["commit"] for r in v], label="commitment")
+        axes[0].set_yscale("log")
+        axes[0].legend()
+        axes[0].set_title("VQ-VAE losses")
+        axes[1].plot(steps, [r["usage"] for r in v])
+        axes[1].set_title("codebook usage (fraction of codes in a batch)")
+        axes[2].plot(steps, [r["perplexity"] for r in v])
+        axes[2].set_title("codebook perplexity")
+    if p:
+        axes[3].plot([r["step"] for r in p], [r["loss"] for r in p])
+        axes[3].set_title("prior cross-entropy")
+    for ax in axes:
+        ax.set_xlabel("gradient step")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------- main
+def main(argv: list[str] | None = None) -> list[dict]:
+    """Runs (or resumes) the recipe; returns the results rows."""
+    cfg = parse_config(argv)
+    torch.set_num_threads(cfg.threads)
+    torch.set_flush_denormal(True)
+    warnings.filterwarnings("ignore", message="The value of the smallest subnormal")
+    run_dir = Path(cfg.run_dir)
+    ckpt_dir = run_dir / "checkpoints"
+    t_start = time.perf_counter()
+
+    ckpt = None
+    latest = latest_checkpoint(ckpt_dir)
+    if latest is not None:
+        ckpt = torch.load(latest, map_location="cpu", weights_only=False)
+        if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+            sys.exit(f"{latest} is not a checkpoint of this script; refusing to touch it")
+        print(f"resuming from {latest}: stage {ckpt['stage']!r}, step {ckpt['step']}")
+        saved = ckpt["config"]
+        changed = {k: (saved.get(k), v) for k, v in dataclasses.asdict(cfg).items()}
+        changed = {k: ab for k, ab in changed.items() if ab[0] != ab[1]}
+        if changed:
+            print(f"warning: config differs from the checkpoint's: {changed}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if ckpt is None:
+        atomic_write_text(json.dumps(dataclasses.asdict(cfg), indent=2), run_dir / "config.json")
+        seed_everything(cfg.seed)
+    logger = CSVLogger(exp_name="logs", log_dir=str(run_dir))
+
+    # ---------------------------------------------------------------- 1. dataset (LeRobot)
+    root = Path(cfg.dataset_root or f"outputs/tap_{cfg.env_name}_mixed_s{cfg.data_seed}")
+    if root.exists():
+        sidecar = read_sidecar(root) or {}
+        if sidecar.get("complete") is False:
+            sys.exit(f"{root} is an interrupted collection; remove it or pass another root")
+        print(f"data: loading the existing dataset {root}")
+    else:
+        # In a subprocess: torch ran ~50x slower in a process that had collected (docs/tap.md).
+        cmd = [
+            sys.executable, "-m", "torchrl_goalplan.data.reward_tasks", "--env", cfg.env_name,
+            "--root", str(root), "--sac-steps", str(cfg.sac_steps), "--init-random-steps",
+            str(cfg.sac_init_random_steps), "--random-episodes", str(cfg.random_episodes),
+            "--seed", str(cfg.data_seed),
+        ]  # fmt: skip
+        print("data: " + " ".join(cmd))
+        subprocess.run(cmd, check=True)
+    data = load_lerobot_dataset(root)
+    terminated = data["next", "terminated"]
+    reward = data["next", "reward"]
+    data["return_to_go"] = compute_returns_to_go(
+        reward,
+        data["episode"],
+        cfg.discount,
+        terminated=terminated,
+        termination_penalty=cfg.termination_penalty,
+    )
+    data["reward_tok"] = reward + cfg.termination_penalty * terminated.to(reward.dtype)
+    ep_ids = data["episode"] - data["episode"].min()
+    ep_returns = torch.zeros(int(ep_ids.max()) + 1).index_add_(0, ep_ids, reward[:, 0])
+    # the dataset's returns with episodes cut at eval_max_steps (same budget as the evaluation)
+    capped = torch.zeros_like(ep_returns).index_add_(
+        0, ep_ids, reward[:, 0] * (data["step"] < cfg.eval_max_steps)
+    )
+    stats = {}
+    for key, value in (
+        ("obs", data["observation"]),
+        ("act", data["action"]),
+        ("rew", data["reward_tok"]),
+        ("rtg", data["return_to_go"]),
+    ):
+        stats[key + "_mean"] = value.mean(0)
+        stats[key + "_std"] = value.std(0).clamp_min(1e-6)
+    obs_dim, act_dim = data["observation"].shape[-1], data["action"].shape[-1]
+    sampler = ChunkSampler(data, cfg.horizon, stats)
+    print(
+        f"dataset: {data.shape[0]} transitions, {ep_returns.numel()} episodes, obs {obs_dim}, "
+        f"action {act_dim}; episode return mean {ep_returns.mean():.1f} (max "
+        f"{ep_returns.max():.1f}); {sampler.starts.numel()} chunk starts"
+    )
+
+    # ---------------------------------------------------------------- models, losses, optimisers
+    vqvae = TrajectoryVQVAE(
+        obs_dim,
+        act_dim,
+        horizon=cfg.horizon,
+        latent_step=cfg.latent_step,
+        num_codes=cfg.num_codes,
+        code_dim=cfg.code_dim,
+        embed_dim=cfg.embed_dim,
+        num_layers=cfg.num_layers,
+        num_heads=cfg.num_heads,
+        dropout=cfg.dropout,
+    )
+    prior = LatentPrior(
+        obs_dim,
+        cfg.num_codes,
+        max_codes=vqvae.num_latents,
+        embed_dim=cfg.embed_dim,
+        num_layers=cfg.num_layers,
+        num_heads=cfg.num_heads,
+        dropout=cfg.dropout,
+    )
+    bc_actor = GCActor(obs_dim, 0, act_dim, num_cells=(cfg.bc_cells, cfg.bc_cells))
+    bc_actor.fit_normalization(data["observation"])  # input standardisation (buffers)
+    vq_loss = TrajectoryVQVAELoss(vqvae, action_weight=cfg.action_weight)
+    prior_loss = LatentPriorLoss(prior, vqvae)
+    bc_loss = GCSLLoss(bc_actor, goal_key=None)
+    optimizers = {
+        "vqvae": make_optimizer(vqvae, cfg.lr, cfg.weight_decay),
+        "prior": make_optimizer(prior, cfg.lr, cfg.weight_decay),
+        "bc": torch.optim.Adam(bc_actor.parameters(), lr=cfg.bc_lr),
+    }
+    models = {"vqvae": vqvae, "prior": prior, "bc": bc_actor}
+    state = {"stage": STAGES[0], "step": 0, "results": {}, "curves": {}, "timings": {}}
+    if ckpt is not None:
+        for k, m in models.items():
+            m.load_state_dict(ckpt["models"][k])
+        for k, o in optimizers.items():
+            o.load_state_dict(ckpt["optimizers"][k])
+        state = ckpt["state"]
+        set_rng_state(ckpt["rng"])
+    saves = [0 if ckpt is None else ckpt["save_index"]]
+
+    def save(stage: str, step: int) -> None:
+        state["stage"], state["step"] = stage, step
+        saves[0] += 1
+        payload = {
+            "format": CHECKPOINT_FORMAT,
+            "config": dataclasses.asdict(cfg),
+            "stage": stage,
+            "step": step,
+            "save_index": saves[0],
+            "models": {k: m.state_dict() for k, m in models.items()},
+            "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
+            "state": state,
+            "stats": stats,
+            "rng": rng_state(),
+        }
+        save_checkpoint(ckpt_dir, saves[0], payload, keep=2)
+
+    def autocast() -> torch.autocast:
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.train_bf16)
+
+    def stage_done(stage: str) -> bool:
+        return STAGES.index(state["stage"]) > STAGES.index(stage)
+
+    def timed(stage: str, t0: float) -> None:
+        state["timings"][stage] = state["timings"].get(stage, 0.0) + time.perf_counter() - t0
+
+    # ---------------------------------------------------------------- 2. VQ-VAE
+    if not stage_done("vqvae"):
+        start, t0 = state["step"], time.perf_counter()
+        vqvae.train()
+        curve = state["curves"].setdefault("vqvae", [])
+        bar = tqdm(range(start, cfg.vqvae_steps), desc="vqvae", initial=start,
+                   total=cfg.vqvae_steps)  # fmt: skip
+        for step in bar:
+            with autocast():
+                out = vq_loss(sampler.sample(cfg.batch_size))
+                recon = sum(v for k, v in out.items() if k.startswith("loss_reconstruction"))
+            update(optimizers["vqvae"], recon + out["loss_commitment"], vqvae.parameters())
+            if step % 50 == 0 or step == cfg.vqvae_steps - 1:
+                row = {
+                    "step": step,
+                    "recon": float(recon.detach()),
+                    "commit": float(out["loss_commitment"].detach()),
+                    "usage": float(out["codebook_usage"]),
+                    "perplexity": float(out["codebook_perplexity"]),
+                }
+                curve.append(row)
+                for k, v in row.items():
+                    if k != "step":
+                        logger.log_scalar(f"vqvae/{k}", v, step=step)
+                bar.set_postfix(recon=f"{row['recon']:.3g}", ppl=f"{row['perplexity']:.0f}")
+            if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.vqvae_steps:
+                timed("vqvae", t0)
+                t0 = time.perf_counter()
+                save("vqvae", step + 1)
+        bar.close()
+        timed("vqvae", t0)
+        save("prior", 0)
+
+    # ---------------------------------------------------------------- 3. prior
+    if not stage_done("prior"):
+        start, t0 = state["step"], time.perf_counter()
+        prior_loss.train()
+        curve = state["curves"].setdefault("prior", [])
+        bar = tqdm(range(start, cfg.prior_steps), desc="prior", initial=start,
+                   total=cfg.prior_steps)  # fmt: skip
+        for step in bar:
+            with autocast():
+                out = prior_loss(sampler.sample(cfg.batch_size))
+            update(optimizers["prior"], out["loss_prior"], prior.parameters())
+            if step % 50 == 0 or step == cfg.prior_steps - 1:
+                row = {
+                    "step": step,
+                    "loss": float(out["loss_prior"].detach()),
+                    "accuracy": float(out["prior_accuracy"]),
+                }
+                curve.append(row)
+                logger.log_scalar("prior/loss", row["loss"], step=step)
+                logger.log_scalar("prior/accuracy", row["accuracy"], step=step)
+                bar.set_postfix(ce=f"{row['loss']:.3f}", acc=f"{row['accuracy']:.2f}")
+            if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.prior_steps:
+                timed("prior", t0)
+                t0 = time.perf_counter()
+                save("prior", step + 1)
+        bar.close()
+        timed("prior", t0)
+        save("bc", 0)
+
+    # ---------------------------------------------------------------- 4. behaviour cloning
+    if not stage_done("bc"):
+        start, t0 = state["step"], time.perf_counter()
+        bc_actor.train()
+        transitions = data.select("observation", "action")
+        bar = tqdm(range(start, cfg.bc_steps), desc="bc", initial=start, total=cfg.bc_steps)
+        for step in bar:
+            batch = transitions[torch.randint(0, data.shape[0], (cfg.bc_batch_size,))]
+            out = bc_loss(batch)
+            update(optimizers["bc"], out["loss_actor"], bc_actor.parameters(), clip=math.inf)
+            if step % 100 == 0 or step == cfg.bc_steps - 1:
+                bc_value = float(out["loss_actor"].detach())
+                logger.log_scalar("bc/loss", bc_value, step=step)
+                bar.set_postfix(loss=f"{bc_value:.3g}")
+            if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.bc_steps:
+                timed("bc", t0)
+                t0 = time.perf_counter()
+                save("bc", step + 1)
+        bar.close()
+        timed("bc", t0)
+        save("eval", 0)
+
+    # ---------------------------------------------------------------- 5. evaluation
+    vqvae.eval()
+    prior.eval()
+    bc_actor.eval()
+    env0 = make_reward_env(cfg.env_name)
+    low, high = env0.action_spec.space.low, env0.action_spec.space.high
+    env0.close()
+    score = DiscountedReturnScore(
+        cfg.discount,
+        reward_loc=float(stats["rew_mean"]),
+        reward_scale=float(stats["rew_std"]),
+        return_loc=float(stats["rtg_mean"]),
+        return_scale=float(stats["rtg_std"]),
+    )
+
+    def make_planner(method: str) -> NormalizedPlanner:
+        kw = dict(
+            horizon=cfg.plan_horizon,
+            beam_width=cfg.beam_width,
+            expansion=cfg.expansion,
+            discount=cfg.discount,
+            prob_threshold=cfg.prob_threshold,
+            prob_weight=cfg.prob_weight,
+            score_fn=score,
+            autocast_dtype=torch.bfloat16 if cfg.bf16 else None,
+        )
+        if method == "TAP-prior-shooting":
+            kw["mode"] = "prior_shooting"
+        elif method == "TAP-uniform":
+            kw["mode"] = "uniform"
+        elif method == "TAP-no-OOD":
+            kw["prob_threshold"] = cfg.no_ood_threshold
+        planner = LatentBeamPlanner(vqvae, None if method == "TAP-uniform" else prior, **kw)
+        return NormalizedPlanner(planner, stats, low, high)
+
+    if not stage_done("eval"):
+        t0 = time.perf_counter()
+        for method in tqdm(cfg.method_list, desc="evaluate"):
+            if method in state["results"]:
+                print(f"evaluate {method}: done (checkpoint), skipping")
+                continue
+            policy = bc_actor if method == "BC" else make_planner(method)
+            torch.manual_seed(cfg.eval_seed)
+            state["results"][method] = evaluate(policy, cfg, cfg.eval_episodes)
+            res = state["results"][method]
+            print(
+                f"evaluate {method}: return {sum(res['returns']) / len(res['returns']):.1f}, "
+                f"{res['decisions_per_s']:.1f} decisions/s"
+            )
+            save("eval", 0)
+        timed("eval", t0)
+        save("done", 0)
+
+    # ---------------------------------------------------------------- results
+    rows = [
+        {
+            "method": "dataset (all episodes)",
+            "episodes": ep_returns.numel(),
+            "return_mean": float(ep_returns.mean()),
+            "return_std": float(ep_returns.std()),
+            "return_ci95_low": mean_confidence_interval(ep_returns.tolist())[1],
+            "return_ci95_high": mean_confidence_interval(ep_returns.tolist())[2],
+            "mean_length": float(torch.bincount(ep_ids).float().mean()),
+            "decisions_per_s": float("nan"),
+        },
+        {
+            "method": f"dataset (cut at {cfg.eval_max_steps} steps)",
+            "episodes": capped.numel(),
+            "return_mean": float(capped.mean()),
+            "return_std": float(capped.std()),
+            "return_ci95_low": mean_confidence_interval(capped.tolist())[1],
+            "return_ci95_high": mean_confidence_interval(capped.tolist())[2],
+            "mean_length": float(
+                torch.bincount(ep_ids).clamp_max(cfg.eval_max_steps).float().mean()
+            ),
+            "decisions_per_s": float("nan"),
+        },
+    ]
+    for method in cfg.method_list:
+        res = state["results"][method]
+        mean, lo, hi = mean_confidence_interval(res["returns"])
+        n = len(res["returns"])
+        rows.append(
+            {
+                "method": method,
+                "episodes": n,
+                "return_mean": mean,
+                "return_std": float(torch.tensor(res["returns"]).std()) if n > 1 else 0.0,
+                "return_ci95_low": lo,
+                "return_ci95_high": hi,
+                "mean_length": sum(res["lengths"]) / n,
+                "decisions_per_s": res["decisions_per_s"],
+            }
+        )
+    with open(run_dir / "results.csv.tmp", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(run_dir / "results.csv.tmp", run_dir / "results.csv")
+    vq_curve = state["curves"].get("vqvae") or [{}]
+    lines = [
+        f"{cfg.env_name}, dataset {root} ({data.shape[0]} transitions, {ep_returns.numel()} "
+        f"episodes), seed {cfg.seed}, L = {cfg.latent_step}, K = {cfg.num_codes}, "
+        f"E = {cfg.embed_dim} x {cfg.num_layers} layers, beam {cfg.beam_width} x "
+        f"{cfg.expansion}, plan horizon {cfg.plan_horizon}, {cfg.eval_episodes} episodes of at "
+        f"most {cfg.eval_max_steps} steps per method",
+        f"final codebook usage {vq_curve[-1].get('usage', float('nan')):.2f}, perplexity "
+        f"{vq_curve[-1].get('perplexity', float('nan')):.1f}",
+        "",
+        "| method | episodes | return | std | 95% CI of the mean | mean length | decisions/s "
+        "(batch of envs) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['method']} | {r['episodes']} | {r['return_mean']:.1f} | {r['return_std']:.1f} "
+            f"| [{r['return_ci95_low']:.1f}, {r['return_ci95_high']:.1f}] "
+            f"| {r['mean_length']:.0f} | {r['decisions_per_s']:.1f} |"
+        )
+    table = "\n".join(lines) + "\n"
+    atomic_write_text(table, run_dir / "results.md")
+    plot_training(state["curves"], run_dir / "training.png")
+    print(table)
+    print(
+        f"timings (s): {json.dumps({k: round(v, 1) for k, v in state['timings'].items()})}; "
+        f"this invocation {time.perf_counter() - t_start:.1f}"
+    )
+    return rows
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,247 @@
+"""BC / GCSL / WGCSL loss (objectives/gcsl.py) and the small goal-conditioned actor."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.modules import ProbabilisticActor, TanhNormal
+
+from torchrl_goalplan.modules.gc_actor import GCActor
+from torchrl_goalplan.modules.goal_value import GoalValue
+from torchrl_goalplan.objectives.gcsl import GCSLLoss, WGCSLLoss
+
+OBS, GOAL, ACT, B = 4, 2, 3, 16
+
+
+def make_batch(b: int = B, seed: int = 0) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict(
+        {
+            "observation": torch.randn(b, OBS, generator=g),
+            "desired_goal": torch.randn(b, GOAL, generator=g),
+            "action": torch.rand(b, ACT, generator=g) * 2 - 1,
+            "goal_info": {"offset": torch.randint(-1, 10, (b,), generator=g)},
+            "next": {
+                "observation": torch.randn(b, OBS, generator=g),
+                "reward": (torch.rand(b, 1, generator=g) > 0.5).float(),
+            },
+        },
+        [b],
+    )
+
+
+def make_actor(seed: int = 0, goal_dim: int = GOAL) -> GCActor:
+    torch.manual_seed(seed)
+    return GCActor(OBS, goal_dim, ACT, num_cells=(16,))
+
+
+def grads(params) -> dict:
+    return {
+        k: p.grad
+        for k, p in params.items(True, True)
+        if isinstance(p, torch.nn.Parameter) and p.requires_grad
+    }
+
+
+def test_gcsl_is_plain_mse_regression():
+    actor = make_actor()
+    loss = GCSLLoss(actor)
+    td = make_batch()
+    out = loss(td)
+    expected = (actor(td.clone())["action"] - td["action"]).pow(2).sum(-1).mean()
+    torch.testing.assert_close(out["loss_actor"], expected)
+    assert float(out["weight"]) == 1.0
+    assert set(loss.in_keys) == {"observation", "desired_goal", "action"}
+
+
+def test_bc_reads_no_goal_and_refuses_weights():
+    loss = GCSLLoss(make_actor(goal_dim=0), goal_key=None)
+    td = make_batch().exclude("desired_goal", "goal_info", "next")
+    assert "desired_goal" not in loss.in_keys
+    loss(td)["loss_actor"].backward()
+    with pytest.raises(ValueError, match="plain BC"):
+        GCSLLoss(make_actor(goal_dim=0), goal_key=None, discount_weighting=True)
+
+
+def test_bad_arguments_raise():
+    with pytest.raises(ValueError, match="likelihood"):
+        GCSLLoss(make_actor(), likelihood="l3")
+    with pytest.raises(TypeError, match="get_dist"):
+        GCSLLoss(make_actor(), likelihood="log_prob")
+    with pytest.raises(ValueError, match="max_weight"):
+        GCSLLoss(make_actor(), max_weight=0.0)
+    loss = GCSLLoss(make_actor())
+    with pytest.raises(ValueError):
+        loss.set_keys(not_a_key="x")
+    with pytest.raises(KeyError, match="actor's in_keys"):
+        loss(make_batch().exclude("desired_goal"))
+    # advantage weights without a value network or a precomputed advantage
+    with pytest.raises(KeyError, match="advantage"):
+        GCSLLoss(make_actor(), advantage_weighting=True)(make_batch())
+    with pytest.raises(KeyError, match="offset"):
+        GCSLLoss(make_actor(), discount_weighting=True)(make_batch().exclude("goal_info"))
+
+
+def test_discount_weight_is_gamma_power_offset():
+    actor = make_actor()
+    loss = GCSLLoss(actor, discount_weighting=True, gamma=0.9, likelihood="mse")
+    td = make_batch()
+    per_sample = (actor(td.clone())["action"] - td["action"]).pow(2).sum(-1)
+    w = 0.9 ** td["goal_info", "offset"].clamp_min(0).float()  # other-episode goals: 1
+    torch.testing.assert_close(loss(td)["loss_actor"], (w * per_sample).mean())
+
+
+def test_advantage_weight_and_clip_from_precomputed_advantage():
+    actor = make_actor()
+    loss = GCSLLoss(actor, advantage_weighting=True, beta=2.0, max_weight=3.0)
+    td = make_batch()
+    adv = torch.linspace(-2, 2, B)
+    td["advantage"] = adv[:, None]
+    per_sample = (actor(td.clone())["action"] - td["action"]).pow(2).sum(-1)
+    w = torch.exp(2.0 * adv).clamp(max=3.0)
+    out = loss(td)
+    torch.testing.assert_close(out["loss_actor"], (w * per_sample).mean())
+    torch.testing.assert_close(out["advantage"], adv.mean())
+
+
+def test_best_advantage_filter_schedule_and_threshold():
+    actor = make_actor()
+    loss = GCSLLoss(
+        actor,
+        best_advantage_filter=True,
+        filter_percentile_delta=25.0,
+        filter_percentile_max=50.0,
+        filter_min_weight=0.1,
+        filter_queue_size=B,
+    )
+    td = make_batch()
+    adv = torch.arange(B, dtype=torch.float32)
+    td["advantage"] = adv[:, None]
+    per_sample = (actor(td.clone())["action"] - td["action"]).pow(2).sum(-1).detach()
+    percentiles, thresholds, losses = [], [], []
+    for _ in range(3):
+        out = loss(td)
+        percentiles.append(float(out["filter_percentile"]))
+        thresholds.append(float(out["filter_threshold"]))
+        losses.append(out["loss_actor"].detach())
+    assert percentiles == [25.0, 50.0, 50.0]  # rises by delta per call, capped
+    # thresholds use the percentile before the call: 0, 25, 50 % of 0..15
+    torch.testing.assert_close(
+        torch.tensor(thresholds), torch.quantile(adv, torch.tensor([0, 0.25, 0.5]))
+    )
+    keep = adv >= torch.quantile(adv, 0.5)
+    expected = (torch.where(keep, 1.0, 0.1) * per_sample).mean()
+    torch.testing.assert_close(losses[2], expected)
+    # evaluation mode: the schedule and the queue stay put
+    state = {k: v.clone() for k, v in loss.state_dict().items() if "queue" in k or "percent" in k}
+    loss.eval()
+    loss(td)
+    for k, v in state.items():
+        torch.testing.assert_close(loss.state_dict()[k], v)
+
+
+def test_wgcsl_gradients_reach_the_actor_only_and_input_unchanged():
+    value = GoalValue(OBS, GOAL, num_cells=(16,))
+    loss = WGCSLLoss(make_actor(), value)
+    td = make_batch()
+    before = td.clone()
+    out = loss(td)
+    assert (td == before).all()
+    out["loss_actor"].backward()
+    assert all(
+        g is not None and g.abs().sum() > 0 for g in grads(loss.actor_network_params).values()
+    )
+    assert all(g is None for g in grads(loss.value_network_params).values())
+    # the advantage comes from V: A = r + (1 - r) gamma V(s', g) - V(s, g)
+    with torch.no_grad():
+        v = value(td.clone())["state_value"]
+        nxt = td["next"].clone()
+        nxt["desired_goal"] = td["desired_goal"]
+        v_next = value(nxt)["state_value"]
+        r = td["next", "reward"]
+        expected = r + (1 - r) * 0.98 * v_next - v
+    torch.testing.assert_close(loss.advantage(td), expected)
+    for key in ("observation", "desired_goal", ("next", "observation"), ("next", "reward")):
+        assert key in loss.in_keys
+
+
+def test_state_dict_round_trip_keeps_the_filter_schedule():
+    value = GoalValue(OBS, GOAL, num_cells=(16,))
+    loss = WGCSLLoss(make_actor(), value, filter_percentile_delta=5.0)
+    for _ in range(3):
+        loss(make_batch())
+    loss2 = WGCSLLoss(make_actor(seed=1), GoalValue(OBS, GOAL, num_cells=(16,)))
+    loss2.load_state_dict(loss.state_dict())
+    assert float(loss2.filter_percentile) == 15.0
+    loss.eval()
+    loss2.eval()
+    td = make_batch(seed=3)
+    torch.testing.assert_close(loss2(td)["loss_actor"], loss(td)["loss_actor"])
+
+
+def test_log_prob_likelihood_with_a_probabilistic_actor():
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Linear(OBS + GOAL, 2 * ACT), NormalParamExtractor())
+
+    class Cat(nn.Module):
+        def forward(self, s, g):
+            return net(torch.cat([s, g], -1))
+
+    module = TensorDictModule(Cat(), ["observation", "desired_goal"], ["loc", "scale"])
+    actor = ProbabilisticActor(
+        module, in_keys=["loc", "scale"], distribution_class=TanhNormal, return_log_prob=False
+    )
+    loss = GCSLLoss(actor, likelihood="log_prob")
+    td = make_batch()
+    td["action"] = td["action"].clamp(-0.99, 0.99)
+    out = loss(td)
+    expected = -actor.get_dist(td.clone()).log_prob(td["action"]).mean()
+    torch.testing.assert_close(out["loss_actor"], expected)
+    out["loss_actor"].backward()
+    assert net[0].weight.grad is not None
+
+
+def test_wgcsl_prefers_the_high_advantage_action():
+    """Same (s, g), two dataset actions: GCSL learns their mean, WGCSL the high-advantage one."""
+    n = 256
+    td = make_batch(n)
+    td["observation"] = torch.zeros(n, OBS)
+    td["desired_goal"] = torch.zeros(n, GOAL)
+    good = torch.arange(n) % 2 == 0
+    td["action"] = torch.where(good[:, None], 0.5, -0.5).expand(n, ACT).clone()
+    td["advantage"] = torch.where(good, 0.5, -0.5)[:, None]
+    results = {}
+    for name, cls in (("gcsl", GCSLLoss), ("wgcsl", WGCSLLoss)):
+        actor = make_actor()
+        loss = cls(actor, filter_percentile_delta=1.0)
+        opt = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=1e-2)
+        for _ in range(150):
+            opt.zero_grad()
+            loss(td)["loss_actor"].backward()
+            opt.step()
+        results[name] = actor(td[:1].clone())["action"].mean().item()
+    assert abs(results["gcsl"]) < 0.1
+    assert results["wgcsl"] > 0.4
+
+
+def test_gaussian_actor_log_prob_loss_and_deterministic_mode():
+    from torchrl_goalplan.modules.gc_actor import GCGaussianActor
+
+    torch.manual_seed(0)
+    actor = GCGaussianActor(OBS, GOAL, ACT, num_cells=(16,))
+    td = make_batch()
+    loss = GCSLLoss(actor, likelihood="log_prob")
+    out = loss(td)
+    expected = -actor.get_dist(td).log_prob(td["action"]).mean()
+    torch.testing.assert_close(out["loss_actor"], expected)
+    out["loss_actor"].backward()
+    assert all(p.grad is not None for p in actor.parameters() if p.requires_grad)
+    sample = actor(td.clone())["action"]
+    assert sample.abs().max() <= 1
+    actor.deterministic = True
+    mean = actor(td.clone())["action"]
+    torch.testing.assert_close(mean, actor.get_dist(td).mean)
+    assert not torch.equal(sample, mean)

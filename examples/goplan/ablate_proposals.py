@@ -36,7 +36,7 @@ from torchrl.data import LazyTensorStorage
 from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from train import Config, evaluate_policy, update  # noqa: E402
+from train import Config, achieved_goal_slice, evaluate_policy, update  # noqa: E402
 
 from torchrl_goalplan.data import (  # noqa: E402
     FutureUniformGoals,
@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> dict:
     probe = make_env(cfg.env_name)
     action_spec = probe.action_spec
     probe.close()
-    goal_indices = slice(0, goal_dim)
+    goal_indices = achieved_goal_slice(data["observation"], data["achieved_goal"])
     reward_fn = AchievedGoalThresholdReward(goal_indices, task.success_threshold)
     dynamics.eval()
     proposals = {"ACGAN (GOPlan prior)": acgan.eval(), "CGAN": cgan.eval(), **gaussians}

@@ -213,6 +213,15 @@ def parse_config(argv: list[str] | None = None) -> Config:
 
 
 # ----------------------------------------------------------------------------------- helpers
+def achieved_goal_slice(observation: torch.Tensor, achieved_goal: torch.Tensor) -> slice | None:
+    """The first ``slice(o, o + G)`` with ``observation[:, o:o + G] == achieved_goal``, or None."""
+    g = achieved_goal.shape[-1]
+    for o in range(observation.shape[-1] - g + 1):
+        if torch.allclose(observation[:, o : o + g], achieved_goal):
+            return slice(o, o + g)
+    return None
+
+
 def update(optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> None:
     """One gradient step."""
     optimizer.zero_grad(set_to_none=True)
@@ -317,10 +326,11 @@ def main(argv: list[str] | None = None) -> dict:
     obs_dim = data["observation"].shape[-1]
     goal_dim = data["achieved_goal"].shape[-1]
     act_dim = data["action"].shape[-1]
-    # FetchReach: the achieved goal is the gripper position, observation[0:3] (phi of the paper).
-    goal_indices = slice(0, goal_dim)
-    if not torch.allclose(data["observation"][:, goal_indices], data["achieved_goal"]):
-        sys.exit("this recipe needs achieved_goal == observation[:goal_dim] (Fetch tasks)")
+    # phi of the paper: the achieved goal is a slice of the observation (FetchReach: the gripper
+    # position, observation[0:3]; FetchPush: the object position, observation[3:6]).
+    goal_indices = achieved_goal_slice(data["observation"], data["achieved_goal"])
+    if goal_indices is None:
+        sys.exit("this recipe needs achieved_goal to be a slice of the observation (Fetch tasks)")
     print(
         f"dataset: {data.shape[0]} transitions, {trajectories.shape[0]} episodes of "
         f"{episode_len} steps, obs {obs_dim}, goal {goal_dim}, action {act_dim}; "

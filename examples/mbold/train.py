@@ -48,6 +48,7 @@ from torchrl_goalplan.data import (
     FutureUniformGoals,
     GoalRelabelReplayBuffer,
     ProprioNeighborGoals,
+    RandomGoals,
     ThresholdSuccess,
     collect_dataset,
     load_lerobot_dataset,
@@ -119,6 +120,10 @@ class Config:
     # two inputs; measured: the same Q for goals 0-16 cm away, after 3k and 15k steps)
     distance_relative_goal: bool = True
     negative_fraction: float = 0.5  # fraction of proprio-neighbour negative goals per batch
+    # fraction of goals drawn uniformly from the whole dataset, taken out of the negatives'
+    # share (deviation from MBOLD, default 0: its goals are all within ~6 cm of the hand on
+    # reach, so the distance to farther goals is pure extrapolation, see docs/mbold.md)
+    random_goal_fraction: float = 0.0
     # --- predictor (ResidualStatePredictor + MultiStepPredictionLoss, Eq. 1) ---
     predictor_cells: tuple[int, ...] = (256, 256)  # hidden widths of the residual MLP
     predictor_batch_size: int = 64  # windows of horizon + 1 steps per update
@@ -177,6 +182,11 @@ class Config:
             )
         if not 0.0 <= self.negative_fraction <= 1.0:
             raise ValueError(f"negative_fraction must be in [0, 1], got {self.negative_fraction}")
+        if not 0.0 <= self.random_goal_fraction <= self.negative_fraction:
+            raise ValueError(
+                "random_goal_fraction must be in [0, negative_fraction], got "
+                f"{self.random_goal_fraction} (negative_fraction {self.negative_fraction})"
+            )
         if self.cem_horizon + 1 > self.episode_steps:
             raise ValueError(
                 f"cem_horizon + 1 = {self.cem_horizon + 1} windows do not fit in "
@@ -222,9 +232,14 @@ def load_or_collect(cfg: Config) -> TensorDict:
 def make_buffers(cfg: Config, data: TensorDict) -> tuple:
     """Goal-relabelling buffer for the distance, slice buffer for the predictor."""
     n = data.shape[0]
-    neg = cfg.negative_fraction
+    neg, rand = cfg.negative_fraction, cfg.random_goal_fraction
+    strategies = {FutureGeometricGoals(cfg.geometric_p): 1.0 - neg}
+    if neg - rand > 0:
+        strategies[ProprioNeighborGoals(1)] = neg - rand
+    if rand > 0:
+        strategies[RandomGoals()] = rand
     distance_rb = GoalRelabelReplayBuffer(
-        {FutureGeometricGoals(cfg.geometric_p): 1.0 - neg, ProprioNeighborGoals(1): neg},
+        strategies,
         success_fn=ThresholdSuccess.for_task(cfg.task)
         if cfg.train_success == "threshold"
         else ExactMatchSuccess(),
@@ -660,7 +675,7 @@ def plot_results(rows: list[dict], path: Path, title: str) -> None:
             [r["success_rate"] - r["ci95_low"] for r in rows],
             [r["ci95_high"] - r["success_rate"] for r in rows],
         ]
-    )
+    ).clip(min=0.0)  # rounding: the Wilson bound of 100% can sit 1e-16 below 1
     fig, ax = plt.subplots(figsize=(1.6 * len(rows) + 1.5, 3.2))
     ax.bar(names, 100 * rate, yerr=100 * err, capsize=4, color="tab:blue")
     ax.set_ylabel("success (%)")
@@ -763,6 +778,7 @@ def parse_args(argv: list[str] | None = None) -> Config:
     p.add_argument("--cem-bf16", dest="cem_bf16", action="store_true", default=None)
     p.add_argument("--train-success", choices=("exact", "threshold"))
     p.add_argument("--negative-fraction", type=float)
+    p.add_argument("--random-goal-fraction", type=float)
     p.add_argument("--no-relative-goal", dest="distance_relative_goal", action="store_false")
     p.set_defaults(distance_relative_goal=None)
     p.add_argument("--no-distance-input-norm", dest="distance_input_norm", action="store_false")

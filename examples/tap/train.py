@@ -92,7 +92,7 @@ class Config:
     quick: bool = False  # the --quick preset (applied before the other flags)
     # --- data (a LeRobot dataset; made by torchrl_goalplan.data.reward_tasks when missing)
     env_name: str = "Hopper-v5"  # gymnasium MuJoCo reward task
-    dataset_root: str = ""  # default: outputs/tap_<env>_mixed_s<data_seed>
+    dataset_root: str = ""  # default: outputs/tap_<env>_sac<steps>_random<episodes>_s<seed>
     data_seed: int = 0  # seed of the SAC run that makes the dataset
     sac_steps: int = 30_000  # env steps of the SAC run (its whole replay is kept)
     sac_init_random_steps: int = 5_000  # random warm-up steps of SAC
@@ -395,7 +395,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
     logger = CSVLogger(exp_name="logs", log_dir=str(run_dir))
 
     # ---------------------------------------------------------------- 1. dataset (LeRobot)
-    root = Path(cfg.dataset_root or f"outputs/tap_{cfg.env_name}_mixed_s{cfg.data_seed}")
+    default_root = (
+        f"outputs/tap_{cfg.env_name}_sac{cfg.sac_steps}_random{cfg.random_episodes}"
+        f"_s{cfg.data_seed}"
+    )
+    root = Path(cfg.dataset_root or default_root)
     if root.exists():
         sidecar = read_sidecar(root) or {}
         if sidecar.get("complete") is False:

@@ -127,13 +127,33 @@ class CausalSelfAttention(nn.Module):
         h = self.num_heads
         dh = e // h
         qkv = self.qkv(x).view(b, t, 3, h, dh).permute(2, 0, 3, 1, 4)  # (3, B G, H, t, dh)
+        # The attention itself runs in at least float32, also under autocast: its matrices are
+        # tiny, and reduced-precision batched matmuls of such shapes are ~8x slower on CPU.
+        qkv = qkv.to(torch.promote_types(qkv.dtype, torch.float32))
+        with torch.autocast(x.device.type, enabled=False):
+            y = self._cached_attention(qkv, past, group)
+        return self.resid_dropout(self.proj(y.to(x.dtype))), qkv[1:]
+
+    def _cached_attention(self, qkv: Tensor, past: Tensor | None, group: int) -> Tensor:
+        """``(3, B G, H, t, dh)`` new queries/keys/values -> ``(B G, t, E)`` attention output."""
+        _, b, h, t, dh = qkv.shape
+        e = h * dh
         q, k, v = qkv[0], qkv[1], qkv[2]
         scale = dh**-0.5
-        causal = torch.ones(t, t, dtype=torch.bool, device=x.device).tril()
-        att_new = (q @ k.transpose(-1, -2)).mul_(scale).masked_fill_(~causal, float("-inf"))
+        causal = torch.ones(t, t, dtype=torch.bool, device=qkv.device).tril()
+        # a few new tokens per row: broadcast products beat thousands of tiny batched matmuls
+        small = t <= 4
+        if small:
+            att_new = (q[..., :, None, :] * k[..., None, :, :]).sum(-1)  # (B G, H, t, t)
+        else:
+            att_new = q @ k.transpose(-1, -2)
+        att_new = att_new.mul_(scale).masked_fill_(~causal, float("-inf"))
+
+        def mix_new(att: Tensor) -> Tensor:  # (B G, H, t, t) weights -> (B G, H, t, dh)
+            return (att[..., None] * v[..., None, :, :]).sum(-2) if small else att @ v
+
         if past is None:
-            att = F.dropout(att_new.softmax(-1), self.attn_dropout, self.training)
-            y = att @ v  # (B G, H, t, dh)
+            y = mix_new(F.dropout(att_new.softmax(-1), self.attn_dropout, self.training))
         else:
             nb, p = past.shape[1], past.shape[3]
             past = past.to(q.dtype)
@@ -146,9 +166,8 @@ class CausalSelfAttention(nn.Module):
             ap = att[..., :p].reshape(nb, group, h, t, p).transpose(1, 2)
             y_past = ap.reshape(nb, h, group * t, p) @ past[1]  # (B, H, G t, dh)
             y_past = y_past.reshape(nb, h, group, t, dh).transpose(1, 2).reshape(b, h, t, dh)
-            y = y_past + att[..., p:] @ v
-        y = y.transpose(1, 2).reshape(b, t, e)
-        return self.resid_dropout(self.proj(y)), qkv[1:]
+            y = y_past + mix_new(att[..., p:])
+        return y.transpose(1, 2).reshape(b, t, e)
 
 
 class GPTBlock(nn.Module):

@@ -1,23 +1,28 @@
-"""MBOLD on Meta-World ``reach-v3`` from states: collect, train, plan, evaluate.
+r"""MBOLD on Meta-World ``reach-v3`` / ``push-v3`` from states: collect, train, plan, evaluate.
 
 One script, top to bottom (MBOLD: Tian et al., ICLR 2021, https://arxiv.org/abs/2012.15373):
 
 1. **data**: a random correlated-noise LeRobot dataset of 30-step episodes (collected once into
    ``dataset_root``; loaded when that folder exists);
 2. **training**: the CQL-TD3 dynamical distance (``GCDistanceLoss``; goals: 50% geometric
-   future states (p = 0.3), 50% proprio-neighbour negatives; reaching the goal is terminal,
-   success by the task's threshold) and the residual multi-step state predictor (Eq. 1), with
-   tqdm, a TorchRL ``CSVLogger`` in the run dir and checkpoints every ``checkpoint_every`` steps
-   (re-running with the same run dir resumes from the latest checkpoint);
-3. **evaluation** on fixed test goals (``generate_test_goals``, saved in the run dir and reused):
-   CEM + learned distance, CEM + end-effector MSE, and the TD3 actor alone, batched over
-   ``eval_envs`` envs; success rates with 95% Wilson intervals into ``results.md`` /
-   ``results.csv``.
+   future states (p = 0.3), 50% proprio-neighbour negatives; reaching the goal is terminal)
+   and the residual multi-step state predictor (Eq. 1); on request also the baselines' models
+   (temporal-distance regression, MBOLD C.2; goal-conditioned BC), with tqdm, a TorchRL
+   ``CSVLogger`` in the run dir and checkpoints every ``checkpoint_every`` steps (re-running
+   with the same run dir resumes from the latest checkpoint);
+3. **evaluation** on fixed test goals (``generate_test_goals``, saved in the run dir and reused;
+   for push only goals that zero actions do not reach): CEM + learned distance, CEM + state
+   MSE, the TD3 actor alone, Q-only random shooting (C.3), and optionally CEM + temporal
+   regression, GCBC and random actions, batched over ``eval_envs`` envs; success rates with 95%
+   Wilson intervals into ``results.md`` / ``results.csv``, a bar plot ``results.png`` and the
+   distance heatmap of MBOLD's figure 6 (``distance_heatmap.png``).
 
 Usage::
 
     MUJOCO_GL=egl HF_HUB_OFFLINE=1 python examples/mbold/train.py --quick
     MUJOCO_GL=egl HF_HUB_OFFLINE=1 python examples/mbold/train.py --run-dir outputs/mbold_full
+    MUJOCO_GL=egl HF_HUB_OFFLINE=1 python examples/mbold/train.py --task push-v3 \
+        --run-dir outputs/mbold_push --methods cem_distance cem_state_mse cem_temporal actor
 """
 
 from __future__ import annotations
@@ -58,6 +63,7 @@ from torchrl_goalplan.envs.test_goals import save_test_goals
 from torchrl_goalplan.modules import GCStateActor, GCStateQValue, make_gc_actor, make_gc_qvalue
 from torchrl_goalplan.modules.state_predictor import ResidualStatePredictor
 from torchrl_goalplan.objectives import GCDistanceLoss
+from torchrl_goalplan.objectives.gcsl import GCSLLoss
 from torchrl_goalplan.objectives.prediction import MultiStepPredictionLoss
 from torchrl_goalplan.objectives.temporal_distance import TemporalDistanceLoss
 from torchrl_goalplan.planners import CallableCost, GoalConditionedCEMPlanner, LastStateMSECost
@@ -70,7 +76,15 @@ from torchrl_goalplan.training import (
     wilson_interval,
 )
 
-METHODS = ("cem_distance", "cem_state_mse", "actor", "q_shooting", "cem_temporal", "random")
+METHODS = (
+    "cem_distance",
+    "cem_state_mse",
+    "actor",
+    "q_shooting",
+    "cem_temporal",
+    "gcbc",
+    "random",
+)
 DEFAULT_METHODS = ("cem_distance", "cem_state_mse", "actor", "q_shooting")
 # where the achieved goal sits in the Meta-World state (hand xyz for reach, the object otherwise)
 ACHIEVED = {"reach-v3": (0, 3), "push-v3": (4, 7), "drawer-open-v3": (4, 7)}
@@ -386,6 +400,20 @@ def make_models(cfg: Config, data: TensorDict) -> dict:
         optims["temporal"] = torch.optim.Adam(
             tloss.distance_network_params.values(True, True), lr=cfg.distance_lr
         )
+    if "gcbc" in cfg.methods:  # goal-conditioned BC on uniform future goals (GCSL relabelling)
+        net = GCStateActor(in_dim, goal_dim, act_dim, num_cells=cfg.distance_cells)
+        net = StandardizedInputs(
+            net,
+            data["observation"],
+            data["achieved_goal"],
+            relative=rel,
+            goal_slice=achieved_slice(cfg.task),
+        )
+        gcbc = GCSLLoss(make_gc_actor(net)).to(cfg.device)
+        out["gcbc_loss"] = gcbc
+        optims["gcbc"] = torch.optim.Adam(
+            gcbc.actor_network_params.values(True, True), lr=cfg.distance_lr
+        )
     return out
 
 
@@ -400,13 +428,13 @@ def train(cfg: Config, m: dict, distance_rb, predictor_rb, run_dir: Path, tempor
         state = torch.load(ckpt, map_location=cfg.device, weights_only=False)
         dist_loss.load_state_dict(state["distance_loss"])
         m["predictor"].load_state_dict(state["predictor"])
-        if "temporal_loss" in m:
-            if "temporal" not in state:
-                raise ValueError(
-                    f"{ckpt} has no temporal-regression model: evaluate cem_temporal only in a "
-                    "run dir trained with it"
-                )
-            m["temporal_loss"].load_state_dict(state["temporal"])
+        for name, key in (("temporal_loss", "temporal"), ("gcbc_loss", "gcbc")):
+            if name in m:
+                if key not in state:
+                    raise ValueError(
+                        f"{ckpt} has no {key} model: evaluate it only in a run dir trained with it"
+                    )
+                m[name].load_state_dict(state[key])
         for name, opt in optims.items():
             opt.load_state_dict(state["optims"][name])
         set_rng_state(state["rng"])
@@ -424,6 +452,7 @@ def train(cfg: Config, m: dict, distance_rb, predictor_rb, run_dir: Path, tempor
             "distance_loss": dist_loss.state_dict(),
             "predictor": m["predictor"].state_dict(),
             **({"temporal": m["temporal_loss"].state_dict()} if "temporal_loss" in m else {}),
+            **({"gcbc": m["gcbc_loss"].state_dict()} if "gcbc_loss" in m else {}),
             "optims": {k: o.state_dict() for k, o in optims.items()},
             "rng": rng_state(),
         }
@@ -454,11 +483,18 @@ def train(cfg: Config, m: dict, distance_rb, predictor_rb, run_dir: Path, tempor
         optims["predictor"].zero_grad()
         pout["loss_prediction"].backward()
         optims["predictor"].step()
-        if temporal_rb is not None:  # temporal-distance regression baseline (MBOLD C.2)
-            tout = m["temporal_loss"](temporal_rb.sample().to(cfg.device))
-            optims["temporal"].zero_grad()
-            tout["loss_distance"].backward()
-            optims["temporal"].step()
+        if temporal_rb is not None:  # uniform-future pairs: temporal regression and GCBC
+            pairs = temporal_rb.sample().to(cfg.device)
+            if "temporal_loss" in m:  # temporal-distance regression baseline (MBOLD C.2)
+                tout = m["temporal_loss"](pairs)
+                optims["temporal"].zero_grad()
+                tout["loss_distance"].backward()
+                optims["temporal"].step()
+            if "gcbc_loss" in m:  # goal-conditioned behaviour cloning
+                bout = m["gcbc_loss"](pairs)
+                optims["gcbc"].zero_grad()
+                bout["loss_actor"].backward()
+                optims["gcbc"].step()
         done = step + 1
         if done % cfg.log_every == 0 or done == cfg.steps:
             scalars = {
@@ -473,8 +509,10 @@ def train(cfg: Config, m: dict, distance_rb, predictor_rb, run_dir: Path, tempor
                 "prediction_error_first": pout["error_per_step"][0],
                 "prediction_error_last": pout["error_last"],
             }
-            if temporal_rb is not None:
+            if "temporal_loss" in m:
                 scalars["loss_temporal"] = tout["loss_distance"]
+            if "gcbc_loss" in m:
+                scalars["loss_gcbc"] = bout["loss_actor"]
             for k, v in scalars.items():
                 logger.log_scalar(k, float(v.detach()), step=done)
             logger.log_scalar("steps_per_second", (done - start) / (time.time() - t0), done)
@@ -490,12 +528,52 @@ def train(cfg: Config, m: dict, distance_rb, predictor_rb, run_dir: Path, tempor
 
 
 # ----------------------------------------------------------------------------- evaluation
+@torch.no_grad()
+def passive_final_distance(cfg: Config, goals: TensorDict) -> torch.Tensor:
+    """Final achieved-goal distance to each test goal when the arm does nothing (zero actions)."""
+    env = make_env(cfg.task, seed=cfg.seed, max_episode_steps=cfg.eval_steps, test_goals=goals)
+    zeros = torch.zeros(env.action_spec.shape)
+
+    def still(td):
+        td["action"] = zeros
+        return td
+
+    out = []
+    for _ in range(goals.shape[0]):  # resets cycle through the goals in order
+        td = env.reset()
+        ro = env.rollout(cfg.eval_steps, still, auto_reset=False, tensordict=td)
+        out.append((ro["next", "achieved_goal"][-1] - td["desired_goal"]).norm())
+    env.close()
+    return torch.stack(out)
+
+
 def test_goals_for(cfg: Config, run_dir: Path) -> TensorDict:
-    """Loads the run's test goals, generating and saving them on first use."""
-    path = run_dir / f"test_goals_{cfg.task}_n{cfg.num_goals}_seed{cfg.goal_seed}.pt"
+    """Loads the run's test goals, generating and saving them on first use.
+
+    Object tasks (push): the generator keeps rollouts whose object moved more than the
+    threshold, but after some resets the puck slides several cm on its own (measured: with zero
+    actions it reached 1 of 2 generated goals). Such goals test nothing, so for object tasks 3x
+    the goals are generated and only those that zero actions do *not* reach are kept (the
+    first ``num_goals``).
+    """
+    obj = achieved_slice(cfg.task).start != 0
+    suffix = "_active" if obj else ""
+    path = run_dir / f"test_goals_{cfg.task}_n{cfg.num_goals}_seed{cfg.goal_seed}{suffix}.pt"
     if path.exists():
         return load_test_goals(path, task=cfg.task)
-    goals = generate_test_goals(cfg.task, cfg.num_goals, seed=cfg.goal_seed)
+    if not obj:
+        goals = generate_test_goals(cfg.task, cfg.num_goals, seed=cfg.goal_seed)
+    else:
+        pool = generate_test_goals(cfg.task, 3 * cfg.num_goals, seed=cfg.goal_seed)
+        passive = passive_final_distance(cfg, pool)
+        keep = passive > get_task(cfg.task).success_threshold
+        print(
+            f"test goals: {int((~keep).sum())}/{pool.shape[0]} generated goals are reached with "
+            f"zero actions (the object slides after the reset) and were dropped"
+        )
+        goals = pool[keep][: cfg.num_goals]
+        if goals.shape[0] < cfg.num_goals:
+            print(f"only {goals.shape[0]} active test goals (asked for {cfg.num_goals})")
     save_test_goals(goals, path, task=cfg.task)
     return goals
 
@@ -528,9 +606,10 @@ class QShootingPolicy:
 def make_policy(cfg: Config, method: str, m: dict, env) -> object:
     """The controller of one evaluated method."""
     dist_loss = m["distance_loss"]
-    if method == "actor":
-        actor = dist_loss.actor_network
-        params = dist_loss.actor_network_params
+    if method in ("actor", "gcbc"):
+        src = dist_loss if method == "actor" else m["gcbc_loss"]
+        actor = src.actor_network
+        params = src.actor_network_params
 
         def policy(td):
             with params.to_module(actor):
@@ -588,8 +667,9 @@ def evaluate(cfg: Config, m: dict, goals: TensorDict) -> list[dict]:
     rounds = math.ceil(n_goals / n_envs)
     m["distance_loss"].eval()
     m["predictor"].eval()
-    if "temporal_loss" in m:
-        m["temporal_loss"].eval()
+    for name in ("temporal_loss", "gcbc_loss"):
+        if name in m:
+            m[name].eval()
     rows = []
     for method in cfg.methods:
         torch.manual_seed(cfg.seed)
@@ -804,7 +884,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     distance_rb, predictor_rb = make_buffers(cfg, data)
     models = make_models(cfg, data)
     t0 = time.time()
-    temporal_rb = make_temporal_buffer(cfg, data) if "temporal_loss" in models else None
+    need_pairs = "temporal_loss" in models or "gcbc_loss" in models
+    temporal_rb = make_temporal_buffer(cfg, data) if need_pairs else None
     train(cfg, models, distance_rb, predictor_rb, run_dir, temporal_rb)
     train_seconds = time.time() - t0
     goals = test_goals_for(cfg, run_dir)

@@ -114,3 +114,23 @@ def test_config_validation(script):
         script.parse_config(["--methods", "TAP,CEM"])
     cfg = script.parse_config(["--quick", "--beam-width", "8"])
     assert cfg.beam_width == 8 and cfg.vqvae_steps == script.QUICK["vqvae_steps"]
+
+
+def test_aggregate_over_seeds(tmp_path):
+    spec = importlib.util.spec_from_file_location("tap_aggregate", SCRIPT.with_name("aggregate.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    runs = []
+    for i, (tap, bc) in enumerate([(10.0, 5.0), (20.0, 7.0)]):
+        run = tmp_path / f"s{i}"
+        run.mkdir()
+        with open(run / "results.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=["method", "return_mean"])
+            w.writeheader()
+            w.writerows(
+                [{"method": "TAP", "return_mean": tap}, {"method": "BC", "return_mean": bc}]
+            )
+        runs.append(run)
+    table = module.main([*map(str, runs), "--out", str(tmp_path / "agg.md")])
+    assert "| TAP | 2 | 15.0 |" in table and "| BC | 2 | 6.0 |" in table
+    assert (tmp_path / "agg.md").read_text() == table

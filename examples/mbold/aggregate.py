@@ -46,6 +46,7 @@ def aggregate(run_dirs: list[Path]) -> list[dict]:
         lo, hi = wilson_interval(succ, n)
         rates = [float(p["success_rate"]) for p in per]
         mean, mlo, mhi = mean_confidence_interval(rates)
+        mlo, mhi = max(0.0, mlo), min(1.0, mhi)  # a rate: clip the normal interval to [0, 1]
         out.append(
             {
                 "method": m,

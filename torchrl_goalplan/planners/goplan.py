@@ -214,9 +214,9 @@ class FunctionEnsemble(nn.Module):
 class _EnsemblePredict(nn.Module):
     """``ensemble.predict(s, a, ensemble.mode)`` on tensors, without a TensorDict per call.
 
-    Used for ensembles such as :class:`~torchrl_goalplan.modules.dynamics_ensemble.
-    DynamicsEnsemble` that expose ``predict(observation, action, mode)`` and a ``mode``
-    attribute (``"grouped"`` evaluates each row with one member only).
+    Used for ensembles that expose ``predict(observation, action, mode)``, ``predict_all`` and
+    a ``mode`` attribute, such as the package's ``DynamicsEnsemble`` (``mode="grouped"``
+    evaluates each row with one member only).
     """
 
     def __init__(self, ensemble: TensorDictModuleBase) -> None:

@@ -4,8 +4,6 @@ Everything public is re-exported here, flat (``from torchrl_goalplan.data import
 """
 
 from torchrl_goalplan.data.collect import CollectionResult, collect_dataset
-
-# --- goal samplers (torchrl_goalplan.data.goals, written by the lead): add exports here ---
 from torchrl_goalplan.data.goal_strategies import (
     EpisodeBounds,
     EpisodeGoals,
@@ -36,8 +34,15 @@ from torchrl_goalplan.data.policies import (
     UniformRandomPolicy,
     make_policy,
 )
-
-# --- end goal samplers ---
+from torchrl_goalplan.data.reward_tasks import (
+    MixedDatasetResult,
+    SACConfig,
+    collect_random_episodes,
+    make_mixed_reward_dataset,
+    make_reward_env,
+    make_sac_actor,
+    train_sac,
+)
 
 __all__ = [
     "EpisodeBounds",
@@ -68,4 +73,11 @@ __all__ = [
     "make_replay_buffer",
     "normalize_key_map",
     "read_sidecar",
+    "MixedDatasetResult",
+    "SACConfig",
+    "collect_random_episodes",
+    "make_mixed_reward_dataset",
+    "make_reward_env",
+    "make_sac_actor",
+    "train_sac",
 ]

@@ -13,6 +13,7 @@ from torchrl_goalplan.modules.cgan import (
     CGANGeneratorNet,
 )
 from torchrl_goalplan.modules.dynamics_ensemble import DynamicsEnsemble, EnsembleLinear, EnsembleMLP
+from torchrl_goalplan.modules.gc_actor import GCActor, GCActorNet, GCGaussianActor
 from torchrl_goalplan.modules.gc_networks import (
     GCConvEncoder,
     GCImageActor,
@@ -42,7 +43,10 @@ __all__ = [
     "DynamicsEnsemble",
     "EnsembleLinear",
     "EnsembleMLP",
+    "GCActor",
+    "GCActorNet",
     "GCConvEncoder",
+    "GCGaussianActor",
     "GCImageActor",
     "GCImageQValue",
     "GCStateActor",

@@ -9,6 +9,7 @@ from torchrl_goalplan.objectives.awcgan import (
 )
 from torchrl_goalplan.objectives.dynamics import DynamicsEnsembleLoss
 from torchrl_goalplan.objectives.gc_distance import GCDistanceLoss, qvalue_to_distance
+from torchrl_goalplan.objectives.gcsl import GCSLLoss, WGCSLLoss
 from torchrl_goalplan.objectives.goal_value import GoalValueLoss
 from torchrl_goalplan.objectives.latent_prior import LatentPriorLoss
 from torchrl_goalplan.objectives.prediction import MultiStepPredictionLoss
@@ -22,6 +23,8 @@ __all__ = [
     "AdvantageWeightedCGANLoss",
     "DynamicsEnsembleLoss",
     "GCDistanceLoss",
+    "GCSLLoss",
+    "WGCSLLoss",
     "GoalValueLoss",
     "LatentPriorLoss",
     "MultiStepPredictionLoss",

@@ -24,6 +24,7 @@ from torchrl_goalplan.modules.gc_networks import (
     make_gc_qvalue,
 )
 from torchrl_goalplan.modules.goal_value import GoalValue, GoalValueNet, Standardize
+from torchrl_goalplan.modules.image_predictor import ConvActionConditionedPredictor
 from torchrl_goalplan.modules.latent_prior import LatentPrior
 from torchrl_goalplan.modules.state_predictor import ResidualStatePredictor
 from torchrl_goalplan.modules.trajectory_vqvae import (
@@ -33,6 +34,7 @@ from torchrl_goalplan.modules.trajectory_vqvae import (
     VectorQuantizerEMA,
     init_gpt_weights,
 )
+from torchrl_goalplan.modules.vae import ConvVAE, StateVAE, VAELatentDistance
 
 __all__ = [
     "CGANDiscriminator",
@@ -40,6 +42,8 @@ __all__ = [
     "CGANGenerator",
     "CGANGeneratorNet",
     "CausalSelfAttention",
+    "ConvActionConditionedPredictor",
+    "ConvVAE",
     "DynamicsEnsemble",
     "EnsembleLinear",
     "EnsembleMLP",
@@ -57,7 +61,9 @@ __all__ = [
     "LatentPrior",
     "ResidualStatePredictor",
     "Standardize",
+    "StateVAE",
     "TrajectoryVQVAE",
+    "VAELatentDistance",
     "VectorQuantizerEMA",
     "init_gpt_weights",
     "make_gc_actor",

@@ -13,6 +13,8 @@ from torchrl_goalplan.objectives.gcsl import GCSLLoss, WGCSLLoss
 from torchrl_goalplan.objectives.goal_value import GoalValueLoss
 from torchrl_goalplan.objectives.latent_prior import LatentPriorLoss
 from torchrl_goalplan.objectives.prediction import MultiStepPredictionLoss
+from torchrl_goalplan.objectives.temporal_distance import TemporalDistanceLoss
+from torchrl_goalplan.objectives.vae import VAELoss
 from torchrl_goalplan.objectives.vqvae import (
     TrajectoryVQVAELoss,
     codebook_statistics,
@@ -28,7 +30,9 @@ __all__ = [
     "GoalValueLoss",
     "LatentPriorLoss",
     "MultiStepPredictionLoss",
+    "TemporalDistanceLoss",
     "TrajectoryVQVAELoss",
+    "VAELoss",
     "codebook_statistics",
     "compute_returns_to_go",
     "exponential_advantage_weight",

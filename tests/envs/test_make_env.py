@@ -180,7 +180,23 @@ def test_metaworld_push_random_policy_moves_object():
             obs, *_ = env.step(a.astype(np.float32))
         moved.append(np.linalg.norm(obs["achieved_goal"] - start))
     frac = float(np.mean(np.array(moved) > 0.02))
-    assert frac >= 0.15, frac  # 37% measured over 100 episodes (docs/envs.md)
+    # 15% measured over 100 episodes, 10% over these 20 (docs/envs.md); 0% with the default reset
+    assert frac >= 0.05, frac
+
+
+def test_metaworld_push_reset_puck_rests_clear_of_the_gripper():
+    # Regression: the puck used to be placed into the fingers in ~1/3 of resets, and the contact
+    # solver then pushed it 1-7 cm under zero actions (so zero actions "reached" test goals).
+    env = make_goal_env(get_task("push-v3"), seed=0)
+    drifts = []
+    for _ in range(20):
+        obs, _ = env.reset()
+        assert not env._puck_touches_robot()
+        start = obs["achieved_goal"].copy()
+        for _ in range(10):
+            obs, *_ = env.step(np.zeros(4, dtype=np.float32))
+        drifts.append(np.linalg.norm(obs["achieved_goal"] - start))
+    assert max(drifts) < 0.02, drifts  # before the fix: 4-7 cm in 3 of 20 resets
 
 
 def test_metaworld_episode_length_configurable():

@@ -457,13 +457,22 @@ class MetaWorldGoalEnv(GoalEnvAdapter):
         self.env.reset(seed=seed)
         name = self.spec_.name
         if name == "push-v3":
-            obj_z = float(u.data.qpos[11])
+            # the puck's resting height from the task's own config (the height read after
+            # ``env.reset`` is off when Meta-World's default puck spot collided with the hand)
+            obj_z = float(u.init_config["obj_init_pos"][2])
+            # Resample until the puck is far enough from the hand in xy *and* touches no robot
+            # geom: a puck placed into the fingers is pushed away by the contact solver on the
+            # first steps, so zero actions would "reach" goals (measured: ~1/3 of resets with
+            # the xy check alone moved the puck 0.5-7 cm under zero actions).
             for _ in range(100):
                 xy = hand[:2] + rng.uniform(-cfg.obj_offset, cfg.obj_offset, size=2)
                 xy = np.clip(xy, cfg.obj_low, cfg.obj_high)
-                if np.linalg.norm(xy - hand[:2]) >= cfg.obj_min_dist:
+                if np.linalg.norm(xy - hand[:2]) < cfg.obj_min_dist:
+                    continue
+                u._set_obj_xyz(np.array([xy[0], xy[1], obj_z]))
+                mujoco.mj_forward(u.model, u.data)
+                if not self._puck_touches_robot():
                     break
-            u._set_obj_xyz(np.array([xy[0], xy[1], obj_z]))
             u.obj_init_pos = np.array([xy[0], xy[1], obj_z])
             goal = rng.uniform(cfg.goal_low, cfg.goal_high)
             goal[2] = u.get_body_com("obj")[2]
@@ -480,6 +489,18 @@ class MetaWorldGoalEnv(GoalEnvAdapter):
         curr = u._get_curr_obs_combined_no_goal()
         u._prev_obs = curr.copy()
         self._last_obs = np.concatenate([curr, curr, self._goal])
+
+    def _puck_touches_robot(self) -> bool:
+        """Whether any current contact pairs the puck with a body other than the table."""
+        m, d = self.model, self.data
+        obj = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "obj")
+        passive = {0, obj, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "tablelink")}
+        for i in range(d.ncon):
+            b1 = int(m.geom_bodyid[d.contact[i].geom1])
+            b2 = int(m.geom_bodyid[d.contact[i].geom2])
+            if obj in (b1, b2) and not {b1, b2} <= passive:
+                return True
+        return False
 
     def _set_drawer(self, qpos: float) -> None:
         u = self.env.unwrapped

@@ -156,6 +156,9 @@ class Config:
     # --- evaluation ---
     num_goals: int = 100  # fixed test goals (MBOLD: 100)
     goal_seed: int = 1234  # seed of generate_test_goals
+    # steps of the random rollouts that make test goals (None: the task's episode length; object
+    # tasks use 60: since the push reset fix, 30 random steps almost never move the puck 5 cm)
+    test_goal_horizon: int | None = None
     eval_envs: int = 10  # envs stepped together (SerialEnv)
     eval_steps: int = 30  # steps per test episode (MBOLD: the 30-step episodes)
     methods: tuple[str, ...] = DEFAULT_METHODS  # subset of METHODS to evaluate
@@ -562,9 +565,13 @@ def test_goals_for(cfg: Config, run_dir: Path) -> TensorDict:
     if path.exists():
         return load_test_goals(path, task=cfg.task)
     if not obj:
-        goals = generate_test_goals(cfg.task, cfg.num_goals, seed=cfg.goal_seed)
+        goals = generate_test_goals(
+            cfg.task, cfg.num_goals, seed=cfg.goal_seed, horizon=cfg.test_goal_horizon
+        )
     else:
-        pool = generate_test_goals(cfg.task, 3 * cfg.num_goals, seed=cfg.goal_seed)
+        pool = generate_test_goals(
+            cfg.task, 3 * cfg.num_goals, seed=cfg.goal_seed, horizon=cfg.test_goal_horizon or 60
+        )
         passive = passive_final_distance(cfg, pool)
         keep = passive > get_task(cfg.task).success_threshold
         print(
@@ -850,6 +857,7 @@ def parse_args(argv: list[str] | None = None) -> Config:
     p.add_argument("--episodes", type=int, dest="num_episodes", help="episodes to collect")
     p.add_argument("--goals", type=int, dest="num_goals", help="test goals")
     p.add_argument("--goal-seed", type=int)
+    p.add_argument("--test-goal-horizon", type=int, help="steps of the goal-making rollouts")
     p.add_argument("--eval-envs", type=int)
     p.add_argument("--checkpoint-every", type=int)
     p.add_argument("--cem-candidates", type=int)

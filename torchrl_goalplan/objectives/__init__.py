@@ -10,7 +10,7 @@ from torchrl_goalplan.objectives.awcgan import (
 from torchrl_goalplan.objectives.dynamics import DynamicsEnsembleLoss
 from torchrl_goalplan.objectives.gc_distance import GCDistanceLoss, qvalue_to_distance
 from torchrl_goalplan.objectives.gcsl import GCSLLoss, WGCSLLoss
-from torchrl_goalplan.objectives.goal_value import GoalValueLoss
+from torchrl_goalplan.objectives.goal_value import GoalValueLoss, one_step_goal_advantage
 from torchrl_goalplan.objectives.latent_prior import LatentPriorLoss
 from torchrl_goalplan.objectives.prediction import MultiStepPredictionLoss
 from torchrl_goalplan.objectives.temporal_distance import TemporalDistanceLoss
@@ -36,5 +36,6 @@ __all__ = [
     "codebook_statistics",
     "compute_returns_to_go",
     "exponential_advantage_weight",
+    "one_step_goal_advantage",
     "qvalue_to_distance",
 ]

@@ -32,6 +32,8 @@ from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.objectives.common import LossModule
 
+from torchrl_goalplan.objectives.goal_value import one_step_goal_advantage
+
 __all__ = ["AdvantageWeightedCGANLoss", "exponential_advantage_weight"]
 
 
@@ -236,20 +238,16 @@ class AdvantageWeightedCGANLoss(LossModule):
             raise KeyError(
                 f"no value network and no {self.tensor_keys.advantage!r} key in the batch."
             )
-        with (
-            torch.no_grad(),
-            self.value_network_params.to_module(self.value_network, preserve_module_state=False),
-        ):
-            v_keys = self.value_network.in_keys
-            value = self.value_network(tensordict.select(*v_keys, strict=False).copy()).get(
-                self.tensor_keys.value
+        with self.value_network_params.to_module(self.value_network, preserve_module_state=False):
+            return one_step_goal_advantage(
+                self.value_network,
+                tensordict,
+                goal_key=self.tensor_keys.desired_goal,
+                value_key=self.tensor_keys.value,
+                reward_key=self.tensor_keys.reward,
+                gamma=self.gamma,
+                stop_bootstrap_on_success=self.stop_bootstrap_on_success,
             )
-            next_td = tensordict["next"].select(*v_keys, strict=False).copy()
-            next_td.set(self.tensor_keys.desired_goal, tensordict[self.tensor_keys.desired_goal])
-            next_value = self.value_network(next_td).get(self.tensor_keys.value)
-            reward = tensordict[self.tensor_keys.reward].to(value.dtype).reshape(value.shape)
-            not_done = 1.0 - reward if self.stop_bootstrap_on_success else 1.0
-            return reward + not_done * self.gamma * next_value - value
 
     def weight(self, advantage: Tensor) -> Tensor:
         """``clamp(exp(beta * A + c), 0, M)`` with this loss's coefficients."""

@@ -40,6 +40,9 @@ from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.objectives.common import LossModule
 
+from torchrl_goalplan.objectives.awcgan import exponential_advantage_weight
+from torchrl_goalplan.objectives.goal_value import one_step_goal_advantage
+
 __all__ = ["GCSLLoss", "WGCSLLoss"]
 
 
@@ -253,20 +256,16 @@ class GCSLLoss(LossModule):
                 f"no value network and no {self.tensor_keys.advantage!r} key in the batch: the "
                 "advantage weight and the best-advantage filter need one of them."
             )
-        with (
-            torch.no_grad(),
-            self.value_network_params.to_module(self.value_network, preserve_module_state=False),
-        ):
-            v_keys = self.value_network.in_keys
-            value = self.value_network(tensordict.select(*v_keys, strict=False).copy()).get(
-                self.tensor_keys.value
+        with self.value_network_params.to_module(self.value_network, preserve_module_state=False):
+            return one_step_goal_advantage(
+                self.value_network,
+                tensordict,
+                goal_key=self.goal_key,
+                value_key=self.tensor_keys.value,
+                reward_key=self.tensor_keys.reward,
+                gamma=self.gamma,
+                stop_bootstrap_on_success=self.stop_bootstrap_on_success,
             )
-            next_td = tensordict["next"].select(*v_keys, strict=False).copy()
-            next_td.set(self.goal_key, tensordict[self.goal_key])
-            next_value = self.value_network(next_td).get(self.tensor_keys.value)
-            reward = tensordict[self.tensor_keys.reward].to(value.dtype).reshape(value.shape)
-            not_done = 1.0 - reward if self.stop_bootstrap_on_success else 1.0
-            return reward + not_done * self.gamma * next_value - value
 
     def _filter_threshold(self, advantage: Tensor) -> Tensor:
         """Pushes the batch's advantages into the queue (training mode) and returns ``c``."""
@@ -309,7 +308,7 @@ class GCSLLoss(LossModule):
             adv = self.advantage(tensordict).to(w.dtype).reshape(w.shape)
             out["advantage"] = adv.mean()
             if self.advantage_weighting:
-                w = w * torch.exp(self.beta * adv).clamp(0.0, self.max_weight)
+                w = w * exponential_advantage_weight(adv, self.beta, self.max_weight)
             if self.best_advantage_filter:
                 threshold = self._filter_threshold(adv)
                 keep = adv >= threshold

@@ -26,7 +26,64 @@ from torch import Tensor
 from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import _reduce, distance_loss
 
-__all__ = ["GoalValueLoss"]
+__all__ = ["GoalValueLoss", "one_step_goal_advantage"]
+
+
+def one_step_goal_advantage(
+    value_network: TensorDictModule,
+    tensordict: TensorDictBase,
+    *,
+    goal_key: NestedKey,
+    value_key: NestedKey,
+    reward_key: NestedKey,
+    gamma: float,
+    stop_bootstrap_on_success: bool = True,
+) -> Tensor:
+    """One-step advantage ``A = r + (1 - r) gamma V(s', g) - V(s, g)`` without gradients.
+
+    ``V`` is read at the root of ``tensordict`` and at its ``"next"`` sub-tensordict, with the
+    transition's goal copied from the root into the next state's input (the goal does not change
+    along a transition). The caller puts the parameters it wants into ``value_network`` (for a
+    :class:`~torchrl.objectives.LossModule`, inside ``params.to_module(network)``). Used by the
+    advantage weights of the AW-CGAN loss (GOPlan Eq. 7) and of WGCSL.
+
+    Args:
+        value_network: ``V(s, g)``, a TensorDictModule writing ``value_key``.
+        tensordict: a batch with the value's inputs, ``("next", ...)`` inputs and ``reward_key``.
+
+    Keyword Args:
+        goal_key: the goal's key.
+        value_key: the value network's output key.
+        reward_key: the 0/1 reward key (usually ``("next", "reward")``).
+        gamma: discount.
+        stop_bootstrap_on_success: ``(1 - r)`` in front of the bootstrap (the original GOPlan
+            code); ``False`` gives ``r + gamma V(s', g) - V(s, g)``.
+
+    Returns:
+        ``A`` with the value's shape (usually ``(*B, 1)``), detached.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_goalplan.modules.goal_value import GoalValue
+        >>> v = GoalValue(3, 2, num_cells=(8,))
+        >>> nxt = {"observation": torch.randn(4, 3), "reward": torch.ones(4, 1)}
+        >>> td = TensorDict({"observation": torch.randn(4, 3), "desired_goal": torch.randn(4, 2),
+        ...                  "next": nxt}, [4])
+        >>> a = one_step_goal_advantage(v, td, goal_key="desired_goal", value_key="state_value",
+        ...                             reward_key=("next", "reward"), gamma=0.98)
+        >>> torch.allclose(a, 1 - v(td.clone())["state_value"].detach())  # r = 1: no bootstrap
+        True
+    """
+    with torch.no_grad():
+        v_keys = value_network.in_keys
+        value = value_network(tensordict.select(*v_keys, strict=False).copy()).get(value_key)
+        next_td = tensordict["next"].select(*v_keys, strict=False).copy()
+        next_td.set(goal_key, tensordict[goal_key])
+        next_value = value_network(next_td).get(value_key)
+        reward = tensordict[reward_key].to(value.dtype).reshape(value.shape)
+        not_done = 1.0 - reward if stop_bootstrap_on_success else 1.0
+        return reward + not_done * gamma * next_value - value
 
 
 class GoalValueLoss(LossModule):

@@ -21,7 +21,7 @@ from torch import Tensor, nn
 from torch.distributions import Independent, Normal
 from torchrl.modules import MLP
 
-from torchrl_goalplan.modules.goal_value import Standardize
+from torchrl_goalplan.modules.goal_value import GoalNormalizationMixin, Standardize
 
 __all__ = ["GCActorNet", "GCActor", "GCGaussianActor"]
 
@@ -79,7 +79,7 @@ class GCActorNet(nn.Module):
         return torch.tanh(self.mlp(x))
 
 
-class GCActor(TensorDictModule):
+class GCActor(GoalNormalizationMixin, TensorDictModule):
     """:class:`GCActorNet` as a TensorDictModule (reads ``s`` and ``g``, writes the action).
 
     Args:
@@ -124,28 +124,8 @@ class GCActor(TensorDictModule):
         in_keys = [observation_key, goal_key] if goal_dim else [observation_key]
         super().__init__(net, in_keys=in_keys, out_keys=[out_key])
 
-    def fit_normalization(
-        self,
-        observation: Tensor,
-        goal: Tensor | None = None,
-        *,
-        observation_noise: float = 0.05,
-        goal_noise: float = 0.05,
-    ) -> None:
-        """Fits the input standardisation on dataset observations (and goals).
 
-        Args:
-            observation: dataset observations ``(..., obs_dim)``.
-            goal: dataset goals ``(..., goal_dim)`` (ignored by a goal-free actor).
-            observation_noise: scale floor, see :meth:`Standardize.fit` (0.05 as GOPlan's code).
-            goal_noise: scale floor for the goals.
-        """
-        self.module.observation_norm.fit(observation, observation_noise)
-        if self.module.goal_dim and goal is not None:
-            self.module.goal_norm.fit(goal, goal_noise)
-
-
-class GCGaussianActor(TensorDictModule):
+class GCGaussianActor(GoalNormalizationMixin, TensorDictModule):
     """Goal-conditioned Gaussian policy ``a ~ N(mu(s, g), diag(sigma(s, g)^2))``.
 
     The network (:class:`GCActorNet` without its tanh, ``2 A`` outputs) gives ``mu =
@@ -211,8 +191,6 @@ class GCGaussianActor(TensorDictModule):
         """``Independent(Normal(mu, sigma), 1)`` at the tensordict's observation (and goal)."""
         loc, scale = self.module.loc_scale(*(tensordict.get(k) for k in self.in_keys))
         return Independent(Normal(loc, scale), 1)
-
-    fit_normalization = GCActor.fit_normalization
 
 
 class _GaussianNet(nn.Module):

@@ -127,13 +127,15 @@ class GoalNormalizationMixin:
     """``fit_normalization`` for TensorDict modules whose network standardises ``(s, g)``.
 
     The wrapped ``module`` must hold ``observation_norm`` and ``goal_norm``
-    (:class:`Standardize`), as :class:`GoalValueNet` and the CGAN networks do.
+    (:class:`Standardize`), as :class:`GoalValueNet`, the CGAN networks and the
+    :mod:`~torchrl_goalplan.modules.gc_actor` actors do. A network with ``goal_dim == 0`` (a
+    goal-free behaviour-cloning actor) fits the observation statistics only.
     """
 
     def fit_normalization(
         self,
         observation: Tensor,
-        goal: Tensor,
+        goal: Tensor | None = None,
         *,
         observation_noise: float = 0.05,
         goal_noise: float = 0.05,
@@ -142,12 +144,16 @@ class GoalNormalizationMixin:
 
         Args:
             observation: dataset observations ``(..., obs_dim)``.
-            goal: dataset goals ``(..., goal_dim)``.
+            goal: dataset goals ``(..., goal_dim)``; may be omitted only by goal-free networks.
             observation_noise: scale floor, see :meth:`Standardize.fit` (original code: 0.05).
             goal_noise: scale floor for the goals (original code: 0.05).
         """
+        goal_free = getattr(self.module, "goal_dim", None) == 0
+        if goal is None and not goal_free:
+            raise ValueError("this network is goal-conditioned: pass the dataset goals too.")
         self.module.observation_norm.fit(observation, observation_noise)
-        self.module.goal_norm.fit(goal, goal_noise)
+        if not goal_free:
+            self.module.goal_norm.fit(goal, goal_noise)
 
 
 class GoalValue(GoalNormalizationMixin, TensorDictModule):

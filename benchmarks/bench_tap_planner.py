@@ -3,8 +3,10 @@
 Models at the original code's sizes (4 layers, 4 heads, embedding 128, K = 512 codes of
 dimension 512, latent step 3, 24-step chunks), Hopper's dimensions (11-d states, 3-d actions),
 random weights (the speed does not depend on them). Planning at the original setting: beam 64,
-expansion 4, horizon 15 steps = 5 codes. Variants are interleaved in one run and the best of
-``--repeats`` is kept (timings on a shared machine are fragile)::
+expansion 4, horizon 15 steps = 5 codes. Variants: the uncached search (re-decodes prefixes, as
+the original code), the cached search in float32, under bfloat16 autocast, and on bfloat16 copies
+of the models (weights stored in bfloat16: no casts per call). Variants are interleaved in one
+run and the best of ``--repeats`` is kept (timings on a shared machine are fragile)::
 
     OMP_NUM_THREADS=1 python benchmarks/bench_tap_planner.py --threads 1
 
@@ -15,6 +17,7 @@ cost of 16 envs relative to one env.
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import time
 
@@ -35,6 +38,7 @@ def main() -> None:
     parser.add_argument("--skip-old-above", type=int, default=16, help="old variant up to N envs")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)  # as the trainers: denormal floats are ~100x slower on CPU
     torch.manual_seed(0)
     obs_dim, act_dim = 11, 3
     vqvae = TrajectoryVQVAE(obs_dim, act_dim).eval()
@@ -48,6 +52,14 @@ def main() -> None:
         name: LatentBeamPlanner(vqvae, prior, horizon=15, beam_width=64, expansion=4, **kw)
         for name, kw in variants.items()
     }
+    # bfloat16 copies of the models: no per-call weight casts, AMX matmuls where the CPU has them
+    planners["cached bf16 weights"] = LatentBeamPlanner(
+        copy.deepcopy(vqvae).to(torch.bfloat16),
+        copy.deepcopy(prior).to(torch.bfloat16),
+        horizon=15,
+        beam_width=64,
+        expansion=4,
+    )
     best: dict[tuple[str, int], float] = {}
     for n_env in args.envs:
         obs = torch.randn(n_env, obs_dim)
@@ -75,10 +87,12 @@ def main() -> None:
             print(f"| {name} | {n_env} | {dt:.4f} | {1.0 / dt:.1f} | {rel:.1f}x |")
     for n_env in args.envs:
         if ("old (uncached)", n_env) in best:
+            old = best["old (uncached)", n_env]
             print(
-                f"speed-up cached fp32 / bf16 vs old at {n_env} envs: "
-                f"{best['old (uncached)', n_env] / best['cached fp32', n_env]:.1f}x / "
-                f"{best['old (uncached)', n_env] / best['cached bf16', n_env]:.1f}x"
+                f"speed-up vs old at {n_env} envs: "
+                f"cached fp32 {old / best['cached fp32', n_env]:.1f}x, "
+                f"bf16 autocast {old / best['cached bf16', n_env]:.1f}x, "
+                f"bf16 weights {old / best['cached bf16 weights', n_env]:.1f}x"
             )
 
 

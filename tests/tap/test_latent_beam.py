@@ -1,3 +1,4 @@
+import copy
 import itertools
 import math
 
@@ -428,3 +429,30 @@ def test_cached_shooting_and_bf16_autocast():
     with pytest.raises(ValueError, match="use_cache"):
         decoder, toy_prior = ood_problem()
         LatentBeamPlanner(decoder, toy_prior, horizon=2, use_cache=True)
+
+
+@pytest.mark.parametrize("use_cache", [True, False])
+def test_bf16_weight_models_plan_in_full_precision(use_cache):
+    """Models cast to bfloat16 (the fast CPU setting): float32 outputs, the fp32 models' values."""
+    vqvae, prior = small_real_models()
+    fast_vq = copy.deepcopy(vqvae).to(torch.bfloat16)
+    fast_prior = copy.deepcopy(prior).to(torch.bfloat16)
+    states = torch.randn(3, 3)
+    lp, _ = fast_prior.next_log_prob_step(None, states)
+    assert lp.dtype == torch.float32  # normalised in float32: the likelihood term is x500
+    torch.testing.assert_close(lp.exp().sum(-1), torch.ones(3))
+    assert fast_prior.next_log_prob(torch.zeros(3, 0, dtype=torch.long), states).dtype == (
+        torch.float32
+    )
+    planner = LatentBeamPlanner(
+        fast_vq, fast_prior, horizon=6, beam_width=4, expansion=2, use_cache=use_cache
+    )
+    out = planner.plan(states)
+    for key in ("action", "reward", "return_to_go", "observation"):
+        assert out["trajectory"][key].dtype == torch.float32
+    assert out["objective"].dtype == torch.float32 and out["log_prob"].dtype == torch.float32
+    exact = vqvae.decode_indices(out["codes"], states)  # the fp32 models on the chosen codes
+    torch.testing.assert_close(out["trajectory"]["action"], exact["action"], rtol=0.1, atol=0.3)
+    torch.testing.assert_close(
+        out["log_prob"], prior.log_prob(out["codes"], states), rtol=0.05, atol=0.3
+    )

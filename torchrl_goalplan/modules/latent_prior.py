@@ -111,7 +111,8 @@ class LatentPrior(nn.Module):
         Returns:
             ``(M, K)`` normalised log-probabilities of ``z_{t+1}``.
         """
-        return F.log_softmax(self(codes, state)[:, -1], dim=-1)
+        logits = self(codes, state)[:, -1]
+        return F.log_softmax(logits.to(torch.promote_types(logits.dtype, torch.float32)), dim=-1)
 
     def next_log_prob_step(
         self, last_code: Tensor | None, state: Tensor, cache: Tensor | None = None
@@ -156,7 +157,10 @@ class LatentPrior(nn.Module):
         for i, block in enumerate(self.blocks):
             x, kv = block.forward_cached(x, None if cache is None else cache[i])
             new_kv.append(kv)
-        logits = self.head(self.ln_f(x[:, 0])).to(self.pos_emb.dtype)
+        logits = self.head(self.ln_f(x[:, 0]))
+        # normalise in at least float32 (also for bfloat16 weights): the planner weighs these
+        # log-probabilities by 500, far above bfloat16's resolution
+        logits = logits.to(torch.promote_types(self.pos_emb.dtype, torch.float32))
         new_cache = torch.stack(new_kv)  # (layers, 2, M, H, 1, E / H)
         if cache is not None:
             new_cache = torch.cat([cache.to(new_cache.dtype), new_cache], dim=4)

@@ -56,6 +56,16 @@ def init_gpt_weights(module: nn.Module) -> None:
         nn.init.zeros_(module.bias)
 
 
+def _softmax(x: Tensor) -> Tensor:
+    """Softmax over the last dimension, in place on ``x`` (rows need one finite entry).
+
+    Written out because ATen's CPU softmax is ~10x slower than these three element-wise ops
+    on the short rows (a few to ~30 keys) of incremental decoding.
+    """
+    x = x.sub_(x.amax(-1, keepdim=True)).exp_()
+    return x.div_(x.sum(-1, keepdim=True))
+
+
 class CausalSelfAttention(nn.Module):
     """Multi-head self-attention with a causal mask (token ``t`` attends to ``<= t`` only).
 
@@ -126,48 +136,53 @@ class CausalSelfAttention(nn.Module):
         b, t, e = x.shape
         h = self.num_heads
         dh = e // h
-        qkv = self.qkv(x).view(b, t, 3, h, dh).permute(2, 0, 3, 1, 4)  # (3, B G, H, t, dh)
+        if b % group:
+            raise ValueError(f"{b} rows are not a multiple of group={group}")
+        raw = self.qkv(x)  # (B G, t, 3E); the rows of a beam's continuations are adjacent
         # The attention itself runs in at least float32, also under autocast: its matrices are
         # tiny, and reduced-precision batched matmuls of such shapes are ~8x slower on CPU.
-        qkv = qkv.to(torch.promote_types(qkv.dtype, torch.float32))
+        raw = raw.to(torch.promote_types(raw.dtype, torch.float32))
         with torch.autocast(x.device.type, enabled=False):
-            y = self._cached_attention(qkv, past, group)
-        return self.resid_dropout(self.proj(y.to(x.dtype))), qkv[1:]
+            y = self._cached_attention(raw, past, group)
+        kv = raw.view(b, t, 3, h, dh).permute(2, 0, 3, 1, 4)[1:]  # (2, B G, H, t, dh)
+        return self.resid_dropout(self.proj(y.to(x.dtype))), kv
 
-    def _cached_attention(self, qkv: Tensor, past: Tensor | None, group: int) -> Tensor:
-        """``(3, B G, H, t, dh)`` new queries/keys/values -> ``(B G, t, E)`` attention output."""
-        _, b, h, t, dh = qkv.shape
-        e = h * dh
-        q, k, v = qkv[0], qkv[1], qkv[2]
-        scale = dh**-0.5
-        causal = torch.ones(t, t, dtype=torch.bool, device=qkv.device).tril()
-        # a few new tokens per row: broadcast products beat thousands of tiny batched matmuls
-        small = t <= 4
-        if small:
-            att_new = (q[..., :, None, :] * k[..., None, :, :]).sum(-1)  # (B G, H, t, t)
-        else:
-            att_new = q @ k.transpose(-1, -2)
-        att_new = att_new.mul_(scale).masked_fill_(~causal, float("-inf"))
+    def _cached_attention(self, raw: Tensor, past: Tensor | None, group: int) -> Tensor:
+        """``(B G, t, 3E)`` new queries/keys/values -> ``(B G, t, E)`` attention output.
 
-        def mix_new(att: Tensor) -> Tensor:  # (B G, H, t, t) weights -> (B G, H, t, dh)
-            return (att[..., None] * v[..., None, :, :]).sum(-2) if small else att @ v
-
+        With a cache, the ``G t`` new tokens of a beam's ``G`` continuations are treated as one
+        sequence after the beam's ``P`` cached tokens, under a block mask (a new token sees the
+        cache and the earlier new tokens of its own continuation only): two batched matmuls
+        per beam and head instead of many small products.
+        """
+        b, t, e3 = raw.shape
+        h = self.num_heads
+        e = e3 // 3
+        dh = e // h
+        p_drop = self.attn_dropout if self.training else 0.0
         if past is None:
-            y = mix_new(F.dropout(att_new.softmax(-1), self.attn_dropout, self.training))
-        else:
-            nb, p = past.shape[1], past.shape[3]
-            past = past.to(q.dtype)
-            # (B, H, G t, dh): the queries of a beam's continuations against its cached keys
-            qg = q.reshape(nb, group, h, t, dh).transpose(1, 2).reshape(nb, h, group * t, dh)
-            att_past = (qg @ past[0].transpose(-1, -2)).mul_(scale)  # (B, H, G t, P)
-            att_past = att_past.reshape(nb, h, group, t, p).transpose(1, 2).reshape(b, h, t, p)
-            att = torch.cat([att_past, att_new], dim=-1).softmax(-1)  # (B G, H, t, P + t)
-            att = F.dropout(att, self.attn_dropout, self.training)
-            ap = att[..., :p].reshape(nb, group, h, t, p).transpose(1, 2)
-            y_past = ap.reshape(nb, h, group * t, p) @ past[1]  # (B, H, G t, dh)
-            y_past = y_past.reshape(nb, h, group, t, dh).transpose(1, 2).reshape(b, h, t, dh)
-            y = y_past + mix_new(att[..., p:])
-        return y.transpose(1, 2).reshape(b, t, e)
+            q, k, v = raw.view(b, t, 3, h, dh).permute(2, 0, 3, 1, 4)  # (B G, H, t, dh) each
+            y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=p_drop)
+            return y.transpose(1, 2).reshape(b, t, e)
+        nb, p = past.shape[1], past.shape[3]
+        n = group * t
+        q, k, v = raw.view(nb, n, 3, h, dh).permute(2, 0, 3, 1, 4)  # (B, H, G t, dh) each
+        past = past.to(q.dtype)
+        keys = torch.cat([past[0], k], dim=2).reshape(nb * h, p + n, dh)
+        values = torch.cat([past[1], v], dim=2).reshape(nb * h, p + n, dh)
+        idx = torch.arange(n, device=raw.device)
+        own = (idx[:, None] // t == idx[None] // t) & (idx[None] <= idx[:, None])  # (G t, G t)
+        bias = torch.zeros(n, p + n, dtype=q.dtype, device=raw.device)
+        bias[:, p:].masked_fill_(~own, float("-inf"))
+        att = torch.baddbmm(
+            bias.expand(nb * h, n, p + n),
+            q.reshape(nb * h, n, dh),
+            keys.transpose(1, 2),
+            alpha=dh**-0.5,
+        )
+        att = F.dropout(_softmax(att), p_drop, self.training)
+        y = torch.bmm(att, values)  # (B H, G t, dh)
+        return y.view(nb, h, group, t, dh).permute(0, 2, 3, 1, 4).reshape(b, t, e)
 
 
 class GPTBlock(nn.Module):

@@ -169,6 +169,10 @@ class LatentBeamPlanner(TensorDictModuleBase):
             (e.g. ``torch.bfloat16``, fast on CPUs with AMX/AVX512-BF16); scores, likelihoods
             and decoded tokens stay in full precision. ``None`` (default): no autocast. A
             speed option not in the original code: low-precision decoding perturbs scores.
+            Faster still on CPUs with AMX: give the planner bfloat16 copies of the models
+            (``copy.deepcopy(vqvae).to(torch.bfloat16)``, the same for the prior), which skips
+            the casts of every weight at every call; tokens, scores and log-probabilities are
+            returned in float32 all the same (``benchmarks/bench_tap_planner.py``).
 
     Examples:
         >>> from torchrl_goalplan.modules.latent_prior import LatentPrior

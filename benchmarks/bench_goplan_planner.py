@@ -19,7 +19,8 @@ GFLOP/s both reach. Two ensemble evaluations:
 a :class:`~torchrl_goalplan.modules.cgan.CGANGenerator` (512x512, batch norm, eval mode) and a
 :class:`~torchrl_goalplan.modules.dynamics_ensemble.DynamicsEnsemble` (5 x 256x256) with
 ``mode="grouped"`` (:meth:`predict_grouped`) or ``mode="sample"`` (every member, then gather);
-their raw rate is the stand-ins' ``grouped`` / ``gather`` one (float32 only).
+their raw rate is the stand-ins' ``grouped`` / ``gather`` one. In the ``bfloat16`` rows the
+library modules stay float32 and the planner runs them under its ``autocast_dtype`` option.
 
 ``bfloat16`` stores the two networks' weights in bfloat16 (inputs cast at their entry, outputs
 cast back): the planner's states, rewards and weights stay float32.
@@ -179,12 +180,12 @@ def main():
         for mode in args.modes:
             raw_mode = RAW_MODE.get(mode, mode)
             ens = Ensemble(mode=raw_mode, dtype=getattr(torch, dtype)).eval()
-            plan_policy, plan_ens = policy, ens
+            plan_policy, plan_ens, autocast = policy, ens, None
             if mode.startswith("lib-"):
-                if dtype != "float32":
-                    continue
+                # the package's float32 modules; "bfloat16" = the planner's autocast option
                 plan_policy = CGANGenerator(OBS, GOAL, ACT, noise_dim=NOISE).eval()
                 plan_ens = DynamicsEnsemble(OBS, ACT, mode=mode[4:]).eval()
+                autocast = None if dtype == "float32" else getattr(torch, dtype)
             planner = GOPlanPlanner(
                 plan_policy,
                 plan_ens,
@@ -194,6 +195,7 @@ def main():
                 horizon=k,
                 kappa=2.0,
                 action_spec=Bounded(-1.0, 1.0, shape=(ACT,)),
+                autocast_dtype=autocast,
             )
             for b in args.envs:
                 obs, goal = torch.randn(b, OBS), torch.randn(b, GOAL)

@@ -202,6 +202,29 @@ def test_ensemble_dynamics_and_gaussian_point_mass():
     assert bool((action > 0).all())
 
 
+def test_bf16_autocast_keeps_states_and_output_in_float32():
+    """autocast_dtype=bfloat16 with the package's modules: float32 results, the same plan."""
+    from torchrl_goalplan.modules.cgan import CGANGenerator
+    from torchrl_goalplan.modules.dynamics_ensemble import DynamicsEnsemble
+
+    torch.manual_seed(0)
+    policy = CGANGenerator(4, 2, 2, noise_dim=4, num_cells=(16, 16)).eval()
+    ens = DynamicsEnsemble(4, 2, num_members=3, num_cells=(16, 16), mode="grouped").eval()
+    kw = dict(action_spec=Bounded(-1.0, 1.0, shape=(2,)), num_candidates=6, num_copies=3, horizon=4)
+    reward = AchievedGoalThresholdReward(goal_indices=slice(0, 2), threshold=0.5)
+    exact = GOPlanPlanner(policy, ens, reward, **kw)
+    fast = GOPlanPlanner(policy, ens, reward, autocast_dtype=torch.bfloat16, **kw)
+    obs, goal = torch.randn(5, 4), torch.randn(5, 2)
+    torch.manual_seed(1)
+    cand_e, ret_e = exact.score_candidates(obs, goal)
+    torch.manual_seed(1)
+    cand_f, ret_f = fast.score_candidates(obs, goal)
+    assert cand_f.dtype == torch.float32 and ret_f.dtype == torch.float32
+    torch.testing.assert_close(cand_f, cand_e, atol=0.05, rtol=0.05)  # bfloat16 resolution
+    action = fast.plan(obs, goal)
+    assert action.dtype == torch.float32 and bool((action.abs() <= 1).all())
+
+
 # ---------------------------------------------------------------- env.rollout
 
 

@@ -333,6 +333,12 @@ class GOPlanPlanner(TensorDictModuleBase):
         observation_key: key of the observation.
         goal_key: key of the goal.
         action_key: key written with the action.
+        autocast_dtype: run the policy and the dynamics under :func:`torch.autocast` with this
+            dtype (e.g. ``torch.bfloat16``: ~2x faster on CPUs with AMX, see
+            ``benchmarks/bench_goplan_planner.py``); their outputs are cast back, so states,
+            rewards, returns and weights stay in the observation's dtype. ``None`` (default):
+            full precision. A speed option not in the paper: it perturbs the predictions at the
+            level of bfloat16's resolution (~0.4%).
 
     Examples:
         >>> import torch
@@ -366,6 +372,7 @@ class GOPlanPlanner(TensorDictModuleBase):
         observation_key: NestedKey = "observation",
         goal_key: NestedKey = "desired_goal",
         action_key: NestedKey = "action",
+        autocast_dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
         for name, value in (("num_candidates", num_candidates), ("num_copies", num_copies)):
@@ -394,6 +401,15 @@ class GOPlanPlanner(TensorDictModuleBase):
         self.action_key = action_key
         self.in_keys = [observation_key, goal_key]
         self.out_keys = [action_key]
+        self.autocast_dtype = autocast_dtype
+
+    def _autocast(self, device: torch.device) -> torch.autocast:
+        # one context around a whole rollout: autocast caches the casts of the weights
+        return torch.autocast(
+            device.type,
+            dtype=self.autocast_dtype or torch.bfloat16,
+            enabled=self.autocast_dtype is not None,
+        )
 
     def _clip(self, action: Tensor) -> Tensor:
         if self.action_low is None:
@@ -411,13 +427,17 @@ class GOPlanPlanner(TensorDictModuleBase):
             ``(candidates, returns)``: ``(B, C, A)`` clipped candidate first actions and their
             ``(B, C)`` returns ``R(a^c)``, averaged over the ``H`` copies.
         """
-        b, d = observation.shape
-        c, h = self.num_candidates, self.num_copies
+        with self._autocast(observation.device):
+            return self._score_candidates(observation, goal)
+
+    def _score_candidates(self, observation: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
+        b, c, h = observation.shape[0], self.num_candidates, self.num_copies
+        dtype = observation.dtype  # network outputs are cast back to it (autocast)
         # (B*C, .): candidate c of env b at row b*C + c
         obs_c = observation.repeat_interleave(c, dim=0)
         goal_c = goal.repeat_interleave(c, dim=0)
-        cand = self._clip(self.policy(obs_c, goal_c))  # (B*C, A)
-        first = self.dynamics(obs_c, cand)  # (B*C, D): s_{t+1}^c
+        cand = self._clip(self.policy(obs_c, goal_c).to(dtype))  # (B*C, A)
+        first = self.dynamics(obs_c, cand).to(dtype)  # (B*C, D): s_{t+1}^c
         ret_first = self.reward(first, goal_c).reshape(b, c)  # r(s_{t+1}^c)
         # (B*C*H, .): copy j of candidate c of env b at row (b*C + c)*H + j
         s = first.repeat_interleave(h, dim=0)
@@ -425,8 +445,8 @@ class GOPlanPlanner(TensorDictModuleBase):
         ret = torch.zeros(b * c * h, dtype=first.dtype, device=first.device)
         weight = 1.0
         for _ in range(self.horizon):
-            a = self._clip(self.policy(s, g))
-            s = self.dynamics(s, a)
+            a = self._clip(self.policy(s, g).to(dtype))
+            s = self.dynamics(s, a).to(dtype)
             weight = weight * self.discount
             ret = ret + weight * self.reward(s, g).reshape(-1)
         returns = ret_first + ret.reshape(b, c, h).mean(-1)  # (B, C)

@@ -123,7 +123,10 @@ class CGANGeneratorNet(nn.Module):
         shape = (*shape, self.noise_dim)
         if self.deterministic:
             return like.new_zeros(shape)
-        return torch.randn(shape, generator=generator, device=like.device, dtype=like.dtype)
+        # drawn in at least float32 (bfloat16 normal sampling is ~10x slower on CPU, and
+        # under autocast ``like`` is bfloat16)
+        dtype = torch.promote_types(like.dtype, torch.float32)
+        return torch.randn(shape, generator=generator, device=like.device, dtype=dtype)
 
     def forward(
         self,

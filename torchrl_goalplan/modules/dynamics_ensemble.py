@@ -88,7 +88,12 @@ class EnsembleLinear(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         """``(M, in)`` (shared by the members) or ``(N, M, in)`` -> ``(N, M, out)``."""
-        return torch.matmul(x, self.weight) + self.bias.unsqueeze(-2)
+        if x.dim() == 2:
+            x = x.expand(self.num_members, *x.shape)
+        if x.dim() != 3:
+            raise ValueError(f"expected (M, in) or (N, M, in) inputs, got shape {tuple(x.shape)}")
+        # one fused op (under autocast the bias is cast with the product: no dtype ping-pong)
+        return torch.baddbmm(self.bias.unsqueeze(-2), x, self.weight)
 
 
 class EnsembleMLP(nn.Module):

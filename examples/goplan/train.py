@@ -133,11 +133,19 @@ class Config:
     target_update_every: int = 2  # steps between target updates
     beta: float = 60.0  # advantage temperature, w = clamp(exp(beta * A), 0, M)
     max_weight: float = 10.0  # clip M of the advantage weight
+    # "none": Eq. 7 (fake term unweighted); "mean": the original code (fake term times the batch
+    # mean of w, so real and fake terms stay balanced whatever the scale of the weights).
+    fake_weighting: str = "none"
     # --- finetuning (paper: 40 rounds x (1000 intra + 1000 inter reanalyses, 1000 steps))
     finetune_rounds: int = 10  # reanalysis + finetuning rounds
     num_intra: int = 200  # intra-trajectory reanalyses per round
     num_inter: int = 200  # inter-trajectory reanalyses per round
     finetune_steps: int = 500  # gradient steps on the reanalysis buffer per round
+    # Fraction of each finetuning batch drawn from the relabelled dataset instead of the
+    # reanalysis buffer (0: the paper / code, reanalysis buffer only). A deviation: the reanalysis
+    # trajectories stop when the goal is reached, so without dataset transitions the policy never
+    # sees a state already at its goal during finetuning (see docs/goplan_example.md).
+    finetune_data_fraction: float = 0.0
     reanalysis_actor: str = "planner"  # "planner" (paper) or "policy" (the policy alone, cheaper)
     reanalysis: str = "both"  # which reanalysis runs: "both" (paper), "intra" or "inter"
     reanalysis_capacity: int = 2_000_000  # reanalysis buffer size (paper: 2M)
@@ -153,6 +161,9 @@ class Config:
     eval_envs: int = 5  # envs evaluated together (SerialEnv)
     eval_deterministic: bool = True  # CGAN policies act with z = 0 (the original code)
     curve: bool = True  # evaluate the finetuned policy after every round (learning curve)
+    # "" (run everything) or a stage after which to checkpoint and exit ("pretrain" or "bc"):
+    # copies of the run dir can then resume with different finetuning flags on the same prior.
+    stop_after: str = ""
     quick: bool = False  # the --quick preset (set before the other flags apply)
 
     def __post_init__(self) -> None:
@@ -161,6 +172,14 @@ class Config:
             raise ValueError(f"policy must be correlated_noise, uniform or scripted: {self.policy}")
         if self.reanalysis not in ("both", "intra", "inter"):
             raise ValueError(f"reanalysis must be both, intra or inter: {self.reanalysis}")
+        if self.stop_after not in ("", "pretrain", "bc"):
+            raise ValueError(f"stop_after must be '', pretrain or bc: {self.stop_after}")
+        if self.fake_weighting not in ("none", "mean"):
+            raise ValueError(f"fake_weighting must be none or mean: {self.fake_weighting}")
+        if not 0.0 <= self.finetune_data_fraction < 1.0:
+            raise ValueError(
+                f"finetune_data_fraction must be in [0, 1): {self.finetune_data_fraction}"
+            )
         if self.reanalysis_actor not in ("planner", "policy"):
             raise ValueError(f"reanalysis_actor must be planner or policy: {self.reanalysis_actor}")
         for name in ("num_episodes", "batch_size", "eval_envs", "num_test_goals", "episode_steps"):
@@ -287,6 +306,12 @@ def main(argv: list[str] | None = None) -> dict:
         changed = {k: (saved[k], v) for k, v in dataclasses.asdict(cfg).items() if saved[k] != v}
         if changed:
             print(f"warning: config differs from the checkpoint's: {changed}")
+            # e.g. a copy of a `--stop-after bc` run resumed with other finetuning flags
+            config_text = json.dumps(dataclasses.asdict(cfg), indent=2)
+            atomic_write_text(config_text, run_dir / "config.json")
+            change = {"stage": ckpt["stage"], "step": ckpt["step"], **changed}
+            with open(run_dir / "config_changes.jsonl", "a") as f:
+                f.write(json.dumps(change) + "\n")
     elif run_dir.exists() and any(p.name not in OWN_FILES for p in run_dir.iterdir()):
         sys.exit(f"{run_dir} holds files but no checkpoint of this script; choose a new --run-dir")
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -365,12 +390,14 @@ def main(argv: list[str] | None = None) -> dict:
 
     value_loss = GoalValueLoss(value, gamma=cfg.gamma)
     target_updater = SoftUpdate(value_loss, tau=cfg.tau)
-    prior_loss = AdvantageWeightedCGANLoss(
-        generator, discriminator, value, beta=cfg.beta, max_weight=cfg.max_weight, gamma=cfg.gamma
+    gan_kwargs = dict(
+        beta=cfg.beta,
+        max_weight=cfg.max_weight,
+        gamma=cfg.gamma,
+        fake_weighting=cfg.fake_weighting,
     )
-    finetune_loss = AdvantageWeightedCGANLoss(
-        finetuned, discriminator, value, beta=cfg.beta, max_weight=cfg.max_weight, gamma=cfg.gamma
-    )
+    prior_loss = AdvantageWeightedCGANLoss(generator, discriminator, value, **gan_kwargs)
+    finetune_loss = AdvantageWeightedCGANLoss(finetuned, discriminator, value, **gan_kwargs)
     dynamics_loss = DynamicsEnsembleLoss(dynamics)
     gcsl_loss = GCSLLoss(gcsl_actor)  # GCSL (= GCBC offline): relabelled regression
     wgcsl_loss = WGCSLLoss(wgcsl_actor, value, gamma=cfg.gamma, beta=cfg.wgcsl_beta)
@@ -405,6 +432,14 @@ def main(argv: list[str] | None = None) -> dict:
             reanalysis_buffer.extend(ckpt["reanalysis"])
         set_rng_state(ckpt["rng"])
         state = {k: ckpt[k] for k in ("stage", "step", "results", "timings", "curve")}
+        rounds_done = ckpt["config"]["finetune_rounds"]
+        if state["stage"] in ("eval", "done") and cfg.finetune_rounds > rounds_done:
+            # More rounds than the finished run: continue finetuning, then evaluate again.
+            print(
+                f"extending finetuning from {rounds_done} to {cfg.finetune_rounds} rounds; "
+                "the evaluation stage runs again"
+            )
+            state.update(stage="finetune", step=rounds_done, results={})
 
     def save(stage: str, step: int) -> None:
         """Checkpoint everything; ``stage``/``step`` say where to resume."""
@@ -473,6 +508,9 @@ def main(argv: list[str] | None = None) -> dict:
             time.perf_counter() - t0
         )
         save("bc", 0)
+    if cfg.stop_after == "pretrain":
+        print(f"stop_after pretrain: checkpoint in {ckpt_path}")
+        return {}
 
     # ---------------------------------------------------------------- 2b. GCSL and WGCSL
     if not stage_done("bc"):
@@ -498,6 +536,9 @@ def main(argv: list[str] | None = None) -> dict:
                 save("bc", step + 1)
         bar.close()
         save("finetune", 0)
+    if cfg.stop_after == "bc":
+        print(f"stop_after bc: checkpoint in {ckpt_path}")
+        return {}
 
     # ---------------------------------------------------------------- test goals, evaluation
     probe_env = make_env(cfg.env_name)
@@ -548,6 +589,23 @@ def main(argv: list[str] | None = None) -> dict:
             kappa=cfg.kappa,
         )
 
+    # Keys shared by the reanalysis buffer's and the relabelled dataset's transitions.
+    mix_keys = [
+        "observation", "achieved_goal", "action", "desired_goal", ("next", "observation"),
+        ("next", "achieved_goal"), ("next", "reward"), ("next", "success"),
+    ]  # fmt: skip
+    n_data = round(cfg.batch_size * cfg.finetune_data_fraction)
+
+    def finetune_batch():
+        """A reanalysis batch (no relabelling, authors' her_prob = 0), optionally mixed."""
+        if n_data == 0:
+            return reanalysis_buffer.sample()
+        re = reanalysis_buffer.sample(batch_size=cfg.batch_size - n_data).select(*mix_keys)
+        ds = rb.sample(batch_size=n_data).select(*mix_keys)
+        ds["next", "success"] = ds["next", "success"].to(re["next", "success"].dtype)
+        ds["next", "reward"] = ds["next", "reward"].to(re["next", "reward"].dtype)
+        return torch.cat([re, ds], 0)
+
     if not stage_done("finetune"):
         start = state["step"] if state["stage"] == "finetune" else 0  # rounds done
         planner = make_planner(finetuned)  # proposals from the policy being finetuned
@@ -578,7 +636,7 @@ def main(argv: list[str] | None = None) -> dict:
                 logger.log_scalar(f"reanalysis/{k}", float(v), step=rnd)
             finetuned.train()
             for step in range(cfg.finetune_steps):
-                batch = reanalysis_buffer.sample()  # no relabelling (authors' her_prob = 0)
+                batch = finetune_batch()
                 val_out = value_loss(batch)
                 update(optimizers["value"], val_out["loss_value"])
                 loss_d, info_d = finetune_loss.discriminator_loss(batch)

@@ -59,6 +59,7 @@ from torchrl_goalplan.data import (
     load_lerobot_dataset,
 )
 from torchrl_goalplan.envs import generate_test_goals, get_task, load_test_goals, make_env
+from torchrl_goalplan.envs.adapters import default_metaworld_reset_config
 from torchrl_goalplan.envs.test_goals import save_test_goals
 from torchrl_goalplan.modules import GCStateActor, GCStateQValue, make_gc_actor, make_gc_qvalue
 from torchrl_goalplan.modules.state_predictor import ResidualStatePredictor
@@ -111,6 +112,16 @@ class Config:
     num_episodes: int = 2000  # episodes collected if the dataset does not exist (MBOLD: 10,000)
     episode_steps: int = 30  # episode length (MBOLD: 30)
     collect_envs: int = 1  # envs stepped together while collecting
+    # per-action-dim std of the collection policy's correlated noise, also used by the random
+    # rollouts that make the test goals when set. None: CorrelatedNoisePolicy's default, 0.6 on
+    # every dim, for the data (the test-goal generator then keeps its own default, MBOLD's
+    # (0.6, 0.6, 0.3, 0.3) of table 4)
+    noise_std: tuple[float, ...] | None = None
+    # Meta-World reset overrides for collection, test goals and evaluation (None: the env
+    # factory's MetaWorldResetConfig): the hand's initial height (m) and, for push, the box
+    # +-reset_obj_offset (m) around the hand's initial xy in which the puck is reset
+    reset_hand_z: float | None = None
+    reset_obj_offset: float | None = None
     # --- distance (GCDistanceLoss, MBOLD appendix A.1) ---
     distance_cells: tuple[int, ...] = (256, 256)  # hidden widths of critic and actor (MLPs)
     distance_batch_size: int = 64  # transitions per update (MBOLD: 64)
@@ -204,6 +215,21 @@ class Config:
                 "random_goal_fraction must be in [0, negative_fraction], got "
                 f"{self.random_goal_fraction} (negative_fraction {self.negative_fraction})"
             )
+        if self.noise_std is not None and (
+            len(self.noise_std) not in (1, get_task(self.task).action_dim)
+            or min(self.noise_std) < 0
+        ):
+            raise ValueError(
+                f"noise_std needs 1 or {get_task(self.task).action_dim} non-negative values, "
+                f"got {self.noise_std}"
+            )
+        overrides = self.reset_hand_z is not None or self.reset_obj_offset is not None
+        if overrides and get_task(self.task).family != "metaworld":
+            raise ValueError(
+                f"reset_hand_z / reset_obj_offset apply to Meta-World tasks, not {self.task}"
+            )
+        if self.reset_obj_offset is not None and self.reset_obj_offset <= 0:
+            raise ValueError(f"reset_obj_offset must be > 0, got {self.reset_obj_offset}")
         if self.cem_horizon + 1 > self.episode_steps:
             raise ValueError(
                 f"cem_horizon + 1 = {self.cem_horizon + 1} windows do not fit in "
@@ -214,6 +240,25 @@ class Config:
     def dataset_path(self) -> Path:
         """Dataset folder."""
         return Path(self.dataset_root) if self.dataset_root else Path(self.run_dir) / "dataset"
+
+    @property
+    def env_kwargs(self) -> dict:
+        """Reset parameters passed to ``make_env`` / ``generate_test_goals`` (empty: defaults)."""
+        kwargs: dict = {}
+        if self.reset_hand_z is not None:
+            base = default_metaworld_reset_config(self.task)
+            kwargs["hand_low"] = (*base.hand_low[:2], self.reset_hand_z)
+            kwargs["hand_high"] = (*base.hand_high[:2], self.reset_hand_z)
+        if self.reset_obj_offset is not None:
+            kwargs["obj_offset"] = self.reset_obj_offset
+        return kwargs
+
+    @property
+    def policy_std(self) -> float | tuple[float, ...] | None:
+        """``std`` of the correlated-noise policy (None: the policy's default)."""
+        if self.noise_std is None:
+            return None
+        return self.noise_std[0] if len(self.noise_std) == 1 else tuple(self.noise_std)
 
 
 QUICK = {  # ~3-5 min on 2 CPU cores
@@ -239,6 +284,8 @@ def load_or_collect(cfg: Config) -> TensorDict:
             episode_steps=cfg.episode_steps,
             num_envs=cfg.collect_envs,
             seed=cfg.seed,
+            policy_kwargs={"std": cfg.policy_std},
+            env_kwargs=cfg.env_kwargs,
         )
     data = load_lerobot_dataset(root)
     n_eps = int(data["episode"].unique().numel())
@@ -534,7 +581,13 @@ def train(cfg: Config, m: dict, distance_rb, predictor_rb, run_dir: Path, tempor
 @torch.no_grad()
 def passive_final_distance(cfg: Config, goals: TensorDict) -> torch.Tensor:
     """Final achieved-goal distance to each test goal when the arm does nothing (zero actions)."""
-    env = make_env(cfg.task, seed=cfg.seed, max_episode_steps=cfg.eval_steps, test_goals=goals)
+    env = make_env(
+        cfg.task,
+        seed=cfg.seed,
+        max_episode_steps=cfg.eval_steps,
+        test_goals=goals,
+        **cfg.env_kwargs,
+    )
     zeros = torch.zeros(env.action_spec.shape)
 
     def still(td):
@@ -564,13 +617,27 @@ def test_goals_for(cfg: Config, run_dir: Path) -> TensorDict:
     path = run_dir / f"test_goals_{cfg.task}_n{cfg.num_goals}_seed{cfg.goal_seed}{suffix}.pt"
     if path.exists():
         return load_test_goals(path, task=cfg.task)
+    goal_std = None
+    if cfg.noise_std is not None:  # the same random policy as the data (MBOLD: held-out rollouts)
+        act_dim = get_task(cfg.task).action_dim
+        goal_std = tuple(cfg.noise_std) * (act_dim if len(cfg.noise_std) == 1 else 1)
     if not obj:
         goals = generate_test_goals(
-            cfg.task, cfg.num_goals, seed=cfg.goal_seed, horizon=cfg.test_goal_horizon
+            cfg.task,
+            cfg.num_goals,
+            seed=cfg.goal_seed,
+            horizon=cfg.test_goal_horizon,
+            noise_std=goal_std,
+            **cfg.env_kwargs,
         )
     else:
         pool = generate_test_goals(
-            cfg.task, 3 * cfg.num_goals, seed=cfg.goal_seed, horizon=cfg.test_goal_horizon or 60
+            cfg.task,
+            3 * cfg.num_goals,
+            seed=cfg.goal_seed,
+            horizon=cfg.test_goal_horizon or 60,
+            noise_std=goal_std,
+            **cfg.env_kwargs,
         )
         passive = passive_final_distance(cfg, pool)
         keep = passive > get_task(cfg.task).success_threshold
@@ -691,6 +758,7 @@ def evaluate(cfg: Config, m: dict, goals: TensorDict) -> list[dict]:
                     test_goals=goals,
                     test_goal_offset=i,
                     test_goal_stride=n_envs,
+                    **cfg.env_kwargs,
                 )
                 for i in range(n_envs)
             ],
@@ -858,6 +926,16 @@ def parse_args(argv: list[str] | None = None) -> Config:
     p.add_argument("--goals", type=int, dest="num_goals", help="test goals")
     p.add_argument("--goal-seed", type=int)
     p.add_argument("--test-goal-horizon", type=int, help="steps of the goal-making rollouts")
+    p.add_argument("--episode-steps", type=int, help="steps of the collected episodes")
+    p.add_argument("--eval-steps", type=int, help="steps per test episode")
+    p.add_argument(
+        "--noise-std",
+        type=float,
+        nargs="+",
+        help="collection noise std (1 or action-dim values; also used for the test goals)",
+    )
+    p.add_argument("--reset-hand-z", type=float, help="Meta-World: initial hand height (m)")
+    p.add_argument("--reset-obj-offset", type=float, help="push: puck within +-this of the hand")
     p.add_argument("--eval-envs", type=int)
     p.add_argument("--checkpoint-every", type=int)
     p.add_argument("--cem-candidates", type=int)

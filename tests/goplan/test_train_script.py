@@ -120,3 +120,64 @@ def test_train_script_refuses_foreign_run_dir(tmp_path):
     assert out.returncode != 0
     assert "no checkpoint of this script" in out.stderr
     assert (run_dir / "notes.txt").read_text() == "a user file"
+
+
+def test_train_script_stop_after_bc_then_resume_a_copy_with_other_finetuning(tmp_path):
+    """``--stop-after bc`` leaves a checkpoint before finetuning; a copy resumed with a mixed
+    finetuning batch (``--finetune-data-fraction``) and the code's fake weighting finishes and
+    records the changed flags."""
+    import shutil
+
+    run_dir = tmp_path / "run"
+    first = _run(run_dir, "--stop-after", "bc", "--finetune-rounds", "1")
+    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+    assert "stop_after bc" in first.stdout
+    ckpt = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=False)
+    assert (ckpt["stage"], ckpt["step"], ckpt["results"]) == ("finetune", 0, {})
+    assert not (run_dir / "results.md").exists()
+
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)
+    flags = ["--finetune-rounds", "1", "--finetune-data-fraction", "0.5"]
+    second = _run(copy, *flags, "--fake-weighting", "mean")
+    assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-3000:]
+    assert "stage pretrain: done (checkpoint), skipping" in second.stdout
+    assert "stage bc: done (checkpoint), skipping" in second.stdout
+    assert "| GOPlan |" in (copy / "results.md").read_text()
+    changes = (copy / "config_changes.jsonl").read_text()
+    assert "finetune_data_fraction" in changes and "stop_after" in changes
+    assert '"finetune_data_fraction": 0.5' in (copy / "config.json").read_text()
+    # the source run dir is untouched
+    assert not (run_dir / "results.md").exists()
+
+    # more rounds than the finished run: finetuning continues at round 1, then a new evaluation
+    third = _run(copy, "--finetune-rounds", "2", *flags[2:], "--fake-weighting", "mean")
+    assert third.returncode == 0, third.stdout[-3000:] + third.stderr[-3000:]
+    assert "extending finetuning from 1 to 2 rounds" in third.stdout
+    ckpt = torch.load(copy / "checkpoint.pt", map_location="cpu", weights_only=False)
+    assert ckpt["stage"] == "done"
+    assert [p["round"] for p in ckpt["curve"]] == [0, 1, 2]
+    assert "| GOPlan |" in (copy / "results.md").read_text()
+
+
+@pytest.mark.parametrize(
+    "flags",
+    [
+        ["--finetune-data-fraction", "1.0"],
+        ["--finetune-data-fraction", "-0.1"],
+        ["--fake-weighting", "max"],
+        ["--stop-after", "eval"],
+    ],
+)
+def test_train_script_rejects_bad_flags(flags):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("goplan_train", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
+    try:
+        spec.loader.exec_module(module)
+    finally:
+        sys.modules.pop(spec.name, None)
+    with pytest.raises(ValueError):
+        module.parse_config(flags)

@@ -73,3 +73,66 @@ def test_train_script_writes_results_and_resumes(tmp_path):
     logs = (run_dir / "logs").rglob("loss_qvalue.csv")
     steps = [int(line.split(",")[0]) for f in logs for line in open(f) if line.strip()]
     assert steps == sorted(steps) and len(steps) == len(set(steps))  # no step trained twice
+
+
+def _load_train_module():
+    """Imports examples/mbold/train.py as a module (registered: its dataclasses need it)."""
+    import importlib.util
+
+    name = "mbold_train_script"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, SCRIPT)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+    return sys.modules[name]
+
+
+def test_collection_and_reset_flags_reach_the_env_and_policy():
+    train = _load_train_module()
+    default = train.parse_args(["--task", "push-v3"])
+    assert default.env_kwargs == {} and default.policy_std is None  # defaults unchanged
+    cfg = train.parse_args(
+        [
+            "--task",
+            "push-v3",
+            "--episode-steps",
+            "50",
+            "--eval-steps",
+            "40",
+            "--noise-std",
+            "1",
+            "1",
+            "0.2",
+            "0.3",
+            "--reset-hand-z",
+            "0.04",
+            "--reset-obj-offset",
+            "0.03",
+        ]
+    )
+    assert cfg.episode_steps == 50 and cfg.eval_steps == 40
+    assert cfg.policy_std == (1.0, 1.0, 0.2, 0.3)
+    kw = cfg.env_kwargs
+    assert kw["hand_low"][2] == kw["hand_high"][2] == 0.04
+    assert kw["obj_offset"] == 0.03
+    # the factory accepts them and resets the hand at that height
+    env = train.make_env("push-v3", seed=0, **kw)
+    td = env.reset()
+    assert abs(float(td["observation"][2]) - 0.04) < 0.01
+    env.close()
+    assert train.parse_args(["--noise-std", "0.5"]).policy_std == 0.5
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--task", "push-v3", "--noise-std", "1", "1"],
+        ["--task", "push-v3", "--noise-std", "-1"],
+        ["--task", "push-v3", "--reset-obj-offset", "0"],
+    ],
+)
+def test_bad_collection_flags_raise(argv):
+    train = _load_train_module()
+    with pytest.raises(ValueError):
+        train.parse_args(argv)

@@ -25,6 +25,9 @@ library modules stay float32 and the planner runs them under its ``autocast_dtyp
 ``bfloat16`` stores the two networks' weights in bfloat16 (inputs cast at their entry, outputs
 cast back): the planner's states, rewards and weights stay float32.
 
+The default ``--dtypes`` include ``bfloat16`` only on CPUs with native bfloat16 matmuls
+(AVX512-BF16 / AMX): elsewhere PyTorch emulates them, far slower than float32.
+
 Run: ``.venv/bin/python benchmarks/bench_goplan_planner.py`` (``--help`` for options). The
 machine may be shared: each number is the best of ``--repeats`` timings.
 """
@@ -41,6 +44,7 @@ from torchrl.data import Bounded
 
 from torchrl_goalplan.modules.cgan import CGANGenerator
 from torchrl_goalplan.modules.dynamics_ensemble import DynamicsEnsemble
+from torchrl_goalplan.planners.common import cpu_has_native_bfloat16
 from torchrl_goalplan.planners.goplan import AchievedGoalThresholdReward, GOPlanPlanner
 
 OBS, GOAL, ACT, NOISE = 25, 3, 4, 64
@@ -163,7 +167,10 @@ def main():
     parser.add_argument(
         "--modes", nargs="+", default=["grouped", "gather", "lib-grouped", "lib-sample"]
     )
-    parser.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"])
+    native_bf16 = cpu_has_native_bfloat16()
+    parser.add_argument(
+        "--dtypes", nargs="+", default=["float32", "bfloat16"] if native_bf16 else ["float32"]
+    )
     parser.add_argument("--repeats", type=int, default=10, help="timing rounds")
     parser.add_argument("--candidates", type=int, default=20)
     parser.add_argument("--copies", type=int, default=10)
@@ -216,7 +223,8 @@ def main():
     print(
         f"GOPlan planner, C={c}, copies={h}, K={k}, obs {OBS} goal {GOAL} action {ACT}, "
         f"policy 512x512, 5 x 256x256 dynamics, torch {torch.__version__}, "
-        f"{torch.get_num_threads()} threads\n"
+        f"{torch.get_num_threads()} threads, CPU capability "
+        f"{torch.backends.cpu.get_cpu_capability()}, native bfloat16 {native_bf16}\n"
     )
     print(
         "| dtype | ensemble | envs | planner ms/step | env-decisions/s | raw matmul ms | "

@@ -202,6 +202,7 @@ def test_ensemble_dynamics_and_gaussian_point_mass():
     assert bool((action > 0).all())
 
 
+@pytest.mark.filterwarnings("ignore:autocast_dtype=torch.bfloat16:RuntimeWarning")
 def test_bf16_autocast_keeps_states_and_output_in_float32():
     """autocast_dtype=bfloat16 with the package's modules: float32 results, the same plan."""
     from torchrl_goalplan.modules.cgan import CGANGenerator

@@ -176,6 +176,7 @@ def test_plans_the_known_optimal_actions():
     torch.testing.assert_close(res.actions, optimum.expand(2, 5, 2), atol=0.1, rtol=0)
 
 
+@pytest.mark.filterwarnings("ignore:autocast_dtype=torch.bfloat16:RuntimeWarning")
 def test_bfloat16_autocast_finds_the_optimum_and_ranks_in_float32():
     # The model and cost run under autocast (bf16 matmuls); a model that keeps its state in
     # float32 (like ResidualStatePredictor) still reaches a goal reachable in h steps.

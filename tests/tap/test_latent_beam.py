@@ -410,6 +410,7 @@ def test_cached_beam_search_equals_uncached(exhaustive):
         torch.testing.assert_close(a["objective"], expected, rtol=1e-5, atol=1e-4)
 
 
+@pytest.mark.filterwarnings("ignore:autocast_dtype=torch.bfloat16:RuntimeWarning")
 def test_cached_shooting_and_bf16_autocast():
     vqvae, prior = small_real_models()
     kw = dict(horizon=6, mode="prior_shooting", num_samples=32)

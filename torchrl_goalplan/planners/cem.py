@@ -34,6 +34,7 @@ from torchrl_goalplan.planners.common import (
     CorrelatedNoiseSampler,
     as_tensor_callable,
     correlated_noise_filter_matrix,
+    planner_autocast,
 )
 
 __all__ = ["MBOLD_INIT_STD", "CEMResult", "GoalConditionedCEMPlanner"]
@@ -365,11 +366,7 @@ class GoalConditionedCEMPlanner(MPCPlannerBase):
         for i in range(self.num_iterations):
             noise = torch.matmul(filt, eps[:, i] * std.unsqueeze(1))  # (B, N, h, A)
             actions = torch.clamp(mean.unsqueeze(1) + noise, low, high)  # (B, N, h, A)
-            with torch.autocast(
-                eps.device.type,
-                dtype=self.autocast_dtype or torch.bfloat16,
-                enabled=self.autocast_dtype is not None,
-            ):
+            with planner_autocast(eps.device, self.autocast_dtype):
                 pred = self.model(obs_rep, actions.reshape(b * n, h, a))  # (B*N, h, *obs_shape)
                 cost = self.cost(pred, goal_rep)
             cost = cost.reshape(b, n).to(eps.dtype)  # (B, N)

@@ -21,6 +21,8 @@ MBOLD uses both to collect its data and to sample its CEM candidates.
 
 from __future__ import annotations
 
+import functools
+import warnings
 from collections.abc import Callable, Sequence
 from typing import Protocol, runtime_checkable
 
@@ -39,6 +41,8 @@ __all__ = [
     "QValueCost",
     "CorrelatedNoiseSampler",
     "correlated_noise_filter_matrix",
+    "cpu_has_native_bfloat16",
+    "planner_autocast",
 ]
 
 
@@ -307,6 +311,53 @@ class QValueCost(nn.Module):
         elif self.reduce == "mean":
             q = q.mean(-1)
         return -q
+
+
+@functools.cache
+def cpu_has_native_bfloat16() -> bool:
+    """Whether this CPU has bfloat16 matrix instructions (AVX512-BF16 or AMX) for oneDNN.
+
+    Without them (e.g. AVX2-only x86 CPUs) PyTorch emulates bfloat16 matmuls, which measured
+    ~1.6 GFLOP/s against ~57 GFLOP/s in float32 on one AMD EPYC (Zen 3) core: low precision then
+    makes a planner tens of times slower, not faster.
+
+    Examples:
+        >>> isinstance(cpu_has_native_bfloat16(), bool)
+        True
+    """
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # no oneDNN in this build
+        return False
+
+
+def planner_autocast(device: torch.device | str, dtype: torch.dtype | None) -> torch.autocast:
+    """The :func:`torch.autocast` context a planner wraps its network calls in.
+
+    Disabled when ``dtype`` is ``None``. Warns (once per call site) when bfloat16 is asked for
+    on a CPU without native bfloat16 matmuls, where it is far slower than float32
+    (:func:`cpu_has_native_bfloat16`).
+
+    Args:
+        device: the device the networks run on.
+        dtype: the autocast dtype, or ``None`` for full precision.
+
+    Examples:
+        >>> with planner_autocast("cpu", None):
+        ...     y = torch.ones(2, 3) @ torch.ones(3, 4)
+        >>> y.dtype
+        torch.float32
+    """
+    device_type = torch.device(device).type
+    if dtype == torch.bfloat16 and device_type == "cpu" and not cpu_has_native_bfloat16():
+        warnings.warn(
+            "autocast_dtype=torch.bfloat16 on a CPU without native bfloat16 matmuls "
+            "(no AVX512-BF16 / AMX): PyTorch emulates them and planning is much slower than in "
+            "float32; pass autocast_dtype=None here.",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    return torch.autocast(device_type, dtype=dtype or torch.bfloat16, enabled=dtype is not None)
 
 
 def correlated_noise_filter_matrix(

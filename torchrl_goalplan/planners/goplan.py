@@ -62,7 +62,7 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 
-from torchrl_goalplan.planners.common import _select, as_tensor_callable
+from torchrl_goalplan.planners.common import _select, as_tensor_callable, planner_autocast
 
 __all__ = [
     "ProposalPolicy",
@@ -405,11 +405,7 @@ class GOPlanPlanner(TensorDictModuleBase):
 
     def _autocast(self, device: torch.device) -> torch.autocast:
         # one context around a whole rollout: autocast caches the casts of the weights
-        return torch.autocast(
-            device.type,
-            dtype=self.autocast_dtype or torch.bfloat16,
-            enabled=self.autocast_dtype is not None,
-        )
+        return planner_autocast(device, self.autocast_dtype)
 
     def _clip(self, action: Tensor) -> Tensor:
         if self.action_low is None:

@@ -55,6 +55,8 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.data import TensorSpec
 
+from torchrl_goalplan.planners.common import planner_autocast
+
 __all__ = ["DiscountedReturnScore", "LatentBeamPlanner"]
 
 ScoreFn = Callable[[TensorDictBase], Tensor]
@@ -274,12 +276,8 @@ class LatentBeamPlanner(TensorDictModuleBase):
         u = torch.rand_like(log_prob).clamp_(1e-20, 1.0 - 1e-7)
         return (log_prob - torch.log(-torch.log(u))).topk(n, dim=-1).indices
 
-    def _autocast(self, device: torch.device):
-        return torch.autocast(
-            device.type,
-            dtype=self.autocast_dtype or torch.bfloat16,
-            enabled=self.autocast_dtype is not None,
-        )
+    def _autocast(self, device: torch.device) -> torch.autocast:
+        return planner_autocast(device, self.autocast_dtype)
 
     def _evaluate(
         self, codes: Tensor, state: Tensor, goal: Tensor | None, log_prob: Tensor

@@ -4,6 +4,11 @@ Everything public is re-exported here, flat (``from torchrl_goalplan.data import
 """
 
 from torchrl_goalplan.data.collect import CollectionResult, collect_dataset
+from torchrl_goalplan.data.goal_chunks import (
+    GoalChunkSampler,
+    first_hit_returns_to_go,
+    relabelled_returns_to_go,
+)
 from torchrl_goalplan.data.goal_strategies import (
     EpisodeBounds,
     EpisodeGoals,
@@ -28,6 +33,7 @@ from torchrl_goalplan.data.lerobot_io import (
     normalize_key_map,
     read_sidecar,
 )
+from torchrl_goalplan.data.maze_expert import MazeGeometry, MazeWaypointPolicy
 from torchrl_goalplan.data.policies import (
     POLICY_NAMES,
     CorrelatedNoisePolicy,
@@ -45,6 +51,11 @@ from torchrl_goalplan.data.reward_tasks import (
 )
 
 __all__ = [
+    "GoalChunkSampler",
+    "first_hit_returns_to_go",
+    "relabelled_returns_to_go",
+    "MazeGeometry",
+    "MazeWaypointPolicy",
     "EpisodeBounds",
     "EpisodeGoals",
     "ExactMatchSuccess",

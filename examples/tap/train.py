@@ -39,6 +39,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import json
@@ -47,6 +48,7 @@ import subprocess
 import sys
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -183,8 +185,16 @@ QUICK = dict(
 
 def parse_config(argv: list[str] | None = None) -> Config:
     """Command line -> Config: one ``--flag`` per field; ``--quick`` first, then the flags."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    for f in dataclasses.fields(Config):
+    return parse_dataclass_args(Config, QUICK, argv, __doc__.split("\n")[0])
+
+
+def parse_dataclass_args(config_cls, quick: dict, argv: list[str] | None, description: str):
+    """Parses one ``--flag`` per field of the dataclass ``config_cls`` (bool, int, float, str).
+
+    The ``quick`` preset is applied first when ``--quick`` is given, then the explicit flags.
+    """
+    parser = argparse.ArgumentParser(description=description)
+    for f in dataclasses.fields(config_cls):
         flag = "--" + f.name.replace("_", "-")
         if f.type in ("bool", bool):
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None)
@@ -192,9 +202,9 @@ def parse_config(argv: list[str] | None = None) -> Config:
             kind = {"int": int, "float": float, "str": str}[str(f.type)]
             parser.add_argument(flag, type=kind, default=None, help=f"default {f.default}")
     args = vars(parser.parse_args(argv))
-    values = dict(QUICK) if args.get("quick") else {}
+    values = dict(quick) if args.get("quick") else {}
     values.update({k: v for k, v in args.items() if v is not None})
-    return Config(**values)
+    return config_cls(**values)
 
 
 # ----------------------------------------------------------------------------------- data
@@ -308,6 +318,103 @@ def update(optimizer: torch.optim.Optimizer, loss: torch.Tensor, params, clip: f
     loss.backward()
     torch.nn.utils.clip_grad_norm_(params, clip)
     optimizer.step()
+
+
+@dataclass
+class StageContext:
+    """What the training stages share: checkpointing, timing, logging, the autocast context."""
+
+    state: dict  # "stage", "step", "curves", "timings" (checkpointed)
+    save: Callable[[str, int], None]  # save(stage, step): checkpoint, resume there
+    logger: CSVLogger
+    checkpoint_every: int
+    autocast: Callable[[], contextlib.AbstractContextManager] = contextlib.nullcontext
+
+
+def _run_stage(ctx: StageContext, stage: str, next_stage: str, steps: int, step_fn) -> None:
+    """Runs (or resumes) ``step_fn(step, log) -> (row | None, postfix)`` for ``steps`` steps.
+
+    ``log`` is true every 50 steps and at the last one; the ``row`` returned then (a dict with
+    ``"step"``) goes to the stage's curve and the logger, ``postfix`` to the progress bar.
+    Checkpoints every ``checkpoint_every`` steps, then ``save(next_stage, 0)``.
+    """
+    start, t0 = ctx.state["step"], time.perf_counter()
+    curve = ctx.state["curves"].setdefault(stage, [])
+    timings = ctx.state["timings"]
+    bar = tqdm(range(start, steps), desc=stage, initial=start, total=steps)
+    for step in bar:
+        row, postfix = step_fn(step, step % 50 == 0 or step == steps - 1)
+        if row is not None:
+            curve.append(row)
+            for k, v in row.items():
+                if k != "step":
+                    ctx.logger.log_scalar(f"{stage}/{k}", v, step=step)
+            bar.set_postfix(postfix)
+        if (step + 1) % ctx.checkpoint_every == 0 and step + 1 < steps:
+            timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - t0
+            t0 = time.perf_counter()
+            ctx.save(stage, step + 1)
+    bar.close()
+    timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - t0
+    ctx.save(next_stage, 0)
+
+
+def train_vqvae_stage(
+    ctx: StageContext,
+    loss: TrajectoryVQVAELoss,
+    optimizer: torch.optim.Optimizer,
+    batch_fn: Callable[[], TensorDictBase],
+    steps: int,
+    next_stage: str,
+) -> None:
+    """The VQ-VAE stage: reconstruction + commitment, codebook usage and perplexity logged."""
+    model = loss.vqvae
+    model.train()
+
+    def step_fn(step: int, log: bool):
+        with ctx.autocast():
+            out = loss(batch_fn())
+            recon = sum(v for k, v in out.items() if k.startswith("loss_reconstruction"))
+        update(optimizer, recon + out["loss_commitment"], model.parameters())
+        if not log:
+            return None, None
+        row = {
+            "step": step,
+            "recon": float(recon.detach()),
+            "commit": float(out["loss_commitment"].detach()),
+            "usage": float(out["codebook_usage"]),
+            "perplexity": float(out["codebook_perplexity"]),
+        }
+        return row, {"recon": f"{row['recon']:.3g}", "ppl": f"{row['perplexity']:.0f}"}
+
+    _run_stage(ctx, "vqvae", next_stage, steps, step_fn)
+
+
+def train_prior_stage(
+    ctx: StageContext,
+    loss: LatentPriorLoss,
+    optimizer: torch.optim.Optimizer,
+    batch_fn: Callable[[], TensorDictBase],
+    steps: int,
+    next_stage: str,
+) -> None:
+    """The prior stage: cross-entropy on the frozen VQ-VAE's codes, accuracy logged."""
+    loss.train()
+
+    def step_fn(step: int, log: bool):
+        with ctx.autocast():
+            out = loss(batch_fn())
+        update(optimizer, out["loss_prior"], loss.prior.parameters())
+        if not log:
+            return None, None
+        row = {
+            "step": step,
+            "loss": float(out["loss_prior"].detach()),
+            "accuracy": float(out["prior_accuracy"]),
+        }
+        return row, {"ce": f"{row['loss']:.3f}", "acc": f"{row['accuracy']:.2f}"}
+
+    _run_stage(ctx, "prior", next_stage, steps, step_fn)
 
 
 def evaluate(policy, cfg: Config, n_eval: int) -> dict:
@@ -518,67 +625,17 @@ def main(argv: list[str] | None = None) -> list[dict]:
     def timed(stage: str, t0: float) -> None:
         state["timings"][stage] = state["timings"].get(stage, 0.0) + time.perf_counter() - t0
 
+    ctx = StageContext(state, save, logger, cfg.checkpoint_every, autocast)
+
     # ---------------------------------------------------------------- 2. VQ-VAE
     if not stage_done("vqvae"):
-        start, t0 = state["step"], time.perf_counter()
-        vqvae.train()
-        curve = state["curves"].setdefault("vqvae", [])
-        bar = tqdm(range(start, cfg.vqvae_steps), desc="vqvae", initial=start,
-                   total=cfg.vqvae_steps)  # fmt: skip
-        for step in bar:
-            with autocast():
-                out = vq_loss(sampler.sample(cfg.batch_size))
-                recon = sum(v for k, v in out.items() if k.startswith("loss_reconstruction"))
-            update(optimizers["vqvae"], recon + out["loss_commitment"], vqvae.parameters())
-            if step % 50 == 0 or step == cfg.vqvae_steps - 1:
-                row = {
-                    "step": step,
-                    "recon": float(recon.detach()),
-                    "commit": float(out["loss_commitment"].detach()),
-                    "usage": float(out["codebook_usage"]),
-                    "perplexity": float(out["codebook_perplexity"]),
-                }
-                curve.append(row)
-                for k, v in row.items():
-                    if k != "step":
-                        logger.log_scalar(f"vqvae/{k}", v, step=step)
-                bar.set_postfix(recon=f"{row['recon']:.3g}", ppl=f"{row['perplexity']:.0f}")
-            if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.vqvae_steps:
-                timed("vqvae", t0)
-                t0 = time.perf_counter()
-                save("vqvae", step + 1)
-        bar.close()
-        timed("vqvae", t0)
-        save("prior", 0)
+        batch = lambda: sampler.sample(cfg.batch_size)  # noqa: E731
+        train_vqvae_stage(ctx, vq_loss, optimizers["vqvae"], batch, cfg.vqvae_steps, "prior")
 
     # ---------------------------------------------------------------- 3. prior
     if not stage_done("prior"):
-        start, t0 = state["step"], time.perf_counter()
-        prior_loss.train()
-        curve = state["curves"].setdefault("prior", [])
-        bar = tqdm(range(start, cfg.prior_steps), desc="prior", initial=start,
-                   total=cfg.prior_steps)  # fmt: skip
-        for step in bar:
-            with autocast():
-                out = prior_loss(sampler.sample(cfg.batch_size))
-            update(optimizers["prior"], out["loss_prior"], prior.parameters())
-            if step % 50 == 0 or step == cfg.prior_steps - 1:
-                row = {
-                    "step": step,
-                    "loss": float(out["loss_prior"].detach()),
-                    "accuracy": float(out["prior_accuracy"]),
-                }
-                curve.append(row)
-                logger.log_scalar("prior/loss", row["loss"], step=step)
-                logger.log_scalar("prior/accuracy", row["accuracy"], step=step)
-                bar.set_postfix(ce=f"{row['loss']:.3f}", acc=f"{row['accuracy']:.2f}")
-            if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.prior_steps:
-                timed("prior", t0)
-                t0 = time.perf_counter()
-                save("prior", step + 1)
-        bar.close()
-        timed("prior", t0)
-        save("bc", 0)
+        batch = lambda: sampler.sample(cfg.batch_size)  # noqa: E731
+        train_prior_stage(ctx, prior_loss, optimizers["prior"], batch, cfg.prior_steps, "bc")
 
     # ---------------------------------------------------------------- 4. behaviour cloning
     if not stage_done("bc"):

@@ -47,7 +47,6 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
-import argparse
 import csv
 import dataclasses
 import importlib.util
@@ -108,10 +107,16 @@ def _load_sibling(name: str):
     return module
 
 
-_tap_train = _load_sibling("train")  # examples/tap/train.py: the same optimiser, update, plot
-make_optimizer, plot_training, update = (
+_tap_train = _load_sibling("train")  # examples/tap/train.py: the same optimiser, stages, plot
+StageContext, make_optimizer, plot_training = (
+    _tap_train.StageContext,
     _tap_train.make_optimizer,
     _tap_train.plot_training,
+)
+parse_dataclass_args, train_prior_stage, train_vqvae_stage, update = (
+    _tap_train.parse_dataclass_args,
+    _tap_train.train_prior_stage,
+    _tap_train.train_vqvae_stage,
     _tap_train.update,
 )
 
@@ -231,18 +236,7 @@ QUICK = dict(
 
 def parse_config(argv: list[str] | None = None) -> Config:
     """Command line -> Config: one ``--flag`` per field; ``--quick`` first, then the flags."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    for f in dataclasses.fields(Config):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", bool):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None)
-        else:
-            kind = {"int": int, "float": float, "str": str}[str(f.type)]
-            parser.add_argument(flag, type=kind, default=None, help=f"default {f.default}")
-    args = vars(parser.parse_args(argv))
-    values = dict(QUICK) if args.get("quick") else {}
-    values.update({k: v for k, v in args.items() if v is not None})
-    return Config(**values)
+    return parse_dataclass_args(Config, QUICK, argv, __doc__.split("\n")[0])
 
 
 def dataset_root(cfg: Config) -> Path:
@@ -629,65 +623,17 @@ def main(argv: list[str] | None = None) -> list[dict]:
     def timed(stage: str, t0: float) -> None:
         state["timings"][stage] = state["timings"].get(stage, 0.0) + time.perf_counter() - t0
 
+    ctx = StageContext(state, save, logger, cfg.checkpoint_every)
+
     # ---------------------------------------------------------------- 2. VQ-VAE
     if not stage_done("vqvae"):
-        start, t0 = state["step"], time.perf_counter()
-        vqvae.train()
-        curve = state["curves"].setdefault("vqvae", [])
-        bar = tqdm(range(start, cfg.vqvae_steps), desc="vqvae", initial=start,
-                   total=cfg.vqvae_steps)  # fmt: skip
-        for step in bar:
-            out = vq_loss(chunk_batch(cfg.batch_size))
-            recon = sum(v for k, v in out.items() if k.startswith("loss_reconstruction"))
-            update(optimizers["vqvae"], recon + out["loss_commitment"], vqvae.parameters())
-            if step % 50 == 0 or step == cfg.vqvae_steps - 1:
-                row = {
-                    "step": step,
-                    "recon": float(recon.detach()),
-                    "commit": float(out["loss_commitment"].detach()),
-                    "usage": float(out["codebook_usage"]),
-                    "perplexity": float(out["codebook_perplexity"]),
-                }
-                curve.append(row)
-                for k, v in row.items():
-                    if k != "step":
-                        logger.log_scalar(f"vqvae/{k}", v, step=step)
-                bar.set_postfix(recon=f"{row['recon']:.3g}", ppl=f"{row['perplexity']:.0f}")
-            if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.vqvae_steps:
-                timed("vqvae", t0)
-                t0 = time.perf_counter()
-                save("vqvae", step + 1)
-        bar.close()
-        timed("vqvae", t0)
-        save("prior", 0)
+        batch = lambda: chunk_batch(cfg.batch_size)  # noqa: E731
+        train_vqvae_stage(ctx, vq_loss, optimizers["vqvae"], batch, cfg.vqvae_steps, "prior")
 
     # ---------------------------------------------------------------- 3. prior
     if not stage_done("prior"):
-        start, t0 = state["step"], time.perf_counter()
-        prior_loss.train()
-        curve = state["curves"].setdefault("prior", [])
-        bar = tqdm(range(start, cfg.prior_steps), desc="prior", initial=start,
-                   total=cfg.prior_steps)  # fmt: skip
-        for step in bar:
-            out = prior_loss(chunk_batch(cfg.batch_size))
-            update(optimizers["prior"], out["loss_prior"], prior.parameters())
-            if step % 50 == 0 or step == cfg.prior_steps - 1:
-                row = {
-                    "step": step,
-                    "loss": float(out["loss_prior"].detach()),
-                    "accuracy": float(out["prior_accuracy"]),
-                }
-                curve.append(row)
-                logger.log_scalar("prior/loss", row["loss"], step=step)
-                logger.log_scalar("prior/accuracy", row["accuracy"], step=step)
-                bar.set_postfix(ce=f"{row['loss']:.3f}", acc=f"{row['accuracy']:.2f}")
-            if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.prior_steps:
-                timed("prior", t0)
-                t0 = time.perf_counter()
-                save("prior", step + 1)
-        bar.close()
-        timed("prior", t0)
-        save("gcbc", 0)
+        batch = lambda: chunk_batch(cfg.batch_size)  # noqa: E731
+        train_prior_stage(ctx, prior_loss, optimizers["prior"], batch, cfg.prior_steps, "gcbc")
 
     # ---------------------------------------------------------------- 4. GCBC
     if not stage_done("gcbc"):

@@ -10,13 +10,15 @@ first step, and the rewards and returns-to-go of the chunk are recomputed for th
 .. math::
 
     r_t = \mathbb{1}\big[\lVert g^{a}_{t+1} - g \rVert \le \epsilon\big], \qquad
-    R_t = \sum_{k=t}^{T_e} \gamma^{k-t} r_k,
+    R_t = \gamma^{h(t) - t} \ \text{(first hit, default)} \quad \text{or} \quad
+    R_t = \sum_{k=t}^{T_e} \gamma^{k-t} r_k \ \text{(cumulative)},
 
 where ``g^a_{t+1}`` is the achieved goal after transition ``t`` (``("next", "achieved_goal")``),
-``epsilon`` the task's success threshold (:func:`~torchrl_goalplan.envs.success_fn`'s), and the
-return runs to the end ``T_e`` of the episode (the reward does not end the episode: the data's
-episodes run on after the goal is reached, as the simulator's do). The state token of every
-step is ``observation`` concatenated with ``g``.
+``epsilon`` the task's success threshold (:func:`~torchrl_goalplan.envs.success_fn`'s),
+``h(t)`` the first success at or after ``t`` (reaching the goal ends the episode, as in GCSL /
+WGCSL), and the cumulative return runs to the end ``T_e`` of the episode (the data's episodes
+run on after the goal is reached, as the simulator's do). The state token of every step is
+``observation`` concatenated with ``g``.
 
 :class:`GoalChunkSampler` does this for batches, vectorised (one gather of the episode's
 remaining achieved goals per chunk, a reversed cumulative sum for the returns); it also samples

@@ -320,6 +320,77 @@ def update(optimizer: torch.optim.Optimizer, loss: torch.Tensor, params, clip: f
     optimizer.step()
 
 
+def open_run(cfg, checkpoint_format: str) -> dict | None:
+    """Opens ``cfg.run_dir``: its latest checkpoint of this script, or a new run.
+
+    A checkpoint of another format exits (nothing is touched); a config that differs from the
+    checkpoint's is reported. A new run writes ``config.json`` and seeds everything.
+    """
+    run_dir = Path(cfg.run_dir)
+    ckpt = None
+    latest = latest_checkpoint(run_dir / "checkpoints")
+    if latest is not None:
+        ckpt = torch.load(latest, map_location="cpu", weights_only=False)
+        if not isinstance(ckpt, dict) or ckpt.get("format") != checkpoint_format:
+            sys.exit(f"{latest} is not a checkpoint of this script; refusing to touch it")
+        print(f"resuming from {latest}: stage {ckpt['stage']!r}, step {ckpt['step']}")
+        saved = ckpt["config"]
+        changed = {k: (saved.get(k), v) for k, v in dataclasses.asdict(cfg).items()}
+        changed = {k: ab for k, ab in changed.items() if ab[0] != ab[1]}
+        if changed:
+            print(f"warning: config differs from the checkpoint's: {changed}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if ckpt is None:
+        atomic_write_text(json.dumps(dataclasses.asdict(cfg), indent=2), run_dir / "config.json")
+        seed_everything(cfg.seed)
+    return ckpt
+
+
+def make_saver(
+    cfg,
+    checkpoint_format: str,
+    models: dict[str, torch.nn.Module],
+    optimizers: dict[str, torch.optim.Optimizer],
+    state: dict,
+    stats: dict,
+    ckpt: dict | None,
+) -> Callable[[str, int], None]:
+    """Restores ``ckpt`` (models, optimisers, ``state`` in place, RNG) and returns ``save``.
+
+    ``save(stage, step)`` checkpoints everything (the last two are kept) so that a re-run
+    resumes at ``stage``, ``step``.
+    """
+    if ckpt is not None:
+        for k, m in models.items():
+            m.load_state_dict(ckpt["models"][k])
+        for k, o in optimizers.items():
+            o.load_state_dict(ckpt["optimizers"][k])
+        state.clear()
+        state.update(ckpt["state"])
+        set_rng_state(ckpt["rng"])
+    saves = [0 if ckpt is None else ckpt["save_index"]]
+    ckpt_dir = Path(cfg.run_dir) / "checkpoints"
+
+    def save(stage: str, step: int) -> None:
+        state["stage"], state["step"] = stage, step
+        saves[0] += 1
+        payload = {
+            "format": checkpoint_format,
+            "config": dataclasses.asdict(cfg),
+            "stage": stage,
+            "step": step,
+            "save_index": saves[0],
+            "models": {k: m.state_dict() for k, m in models.items()},
+            "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
+            "state": state,
+            "stats": stats,
+            "rng": rng_state(),
+        }
+        save_checkpoint(ckpt_dir, saves[0], payload, keep=2)
+
+    return save
+
+
 @dataclass
 class StageContext:
     """What the training stages share: checkpointing, timing, logging, the autocast context."""
@@ -480,25 +551,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     torch.set_flush_denormal(True)
     warnings.filterwarnings("ignore", message="The value of the smallest subnormal")
     run_dir = Path(cfg.run_dir)
-    ckpt_dir = run_dir / "checkpoints"
     t_start = time.perf_counter()
 
-    ckpt = None
-    latest = latest_checkpoint(ckpt_dir)
-    if latest is not None:
-        ckpt = torch.load(latest, map_location="cpu", weights_only=False)
-        if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-            sys.exit(f"{latest} is not a checkpoint of this script; refusing to touch it")
-        print(f"resuming from {latest}: stage {ckpt['stage']!r}, step {ckpt['step']}")
-        saved = ckpt["config"]
-        changed = {k: (saved.get(k), v) for k, v in dataclasses.asdict(cfg).items()}
-        changed = {k: ab for k, ab in changed.items() if ab[0] != ab[1]}
-        if changed:
-            print(f"warning: config differs from the checkpoint's: {changed}")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if ckpt is None:
-        atomic_write_text(json.dumps(dataclasses.asdict(cfg), indent=2), run_dir / "config.json")
-        seed_everything(cfg.seed)
+    ckpt = open_run(cfg, CHECKPOINT_FORMAT)
     logger = CSVLogger(exp_name="logs", log_dir=str(run_dir))
 
     # ---------------------------------------------------------------- 1. dataset (LeRobot)
@@ -590,31 +645,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     }
     models = {"vqvae": vqvae, "prior": prior, "bc": bc_actor}
     state = {"stage": STAGES[0], "step": 0, "results": {}, "curves": {}, "timings": {}}
-    if ckpt is not None:
-        for k, m in models.items():
-            m.load_state_dict(ckpt["models"][k])
-        for k, o in optimizers.items():
-            o.load_state_dict(ckpt["optimizers"][k])
-        state = ckpt["state"]
-        set_rng_state(ckpt["rng"])
-    saves = [0 if ckpt is None else ckpt["save_index"]]
-
-    def save(stage: str, step: int) -> None:
-        state["stage"], state["step"] = stage, step
-        saves[0] += 1
-        payload = {
-            "format": CHECKPOINT_FORMAT,
-            "config": dataclasses.asdict(cfg),
-            "stage": stage,
-            "step": step,
-            "save_index": saves[0],
-            "models": {k: m.state_dict() for k, m in models.items()},
-            "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
-            "state": state,
-            "stats": stats,
-            "rng": rng_state(),
-        }
-        save_checkpoint(ckpt_dir, saves[0], payload, keep=2)
+    save = make_saver(cfg, CHECKPOINT_FORMAT, models, optimizers, state, stats, ckpt)
 
     def autocast() -> torch.autocast:
         return torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.train_bf16)

@@ -48,7 +48,6 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import csv
-import dataclasses
 import importlib.util
 import json
 import math
@@ -85,10 +84,6 @@ from torchrl_goalplan.planners.latent_beam import DiscountedReturnScore, LatentB
 from torchrl_goalplan.training import (
     atomic_write_text,
     latest_checkpoint,
-    rng_state,
-    save_checkpoint,
-    seed_everything,
-    set_rng_state,
     wilson_interval,
 )
 
@@ -113,6 +108,7 @@ StageContext, make_optimizer, plot_training = (
     _tap_train.make_optimizer,
     _tap_train.plot_training,
 )
+make_saver, open_run = _tap_train.make_saver, _tap_train.open_run
 parse_dataclass_args, train_prior_stage, train_vqvae_stage, update = (
     _tap_train.parse_dataclass_args,
     _tap_train.train_prior_stage,
@@ -460,25 +456,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
         print(aggregate([d for d in cfg.aggregate.split(",") if d], Path(cfg.run_dir)))
         return []
     run_dir = Path(cfg.run_dir)
-    ckpt_dir = run_dir / "checkpoints"
     t_start = time.perf_counter()
 
-    ckpt = None
-    latest = latest_checkpoint(ckpt_dir)
-    if latest is not None:
-        ckpt = torch.load(latest, map_location="cpu", weights_only=False)
-        if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-            sys.exit(f"{latest} is not a checkpoint of this script; refusing to touch it")
-        print(f"resuming from {latest}: stage {ckpt['stage']!r}, step {ckpt['step']}")
-        saved = ckpt["config"]
-        changed = {k: (saved.get(k), v) for k, v in dataclasses.asdict(cfg).items()}
-        changed = {k: ab for k, ab in changed.items() if ab[0] != ab[1]}
-        if changed:
-            print(f"warning: config differs from the checkpoint's: {changed}")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if ckpt is None:
-        atomic_write_text(json.dumps(dataclasses.asdict(cfg), indent=2), run_dir / "config.json")
-        seed_everything(cfg.seed)
+    ckpt = open_run(cfg, CHECKPOINT_FORMAT)
     logger = CSVLogger(exp_name="logs", log_dir=str(run_dir))
     task = get_task(cfg.env_name)
 
@@ -588,34 +568,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
     }
     models = {"vqvae": vqvae, "prior": prior, "gcbc": gcbc}
     state = {"stage": STAGES[0], "step": 0, "results": {}, "curves": {}, "timings": {}}
-    if ckpt is not None:
-        for k, m in models.items():
-            m.load_state_dict(ckpt["models"][k])
-        for k, o in optimizers.items():
-            o.load_state_dict(ckpt["optimizers"][k])
-        state = ckpt["state"]
+    if ckpt is not None:  # the checkpoint's statistics (the probe sample is random)
         stats = ckpt["stats"]
         state_mean = torch.cat([stats["obs_mean"], stats["goal_mean"]])
         state_std = torch.cat([stats["obs_std"], stats["goal_std"]])
-        set_rng_state(ckpt["rng"])
-    saves = [0 if ckpt is None else ckpt["save_index"]]
-
-    def save(stage: str, step: int) -> None:
-        state["stage"], state["step"] = stage, step
-        saves[0] += 1
-        payload = {
-            "format": CHECKPOINT_FORMAT,
-            "config": dataclasses.asdict(cfg),
-            "stage": stage,
-            "step": step,
-            "save_index": saves[0],
-            "models": {k: m.state_dict() for k, m in models.items()},
-            "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
-            "state": state,
-            "stats": stats,
-            "rng": rng_state(),
-        }
-        save_checkpoint(ckpt_dir, saves[0], payload, keep=2)
+    save = make_saver(cfg, CHECKPOINT_FORMAT, models, optimizers, state, stats, ckpt)
 
     def stage_done(stage: str) -> bool:
         return STAGES.index(state["stage"]) > STAGES.index(stage)

@@ -7,10 +7,12 @@ the value ``V(s, g)`` are loaded; then, on the same relabelled batches, it train
 * **CGAN**: the same conditional GAN without advantage weights (``beta = 0``, ``w = 1``);
 * **Gaussian**: ``N(mu(s, g), sigma(s, g))`` by maximum likelihood (GCSL with log-probs);
 * **weighted Gaussian**: the same with GOPlan's weight ``clamp(exp(beta A), 0, M)``;
+* **CVAE** and **weighted CVAE**: a conditional VAE policy (``GCCVAEActor``, negative ELBO),
+  without and with the same weight;
 
-for ``cfg.pretrain_steps`` (the GAN) or ``cfg.bc_steps`` (the Gaussians) steps (or
-``--gan-steps`` / ``--gaussian-steps``), and evaluates
-each one alone (CGANs with ``z = 0``, Gaussians with their mean) and as the proposal of the same
+for ``cfg.pretrain_steps`` (the GAN) or ``cfg.bc_steps`` (the Gaussians and CVAEs) steps (or
+``--gan-steps`` / ``--gaussian-steps``), and evaluates each one alone (CGANs and CVAEs with
+``z = 0``, Gaussians with their mean) and as the proposal of the same
 planner (C, copies, K, kappa of the run) on the run's test goals. No finetuning/reanalysis: this
 isolates the proposal. Results: ``<run_dir>/ablation_proposals.md`` (and ``.json``)::
 
@@ -47,7 +49,7 @@ from torchrl_goalplan.data import (  # noqa: E402
 from torchrl_goalplan.envs import get_task, load_test_goals, make_env  # noqa: E402
 from torchrl_goalplan.modules.cgan import CGANDiscriminator, CGANGenerator  # noqa: E402
 from torchrl_goalplan.modules.dynamics_ensemble import DynamicsEnsemble  # noqa: E402
-from torchrl_goalplan.modules.gc_actor import GCGaussianActor  # noqa: E402
+from torchrl_goalplan.modules.gc_actor import GCCVAEActor, GCGaussianActor  # noqa: E402
 from torchrl_goalplan.modules.goal_value import GoalValue  # noqa: E402
 from torchrl_goalplan.objectives.awcgan import AdvantageWeightedCGANLoss  # noqa: E402
 from torchrl_goalplan.objectives.gcsl import GCSLLoss  # noqa: E402
@@ -119,15 +121,23 @@ def main(argv: list[str] | None = None) -> dict:
         update(opt_d, cgan_loss.discriminator_loss(batch)[0])
         update(opt_g, cgan_loss.generator_loss(batch)[0])
 
-    # ---- Gaussian and weighted Gaussian (maximum likelihood, GOPlan's weight for the latter)
+    # ---- Gaussians and CVAEs (maximum likelihood / ELBO), GOPlan's weight for the weighted ones
     gaussians = {}
-    for name, weighted in (("Gaussian", False), ("weighted Gaussian", True)):
-        actor = GCGaussianActor(obs_dim, goal_dim, act_dim, num_cells=gan_cells)
+    for name, weighted in (
+        ("Gaussian", False),
+        ("weighted Gaussian", True),
+        ("CVAE", False),
+        ("weighted CVAE", True),
+    ):
+        cvae = name.endswith("CVAE")
+        actor = (GCCVAEActor if cvae else GCGaussianActor)(
+            obs_dim, goal_dim, act_dim, num_cells=gan_cells
+        )
         actor.fit_normalization(data["observation"], data["achieved_goal"])
         loss = GCSLLoss(
             actor,
             value if weighted else None,
-            likelihood="log_prob",
+            likelihood="elbo" if cvae else "log_prob",
             advantage_weighting=weighted,
             beta=cfg.beta,
             max_weight=cfg.max_weight,

@@ -245,3 +245,91 @@ def test_gaussian_actor_log_prob_loss_and_deterministic_mode():
     mean = actor(td.clone())["action"]
     torch.testing.assert_close(mean, actor.get_dist(td).mean)
     assert not torch.equal(sample, mean)
+
+
+def test_cvae_actor_elbo_loss_matches_the_formula_and_trains_both_halves():
+    from torchrl_goalplan.modules.gc_actor import GCCVAEActor
+
+    torch.manual_seed(0)
+    actor = GCCVAEActor(OBS, GOAL, ACT, num_cells=(16,), kl_weight=0.5)
+    td = make_batch()
+    before = td.clone()
+    loss = GCSLLoss(actor, likelihood="elbo")
+    torch.manual_seed(1)
+    out = loss(td)
+    # the same reparametrised sample, by hand
+    net = actor.module
+    context = torch.cat(
+        [net.observation_norm(td["observation"]), net.goal_norm(td["desired_goal"])], -1
+    )
+    mu, log_std = net.encoder(torch.cat([context, td["action"]], -1)).chunk(2, -1)
+    torch.manual_seed(1)
+    z = mu + log_std.exp() * torch.randn_like(mu)
+    recon = (torch.tanh(net.decoder(torch.cat([context, z], -1))) - td["action"]).pow(2).sum(-1)
+    kl = 0.5 * (mu.pow(2) + log_std.exp().pow(2) - 1 - 2 * log_std).sum(-1)
+    torch.testing.assert_close(out["loss_actor"], (recon + 0.5 * kl).mean())
+    out["loss_actor"].backward()
+    assert net.encoder[0].weight.grad.abs().sum() > 0
+    assert net.decoder[0].weight.grad.abs().sum() > 0
+    assert (td == before).all()  # the input is not modified
+
+
+def test_cvae_actor_acting_modes_and_errors():
+    from torchrl_goalplan.modules.gc_actor import GCCVAEActor
+
+    torch.manual_seed(0)
+    actor = GCCVAEActor(OBS, GOAL, ACT, num_cells=(16,), latent_clip=0.5)
+    td = make_batch()
+    a1, a2 = actor(td.clone())["action"], actor(td.clone())["action"]
+    assert a1.shape == (B, ACT) and a1.abs().max() <= 1
+    assert not torch.equal(a1, a2)  # z is sampled
+    actor.deterministic = True
+    z0 = actor.module.decode(
+        torch.cat([actor.module.observation_norm(td["observation"]),
+                   actor.module.goal_norm(td["desired_goal"])], -1),
+        torch.zeros(B, 2 * ACT),
+    )  # fmt: skip
+    torch.testing.assert_close(actor(td.clone())["action"], z0)
+    actor.deterministic = False
+    assert actor.sample(td["observation"], td["desired_goal"], 5).shape == (B, 5, ACT)
+    with pytest.raises(TypeError, match="negative_elbo"):
+        GCSLLoss(make_actor(), likelihood="elbo")
+    with pytest.raises(ValueError, match="latent_dim"):
+        GCCVAEActor(OBS, GOAL, ACT, latent_dim=0)
+    with pytest.raises(ValueError, match="pass a goal"):
+        actor.module(td["observation"])
+
+
+def test_cvae_keeps_two_action_modes_where_a_gaussian_averages_them():
+    """GOPlan's figure 2: a CVAE samples both modes of a bimodal dataset, the Gaussian's mean
+    falls between them; the advantage weights select the better mode."""
+    from torchrl_goalplan.modules.gc_actor import GCCVAEActor, GCGaussianActor
+
+    n = 64
+    td = make_batch(n)
+    td["observation"] = torch.zeros(n, OBS)
+    td["desired_goal"] = torch.zeros(n, GOAL)
+    good = torch.arange(n) % 2 == 0
+    td["action"] = torch.where(good[:, None], 0.7, -0.7).expand(n, ACT).clone()
+    td["advantage"] = torch.where(good, 0.1, -0.1)[:, None]
+    torch.manual_seed(0)
+    results = {}
+    for name, actor, kwargs in (
+        ("cvae", GCCVAEActor(OBS, GOAL, ACT, num_cells=(32,), latent_clip=None), {}),
+        ("wcvae", GCCVAEActor(OBS, GOAL, ACT, num_cells=(32,), latent_clip=None),
+         {"advantage_weighting": True, "beta": 60.0}),
+        ("gauss", GCGaussianActor(OBS, GOAL, ACT, num_cells=(32,)), {}),
+    ):  # fmt: skip
+        loss = GCSLLoss(actor, likelihood="gauss" == name and "log_prob" or "elbo", **kwargs)
+        opt = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=1e-2)
+        for _ in range(200):
+            opt.zero_grad()
+            loss(td)["loss_actor"].backward()
+            opt.step()
+        with torch.no_grad():
+            actor.deterministic = name == "gauss"
+            results[name] = actor(td.clone())["action"][:, 0]
+    cvae = results["cvae"]
+    assert (cvae > 0.4).float().mean() > 0.2 and (cvae < -0.4).float().mean() > 0.2
+    assert results["gauss"].abs().max() < 0.2  # the Gaussian's mean is between the modes
+    assert (results["wcvae"] > 0.4).float().mean() > 0.8  # weights pick the good mode

@@ -202,6 +202,28 @@ def test_ensemble_dynamics_and_gaussian_point_mass():
     assert bool((action > 0).all())
 
 
+@pytest.mark.parametrize("prior", ["cvae", "gaussian"])
+def test_package_priors_as_proposals(prior):
+    """The table-2 prior variants plug in as proposals: actions inside the spec, every row."""
+    from torchrl_goalplan.modules.gc_actor import GCCVAEActor, GCGaussianActor
+
+    torch.manual_seed(0)
+    cls = GCCVAEActor if prior == "cvae" else GCGaussianActor
+    policy = cls(1, 1, 1, num_cells=(8,))
+    planner = GOPlanPlanner(
+        policy,
+        FunctionEnsemble([lambda s, a: s + a, lambda s, a: s + 0.9 * a]),
+        AchievedGoalThresholdReward(threshold=0.3),
+        action_spec=Bounded(-0.5, 0.5, shape=(1,)),
+        num_candidates=6,
+        num_copies=3,
+        horizon=4,
+    )
+    td = TensorDict({"observation": torch.zeros(5, 1), "desired_goal": torch.ones(5, 1)}, [5])
+    action = planner(td)["action"]
+    assert action.shape == (5, 1) and bool((action.abs() <= 0.5).all())
+
+
 @pytest.mark.filterwarnings("ignore:autocast_dtype=torch.bfloat16:RuntimeWarning")
 def test_bf16_autocast_keeps_states_and_output_in_float32():
     """autocast_dtype=bfloat16 with the package's modules: float32 results, the same plan."""

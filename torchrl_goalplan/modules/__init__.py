@@ -13,7 +13,7 @@ from torchrl_goalplan.modules.cgan import (
     CGANGeneratorNet,
 )
 from torchrl_goalplan.modules.dynamics_ensemble import DynamicsEnsemble, EnsembleLinear, EnsembleMLP
-from torchrl_goalplan.modules.gc_actor import GCActor, GCActorNet, GCGaussianActor
+from torchrl_goalplan.modules.gc_actor import GCActor, GCActorNet, GCCVAEActor, GCGaussianActor
 from torchrl_goalplan.modules.gc_networks import (
     GCConvEncoder,
     GCImageActor,
@@ -50,6 +50,7 @@ __all__ = [
     "GCActor",
     "GCActorNet",
     "GCConvEncoder",
+    "GCCVAEActor",
     "GCGaussianActor",
     "GCImageActor",
     "GCImageQValue",

@@ -7,7 +7,8 @@ MLP policy ``a = tanh(MLP([norm(s), norm(g)]))`` regressed onto the dataset acti
 ``goal_dim=0`` the actor ignores goals: plain behaviour cloning. :class:`GCGaussianActor` is
 the Gaussian policy ``N(mu(s, g), sigma(s, g))`` of GOPlan's table 2 prior variants ("Gaussian"
 and "weighted Gaussian", trained by :class:`~torchrl_goalplan.objectives.gcsl.GCSLLoss` with
-``likelihood="log_prob"``), usable as a planner proposal.
+``likelihood="log_prob"``), usable as a planner proposal; :class:`GCCVAEActor` is the
+conditional VAE of the same table ("CVAE" and "weighted CVAE", ``likelihood="elbo"``).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from torchrl.modules import MLP
 
 from torchrl_goalplan.modules.goal_value import GoalNormalizationMixin, Standardize
 
-__all__ = ["GCActorNet", "GCActor", "GCGaussianActor"]
+__all__ = ["GCActorNet", "GCActor", "GCGaussianActor", "GCCVAEActor"]
 
 
 class GCActorNet(nn.Module):
@@ -215,3 +216,183 @@ class _GaussianNet(nn.Module):
         if self.deterministic:
             return loc
         return (loc + scale * torch.randn_like(loc)).clamp(-1.0, 1.0)
+
+
+class GCCVAEActor(GoalNormalizationMixin, TensorDictModule):
+    r"""Goal-conditioned conditional VAE policy ``a = dec(s, g, z)``, ``z ~ N(0, I)``.
+
+    The "CVAE" and "weighted CVAE" prior variants of GOPlan's table 2 (Wang et al., TMLR 2024,
+    https://arxiv.org/abs/2310.20025; the CVAE policy of BCQ / PLAS, Zhou et al. 2020,
+    https://arxiv.org/abs/2011.07213). The encoder ``q(z | s, g, a) = N(mu, sigma^2)`` and the
+    decoder ``a = tanh(MLP([norm(s), norm(g), z]))`` are MLPs of the same widths; the decoder
+    acts alone at test time. :meth:`negative_elbo` is the per-sample loss
+
+    .. math::
+
+        \ell(s, g, a) = \lVert \mathrm{dec}(s, g, z) - a \rVert_2^2
+            + \lambda\, \mathrm{KL}\big(q(z \mid s, g, a) \,\|\, N(0, I)\big),
+        \qquad z = \mu + \sigma \odot \epsilon,
+
+    trained by :class:`~torchrl_goalplan.objectives.gcsl.GCSLLoss` with
+    ``likelihood="elbo"`` (unweighted: CVAE; ``advantage_weighting=True``: weighted CVAE, with
+    GOPlan's ``clamp(exp(beta A), 0, M)``).
+
+    The paper gives no CVAE hyper-parameters; the defaults follow BCQ's VAE: latent size
+    ``2 A``, ``lambda = 0.5`` and latent samples clipped to ``[-0.5, 0.5]`` when acting
+    (``latent_clip``; ``None`` samples the full prior). :attr:`deterministic` decodes ``z = 0``.
+
+    Args:
+        observation_dim: size of the observation.
+        goal_dim: size of the goal (``0``: no goal).
+        action_dim: size of the action.
+
+    Keyword Args:
+        num_cells: hidden layer sizes of the encoder and of the decoder (default 256 x 256).
+        latent_dim: size of ``z`` (default ``2 * action_dim``).
+        kl_weight: ``lambda`` of the negative ELBO (default 0.5).
+        latent_clip: clip of the sampled ``z`` when acting (default 0.5; ``None``: no clip).
+        observation_key: default ``"observation"``.
+        goal_key: default ``"desired_goal"``.
+        out_key: default ``"action"``.
+
+    Attributes:
+        deterministic: act with ``z = 0`` instead of a sample. Default ``False``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> actor = GCCVAEActor(4, 2, 3, num_cells=(8,))
+        >>> td = TensorDict(
+        ...     {"observation": torch.randn(5, 4), "desired_goal": torch.randn(5, 2)}, [5])
+        >>> actor(td)["action"].shape
+        torch.Size([5, 3])
+        >>> actor.negative_elbo(td, torch.zeros(5, 3)).shape
+        torch.Size([5])
+        >>> actor.sample(td["observation"], td["desired_goal"], 7).shape
+        torch.Size([5, 7, 3])
+    """
+
+    def __init__(
+        self,
+        observation_dim: int,
+        goal_dim: int,
+        action_dim: int,
+        *,
+        num_cells: Sequence[int] = (256, 256),
+        latent_dim: int | None = None,
+        kl_weight: float = 0.5,
+        latent_clip: float | None = 0.5,
+        observation_key: NestedKey = "observation",
+        goal_key: NestedKey = "desired_goal",
+        out_key: NestedKey = "action",
+    ) -> None:
+        net = _CVAENet(
+            observation_dim, goal_dim, action_dim, num_cells, latent_dim, kl_weight, latent_clip
+        )
+        in_keys = [observation_key, goal_key] if goal_dim else [observation_key]
+        super().__init__(net, in_keys=in_keys, out_keys=[out_key])
+
+    @property
+    def deterministic(self) -> bool:
+        """Decode ``z = 0`` instead of a sample."""
+        return self.module.deterministic
+
+    @deterministic.setter
+    def deterministic(self, value: bool) -> None:
+        self.module.deterministic = bool(value)
+
+    def negative_elbo(self, tensordict, action: Tensor) -> Tensor:
+        """Per-sample negative ELBO ``(*B,)`` of ``action`` at the tensordict's ``s`` (and ``g``).
+
+        Args:
+            tensordict: holds the actor's ``in_keys``.
+            action: dataset actions ``(*B, action_dim)``.
+
+        Returns:
+            Reconstruction error plus ``kl_weight`` times the KL, per sample.
+        """
+        return self.module.negative_elbo(*(tensordict.get(k) for k in self.in_keys), action=action)
+
+    def sample(self, observation: Tensor, goal: Tensor | None, num_samples: int) -> Tensor:
+        """``num_samples`` actions per row: ``(*B, obs_dim), (*B, goal_dim) -> (*B, n, A)``."""
+        expand = (*observation.shape[:-1], num_samples)
+        obs = observation.unsqueeze(-2).expand(*expand, observation.shape[-1])
+        if goal is not None:
+            goal = goal.unsqueeze(-2).expand(*expand, goal.shape[-1])
+        return self.module(obs, goal)
+
+
+class _CVAENet(nn.Module):
+    def __init__(
+        self,
+        observation_dim: int,
+        goal_dim: int,
+        action_dim: int,
+        num_cells: Sequence[int],
+        latent_dim: int | None,
+        kl_weight: float,
+        latent_clip: float | None,
+    ) -> None:
+        super().__init__()
+        if observation_dim < 1 or action_dim < 1 or goal_dim < 0:
+            raise ValueError(
+                f"need observation_dim >= 1, action_dim >= 1 and goal_dim >= 0, got "
+                f"{observation_dim}, {action_dim}, {goal_dim}."
+            )
+        latent_dim = 2 * action_dim if latent_dim is None else latent_dim
+        if latent_dim < 1 or kl_weight < 0 or (latent_clip is not None and latent_clip <= 0):
+            raise ValueError(
+                f"need latent_dim >= 1, kl_weight >= 0 and latent_clip > 0 (or None), got "
+                f"{latent_dim}, {kl_weight}, {latent_clip}."
+            )
+        self.goal_dim = goal_dim
+        self.latent_dim = latent_dim
+        self.kl_weight = kl_weight
+        self.latent_clip = latent_clip
+        self.deterministic = False
+        self.observation_norm = Standardize(observation_dim)
+        self.goal_norm = Standardize(max(goal_dim, 1))
+        context = observation_dim + goal_dim
+        cells = list(num_cells)
+        self.encoder = MLP(
+            in_features=context + action_dim, out_features=2 * latent_dim, num_cells=cells
+        )
+        self.decoder = MLP(
+            in_features=context + latent_dim, out_features=action_dim, num_cells=cells
+        )
+
+    def _context(self, observation: Tensor, goal: Tensor | None) -> Tensor:
+        x = self.observation_norm(observation)
+        if self.goal_dim:
+            if goal is None:
+                raise ValueError("this actor is goal-conditioned (goal_dim > 0): pass a goal.")
+            x = torch.cat([x, self.goal_norm(goal)], dim=-1)
+        return x
+
+    def decode(self, context: Tensor, z: Tensor) -> Tensor:
+        return torch.tanh(self.decoder(torch.cat([context, z], dim=-1)))
+
+    def negative_elbo(self, observation: Tensor, goal: Tensor | None = None, *, action: Tensor):
+        context = self._context(observation, goal)
+        if action.shape[:-1] != context.shape[:-1]:
+            raise ValueError(
+                f"action batch shape {tuple(action.shape[:-1])} does not match the observation's "
+                f"{tuple(context.shape[:-1])}."
+            )
+        mu, log_std = self.encoder(torch.cat([context, action], dim=-1)).chunk(2, dim=-1)
+        log_std = log_std.clamp(-4.0, 15.0)  # BCQ's bounds: no overflow of exp
+        z = mu + log_std.exp() * torch.randn_like(mu)
+        recon = (self.decode(context, z) - action).pow(2).sum(-1)
+        kl = 0.5 * (mu.pow(2) + (2 * log_std).exp() - 1.0 - 2 * log_std).sum(-1)
+        return recon + self.kl_weight * kl
+
+    def forward(self, observation: Tensor, goal: Tensor | None = None) -> Tensor:
+        context = self._context(observation, goal)
+        shape = (*context.shape[:-1], self.latent_dim)
+        if self.deterministic:
+            z = context.new_zeros(shape)
+        else:
+            z = torch.randn(shape, dtype=context.dtype, device=context.device)
+            if self.latent_clip is not None:
+                z = z.clamp(-self.latent_clip, self.latent_clip)
+        return self.decode(context, z)

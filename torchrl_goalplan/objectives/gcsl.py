@@ -25,7 +25,9 @@ advantage comes from a goal-conditioned state value (as GOPlan's, e.g.
 ``"advantage"`` entry of the batch: a one-sample estimate of the same quantity. The deterministic
 policy and the squared-error regression (summed over action dimensions) follow WGCSL's code;
 ``likelihood="log_prob"`` takes ``-log pi(a | s, g)`` of a probabilistic actor (GCSL's paper)
-instead.
+instead, and ``likelihood="elbo"`` the negative ELBO of a conditional-VAE actor
+(:class:`~torchrl_goalplan.modules.gc_actor.GCCVAEActor`: GOPlan's "CVAE" / "weighted CVAE"
+prior variants, table 2).
 """
 
 from __future__ import annotations
@@ -51,7 +53,8 @@ class GCSLLoss(LossModule):
 
     ``loss_actor = mean(w * l)`` with ``l = ||pi(s, g) - a||^2`` (``likelihood="mse"``, for a
     deterministic actor) or ``l = -log pi(a | s, g)`` (``likelihood="log_prob"``, for a
-    probabilistic actor with ``get_dist``, e.g. TorchRL's ``ProbabilisticActor``), and
+    probabilistic actor with ``get_dist``, e.g. TorchRL's ``ProbabilisticActor``) or ``l`` the
+    negative ELBO (``likelihood="elbo"``, for a CVAE actor with ``negative_elbo``), and
     ``w`` the product of the enabled WGCSL weights (``w = 1`` for BC and GCSL). Gradients reach
     the actor only; the value network (if any) gives the detached advantage. Build the
     optimiser from ``loss.actor_network_params`` (WGCSL's code: Adam, lr 5e-4; GOPlan's
@@ -60,7 +63,8 @@ class GCSLLoss(LossModule):
     Args:
         actor_network: reads the observation (and the goal) and writes an action to its first
             out-key (e.g. :class:`~torchrl_goalplan.modules.gc_actor.GCActor`), or, for
-            ``likelihood="log_prob"``, a probabilistic module with ``get_dist``.
+            ``likelihood="log_prob"``, a probabilistic module with ``get_dist``, or, for
+            ``likelihood="elbo"``, a :class:`~torchrl_goalplan.modules.gc_actor.GCCVAEActor`.
         value_network: ``V(s, g)`` writing ``tensor_keys.value`` (e.g.
             :class:`~torchrl_goalplan.modules.goal_value.GoalValue`), needed by
             ``advantage_weighting`` or ``best_advantage_filter`` unless every batch carries
@@ -70,7 +74,7 @@ class GCSLLoss(LossModule):
         goal_key: the goal's key (default ``"desired_goal"``, copied into ``"next"`` for
             ``V(s', g)``); ``None`` for plain behaviour cloning (no goal is read; the WGCSL
             weights are then refused).
-        likelihood: ``"mse"`` (default, WGCSL's code) or ``"log_prob"``.
+        likelihood: ``"mse"`` (default, WGCSL's code), ``"log_prob"`` or ``"elbo"``.
         discount_weighting: multiply by ``gamma ** offset`` (WGCSL's discount relabelling
             weight; default ``False``). Goals from another episode (offset ``-1``) get 1.
         advantage_weighting: multiply by ``clip(exp(beta * A), 0, max_weight)`` (default
@@ -145,7 +149,7 @@ class GCSLLoss(LossModule):
         value_network: TensorDictModule | None = None,
         *,
         goal_key: NestedKey | None = "desired_goal",
-        likelihood: Literal["mse", "log_prob"] = "mse",
+        likelihood: Literal["mse", "log_prob", "elbo"] = "mse",
         discount_weighting: bool = False,
         advantage_weighting: bool = False,
         best_advantage_filter: bool = False,
@@ -159,10 +163,12 @@ class GCSLLoss(LossModule):
         stop_bootstrap_on_success: bool = True,
     ) -> None:
         super().__init__()
-        if likelihood not in ("mse", "log_prob"):
-            raise ValueError(f"likelihood must be 'mse' or 'log_prob', got {likelihood!r}.")
+        if likelihood not in ("mse", "log_prob", "elbo"):
+            raise ValueError(f"likelihood must be 'mse', 'log_prob' or 'elbo', got {likelihood!r}.")
         if likelihood == "log_prob" and not hasattr(actor_network, "get_dist"):
             raise TypeError("likelihood='log_prob' needs an actor with get_dist().")
+        if likelihood == "elbo" and not hasattr(actor_network, "negative_elbo"):
+            raise TypeError("likelihood='elbo' needs an actor with negative_elbo() (a CVAE).")
         if goal_key is None and (
             discount_weighting or advantage_weighting or best_advantage_filter
         ):
@@ -334,6 +340,8 @@ class GCSLLoss(LossModule):
                 if log_prob.shape == action.shape:  # per-dimension log-probabilities
                     log_prob = log_prob.sum(-1)
                 return -log_prob.reshape(*tensordict.shape, 1)
+            if self.likelihood == "elbo":
+                return self.actor_network.negative_elbo(td_in, action).reshape(*tensordict.shape, 1)
             pred = self.actor_network(td_in).get(self.actor_network.out_keys[0])
         if pred.shape != action.shape:
             raise ValueError(

@@ -6,6 +6,10 @@ of the per-seed average return with a 95% interval over seeds (normal approximat
 sqrt(seeds)``), the pooled success rate with its Wilson interval, and the per-seed returns::
 
     python examples/goplan/aggregate.py outputs/goplan_reach_s{0,1,2} --out outputs/goplan_reach
+
+With ``--proposals`` it pools the runs' ``ablation_proposals.json`` (written by
+``ablate_proposals.py``) instead: per proposal, the mean over seeds of the return alone and
+inside the planner, with 95% intervals over seeds, into ``<out>/proposals.md``.
 """
 
 from __future__ import annotations
@@ -58,6 +62,33 @@ def aggregate(run_dirs: list[Path]) -> tuple[str, dict[str, dict]]:
     return "\n".join(lines) + "\n", per_method
 
 
+def aggregate_proposals(run_dirs: list[Path]) -> str:
+    """Markdown table of the proposal ablation over the given run dirs (one seed each)."""
+    per: dict[str, dict[str, list[float]]] = {}
+    for run_dir in run_dirs:
+        results = json.loads((run_dir / "ablation_proposals.json").read_text())
+        for name, res in results.items():
+            entry = per.setdefault(name, {"alone": [], "planner": []})
+            for part in ("alone", "planner"):
+                returns = res[part]["returns"]
+                entry[part].append(sum(returns) / len(returns))
+    lines = [
+        f"{len(run_dirs)} seeds: " + ", ".join(str(d) for d in run_dirs),
+        "",
+        "| proposal | alone: return, mean over seeds [95% CI] | planner: return, mean over seeds "
+        "[95% CI] | planner, per seed |",
+        "|---|---|---|---|",
+    ]
+    for name, entry in per.items():
+        cells = []
+        for part in ("alone", "planner"):
+            mean, lo, hi = mean_confidence_interval(entry[part])
+            cells.append(f"{mean:.2f} [{lo:.2f}, {hi:.2f}]")
+        per_seed = ", ".join(f"{x:.2f}" for x in entry["planner"])
+        lines.append(f"| {name} | {cells[0]} | {cells[1]} | {per_seed} |")
+    return "\n".join(lines) + "\n"
+
+
 def plot(run_dirs: list[Path], summary: dict[str, dict], path: Path) -> None:
     """Learning curves of every seed plus the baselines' mean over seeds."""
     import matplotlib
@@ -95,9 +126,17 @@ def main(argv: list[str] | None = None) -> str:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("run_dirs", nargs="+", type=Path)
     parser.add_argument("--out", type=Path, required=True, help="folder for summary.md / .png")
+    parser.add_argument(
+        "--proposals", action="store_true", help="pool ablation_proposals.json instead"
+    )
     args = parser.parse_args(argv)
-    table, summary = aggregate(args.run_dirs)
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.proposals:
+        table = aggregate_proposals(args.run_dirs)
+        atomic_write_text(table, args.out / "proposals.md")
+        print(table)
+        return table
+    table, summary = aggregate(args.run_dirs)
     atomic_write_text(table, args.out / "summary.md")
     plot(args.run_dirs, summary, args.out / "learning_curves.png")
     print(table)

@@ -45,3 +45,24 @@ def test_aggregate_mean_interval_and_pooled_success(tmp_path):
     assert "| GOPlan | 2 x 25 | 47.00 |" in table
     assert (tmp_path / "out" / "summary.md").read_text() == table
     assert (tmp_path / "out" / "learning_curves.png").stat().st_size > 0
+
+
+def test_aggregate_proposals_means_over_seeds(tmp_path):
+    agg = _load()
+    runs = []
+    for i, (alone, planned) in enumerate(((40.0, 44.0), (42.0, 48.0))):
+        run = tmp_path / f"s{i}"
+        run.mkdir()
+        res = {
+            "ACGAN": {
+                "alone": {"returns": [alone, alone + 2.0], "success": [1.0, 1.0]},
+                "planner": {"returns": [planned] * 2, "success": [1.0, 0.0]},
+            }
+        }
+        (run / "ablation_proposals.json").write_text(json.dumps(res))
+        runs.append(run)
+    table = agg.main([str(r) for r in runs] + ["--out", str(tmp_path / "out"), "--proposals"])
+    # alone: per-seed means 41 and 43 -> 42; planner: 44 and 48 -> 46
+    assert "| ACGAN | 42.00 [" in table
+    assert "] | 46.00 [" in table and table.rstrip().endswith("| 44.00, 48.00 |")
+    assert (tmp_path / "out" / "proposals.md").read_text() == table

@@ -29,7 +29,11 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.modules import MLP
 
-from torchrl_goalplan.modules.goal_value import GoalNormalizationMixin, Standardize
+from torchrl_goalplan.modules.goal_value import (
+    DeterministicModeMixin,
+    GoalNormalizationMixin,
+    Standardize,
+)
 
 __all__ = [
     "CGANGeneratorNet",
@@ -227,11 +231,13 @@ class CGANDiscriminatorNet(nn.Module):
         return torch.sigmoid(self.mlp(x)).clamp(self.clip[0], self.clip[1])
 
 
-class CGANGenerator(GoalNormalizationMixin, TensorDictModule):
+class CGANGenerator(DeterministicModeMixin, GoalNormalizationMixin, TensorDictModule):
     """GOPlan's generator ``pi(a | s, g, z)`` as a TensorDictModule.
 
     Reads ``observation_key`` and ``goal_key``, samples ``z`` inside and writes ``action_key``.
-    For planners, :meth:`sample` returns ``n`` actions per state from tensors.
+    For planners, :meth:`sample` returns ``n`` actions per state from tensors. Setting
+    :attr:`deterministic` to ``True`` acts with ``z = 0`` (the original code's evaluation
+    policy).
 
     Args:
         observation_dim: size of the observation.
@@ -285,15 +291,6 @@ class CGANGenerator(GoalNormalizationMixin, TensorDictModule):
             activation_class,
         )
         super().__init__(net, in_keys=[observation_key, goal_key], out_keys=[action_key])
-
-    @property
-    def deterministic(self) -> bool:
-        """If ``True``, the generator uses ``z = 0`` (the original code's evaluation policy)."""
-        return self.module.deterministic
-
-    @deterministic.setter
-    def deterministic(self, value: bool) -> None:
-        self.module.deterministic = bool(value)
 
     def sample(
         self,

@@ -22,7 +22,11 @@ from torch import Tensor, nn
 from torch.distributions import Independent, Normal
 from torchrl.modules import MLP
 
-from torchrl_goalplan.modules.goal_value import GoalNormalizationMixin, Standardize
+from torchrl_goalplan.modules.goal_value import (
+    DeterministicModeMixin,
+    GoalNormalizationMixin,
+    Standardize,
+)
 
 __all__ = ["GCActorNet", "GCActor", "GCGaussianActor", "GCCVAEActor"]
 
@@ -126,7 +130,7 @@ class GCActor(GoalNormalizationMixin, TensorDictModule):
         super().__init__(net, in_keys=in_keys, out_keys=[out_key])
 
 
-class GCGaussianActor(GoalNormalizationMixin, TensorDictModule):
+class GCGaussianActor(DeterministicModeMixin, GoalNormalizationMixin, TensorDictModule):
     """Goal-conditioned Gaussian policy ``a ~ N(mu(s, g), diag(sigma(s, g)^2))``.
 
     The network (:class:`GCActorNet` without its tanh, ``2 A`` outputs) gives ``mu =
@@ -179,15 +183,6 @@ class GCGaussianActor(GoalNormalizationMixin, TensorDictModule):
         in_keys = [observation_key, goal_key] if goal_dim else [observation_key]
         super().__init__(net, in_keys=in_keys, out_keys=[out_key])
 
-    @property
-    def deterministic(self) -> bool:
-        """Act with the mean instead of a sample."""
-        return self.module.deterministic
-
-    @deterministic.setter
-    def deterministic(self, value: bool) -> None:
-        self.module.deterministic = bool(value)
-
     def get_dist(self, tensordict) -> Independent:
         """``Independent(Normal(mu, sigma), 1)`` at the tensordict's observation (and goal)."""
         loc, scale = self.module.loc_scale(*(tensordict.get(k) for k in self.in_keys))
@@ -218,7 +213,7 @@ class _GaussianNet(nn.Module):
         return (loc + scale * torch.randn_like(loc)).clamp(-1.0, 1.0)
 
 
-class GCCVAEActor(GoalNormalizationMixin, TensorDictModule):
+class GCCVAEActor(DeterministicModeMixin, GoalNormalizationMixin, TensorDictModule):
     r"""Goal-conditioned conditional VAE policy ``a = dec(s, g, z)``, ``z ~ N(0, I)``.
 
     The "CVAE" and "weighted CVAE" prior variants of GOPlan's table 2 (Wang et al., TMLR 2024,
@@ -291,15 +286,6 @@ class GCCVAEActor(GoalNormalizationMixin, TensorDictModule):
         )
         in_keys = [observation_key, goal_key] if goal_dim else [observation_key]
         super().__init__(net, in_keys=in_keys, out_keys=[out_key])
-
-    @property
-    def deterministic(self) -> bool:
-        """Decode ``z = 0`` instead of a sample."""
-        return self.module.deterministic
-
-    @deterministic.setter
-    def deterministic(self, value: bool) -> None:
-        self.module.deterministic = bool(value)
 
     def negative_elbo(self, tensordict, action: Tensor) -> Tensor:
         """Per-sample negative ELBO ``(*B,)`` of ``action`` at the tensordict's ``s`` (and ``g``).

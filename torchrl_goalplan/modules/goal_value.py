@@ -123,6 +123,23 @@ class GoalValueNet(nn.Module):
         return self.mlp(x)
 
 
+class DeterministicModeMixin:
+    """``deterministic`` flag of a stochastic TensorDict policy, kept on its wrapped network.
+
+    The CGAN generator (``z = 0``), the Gaussian actor (its mean) and the CVAE actor (``z = 0``)
+    act deterministically while it is ``True``; the network reads ``self.deterministic``.
+    """
+
+    @property
+    def deterministic(self) -> bool:
+        """Act deterministically (noise / latent ``0``, or the mean) instead of sampling."""
+        return self.module.deterministic
+
+    @deterministic.setter
+    def deterministic(self, value: bool) -> None:
+        self.module.deterministic = bool(value)
+
+
 class GoalNormalizationMixin:
     """``fit_normalization`` for TensorDict modules whose network standardises ``(s, g)``.
 

@@ -219,9 +219,10 @@ class GCCVAEActor(DeterministicModeMixin, GoalNormalizationMixin, TensorDictModu
     The "CVAE" and "weighted CVAE" prior variants of GOPlan's table 2 (Wang et al., TMLR 2024,
     https://arxiv.org/abs/2310.20025), i.e. the CVAE policy of BCQ (Fujimoto et al., ICML 2019,
     https://arxiv.org/abs/1812.02900) and PLAS (Zhou et al., CoRL 2020,
-    https://arxiv.org/abs/2011.07213), conditioned on the goal as well. The encoder ``q(z | s, g, a) = N(mu, sigma^2)`` and the
-    decoder ``a = tanh(MLP([norm(s), norm(g), z]))`` are MLPs of the same widths; the decoder
-    acts alone at test time. :meth:`negative_elbo` is the per-sample loss
+    https://arxiv.org/abs/2011.07213), conditioned on the goal as well. The encoder
+    ``q(z | s, g, a) = N(mu, sigma^2)`` and the decoder ``a = tanh(MLP([norm(s), norm(g), z]))``
+    are MLPs of the same widths; the decoder acts alone at test time. :meth:`negative_elbo` is
+    the per-sample loss
 
     .. math::
 

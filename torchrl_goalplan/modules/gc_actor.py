@@ -31,6 +31,14 @@ from torchrl_goalplan.modules.goal_value import (
 __all__ = ["GCActorNet", "GCActor", "GCGaussianActor", "GCCVAEActor"]
 
 
+def _check_dims(observation_dim: int, goal_dim: int, action_dim: int) -> None:
+    if observation_dim < 1 or action_dim < 1 or goal_dim < 0:
+        raise ValueError(
+            f"need observation_dim >= 1, action_dim >= 1 and goal_dim >= 0, got "
+            f"{observation_dim}, {action_dim}, {goal_dim}."
+        )
+
+
 class GCActorNet(nn.Module):
     """Deterministic ``a = tanh(MLP([norm(s), norm(g)]))`` in ``[-1, 1]^A``.
 
@@ -59,11 +67,7 @@ class GCActorNet(nn.Module):
         activation_class: type[nn.Module] = nn.ReLU,
     ) -> None:
         super().__init__()
-        if observation_dim < 1 or action_dim < 1 or goal_dim < 0:
-            raise ValueError(
-                f"need observation_dim >= 1, action_dim >= 1 and goal_dim >= 0, got "
-                f"{observation_dim}, {action_dim}, {goal_dim}."
-            )
+        _check_dims(observation_dim, goal_dim, action_dim)
         self.goal_dim = goal_dim
         self.observation_norm = Standardize(observation_dim)
         self.goal_norm = Standardize(max(goal_dim, 1))
@@ -322,11 +326,7 @@ class _CVAENet(nn.Module):
         latent_clip: float | None,
     ) -> None:
         super().__init__()
-        if observation_dim < 1 or action_dim < 1 or goal_dim < 0:
-            raise ValueError(
-                f"need observation_dim >= 1, action_dim >= 1 and goal_dim >= 0, got "
-                f"{observation_dim}, {action_dim}, {goal_dim}."
-            )
+        _check_dims(observation_dim, goal_dim, action_dim)
         latent_dim = 2 * action_dim if latent_dim is None else latent_dim
         if latent_dim < 1 or kl_weight < 0 or (latent_clip is not None and latent_clip <= 0):
             raise ValueError(

@@ -71,7 +71,12 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--run-dir", type=Path, required=True)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--gan-steps", type=int, default=None, help="default: pretrain_steps")
-    parser.add_argument("--gaussian-steps", type=int, default=None, help="default: bc_steps")
+    parser.add_argument(
+        "--gaussian-steps",
+        type=int,
+        default=None,
+        help="steps of the Gaussians and CVAEs (default: bc_steps)",
+    )
     args = parser.parse_args(argv)
     run_dir = args.run_dir
     cfg = Config(**json.loads((run_dir / "config.json").read_text()))
@@ -122,7 +127,7 @@ def main(argv: list[str] | None = None) -> dict:
         update(opt_g, cgan_loss.generator_loss(batch)[0])
 
     # ---- Gaussians and CVAEs (maximum likelihood / ELBO), GOPlan's weight for the weighted ones
-    gaussians = {}
+    likelihood_priors = {}
     for name, weighted in (
         ("Gaussian", False),
         ("weighted Gaussian", True),
@@ -146,7 +151,7 @@ def main(argv: list[str] | None = None) -> dict:
         opt = torch.optim.Adam(actor.parameters(), lr=cfg.lr_bc)
         for _ in tqdm(range(gaussian_steps), desc=name):
             update(opt, loss(rb.sample())["loss_actor"])
-        gaussians[name] = actor.eval()
+        likelihood_priors[name] = actor.eval()
 
     # ---- evaluation: each proposal alone and inside the planner
     test_goals = load_test_goals(run_dir / "test_goals.pt", task=cfg.env_name)
@@ -156,7 +161,7 @@ def main(argv: list[str] | None = None) -> dict:
     goal_indices = achieved_goal_slice(data["observation"], data["achieved_goal"])
     reward_fn = AchievedGoalThresholdReward(goal_indices, task.success_threshold)
     dynamics.eval()
-    proposals = {"ACGAN (GOPlan prior)": acgan.eval(), "CGAN": cgan.eval(), **gaussians}
+    proposals = {"ACGAN (GOPlan prior)": acgan.eval(), "CGAN": cgan.eval(), **likelihood_priors}
     results = {}
     for name, policy in proposals.items():
         t0 = time.perf_counter()

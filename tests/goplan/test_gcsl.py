@@ -320,7 +320,7 @@ def test_cvae_keeps_two_action_modes_where_a_gaussian_averages_them():
          {"advantage_weighting": True, "beta": 60.0}),
         ("gauss", GCGaussianActor(OBS, GOAL, ACT, num_cells=(32,)), {}),
     ):  # fmt: skip
-        loss = GCSLLoss(actor, likelihood="gauss" == name and "log_prob" or "elbo", **kwargs)
+        loss = GCSLLoss(actor, likelihood="log_prob" if name == "gauss" else "elbo", **kwargs)
         opt = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=1e-2)
         for _ in range(200):
             opt.zero_grad()

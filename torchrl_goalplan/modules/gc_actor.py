@@ -39,6 +39,16 @@ def _check_dims(observation_dim: int, goal_dim: int, action_dim: int) -> None:
         )
 
 
+def _standardised_context(net: nn.Module, observation: Tensor, goal: Tensor | None) -> Tensor:
+    """``[norm(s), norm(g)]`` of a net with ``observation_norm``, ``goal_norm`` and ``goal_dim``."""
+    x = net.observation_norm(observation)
+    if net.goal_dim:
+        if goal is None:
+            raise ValueError("this actor is goal-conditioned (goal_dim > 0): pass a goal.")
+        x = torch.cat([x, net.goal_norm(goal)], dim=-1)
+    return x
+
+
 class GCActorNet(nn.Module):
     """Deterministic ``a = tanh(MLP([norm(s), norm(g)]))`` in ``[-1, 1]^A``.
 
@@ -78,14 +88,13 @@ class GCActorNet(nn.Module):
             activation_class=activation_class,
         )
 
+    def context(self, observation: Tensor, goal: Tensor | None = None) -> Tensor:
+        """The standardised ``[s, g]`` (``[s]`` for ``goal_dim=0``) fed to the MLP."""
+        return _standardised_context(self, observation, goal)
+
     def forward(self, observation: Tensor, goal: Tensor | None = None) -> Tensor:
         """``(*B, obs_dim)[, (*B, goal_dim)] -> (*B, action_dim)``."""
-        x = self.observation_norm(observation)
-        if self.goal_dim:
-            if goal is None:
-                raise ValueError("this actor is goal-conditioned (goal_dim > 0): pass a goal.")
-            x = torch.cat([x, self.goal_norm(goal)], dim=-1)
-        return torch.tanh(self.mlp(x))
+        return torch.tanh(self.mlp(self.context(observation, goal)))
 
 
 class GCActor(GoalNormalizationMixin, TensorDictModule):
@@ -204,10 +213,7 @@ class _GaussianNet(nn.Module):
         self.deterministic = False
 
     def loc_scale(self, observation: Tensor, goal: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        x = self.base.observation_norm(observation)
-        if self.goal_dim:
-            x = torch.cat([x, self.base.goal_norm(goal)], dim=-1)
-        mu, raw = self.base.mlp(x).chunk(2, dim=-1)
+        mu, raw = self.base.mlp(self.base.context(observation, goal)).chunk(2, dim=-1)
         return torch.tanh(mu), nn.functional.softplus(raw) + self.min_scale
 
     def forward(self, observation: Tensor, goal: Tensor | None = None) -> Tensor:
@@ -349,19 +355,11 @@ class _CVAENet(nn.Module):
             in_features=context + latent_dim, out_features=action_dim, num_cells=cells
         )
 
-    def _context(self, observation: Tensor, goal: Tensor | None) -> Tensor:
-        x = self.observation_norm(observation)
-        if self.goal_dim:
-            if goal is None:
-                raise ValueError("this actor is goal-conditioned (goal_dim > 0): pass a goal.")
-            x = torch.cat([x, self.goal_norm(goal)], dim=-1)
-        return x
-
     def decode(self, context: Tensor, z: Tensor) -> Tensor:
         return torch.tanh(self.decoder(torch.cat([context, z], dim=-1)))
 
     def negative_elbo(self, observation: Tensor, goal: Tensor | None = None, *, action: Tensor):
-        context = self._context(observation, goal)
+        context = _standardised_context(self, observation, goal)
         if action.shape[:-1] != context.shape[:-1]:
             raise ValueError(
                 f"action batch shape {tuple(action.shape[:-1])} does not match the observation's "
@@ -375,7 +373,7 @@ class _CVAENet(nn.Module):
         return recon + self.kl_weight * kl
 
     def forward(self, observation: Tensor, goal: Tensor | None = None) -> Tensor:
-        context = self._context(observation, goal)
+        context = _standardised_context(self, observation, goal)
         shape = (*context.shape[:-1], self.latent_dim)
         if self.deterministic:
             z = context.new_zeros(shape)

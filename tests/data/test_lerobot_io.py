@@ -175,7 +175,8 @@ def test_several_data_files_memory_and_memmap(tmp_path):
         frames = torch.randint(0, 255, (5, 8, 8, 3), dtype=torch.uint8)
         ep["pixels"], ep["next", "pixels"] = frames[:-1], frames[1:]
     writer = LeRobotWriter(tmp_path / "multi", episodes[0][0], next_images=True)
-    writer._dataset.meta.info["data_files_size_in_mb"] = 1e-6  # one parquet file per episode
+    # one parquet file per episode
+    writer._dataset.meta.update_chunk_settings(data_files_size_in_mb=1e-6)
     for ep in episodes:
         writer.add_episode(ep)
     writer.finalize()

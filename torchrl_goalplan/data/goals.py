@@ -40,6 +40,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import RandomSampler, Sampler
 
+from torchrl_goalplan import compat
 from torchrl_goalplan.data.goal_strategies import EpisodeBounds, GoalStrategy, _next
 from torchrl_goalplan.data.goal_success import ThresholdSuccess
 
@@ -434,9 +435,16 @@ class GoalRelabelReplayBuffer(TensorDictReplayBuffer):
     Keyword Args:
         goal_keys, success_fn, reward_fn, terminate_on_success, episode_key, end_key, pack:
             see :class:`GoalRelabeler`.
-        sampler: the transition sampler; default :class:`~torchrl.data.RandomSampler`.
+        sampler: the transition sampler; default :class:`~torchrl.data.RandomSampler`. A
+            :class:`~torchrl.data.PrioritizedSampler` works as in any TorchRL buffer
+            (``update_priority`` with the sampled ``"index"``).
         **kwargs: forwarded to :class:`~torchrl.data.TensorDictReplayBuffer` (``storage``,
             ``batch_size``, ``transform``, ...).
+
+    Raises:
+        PrioritizedSamplingUnavailableError: if a prioritized sampler is passed but TorchRL's
+            C++ extension does not load with the installed torch (see
+            :func:`torchrl_goalplan.compat.check_prioritized_sampling`).
 
     Example:
         >>> import torch
@@ -475,6 +483,8 @@ class GoalRelabelReplayBuffer(TensorDictReplayBuffer):
         sampler: Sampler | None = None,
         **kwargs: Any,
     ) -> None:
+        if compat.is_prioritized_sampler(sampler):
+            compat.check_prioritized_sampling()
         super().__init__(sampler=sampler if sampler is not None else RandomSampler(), **kwargs)
         self.relabeler = GoalRelabeler(
             strategies,

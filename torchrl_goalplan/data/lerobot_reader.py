@@ -20,6 +20,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
+from torchrl_goalplan import compat
 from torchrl_goalplan.data.lerobot_schema import (
     DEFAULT_KEY_MAP,
     DONE_KEYS,
@@ -246,10 +247,8 @@ class _VideoCache:
         )
         from_ts = float(episode[f"videos/{key}/from_timestamp"])
         if self.backend != "pyav":
-            from lerobot.datasets.video_utils import decode_video_frames
-
             ts = [from_ts + k / self.fps for k in range(length)]
-            out = decode_video_frames(path, ts, 1e-4, self.backend)
+            out = compat.lerobot_decode_video_frames(path, ts, 1e-4, self.backend)
             return (out * 255).round().to(torch.uint8).permute(0, 2, 3, 1)
         cached = self._cache.get(key)
         if cached is None or cached[0] != path:
@@ -341,6 +340,18 @@ def load_lerobot_dataset(
       was off at collection time, in which case the shift applies to ``"pixels"``.
     * **done** missing: ``True`` on each episode's last frame. **terminated** missing: ``False``.
       **truncated** missing: ``done & ~terminated``.
+
+    Why this loader and not TorchRL's (0.14+): ``lerobot_columns_to_tensordict`` maps columns
+    that are already decoded to keys, the one-line ``td.set`` step here; the work of this
+    function (episode order across files, shape and NaN checks, PNG and video decoding, the
+    next-step completion above) is not in it, and ``LeRobotExperienceReplay`` reads from the hub
+    or a memmap it converted itself. Videos are decoded eagerly, once: TorchRL's lazy
+    ``VideoClipRef`` + ``DecodeVideoTransform`` (torchcodec, which also needs the system FFmpeg
+    libraries) was measured by ``benchmarks/bench_video_loading.py`` on 40 episodes x 50 frames of
+    64x64 AV1 (AMD EPYC, 1 thread, torchrl 0.15): eager load 0.32 s and 23 MiB of pixels, then
+    4-6 ms per uniform batch of 256 and 8-12 ms per batch of 8 slices of 32; lazy holds 31 KiB
+    but takes 41-60 ms and 52-60 ms for the same batches. Lazy decoding pays only when the
+    decoded frames fit neither in memory nor on disk (``storage="memmap"``).
 
     Args:
         root: the dataset folder (``LeRobotDataset.root``). Nothing is downloaded.
@@ -621,6 +632,9 @@ def make_replay_buffer(
     slice_len: int | None = None,
     num_slices: int | None = None,
     strict_length: bool = True,
+    prioritized: bool = False,
+    alpha: float = 0.6,
+    beta: float = 0.4,
     transform: Any = None,
     prefetch: int | None = None,
 ):
@@ -630,17 +644,24 @@ def make_replay_buffer(
     memory-mapped tensors), already full. Transitions are sampled uniformly unless ``sampler``
     is given or ``slice_len`` / ``num_slices`` ask for a
     :class:`~torchrl.data.SliceSampler` over ``"episode"`` (sub-trajectories of consecutive steps,
-    for sequence models such as TAP).
+    for sequence models such as TAP). ``prioritized=True`` gives TorchRL's
+    :class:`~torchrl.data.PrioritizedSampler` (or :class:`~torchrl.data.PrioritizedSliceSampler`
+    with slices); update priorities with ``rb.update_priority(batch["index"], priority)``.
 
     Args:
         data: a TensorDict of batch size ``[N]`` (e.g. from :func:`load_lerobot_dataset`).
 
     Keyword Args:
         batch_size: transitions per sample.
-        sampler: any TorchRL sampler; overrides ``slice_len`` / ``num_slices``.
+        sampler: any TorchRL sampler; overrides ``slice_len`` / ``num_slices``. For a
+            prioritized one, TorchRL's C++ extension is checked first (see
+            :func:`torchrl_goalplan.compat.check_prioritized_sampling`).
         slice_len: length of the slices of a :class:`~torchrl.data.SliceSampler`.
         num_slices: number of slices per batch (alternative to ``slice_len``).
         strict_length: passed to :class:`~torchrl.data.SliceSampler`.
+        prioritized: sample in proportion to priorities (Schaul et al., 2016).
+        alpha: priority exponent of the prioritized sampler.
+        beta: importance-sampling exponent of the prioritized sampler.
         transform: optional replay-buffer transform.
         prefetch: number of batches to prefetch in background threads.
 
@@ -650,6 +671,8 @@ def make_replay_buffer(
     Raises:
         ValueError: if ``data`` is not flat, or (with ``strict_length``) every episode is
             shorter than ``slice_len``; a warning names how many episodes are too short.
+        PrioritizedSamplingUnavailableError: if prioritized sampling is asked for and TorchRL's
+            C++ extension does not load with the installed torch.
 
     Examples:
         >>> import torch
@@ -663,20 +686,37 @@ def make_replay_buffer(
         >>> rb.sample()["episode"].view(2, 4).unique(dim=1).shape[1]
         1
     """
-    from torchrl.data import RandomSampler, SliceSampler, TensorDictReplayBuffer, TensorStorage
+    from torchrl.data import (
+        PrioritizedSampler,
+        PrioritizedSliceSampler,
+        RandomSampler,
+        SliceSampler,
+        TensorDictReplayBuffer,
+        TensorStorage,
+    )
 
     if data.batch_dims != 1:
         raise ValueError(f"Expected a flat dataset of batch size [N], got {list(data.batch_size)}.")
+    if prioritized and sampler is not None:
+        raise ValueError("Pass either `sampler` or `prioritized=True`, not both.")
+    if prioritized or compat.is_prioritized_sampler(sampler):
+        compat.check_prioritized_sampling()
     if sampler is None:
         if slice_len is not None and strict_length:
             _check_episode_lengths(data, slice_len)
         if slice_len is not None or num_slices is not None:
-            sampler = SliceSampler(
+            slices = dict(
                 slice_len=slice_len,
                 num_slices=num_slices,
                 traj_key="episode",
                 strict_length=strict_length,
             )
+            if prioritized:
+                sampler = PrioritizedSliceSampler(data.shape[0], alpha, beta, **slices)
+            else:
+                sampler = SliceSampler(**slices)
+        elif prioritized:
+            sampler = PrioritizedSampler(data.shape[0], alpha, beta)
         else:
             sampler = RandomSampler()
     storage = TensorStorage(data, device="auto")

@@ -22,6 +22,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
+from torchrl_goalplan import compat
 from torchrl_goalplan.data.lerobot_schema import (
     DEFAULT_KEY_MAP,
     SIDECAR_PATH,
@@ -130,40 +131,6 @@ def features_from_tensordict(
     return features, used
 
 
-def _embed_images_batched(dataset):
-    """``lerobot.datasets.utils.embed_images`` with a batched map.
-
-    lerobot 0.4.4 embeds image bytes with ``dataset.map(embed_table_storage, batched=False)``,
-    one Arrow call per frame, even for datasets without images: about 7 ms per frame, most of
-    the cost of writing state data. The batched map (what ``datasets`` itself uses before
-    uploading) writes the same table; tables without image features are returned as they are.
-    """
-    import datasets
-    from datasets.table import embed_table_storage
-
-    if not any(isinstance(f, datasets.Image) for f in dataset.features.values()):
-        return dataset
-    fmt = dataset.format
-    dataset = dataset.with_format("arrow").map(embed_table_storage, batched=True)
-    return dataset.with_format(**fmt)
-
-
-@contextlib.contextmanager
-def _fast_embed_images():
-    """Swap lerobot's per-frame ``embed_images`` for :func:`_embed_images_batched`."""
-    import lerobot.datasets.lerobot_dataset as lerobot_dataset
-
-    original = getattr(lerobot_dataset, "embed_images", None)
-    if original is None:  # another lerobot version: leave it alone
-        yield
-        return
-    lerobot_dataset.embed_images = _embed_images_batched
-    try:
-        yield
-    finally:
-        lerobot_dataset.embed_images = original
-
-
 @contextlib.contextmanager
 def _quiet_datasets_progress():
     """Hide the ``datasets`` library's per-episode "Map" progress bars (ours shows episodes)."""
@@ -269,8 +236,6 @@ class LeRobotWriter:
         robot_type: str | None = None,
         image_writer_threads: int = 0,
     ) -> None:
-        from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
         self.root = Path(root)
         if self.root.exists():
             if not overwrite:
@@ -295,7 +260,7 @@ class LeRobotWriter:
         self._num_frames = 0
         self._started = time.time()
         self._metadata = dict(metadata or {})
-        self._dataset = LeRobotDataset.create(
+        self._dataset = compat.lerobot_create_dataset(
             repo_id,
             fps=self.fps,
             features=self.features,
@@ -368,14 +333,17 @@ class LeRobotWriter:
                 frame: dict[str, Any] = {feature: arr[t] for feature, arr in arrays.items()}
                 frame["task"] = task
                 ds.add_frame(frame)
-            with warnings.catch_warnings(), _fast_embed_images(), _quiet_datasets_progress():
+            with (
+                warnings.catch_warnings(),
+                compat.lerobot_batched_embed_images(),
+                _quiet_datasets_progress(),
+            ):
                 # lerobot's stats cast bool features to uint8 for histograms, and says so
                 warnings.filterwarnings("ignore", message="Converting input from bool")
                 ds.save_episode(parallel_encoding=False)
         except BaseException:
             # Drop the half-written episode (and its temporary PNGs) before re-raising.
-            if ds.episode_buffer is not None and ds.episode_buffer.get("size", 0):
-                ds.clear_episode_buffer(delete_images=True)
+            compat.lerobot_discard_pending_episode(ds)
             raise
         self._num_episodes += 1
         self._num_frames += steps
@@ -390,7 +358,7 @@ class LeRobotWriter:
             return
         self._finalized = True
         try:
-            self._dataset.stop_image_writer()
+            compat.lerobot_stop_image_writer(self._dataset)
         finally:
             self._dataset.finalize()
             self._write_sidecar(complete=complete)

@@ -24,8 +24,11 @@ Compared, in one run, interleaved, on the same networks:
   ``matmul fp32`` / ``matmul bf16``: only the ``nn.Linear`` matmuls of those passes, as plain
   ``x @ W`` chains at the same shapes: the throughput this machine reaches at those shapes.
 
+The bfloat16 rows run only on CPUs with native bfloat16 matmuls (AVX512-BF16 / AMX; PyTorch
+emulates them elsewhere, ~35x slower than float32) unless ``--bf16`` forces them.
+
 Run: ``.venv/bin/python benchmarks/bench_cem.py`` (``--repeats``, ``--calls``, ``--compile``,
-``--threads``, ``--batches``). Prints a markdown table.
+``--threads``, ``--batches``, ``--bf16``). Prints a markdown table.
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ from torchrl_goalplan.modules import GCStateActor, GCStateQValue, make_gc_actor,
 from torchrl_goalplan.modules.state_predictor import ResidualStatePredictor
 from torchrl_goalplan.objectives import GCDistanceLoss
 from torchrl_goalplan.planners import CallableCost, GoalConditionedCEMPlanner
+from torchrl_goalplan.planners.common import cpu_has_native_bfloat16
 
 OBS, GOAL, ACT, HIDDEN = 36, 3, 4, 256
 N, ITERS, ELITES, H = 200, 3, 10, 13
@@ -136,6 +140,7 @@ def main():
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1: see docs)")
     parser.add_argument("--compile", action="store_true", help="also time torch.compile (inductor)")
     parser.add_argument("--skip-torchrl", action="store_true")
+    parser.add_argument("--bf16", action="store_true", help="run the bfloat16 variants anyway")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -153,14 +158,15 @@ def main():
     cost = CallableCost(Distance(loss))
     spec = Bounded(-1.0, 1.0, shape=(ACT,))
     common = dict(num_candidates=N, num_iterations=ITERS, num_elites=ELITES, horizon=H)
-    variants = {
-        "ours": GoalConditionedCEMPlanner(model, cost, spec, replan_every=1, **common),
-        "ours+bf16": GoalConditionedCEMPlanner(
+    bf16 = cpu_has_native_bfloat16() or args.bf16
+    variants = {"ours": GoalConditionedCEMPlanner(model, cost, spec, replan_every=1, **common)}
+    if bf16:
+        variants["ours+bf16"] = GoalConditionedCEMPlanner(
             model, cost, spec, replan_every=1, autocast_dtype=torch.bfloat16, **common
-        ),
-    }
+        )
     if args.compile:
-        for name, dt in (("ours+compile", None), ("ours+compile+bf16", torch.bfloat16)):
+        dtypes = (("ours+compile", None), ("ours+compile+bf16", torch.bfloat16))
+        for name, dt in dtypes[: 2 if bf16 else 1]:
             variants[name] = GoalConditionedCEMPlanner(
                 model, cost, spec, replan_every=1, compile=True, autocast_dtype=dt, **common
             )
@@ -213,11 +219,9 @@ def main():
 
                 return run
 
-            fns = {
-                "floor": floor,
-                "matmul fp32": matmuls(torch.float32),
-                "matmul bf16": matmuls(torch.bfloat16),
-            }
+            fns = {"floor": floor, "matmul fp32": matmuls(torch.float32)}
+            if bf16:
+                fns["matmul bf16"] = matmuls(torch.bfloat16)
             for name, planner in variants.items():
                 fns[name] = lambda p=planner, x=td: p(x.clone())
             if not args.skip_torchrl:

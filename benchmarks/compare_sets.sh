@@ -3,6 +3,7 @@
 # old/new pair is measured in one go on the same machine. Outputs go to OUT (one file per run).
 #
 #   bash benchmarks/compare_sets.sh OUT [VENV ...]
+#   ONLY="bench_cem bench_tap_planner" ROUNDS=3 bash benchmarks/compare_sets.sh OUT
 #
 # VENVs default to the CI's venvs, .venv-py311 and .venv-py312 (`bash .ci/run` makes them).
 set -euo pipefail
@@ -25,6 +26,7 @@ benches=(
 )
 for entry in "${benches[@]}"; do
     name="${entry%%|*}"
+    if [[ -n "${ONLY:-}" && " $ONLY " != *" $name "* ]]; then continue; fi
     read -r -a args <<< "${entry#*|}"
     for round in $(seq 1 "$rounds"); do
         for venv in "${venvs[@]}"; do

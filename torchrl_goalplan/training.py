@@ -26,7 +26,8 @@ from __future__ import annotations
 import math
 import os
 import random
-from collections.abc import Sequence
+import sys
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -38,12 +39,53 @@ __all__ = [
     "atomic_write_text",
     "latest_checkpoint",
     "mean_confidence_interval",
+    "progress_bar",
     "rng_state",
     "save_checkpoint",
     "seed_everything",
     "set_rng_state",
     "wilson_interval",
 ]
+
+
+#: Seconds between progress-bar updates when the output is not a terminal (a log file).
+PROGRESS_INTERVAL_NOT_A_TTY = 30.0
+
+
+def progress_bar(iterable: Iterable | None = None, **kwargs: Any) -> Any:
+    """A tqdm bar that stays readable when its output goes to a file.
+
+    On a terminal it is plain ``tqdm``. Otherwise (a log file, a pipe, CI) it redraws at most
+    every :data:`PROGRESS_INTERVAL_NOT_A_TTY` seconds, in ASCII and at a fixed width, instead
+    of writing hundreds of carriage-return updates into the log.
+
+    Args:
+        iterable: what to iterate over (``None``: update the bar by hand).
+        **kwargs: passed to ``tqdm`` (``desc``, ``total``, ``initial``, ``disable``, ``file``,
+            ...); an explicit ``mininterval`` wins.
+
+    Returns:
+        The ``tqdm`` bar.
+
+    Example:
+        >>> import io
+        >>> out = io.StringIO()
+        >>> for _ in progress_bar(range(1000), file=out, desc="demo"):
+        ...     pass
+        >>> out.getvalue().count(chr(13)) <= 3  # carriage returns: first and last draws
+        True
+    """
+    from tqdm.auto import tqdm
+
+    stream = kwargs.get("file") or sys.stderr
+    is_tty = bool(getattr(stream, "isatty", lambda: False)())
+    if not is_tty:
+        kwargs.setdefault("mininterval", PROGRESS_INTERVAL_NOT_A_TTY)
+        kwargs.setdefault("maxinterval", max(PROGRESS_INTERVAL_NOT_A_TTY, kwargs["mininterval"]))
+        kwargs.setdefault("ascii", True)
+        kwargs.setdefault("ncols", 100)
+        from tqdm import tqdm  # the plain bar: tqdm.auto may pick a notebook widget
+    return tqdm(iterable, **kwargs)
 
 
 def seed_everything(seed: int) -> None:

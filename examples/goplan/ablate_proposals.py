@@ -35,7 +35,6 @@ from pathlib import Path
 
 import torch  # before MuJoCo
 from torchrl.data import LazyTensorStorage
-from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train import Config, achieved_goal_slice, evaluate_policy, update  # noqa: E402
@@ -61,6 +60,7 @@ from torchrl_goalplan.planners.goplan import (  # noqa: E402
 from torchrl_goalplan.training import (  # noqa: E402
     atomic_write_text,
     mean_confidence_interval,
+    progress_bar,
     seed_everything,
 )
 
@@ -121,7 +121,7 @@ def main(argv: list[str] | None = None) -> dict:
     opt_d = torch.optim.Adam(disc.parameters(), lr=cfg.lr_discriminator)
     gan_steps = cfg.pretrain_steps if args.gan_steps is None else args.gan_steps
     gaussian_steps = cfg.bc_steps if args.gaussian_steps is None else args.gaussian_steps
-    for _ in tqdm(range(gan_steps), desc="CGAN (w = 1)"):
+    for _ in progress_bar(range(gan_steps), desc="CGAN (w = 1)"):
         batch = rb.sample()
         update(opt_d, cgan_loss.discriminator_loss(batch)[0])
         update(opt_g, cgan_loss.generator_loss(batch)[0])
@@ -149,7 +149,7 @@ def main(argv: list[str] | None = None) -> dict:
             gamma=cfg.gamma,
         )
         opt = torch.optim.Adam(actor.parameters(), lr=cfg.lr_bc)
-        for _ in tqdm(range(gaussian_steps), desc=name):
+        for _ in progress_bar(range(gaussian_steps), desc=name):
             update(opt, loss(rb.sample())["loss_actor"])
         likelihood_priors[name] = actor.eval()
 

@@ -48,7 +48,6 @@ from torchrl.data import LazyTensorStorage
 from torchrl.envs import SerialEnv
 from torchrl.objectives import SoftUpdate
 from torchrl.record.loggers import CSVLogger
-from tqdm.auto import tqdm
 
 from torchrl_goalplan.data import (
     FutureUniformGoals,
@@ -78,6 +77,7 @@ from torchrl_goalplan.training import (
     atomic_save,
     atomic_write_text,
     mean_confidence_interval,
+    progress_bar,
     rng_state,
     seed_everything,
     set_rng_state,
@@ -470,7 +470,7 @@ def main(argv: list[str] | None = None) -> dict:
         t0 = time.perf_counter()
         for m in (generator, discriminator, value, dynamics):
             m.train()
-        bar = tqdm(range(start, cfg.pretrain_steps), desc="pretrain", initial=start,
+        bar = progress_bar(range(start, cfg.pretrain_steps), desc="pretrain", initial=start,
                    total=cfg.pretrain_steps)  # fmt: skip
         for step in bar:
             batch = rb.sample()  # relabelled goals, 0/1 rewards
@@ -518,7 +518,7 @@ def main(argv: list[str] | None = None) -> dict:
         gcsl_actor.train()
         wgcsl_loss.train()
         value.eval()  # WGCSL's advantage comes from the pretrained V (not trained here)
-        bar = tqdm(range(start, cfg.bc_steps), desc="gcsl+wgcsl", initial=start,
+        bar = progress_bar(range(start, cfg.bc_steps), desc="gcsl+wgcsl", initial=start,
                    total=cfg.bc_steps)  # fmt: skip
         for step in bar:
             batch = rb.sample()  # the same relabelled batch for both baselines
@@ -620,7 +620,7 @@ def main(argv: list[str] | None = None) -> dict:
         dynamics.eval()
         curve_point(0)  # the pretrained prior = round 0
         t0 = time.perf_counter()
-        bar = tqdm(range(start, cfg.finetune_rounds), desc="finetune rounds", initial=start,
+        bar = progress_bar(range(start, cfg.finetune_rounds), desc="finetune rounds", initial=start,
                    total=cfg.finetune_rounds)  # fmt: skip
         for rnd in bar:
             finetuned.eval()  # batch norm: evaluation statistics while planning
@@ -671,7 +671,7 @@ def main(argv: list[str] | None = None) -> dict:
     if not stage_done("eval"):
         for m in (generator, finetuned, dynamics, gcsl_actor, wgcsl_actor):
             m.eval()
-        for method in tqdm(METHODS, desc="evaluate"):
+        for method in progress_bar(METHODS, desc="evaluate"):
             if method in state["results"]:
                 print(f"evaluate {method}: done (checkpoint), skipping")
                 continue

@@ -45,7 +45,6 @@ from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 from torchrl.envs import SerialEnv
 from torchrl.objectives import SoftUpdate
 from torchrl.record.loggers import CSVLogger
-from tqdm import tqdm
 
 from torchrl_goalplan.data import (
     ExactMatchSuccess,
@@ -70,6 +69,7 @@ from torchrl_goalplan.objectives.temporal_distance import TemporalDistanceLoss
 from torchrl_goalplan.planners import CallableCost, GoalConditionedCEMPlanner, LastStateMSECost
 from torchrl_goalplan.training import (
     latest_checkpoint,
+    progress_bar,
     rng_state,
     save_checkpoint,
     seed_everything,
@@ -509,7 +509,7 @@ def train(cfg: Config, m: dict, distance_rb, predictor_rb, run_dir: Path, tempor
         save_checkpoint(ckpt_dir, step, payload, cfg.keep_checkpoints)
 
     dist_loss.train()
-    bar = tqdm(range(start, cfg.steps), desc="train", initial=start, total=cfg.steps)
+    bar = progress_bar(range(start, cfg.steps), desc="train", initial=start, total=cfg.steps)
     t0 = time.time()
     for step in bar:
         # distance: TD3 + Lagrangian CQL (MBOLD appendix A.1)
@@ -766,7 +766,7 @@ def evaluate(cfg: Config, m: dict, goals: TensorDict) -> list[dict]:
         policy = make_policy(cfg, method, m, env)
         final_dist: dict[int, float] = {}
         t0 = time.time()
-        for _ in tqdm(range(rounds), desc=f"eval {method}", leave=False):
+        for _ in progress_bar(range(rounds), desc=f"eval {method}", leave=False):
             ro = env.rollout(cfg.eval_steps, policy, break_when_any_done=False)
             desired = ro["desired_goal"][:, 0]
             achieved = ro["next", "achieved_goal"][:, -1]

@@ -42,7 +42,6 @@ from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 from torchrl.envs import SerialEnv
 from torchrl.objectives import SoftUpdate
 from torchrl.record.loggers import CSVLogger
-from tqdm import tqdm
 from train import plot_results, test_goals_for, write_results  # same folder
 
 from torchrl_goalplan.data import (
@@ -61,6 +60,7 @@ from torchrl_goalplan.objectives.prediction import MultiStepPredictionLoss
 from torchrl_goalplan.planners import CallableCost, GoalConditionedCEMPlanner, LastStateMSECost
 from torchrl_goalplan.training import (
     latest_checkpoint,
+    progress_bar,
     rng_state,
     save_checkpoint,
     seed_everything,
@@ -210,7 +210,7 @@ def train(cfg: ImageConfig, m: dict, run_dir: Path) -> None:
     dist_loss.train()
     m["predictor"].train()
     t0 = time.time()
-    for step in tqdm(range(start, cfg.steps), desc="train", initial=start, total=cfg.steps):
+    for step in progress_bar(range(start, cfg.steps), desc="train", initial=start, total=cfg.steps):
         out = dist_loss(m["distance_rb"].sample())
         total = out["loss_qvalue"] + out["loss_cql"] + out["loss_alpha"] + out["loss_actor"]
         for name in ("critic", "actor", "alpha"):
@@ -307,7 +307,7 @@ def evaluate(cfg: ImageConfig, m: dict, goals: TensorDict) -> list[dict]:
             )
         final: dict[int, float] = {}
         t0 = time.time()
-        for _ in tqdm(range(math.ceil(goals.shape[0] / n_envs)), desc=f"eval {method}"):
+        for _ in progress_bar(range(math.ceil(goals.shape[0] / n_envs)), desc=f"eval {method}"):
             ro = env.rollout(cfg.eval_steps, policy, break_when_any_done=False)
             desired = ro["desired_goal"][:, 0]
             achieved = ro["next", "achieved_goal"][:, -1]

@@ -57,7 +57,6 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import SerialEnv
 from torchrl.record.loggers import CSVLogger
-from tqdm.auto import tqdm
 
 from torchrl_goalplan.data.lerobot_reader import load_lerobot_dataset, read_sidecar
 from torchrl_goalplan.data.reward_tasks import make_reward_env
@@ -72,6 +71,7 @@ from torchrl_goalplan.training import (
     atomic_write_text,
     latest_checkpoint,
     mean_confidence_interval,
+    progress_bar,
     rng_state,
     save_checkpoint,
     seed_everything,
@@ -412,7 +412,7 @@ def _run_stage(ctx: StageContext, stage: str, next_stage: str, steps: int, step_
     start, t0 = ctx.state["step"], time.perf_counter()
     curve = ctx.state["curves"].setdefault(stage, [])
     timings = ctx.state["timings"]
-    bar = tqdm(range(start, steps), desc=stage, initial=start, total=steps)
+    bar = progress_bar(range(start, steps), desc=stage, initial=start, total=steps)
     for step in bar:
         row, postfix = step_fn(step, step % 50 == 0 or step == steps - 1)
         if row is not None:
@@ -673,7 +673,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         start, t0 = state["step"], time.perf_counter()
         bc_actor.train()
         transitions = data.select("observation", "action")
-        bar = tqdm(range(start, cfg.bc_steps), desc="bc", initial=start, total=cfg.bc_steps)
+        bar = progress_bar(range(start, cfg.bc_steps), desc="bc", initial=start, total=cfg.bc_steps)
         for step in bar:
             batch = transitions[torch.randint(0, data.shape[0], (cfg.bc_batch_size,))]
             out = bc_loss(batch)
@@ -727,7 +727,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
     if not stage_done("eval"):
         t0 = time.perf_counter()
-        for method in tqdm(cfg.method_list, desc="evaluate"):
+        for method in progress_bar(cfg.method_list, desc="evaluate"):
             if method in state["results"]:
                 print(f"evaluate {method}: done (checkpoint), skipping")
                 continue

@@ -65,7 +65,6 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import SerialEnv
 from torchrl.envs.utils import step_mdp
 from torchrl.record.loggers import CSVLogger
-from tqdm.auto import tqdm
 
 from torchrl_goalplan.data.goal_chunks import GoalChunkSampler
 from torchrl_goalplan.data.goal_strategies import FutureGeometricGoals, FutureUniformGoals
@@ -84,6 +83,7 @@ from torchrl_goalplan.planners.latent_beam import DiscountedReturnScore, LatentB
 from torchrl_goalplan.training import (
     atomic_write_text,
     latest_checkpoint,
+    progress_bar,
     wilson_interval,
 )
 
@@ -596,7 +596,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if not stage_done("gcbc"):
         start, t0 = state["step"], time.perf_counter()
         gcbc.train()
-        bar = tqdm(range(start, cfg.bc_steps), desc="gcbc", initial=start, total=cfg.bc_steps)
+        bar = progress_bar(
+            range(start, cfg.bc_steps), desc="gcbc", initial=start, total=cfg.bc_steps
+        )
         for step in bar:
             out = gcbc_loss(sampler.sample_transitions(cfg.bc_batch_size))
             update(optimizers["gcbc"], out["loss_actor"], gcbc.parameters(), clip=math.inf)
@@ -651,7 +653,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     # a finished run re-evaluates only the methods it has no results for (added later)
     if not stage_done("eval") or set(cfg.method_list) - set(state["results"]):
         t0 = time.perf_counter()
-        for method in tqdm(cfg.method_list, desc="evaluate"):
+        for method in progress_bar(cfg.method_list, desc="evaluate"):
             if method in state["results"]:
                 print(f"evaluate {method}: done (checkpoint), skipping")
                 continue

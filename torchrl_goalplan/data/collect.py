@@ -249,7 +249,7 @@ def collect_dataset(
         >>> res.num_episodes, res.num_frames
         (2, 10)
     """
-    from tqdm.auto import tqdm
+    from torchrl_goalplan.training import progress_bar
 
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}.")
@@ -331,7 +331,9 @@ def collect_dataset(
             image_writer_threads=image_writer_threads,
         )
         keys = list(writer.key_map.values())
-        bar = tqdm(total=num_episodes, desc=f"collect {env_name}", unit="ep", disable=not progress)
+        bar = progress_bar(
+            total=num_episodes, desc=f"collect {env_name}", unit="ep", disable=not progress
+        )
         history: list[TensorDictBase] = []  # one [B] transition TensorDict per step
         offset = 0  # global step index of history[0]
         starts = [0] * num_workers  # global step index where each worker's episode began

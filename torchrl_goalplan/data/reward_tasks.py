@@ -195,9 +195,9 @@ def train_sac(
     current: list[TensorDict] = []
     bar = None
     if progress:
-        from tqdm.auto import tqdm
+        from torchrl_goalplan.training import progress_bar
 
-        bar = tqdm(total=cfg.total_steps, desc="SAC")
+        bar = progress_bar(total=cfg.total_steps, desc="SAC")
     td = env.reset()
     for step in range(cfg.total_steps):
         if step < cfg.init_random_steps:

@@ -1,0 +1,74 @@
+import json
+
+import pytest
+
+from torchrl_goalplan.cli import main
+from torchrl_goalplan.recipes import RECIPES, GCBCConfig
+
+
+def test_usage_and_recipe_listing(capsys):
+    assert main([]) == 2
+    assert main(["--help"]) == 0
+    assert "train RECIPE" in capsys.readouterr().out
+    assert main(["recipes"]) == 0
+    out = capsys.readouterr().out
+    for name, cls in RECIPES.items():
+        assert name in out
+        for preset in cls.config_cls.presets:
+            assert preset in out
+
+
+def test_train_help_lists_every_field(capsys):
+    assert main(["train", "gcbc", "--help"]) == 0
+    out = capsys.readouterr().out
+    docs = GCBCConfig.field_docs()
+    assert set(docs) == set(GCBCConfig.field_types())  # every field is documented
+    for name, doc in docs.items():
+        assert f"--{name.replace('_', '-')} " in out
+        assert doc.split()[0] in out
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["train", "nope"], "unknown recipe 'nope'; known recipes: ['gcbc']"),
+        (["train", "gcbc", "--preset", "fast"], "unknown preset 'fast'"),
+        (["train", "gcbc", "--task", "Reach-v9"], "task:"),
+        (["train", "gcbc", "--lrr", "1"], "no field 'lrr' (did you mean ['lr']?)"),
+        (["eval", "/nonexistent/run"], "has no config.yaml"),
+        (["aggregate", "/nonexistent/run"], "results.json is missing"),
+        (["frobnicate"], "unknown command 'frobnicate'"),
+    ],
+)
+def test_errors_are_named(capsys, argv, message):
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_gcbc_train_eval_aggregate_end_to_end(tmp_path, capsys):
+    run = tmp_path / "run"
+    argv = [
+        "train", "gcbc", "--run-dir", str(run), "--task", "FetchReach-v4",
+        "--num-episodes", "6", "--episode-steps", "10", "--steps", "40", "--log-every", "10",
+        "--checkpoint-every", "20", "--batch-size", "64", "--cells", "32", "32",
+        "--num-goals", "4", "--eval-envs", "2", "--policy-kwargs", "{}",
+    ]  # fmt: skip
+    # the first call stops half way, the second resumes and evaluates
+    assert main([*argv, "--stop-after", "20"]) == 0
+    assert "stopped at step 20 of 40" in capsys.readouterr().out
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "| gcbc |" in out
+    rows = json.loads((run / "results.json").read_text())
+    assert rows[0]["method"] == "gcbc" and rows[0]["episodes"] == 4
+    assert 0 <= rows[0]["ci95_low"] <= rows[0]["success_rate"] <= rows[0]["ci95_high"] <= 1
+    assert (run / "dataset" / "meta" / "info.json").is_file()
+    assert sorted(p.name for p in (run / "checkpoints").iterdir())[-1] == "step_000000040.pt"
+    # eval restores the checkpoint and the fixed test goals: the same result
+    assert main(["eval", str(run)]) == 0
+    again = json.loads((run / "results.json").read_text())
+    assert again[0]["successes"] == rows[0]["successes"]
+    assert again[0]["mean_final_distance"] == pytest.approx(rows[0]["mean_final_distance"])
+    capsys.readouterr()
+    assert main(["aggregate", str(run), str(run)]) == 0
+    assert "| gcbc | 2 |" in capsys.readouterr().out

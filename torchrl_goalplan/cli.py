@@ -1,0 +1,183 @@
+"""The ``torchrl-goalplan`` command: train a recipe, evaluate or aggregate runs, collect data.
+
+::
+
+    torchrl-goalplan recipes                                  # the recipes and their presets
+    torchrl-goalplan train gcbc --help                        # every field, its doc and default
+    torchrl-goalplan train gcbc --preset quick --seed 1 --run-dir outputs/gcbc_s1
+    torchrl-goalplan train gcbc --config my.yaml --lr 1e-3    # YAML, then --key value overrides
+    torchrl-goalplan eval outputs/gcbc_s1                     # re-evaluate a run's checkpoint
+    torchrl-goalplan aggregate outputs/gcbc_s*                # pool runs' results over seeds
+    torchrl-goalplan collect --env FetchReach-v4 ...          # the LeRobot collector
+
+A run folder holds ``config.yaml`` (the recipe's name and every field), ``checkpoints/``, the
+logger's files and, after evaluation, ``results.json`` and ``results.md``. Re-running ``train``
+with the same run folder resumes from the newest checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch  # noqa: F401  (import torch before MuJoCo creates a GL context)
+
+from torchrl_goalplan.recipes import RECIPES, get_recipe
+from torchrl_goalplan.recipes.common import markdown_table
+from torchrl_goalplan.recipes.config import ConfigError, parse_overrides
+from torchrl_goalplan.recipes.engine import RunDirError, restore, train
+from torchrl_goalplan.training import atomic_write_text, mean_confidence_interval
+
+__all__ = ["main"]
+
+USAGE = """usage: torchrl-goalplan {recipes,train,eval,aggregate,collect} ...
+
+  recipes                      list the recipes and their presets
+  train RECIPE [--preset NAME] [--config FILE.yaml] [--key value ...]
+                               train (or resume) a recipe, then evaluate it
+  train RECIPE --help          every config field with its type, default and doc
+  eval RUN_DIR                 evaluate a run's newest checkpoint again
+  aggregate RUN_DIR ...        pool the runs' results (mean and 95% interval over runs)
+  collect ...                  collect a LeRobot dataset (see `collect --help`)
+"""
+
+
+def _write_results(run_dir: Path, rows: list[dict[str, Any]]) -> str:
+    table = markdown_table(rows)
+    atomic_write_text(json.dumps(rows, indent=2) + "\n", run_dir / "results.json")
+    atomic_write_text(table + "\n", run_dir / "results.md")
+    return table
+
+
+def _train(argv: list[str]) -> int:
+    if not argv or argv[0].startswith("-"):
+        print(f"train needs a recipe: one of {sorted(RECIPES)}", file=sys.stderr)
+        return 2
+    recipe_cls = get_recipe(argv[0])
+    rest = argv[1:]
+    if "--help" in rest or "-h" in rest:
+        print(f"torchrl-goalplan train {recipe_cls.name} [--preset NAME] [--config FILE] ...\n")
+        print((recipe_cls.__doc__ or "").strip().splitlines()[0] + "\n")
+        print(recipe_cls.config_cls.help_text())
+        return 0
+    values = parse_overrides(rest)
+    preset = values.pop("preset", [None])[0]
+    config = values.pop("config", [None])[0]
+    stop_after = values.pop("stop_after", [None])[0]
+    cfg = recipe_cls.config_cls.from_sources(preset=preset, yaml_path=config, overrides=values)
+    recipe = train(recipe_cls(cfg), stop_after=None if stop_after is None else int(stop_after))
+    if recipe.step >= recipe.cfg.steps > 0:
+        rows = recipe.evaluate()
+        if rows:
+            print(_write_results(recipe.run_dir, rows))
+    else:
+        print(f"stopped at step {recipe.step} of {recipe.cfg.steps}; run again to resume")
+    return 0
+
+
+def _eval(argv: list[str]) -> int:
+    import yaml
+
+    if len(argv) != 1:
+        print("usage: torchrl-goalplan eval RUN_DIR", file=sys.stderr)
+        return 2
+    run_dir = Path(argv[0])
+    path = run_dir / "config.yaml"
+    if not path.is_file():
+        raise RunDirError(f"{run_dir} has no config.yaml: not a run of torchrl-goalplan train")
+    saved = yaml.safe_load(path.read_text()) or {}
+    recipe_cls = get_recipe(saved.pop("recipe", ""))
+    cfg = recipe_cls.config_cls.from_dict({**saved, "run_dir": str(run_dir)}, source=str(path))
+    recipe = recipe_cls(cfg)
+    if restore(recipe) == 0:
+        raise RunDirError(f"{run_dir} has no checkpoint to evaluate")
+    rows = recipe.evaluate()
+    if not rows:
+        print(f"recipe {recipe_cls.name} has nothing to evaluate")
+        return 0
+    print(_write_results(run_dir, rows))
+    return 0
+
+
+def aggregate(run_dirs: Sequence[str | Path]) -> str:
+    """Pool ``results.json`` of several runs: per method, mean rate and 95% interval over runs.
+
+    Args:
+        run_dirs: run folders (one per seed).
+
+    Returns:
+        A markdown table (also the pooled success over all episodes).
+
+    Raises:
+        FileNotFoundError: if a run has no results.json.
+    """
+    per_method: dict[str, list[dict[str, Any]]] = {}
+    for d in run_dirs:
+        path = Path(d) / "results.json"
+        if not path.is_file():
+            raise FileNotFoundError(f"{path} is missing: evaluate that run first")
+        for row in json.loads(path.read_text()):
+            per_method.setdefault(row["method"], []).append(row)
+    lines = [
+        "| method | runs | mean success | 95% interval over runs | pooled success |",
+        "|---|---|---|---|---|",
+    ]
+    for method, rows in per_method.items():
+        rates = [r["success_rate"] for r in rows]
+        mean, lo, hi = mean_confidence_interval(rates)
+        succ, n = sum(r["successes"] for r in rows), sum(r["episodes"] for r in rows)
+        interval = "-" if len(rows) == 1 else f"[{100 * lo:.1f}, {100 * hi:.1f}]"
+        lines.append(
+            f"| {method} | {len(rows)} | {100 * mean:.1f}% | {interval} | "
+            f"{100 * succ / max(n, 1):.1f}% ({succ}/{n}) |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``torchrl-goalplan``.
+
+    Args:
+        argv: the words after the command (default: ``sys.argv[1:]``).
+
+    Returns:
+        The exit status.
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(USAGE)
+        return 0 if argv else 2
+    command, rest = argv[0], argv[1:]
+    try:
+        if command == "recipes":
+            for name, cls in sorted(RECIPES.items()):
+                presets = ", ".join(sorted(cls.config_cls.presets)) or "-"
+                doc = (cls.__doc__ or "").strip().splitlines()[0]
+                print(f"{name:12s} presets: {presets:20s} {doc}")
+            return 0
+        if command == "train":
+            return _train(rest)
+        if command == "eval":
+            return _eval(rest)
+        if command == "aggregate":
+            if not rest:
+                print("usage: torchrl-goalplan aggregate RUN_DIR ...", file=sys.stderr)
+                return 2
+            print(aggregate(rest))
+            return 0
+        if command == "collect":
+            from torchrl_goalplan.data.collect import main as collect_main
+
+            return collect_main(rest)
+    except (ConfigError, RunDirError, FileNotFoundError, KeyError) as err:
+        print(f"torchrl-goalplan {command}: {err}", file=sys.stderr)
+        return 2
+    print(f"unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

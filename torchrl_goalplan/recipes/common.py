@@ -1,0 +1,214 @@
+"""What every recipe needs around its update: data in, fixed test goals, batched evaluation.
+
+* :func:`load_or_collect`: a LeRobot dataset, collected with the package's collector the first
+  time (in a subprocess: training in the process that stepped MuJoCo ran much slower on our
+  CPUs, see docs/goplan_example.md), loaded with
+  :func:`~torchrl_goalplan.data.load_lerobot_dataset` after that;
+* :func:`fixed_test_goals`: the run's held-out goals, generated once and saved in the run folder;
+* :func:`evaluate_on_goals`: one episode per test goal in batched envs, with per-goal success,
+  final distance and return;
+* :func:`success_row`: a result row with its Wilson 95% interval.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from torchrl_goalplan.training import wilson_interval
+
+__all__ = ["evaluate_on_goals", "fixed_test_goals", "load_or_collect", "success_row"]
+
+
+def load_or_collect(
+    root: str | Path,
+    *,
+    task: str,
+    policy: str,
+    num_episodes: int,
+    episode_steps: int,
+    seed: int,
+    num_envs: int = 1,
+    policy_kwargs: Mapping[str, Any] | None = None,
+) -> TensorDict:
+    """Load the LeRobot dataset at ``root``, collecting it first if the folder does not exist.
+
+    Args:
+        root: the dataset folder.
+        task: task id of :func:`~torchrl_goalplan.envs.make_env`.
+        policy: behaviour policy name of :func:`~torchrl_goalplan.data.make_policy`.
+        num_episodes: episodes to collect.
+        episode_steps: steps per episode.
+        seed: collection seed.
+        num_envs: envs stepped together while collecting.
+        policy_kwargs: passed to the behaviour policy (``--policy-kwarg k=v``).
+
+    Returns:
+        The dataset, one flat TensorDict of transitions.
+
+    Raises:
+        RuntimeError: if ``root`` holds an interrupted collection (its sidecar says so) or the
+            collector failed.
+    """
+    from torchrl_goalplan.data import load_lerobot_dataset, read_sidecar
+
+    root = Path(root)
+    if not root.exists():
+        cmd = [
+            sys.executable, "-m", "torchrl_goalplan.data.collect", "--env", task,
+            "--episodes", str(num_episodes), "--episode-steps", str(episode_steps),
+            "--policy", policy, "--num-envs", str(num_envs), "--root", str(root),
+            "--seed", str(seed),
+        ]  # fmt: skip
+        for key, value in (policy_kwargs or {}).items():
+            cmd += ["--policy-kwarg", f"{key}={value}"]
+        result = subprocess.run(cmd, capture_output=True, text=True)
+        if result.returncode:
+            raise RuntimeError(f"collection failed ({' '.join(cmd)}):\n{result.stderr[-2000:]}")
+    sidecar = read_sidecar(root) or {}
+    if sidecar.get("complete") is False:
+        raise RuntimeError(f"{root} is an interrupted collection; remove it or pick another root")
+    return load_lerobot_dataset(root)
+
+
+def fixed_test_goals(run_dir: str | Path, task: str, num_goals: int, seed: int) -> TensorDict:
+    """The run's test goals: loaded from the run folder, generated and saved the first time.
+
+    Args:
+        run_dir: the run folder.
+        task: task id.
+        num_goals: how many goals.
+        seed: seed of :func:`~torchrl_goalplan.envs.generate_test_goals`.
+
+    Returns:
+        The goals (batch size ``[num_goals]``).
+    """
+    from torchrl_goalplan.envs import generate_test_goals, load_test_goals, save_test_goals
+
+    path = Path(run_dir) / f"test_goals_{task}_n{num_goals}_seed{seed}.pt"
+    if path.exists():
+        return load_test_goals(path, task=task)
+    goals = generate_test_goals(task, num_goals, seed=seed)
+    save_test_goals(goals, path, task=task)
+    return goals
+
+
+def evaluate_on_goals(
+    task: str,
+    goals: TensorDictBase,
+    policy: Callable[[TensorDictBase], TensorDictBase],
+    *,
+    num_envs: int,
+    steps: int,
+    seed: int = 0,
+) -> dict[str, torch.Tensor | float]:
+    """Run one episode per test goal, ``num_envs`` episodes at a time.
+
+    Env ``i`` of the batch runs goals ``i, i + num_envs, ...`` (the env factory's
+    ``test_goal_offset`` / ``test_goal_stride``), so every goal runs exactly once; the goal
+    order is checked.
+
+    Args:
+        task: task id.
+        goals: from :func:`fixed_test_goals`.
+        policy: a TensorDict policy (reads the env's keys, writes ``"action"``).
+        num_envs: envs stepped together (a divisor of the goal count is used).
+        steps: steps per episode.
+        seed: seed of the envs.
+
+    Returns:
+        ``success`` (bool, per goal, at the last step), ``final_distance`` (per goal),
+        ``return`` (sum of rewards, per goal) and ``seconds``.
+    """
+    from torchrl.envs import SerialEnv
+
+    from torchrl_goalplan.envs import get_task, make_env
+
+    n = goals.shape[0]
+    m = max(d for d in range(1, min(num_envs, n) + 1) if n % d == 0)
+    env = SerialEnv(
+        m,
+        [
+            lambda i=i: make_env(
+                task,
+                seed=seed + i,
+                max_episode_steps=steps,
+                test_goals=goals,
+                test_goal_offset=i,
+                test_goal_stride=m,
+            )
+            for i in range(m)
+        ],
+    )
+    spec = get_task(task)
+    success, distance, returns = [], [], []
+    t0 = time.perf_counter()
+    try:
+        with torch.no_grad():
+            for k in range(n // m):
+                td = env.rollout(steps, policy, break_when_any_done=False)
+                expected = goals["desired_goal"][k * m : (k + 1) * m]
+                if not torch.allclose(td["desired_goal"][:, 0], expected):
+                    raise RuntimeError("the envs did not run the test goals in order")
+                final = (td["next", "achieved_goal"][:, -1] - expected).norm(dim=-1)
+                distance.append(final)
+                success.append(final <= spec.success_threshold)
+                returns.append(td["next", "reward"].sum((1, 2)))
+    finally:
+        env.close()
+    return {
+        "success": torch.cat(success),
+        "final_distance": torch.cat(distance),
+        "return": torch.cat(returns),
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def success_row(method: str, result: Mapping[str, Any], **extra: Any) -> dict[str, Any]:
+    """A result row: successes, episodes, rate with its Wilson 95% interval, means.
+
+    Args:
+        method: the method's name.
+        result: from :func:`evaluate_on_goals`.
+        **extra: more columns.
+
+    Returns:
+        The row (plain Python values).
+    """
+    succ = int(result["success"].sum())
+    n = int(result["success"].numel())
+    lo, hi = wilson_interval(succ, n)
+    return {
+        "method": method,
+        "successes": succ,
+        "episodes": n,
+        "success_rate": succ / max(n, 1),
+        "ci95_low": lo,
+        "ci95_high": hi,
+        "mean_final_distance": float(result["final_distance"].mean()),
+        "mean_return": float(result["return"].mean()),
+        "eval_seconds": float(result["seconds"]),
+        **extra,
+    }
+
+
+def markdown_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    """Rows of :func:`success_row` as a markdown table (rates in %)."""
+    lines = [
+        "| method | success | 95% interval | mean final distance | mean return |",
+        "|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['method']} | {100 * r['success_rate']:.1f}% ({r['successes']}/{r['episodes']})"
+            f" | [{100 * r['ci95_low']:.1f}, {100 * r['ci95_high']:.1f}] | "
+            f"{r['mean_final_distance']:.4f} | {r['mean_return']:.2f} |"
+        )
+    return "\n".join(lines)

@@ -1,0 +1,157 @@
+"""GCBC / GCSL: goal-conditioned behaviour cloning on hindsight-relabelled goals.
+
+The baseline every paper of the package compares with (GOPlan's GCSL, MBOLD's and TAP's GCBC):
+``min ||pi(s, g) - a||^2`` over dataset transitions whose goal is relabelled to an achieved
+goal of a later step of the same episode (uniform future offset, Ghosh et al., 2021, "Learning
+to Reach Goals via Iterated Supervised Learning"), with
+:class:`~torchrl_goalplan.objectives.GCSLLoss` and
+:class:`~torchrl_goalplan.modules.gc_actor.GCActor`. The defaults follow WGCSL's code for
+GCSL (Adam, lr 5e-4, 256 x 256 MLP, batch 512) as GOPlan's baselines do.
+
+Examples:
+    >>> cfg = GCBCConfig.from_sources(preset="quick")
+    >>> cfg.task, cfg.steps
+    ('FetchReach-v4', 2000)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torchrl.data import LazyTensorStorage
+
+from torchrl_goalplan.recipes.common import (
+    evaluate_on_goals,
+    fixed_test_goals,
+    load_or_collect,
+    success_row,
+)
+from torchrl_goalplan.recipes.config import ConfigError
+from torchrl_goalplan.recipes.engine import Recipe, TrainConfig
+
+__all__ = ["GCBCConfig", "GCBCRecipe"]
+
+
+@dataclass
+class GCBCConfig(TrainConfig):
+    """GCBC on a LeRobot dataset of a goal task, evaluated on fixed test goals."""
+
+    task: str = "FetchReach-v4"
+    "Task id of torchrl_goalplan.envs.make_env."
+    dataset_root: str = ""
+    "LeRobot dataset folder; collected there if missing ('' -> <run_dir>/dataset)."
+    policy: str = "scripted"
+    "Behaviour policy of the collection (torchrl_goalplan.data.make_policy names)."
+    policy_kwargs: dict = field(default_factory=dict)
+    "Keyword arguments of the behaviour policy (a YAML mapping), e.g. {epsilon: 0.5}."
+    num_episodes: int = 200
+    "Episodes collected when the dataset does not exist."
+    episode_steps: int = 50
+    "Steps per collected episode and per test episode."
+    collect_envs: int = 1
+    "Envs stepped together while collecting."
+    cells: tuple[int, ...] = (256, 256)
+    "Hidden widths of the actor MLP."
+    batch_size: int = 512
+    "Relabelled transitions per update."
+    lr: float = 5e-4
+    "Adam learning rate."
+    num_goals: int = 50
+    "Fixed test goals (one episode each)."
+    goal_seed: int = 1234
+    "Seed of the test goals (held out: not the collection seed)."
+    eval_envs: int = 10
+    "Envs stepped together during evaluation."
+
+    presets = {
+        "quick": {"steps": 2000, "num_episodes": 100, "num_goals": 20, "log_every": 100},
+    }
+
+    def validate(self) -> None:
+        """Check the fields.
+
+        Raises:
+            ConfigError: naming the field.
+        """
+        super().validate()
+        from torchrl_goalplan.envs import get_task
+
+        try:
+            get_task(self.task)
+        except (KeyError, ValueError) as err:
+            raise ConfigError(f"task: {err}") from None
+        for name in ("num_episodes", "episode_steps", "batch_size", "num_goals", "eval_envs"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.lr <= 0:
+            raise ConfigError(f"lr must be > 0, got {self.lr}")
+
+
+class GCBCRecipe(Recipe):
+    """Train :class:`~torchrl_goalplan.modules.gc_actor.GCActor` with GCSL's relabelled loss.
+
+    Args:
+        cfg: the config.
+    """
+
+    name = "gcbc"
+    config_cls = GCBCConfig
+
+    def build(self) -> None:
+        """Data, actor, loss and optimiser."""
+        from torchrl_goalplan.data import FutureUniformGoals, GoalRelabelReplayBuffer
+        from torchrl_goalplan.modules.gc_actor import GCActor
+        from torchrl_goalplan.objectives import GCSLLoss
+
+        cfg = self.cfg
+        root = Path(cfg.dataset_root) if cfg.dataset_root else self.run_dir / "dataset"
+        data = load_or_collect(
+            root,
+            task=cfg.task,
+            policy=cfg.policy,
+            num_episodes=cfg.num_episodes,
+            episode_steps=cfg.episode_steps,
+            seed=cfg.seed,
+            num_envs=cfg.collect_envs,
+            policy_kwargs=cfg.policy_kwargs,
+        )
+        obs_dim, goal_dim = data["observation"].shape[-1], data["achieved_goal"].shape[-1]
+        self.actor = GCActor(obs_dim, goal_dim, data["action"].shape[-1], num_cells=cfg.cells)
+        self.actor.fit_normalization(data["observation"], data["achieved_goal"])
+        self.actor = self.actor.to(cfg.device)
+        self.loss = GCSLLoss(self.actor).to(cfg.device)
+        self.buffer = GoalRelabelReplayBuffer(
+            {FutureUniformGoals(): 1.0},
+            storage=LazyTensorStorage(data.shape[0]),
+            batch_size=cfg.batch_size,
+        )
+        self.buffer.extend(data)
+        self.modules = {"actor": self.actor}
+        self.optimizers = {
+            "actor": torch.optim.Adam(self.loss.actor_network_params.values(True, True), lr=cfg.lr)
+        }
+
+    def update(self, step: int) -> dict[str, torch.Tensor]:
+        """One GCSL step on a relabelled batch."""
+        batch = self.buffer.sample().to(self.cfg.device)
+        loss = self.loss(batch)["loss_actor"]
+        opt = self.optimizers["actor"]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        return {"loss_actor": loss.detach()}
+
+    def evaluate(self) -> list[dict[str, Any]]:
+        """Success of the actor on the run's fixed test goals."""
+        cfg = self.cfg
+        goals = fixed_test_goals(self.run_dir, cfg.task, cfg.num_goals, cfg.goal_seed)
+        self.actor.eval()
+        actor = self.actor.cpu()
+        result = evaluate_on_goals(
+            cfg.task, goals, actor, num_envs=cfg.eval_envs, steps=cfg.episode_steps, seed=cfg.seed
+        )
+        self.actor.to(cfg.device)
+        return [success_row("gcbc", result)]

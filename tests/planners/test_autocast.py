@@ -39,3 +39,36 @@ def test_silent_when_the_cpu_has_bfloat16_or_no_low_precision(monkeypatch):
 
 def test_native_bfloat16_probe_returns_a_bool():
     assert isinstance(common.cpu_has_native_bfloat16(), bool)
+
+
+def _independent_speedup(rows=2048, width=512, repeats=3):
+    """fp32 / bf16 time of a matmul of another shape than the probe's (an independent check)."""
+    import time
+
+    best = {}
+    for dtype in (torch.float32, torch.bfloat16):
+        x, w = torch.randn(rows, width).to(dtype), torch.randn(width, width).to(dtype)
+        x @ w
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            x @ w
+            times.append(time.perf_counter() - t0)
+        best[dtype] = min(times)
+    return best[torch.float32] / best[torch.bfloat16]
+
+
+def test_native_bfloat16_agrees_with_a_measurement():
+    speedup = _independent_speedup()
+    if 0.7 < speedup < 1.4:
+        pytest.skip(f"bfloat16 / float32 too close to call here ({speedup:.2f}x)")
+    assert common.bfloat16_matmul_speedup() > 0
+    assert common.cpu_has_native_bfloat16() == (speedup > 1), speedup
+
+
+def test_planner_warns_where_bfloat16_is_measured_slower(tiny_cem):
+    if common.cpu_has_native_bfloat16():
+        pytest.skip("bfloat16 matmuls are not slower than float32 on this CPU")
+    planner = tiny_cem(autocast_dtype=torch.bfloat16)
+    with pytest.warns(RuntimeWarning, match=r"measured [0-9.]+x slower than float32"):
+        planner.plan(torch.zeros(1, 2), torch.ones(1, 2))

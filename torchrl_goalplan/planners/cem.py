@@ -33,6 +33,7 @@ from torchrl.modules.planners.common import MPCPlannerBase
 from torchrl_goalplan.planners.common import (
     CorrelatedNoiseSampler,
     as_tensor_callable,
+    check_finite,
     correlated_noise_filter_matrix,
     planner_autocast,
 )
@@ -408,7 +409,13 @@ class GoalConditionedCEMPlanner(MPCPlannerBase):
 
         Returns:
             A :class:`CEMResult`.
+
+        Raises:
+            ValueError: if the observation or the goal holds NaN or inf values (CPU; a
+                device-side assertion elsewhere, see :func:`~.common.check_finite`).
         """
+        check_finite("observation", observation)
+        check_finite("goal", goal)
         b = observation.shape[0]
         h, a = self.horizon, self.action_dim
         dtype = self.init_std.dtype

@@ -22,6 +22,7 @@ MBOLD uses both to collect its data and to sample its CEM candidates.
 from __future__ import annotations
 
 import functools
+import time
 import warnings
 from collections.abc import Callable, Sequence
 from typing import Protocol, runtime_checkable
@@ -41,6 +42,8 @@ __all__ = [
     "QValueCost",
     "CorrelatedNoiseSampler",
     "correlated_noise_filter_matrix",
+    "bfloat16_matmul_speedup",
+    "check_finite",
     "cpu_has_native_bfloat16",
     "planner_autocast",
 ]
@@ -313,22 +316,100 @@ class QValueCost(nn.Module):
         return -q
 
 
+def check_finite(name: str, value: Tensor) -> None:
+    """Refuse NaN or infinite planner inputs (a NaN goal would silently give arbitrary plans).
+
+    On the CPU the check raises at once and names the first bad row. On an accelerator it is a
+    device-side assertion (:func:`torch._assert_async`), so the planner never waits on the
+    device for it; a failure then stops the program at the next synchronisation.
+
+    Args:
+        name: what the tensor is (``"goal"``, ``"observation"``), for the message.
+        value: the tensor, batch dimensions first.
+
+    Raises:
+        ValueError: on the CPU, if ``value`` holds a NaN or an infinity.
+
+    Examples:
+        >>> check_finite("goal", torch.zeros(2, 3))
+        >>> check_finite("goal", torch.tensor([[0.0, float("nan")]]))
+        Traceback (most recent call last):
+        ...
+        ValueError: the goal holds NaN or inf values (first in row 0 of 1): planners need ...
+    """
+    if not value.is_floating_point():
+        return
+    finite = torch.isfinite(value)
+    if value.device.type != "cpu":
+        torch._assert_async(finite.all(), f"the {name} holds NaN or inf values")
+        return
+    if not bool(finite.all()):
+        rows = finite.reshape(finite.shape[0], -1).all(-1) if finite.ndim else finite.reshape(1)
+        first = int((~rows).nonzero()[0, 0])
+        raise ValueError(
+            f"the {name} holds NaN or inf values (first in row {first} of {rows.numel()}): "
+            "planners need finite inputs"
+        )
+
+
+def _best_matmul_seconds(dtype: torch.dtype, rows: int, width: int, repeats: int) -> float:
+    x = torch.randn(rows, width).to(dtype)
+    w = torch.randn(width, width).to(dtype)
+    x @ w  # warm-up: first-call kernel selection
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(4):
+            x @ w
+        best = min(best, (time.perf_counter() - t0) / 4)
+    return best
+
+
+@functools.cache
+def bfloat16_matmul_speedup(rows: int = 1024, width: int = 256, repeats: int = 3) -> float:
+    """Measured float32 / bfloat16 time of a planner-sized CPU matmul (> 1: bfloat16 is faster).
+
+    Times ``(rows, width) @ (width, width)`` in both dtypes, best of ``repeats`` rounds of 4
+    calls, with the current torch thread count; cached per process (about 10 ms where bfloat16
+    is native, up to ~0.4 s where it is emulated).
+
+    Args:
+        rows: rows of the left operand (a planner's candidates x envs).
+        width: hidden width of the networks.
+        repeats: timing rounds.
+
+    Returns:
+        The speed-up of bfloat16 over float32.
+
+    Examples:
+        >>> bfloat16_matmul_speedup() > 0
+        True
+    """
+    fp32 = _best_matmul_seconds(torch.float32, rows, width, repeats)
+    bf16 = _best_matmul_seconds(torch.bfloat16, rows, width, repeats)
+    return fp32 / bf16
+
+
 @functools.cache
 def cpu_has_native_bfloat16() -> bool:
-    """Whether this CPU has bfloat16 matrix instructions (AVX512-BF16 or AMX) for oneDNN.
+    """Whether bfloat16 matmuls are at least as fast as float32 on this CPU, as measured.
 
-    Without them (e.g. AVX2-only x86 CPUs) PyTorch emulates bfloat16 matmuls, which measured
-    ~1.6 GFLOP/s against ~57 GFLOP/s in float32 on one AMD EPYC (Zen 3) core: low precision then
-    makes a planner tens of times slower, not faster.
+    oneDNN's own flag (``torch.ops.mkldnn._is_mkldnn_bf16_supported``) is not enough: it is True
+    on AVX-512 CPUs without AVX512-BF16 or AMX (it counts the AVX-512 emulation), where the
+    planners measured bfloat16 2-3x slower than float32 (Intel Xeon: GOPlan 82.8 vs 30.0 ms per
+    decision). So the flag must hold *and* :func:`bfloat16_matmul_speedup` must be >= 1. On
+    AVX2-only CPUs PyTorch emulates bfloat16 at ~1.6 GFLOP/s against ~57 in float32 (one AMD
+    EPYC Zen 3 core): low precision then makes a planner tens of times slower, not faster.
 
     Examples:
         >>> isinstance(cpu_has_native_bfloat16(), bool)
         True
     """
     try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        flag = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     except (AttributeError, RuntimeError):  # no oneDNN in this build
         return False
+    return flag and bfloat16_matmul_speedup() >= 1.0
 
 
 def planner_autocast(device: torch.device | str, dtype: torch.dtype | None) -> torch.autocast:
@@ -352,8 +433,8 @@ def planner_autocast(device: torch.device | str, dtype: torch.dtype | None) -> t
     if dtype == torch.bfloat16 and device_type == "cpu" and not cpu_has_native_bfloat16():
         warnings.warn(
             "autocast_dtype=torch.bfloat16 on a CPU without native bfloat16 matmuls "
-            "(no AVX512-BF16 / AMX): PyTorch emulates them and planning is much slower than in "
-            "float32; pass autocast_dtype=None here.",
+            f"(measured {1 / bfloat16_matmul_speedup():.1f}x slower than float32 here; no "
+            "AVX512-BF16 / AMX): planning is slower than in float32; pass autocast_dtype=None.",
             RuntimeWarning,
             stacklevel=3,
         )

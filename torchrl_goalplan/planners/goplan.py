@@ -62,7 +62,12 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 
-from torchrl_goalplan.planners.common import _select, as_tensor_callable, planner_autocast
+from torchrl_goalplan.planners.common import (
+    _select,
+    as_tensor_callable,
+    check_finite,
+    planner_autocast,
+)
 
 __all__ = [
     "ProposalPolicy",
@@ -462,7 +467,13 @@ class GOPlanPlanner(TensorDictModuleBase):
 
         Returns:
             ``(*B, A)`` actions, clipped to the action bounds.
+
+        Raises:
+            ValueError: if the observation or the goal holds NaN or inf values (CPU; a
+                device-side assertion elsewhere, see :func:`~.common.check_finite`).
         """
+        check_finite("observation", observation)
+        check_finite("goal", goal)
         batch_shape = observation.shape[:-1]
         obs = observation.reshape(-1, observation.shape[-1])
         g = goal.reshape(-1, goal.shape[-1]).to(obs.dtype)

@@ -55,7 +55,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.data import TensorSpec
 
-from torchrl_goalplan.planners.common import planner_autocast
+from torchrl_goalplan.planners.common import check_finite, planner_autocast
 
 __all__ = ["DiscountedReturnScore", "LatentBeamPlanner"]
 
@@ -439,7 +439,14 @@ class LatentBeamPlanner(TensorDictModuleBase):
             projected onto the spec), ``"codes"`` ``(M,)`` (best code sequence), ``"objective"``
             (its objective ``g``), ``"log_prob"`` (its prior log-likelihood; 0 in uniform mode)
             and ``"trajectory"`` (its decoded trajectory, batch size ``[*batch, horizon]``).
+
+        Raises:
+            ValueError: if the observation or the goal holds NaN or inf values (CPU; a
+                device-side assertion elsewhere, see :func:`~.common.check_finite`).
         """
+        check_finite("observation", observation)
+        if goal is not None:
+            check_finite("goal", goal)
         batch_shape = observation.shape[:-1]
         obs = observation.reshape(-1, observation.shape[-1])
         state = obs.to(torch.get_default_dtype()) if not obs.is_floating_point() else obs

@@ -72,3 +72,12 @@ def test_planner_warns_where_bfloat16_is_measured_slower(tiny_cem):
     planner = tiny_cem(autocast_dtype=torch.bfloat16)
     with pytest.warns(RuntimeWarning, match=r"measured [0-9.]+x slower than float32"):
         planner.plan(torch.zeros(1, 2), torch.ones(1, 2))
+
+
+def test_bfloat16_probe_leaves_the_global_rng_alone():
+    common.bfloat16_matmul_speedup.cache_clear()
+    torch.manual_seed(3)
+    expected = torch.rand(4)
+    torch.manual_seed(3)
+    common.bfloat16_matmul_speedup(rows=64, width=32, repeats=1)
+    assert torch.equal(torch.rand(4), expected)

@@ -353,8 +353,9 @@ def check_finite(name: str, value: Tensor) -> None:
 
 
 def _best_matmul_seconds(dtype: torch.dtype, rows: int, width: int, repeats: int) -> float:
-    x = torch.randn(rows, width).to(dtype)
-    w = torch.randn(width, width).to(dtype)
+    gen = torch.Generator().manual_seed(0)  # never the global RNG: callers' draws stay the same
+    x = torch.randn(rows, width, generator=gen).to(dtype)
+    w = torch.randn(width, width, generator=gen).to(dtype)
     x @ w  # warm-up: first-call kernel selection
     best = float("inf")
     for _ in range(repeats):

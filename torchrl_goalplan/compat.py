@@ -42,8 +42,6 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import torch
-
 __all__ = [
     "PrioritizedSamplingUnavailableError",
     "TESTED_TORCH_TORCHRL",
@@ -51,7 +49,6 @@ __all__ = [
     "is_prioritized_sampler",
     "lerobot_batched_embed_images",
     "lerobot_create_dataset",
-    "lerobot_decode_video_frames",
     "lerobot_discard_pending_episode",
     "lerobot_stop_image_writer",
     "prioritized_sampling_error",
@@ -265,22 +262,3 @@ def lerobot_batched_embed_images() -> Iterator[None]:
     finally:
         for module, original in patched:
             module.embed_images = original
-
-
-def lerobot_decode_video_frames(
-    path: str | Path, timestamps: list[float], tolerance_s: float, backend: str
-) -> torch.Tensor:
-    """Decode frames with lerobot's ``decode_video_frames``: float32 ``(T, C, H, W)`` in [0, 1].
-
-    Args:
-        path: the mp4 file.
-        timestamps: the frames' timestamps in seconds.
-        tolerance_s: allowed distance between a requested and a decoded timestamp.
-        backend: lerobot's decoder name (``"torchcodec"``, ``"pyav"``).
-
-    Returns:
-        The decoded frames.
-    """
-    from lerobot.datasets.video_utils import decode_video_frames
-
-    return decode_video_frames(path, timestamps, tolerance_s, backend)

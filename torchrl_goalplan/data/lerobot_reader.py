@@ -247,8 +247,10 @@ class _VideoCache:
         )
         from_ts = float(episode[f"videos/{key}/from_timestamp"])
         if self.backend != "pyav":
+            from lerobot.datasets.video_utils import decode_video_frames  # same API in 0.4-0.7
+
             ts = [from_ts + k / self.fps for k in range(length)]
-            out = compat.lerobot_decode_video_frames(path, ts, 1e-4, self.backend)
+            out = decode_video_frames(path, ts, 1e-4, self.backend)
             return (out * 255).round().to(torch.uint8).permute(0, 2, 3, 1)
         cached = self._cache.get(key)
         if cached is None or cached[0] != path:

@@ -91,7 +91,10 @@ class GCBCConfig(TrainConfig):
 
 
 class GCBCRecipe(Recipe):
-    """Train :class:`~torchrl_goalplan.modules.gc_actor.GCActor` with GCSL's relabelled loss.
+    """GCBC: a goal-conditioned actor trained by GCSL's hindsight-relabelled regression.
+
+    The actor is :class:`~torchrl_goalplan.modules.gc_actor.GCActor`, the loss
+    :class:`~torchrl_goalplan.objectives.GCSLLoss`.
 
     Args:
         cfg: the config.

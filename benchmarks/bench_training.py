@@ -8,11 +8,17 @@ For each recipe, at unchanged settings (same networks, batch and data), one run 
    models built by the lines of ``main`` copied here, since ``main`` has no builder function);
    the body of the training loop is replicated without its logging: replay-buffer sampling,
    the TensorDict losses of ``torchrl_goalplan.objectives``, Adam, the target update.
-2. ``plain torch``: the same update in plain tensors (no TensorDict, no loss module, no replay
+2. ``new loop, ...`` (MBOLD): ``torchrl-goalplan train mbold``'s update,
+   ``MBOLDRecipe.update`` at the same settings (the recipe's defaults are the example's):
+   ``loss modules`` calls the TorchRL loss modules as today's loop does, ``fused`` the recipe's
+   default fused update (``torchrl_goalplan.recipes.fused``: the same losses as plain tensor
+   code on the loss modules' own parameters, fused Adam), ``fused + compile`` the same with
+   its losses in ``torch.compile``. Sampling from the TorchRL replay buffers is included.
+3. ``plain torch``: the same update in plain tensors (no TensorDict, no loss module, no replay
    buffer: index sampling on flat tensors), the same math at the same shapes (twin critics and
    the dynamics ensemble as stacked weights and batched matmuls, as TorchRL's ``vmap`` and
    ``EnsembleLinear`` do). ``--check`` verifies that it computes today's losses.
-3. ``matmul bound``: only the matmuls of the nn.Linear layers of that update, recorded from one
+4. ``matmul bound``: only the matmuls of the nn.Linear layers of that update, recorded from one
    plain-torch update (shapes, and whether the weight and the input need gradients), replayed
    as ``mm`` / ``bmm`` into preallocated outputs: forward, and for backward ``dX = dY @ W^T``
    and ``dW = X^T @ dY`` where autograd computes them (about 3x the forward FLOPs).
@@ -723,12 +729,33 @@ def build_mbold(args) -> Recipe:
         settings=settings,
         variants={
             "today": today.run,
+            "new loop, loss modules": mbold_recipe_loop(args, data, impl="modules"),
+            "new loop, fused": mbold_recipe_loop(args, data, impl="fused"),
+            "new loop, fused + compile": mbold_recipe_loop(args, data, impl="fused", compile=True),
             "plain torch": plain.run,
             "matmul bound": make_matmul_bound(ops),
         },
         bound_ops=ops,
         check=check,
     )
+
+
+def mbold_recipe_loop(args, data: TensorDict, **overrides) -> Callable[[int], None]:
+    """``torchrl-goalplan train mbold``'s update (``MBOLDRecipe.update``) at the same settings."""
+    from torchrl_goalplan.recipes import MBOLDConfig, MBOLDRecipe
+
+    cfg = MBOLDConfig(task="reach-v3", num_threads=args.threads, seed=args.seed, **overrides)
+    torch.manual_seed(args.seed)
+    recipe = MBOLDRecipe(cfg)
+    recipe.setup(data)
+    step = [0]
+
+    def run(n: int) -> None:
+        for _ in range(n):
+            recipe.update(step[0])
+            step[0] += 1
+
+    return run
 
 
 # ---------------------------------------------------------------------------- GOPlan
@@ -1071,12 +1098,32 @@ def build_goplan(args) -> Recipe:
         settings=settings,
         variants={
             "today": today.run,
+            "new loop, loss modules": goplan_recipe_loop(args, data),
             "plain torch": plain.run,
             "matmul bound": make_matmul_bound(ops),
         },
         bound_ops=ops,
         check=check,
     )
+
+
+def goplan_recipe_loop(args, data: TensorDict, **overrides) -> Callable[[int], None]:
+    """``torchrl-goalplan train goplan --preset quick``'s pretraining step, same settings."""
+    from torchrl_goalplan.recipes import GOPlanConfig, GOPlanRecipe
+
+    cfg = GOPlanConfig.from_sources(preset="quick", overrides=overrides)
+    cfg.num_threads, cfg.seed = args.threads, args.seed
+    torch.manual_seed(args.seed)
+    recipe = GOPlanRecipe(cfg)
+    recipe.setup(data)
+    step = [0]
+
+    def run(n: int) -> None:
+        for _ in range(n):
+            recipe.update(step[0] % cfg.pretrain_steps)  # stay in the pretraining phase
+            step[0] += 1
+
+    return run
 
 
 BUILDERS = {"mbold": build_mbold, "goplan": build_goplan}

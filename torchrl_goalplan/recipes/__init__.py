@@ -15,9 +15,13 @@ from torchrl_goalplan.recipes.engine import (
     train,
 )
 from torchrl_goalplan.recipes.gcbc import GCBCConfig, GCBCRecipe
+from torchrl_goalplan.recipes.goplan import GOPlanConfig, GOPlanRecipe
+from torchrl_goalplan.recipes.mbold import MBOLDConfig, MBOLDRecipe
 
 #: Recipe name -> class, for ``torchrl-goalplan train NAME``.
-RECIPES: dict[str, type[Recipe]] = {cls.name: cls for cls in (GCBCRecipe,)}
+RECIPES: dict[str, type[Recipe]] = {
+    cls.name: cls for cls in (GCBCRecipe, GOPlanRecipe, MBOLDRecipe)
+}
 
 
 def get_recipe(name: str) -> type[Recipe]:
@@ -36,6 +40,10 @@ __all__ = [
     "ConfigError",
     "GCBCConfig",
     "GCBCRecipe",
+    "GOPlanConfig",
+    "GOPlanRecipe",
+    "MBOLDConfig",
+    "MBOLDRecipe",
     "Recipe",
     "RecipeConfig",
     "RunDirError",

@@ -24,6 +24,7 @@ import torch
 from torchrl.data import LazyTensorStorage
 
 from torchrl_goalplan.recipes.common import (
+    adam,
     evaluate_on_goals,
     fixed_test_goals,
     load_or_collect,
@@ -134,7 +135,7 @@ class GCBCRecipe(Recipe):
         self.buffer.extend(data)
         self.modules = {"actor": self.actor}
         self.optimizers = {
-            "actor": torch.optim.Adam(self.loss.actor_network_params.values(True, True), lr=cfg.lr)
+            "actor": adam(self.loss.actor_network_params.values(True, True), cfg.lr)
         }
 
     def update(self, step: int) -> dict[str, torch.Tensor]:

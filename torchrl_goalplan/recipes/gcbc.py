@@ -134,9 +134,7 @@ class GCBCRecipe(Recipe):
         )
         self.buffer.extend(data)
         self.modules = {"actor": self.actor}
-        self.optimizers = {
-            "actor": adam(self.loss.actor_network_params.values(True, True), cfg.lr)
-        }
+        self.optimizers = {"actor": adam(self.loss.actor_network_params.values(True, True), cfg.lr)}
 
     def update(self, step: int) -> dict[str, torch.Tensor]:
         """One GCSL step on a relabelled batch."""

@@ -8,12 +8,13 @@ For each recipe, at unchanged settings (same networks, batch and data), one run 
    models built by the lines of ``main`` copied here, since ``main`` has no builder function);
    the body of the training loop is replicated without its logging: replay-buffer sampling,
    the TensorDict losses of ``torchrl_goalplan.objectives``, Adam, the target update.
-2. ``new loop, ...`` (MBOLD): ``torchrl-goalplan train mbold``'s update,
-   ``MBOLDRecipe.update`` at the same settings (the recipe's defaults are the example's):
-   ``loss modules`` calls the TorchRL loss modules as today's loop does, ``fused`` the recipe's
-   default fused update (``torchrl_goalplan.recipes.fused``: the same losses as plain tensor
-   code on the loss modules' own parameters, fused Adam), ``fused + compile`` the same with
-   its losses in ``torch.compile``. Sampling from the TorchRL replay buffers is included.
+2. ``new loop, ...``: the recipes' update at the same settings, ``MBOLDRecipe.update`` (the
+   recipe's defaults are the example's) and ``GOPlanRecipe.update`` in its pretraining phase
+   (``--preset quick``, the example's ``QUICK`` sizes): ``loss modules`` calls the TorchRL loss
+   modules as today's loop does, ``fused`` the recipes' default fused step
+   (``torchrl_goalplan.recipes.fused``: the same losses as plain tensor code on the loss
+   modules' own parameters), ``fused + compile`` (MBOLD) the same with its losses in
+   ``torch.compile``. All use fused Adam and sample from the TorchRL replay buffers.
 3. ``plain torch``: the same update in plain tensors (no TensorDict, no loss module, no replay
    buffer: index sampling on flat tensors), the same math at the same shapes (twin critics and
    the dynamics ensemble as stacked weights and batched matmuls, as TorchRL's ``vmap`` and
@@ -1098,7 +1099,8 @@ def build_goplan(args) -> Recipe:
         settings=settings,
         variants={
             "today": today.run,
-            "new loop, loss modules": goplan_recipe_loop(args, data),
+            "new loop, loss modules": goplan_recipe_loop(args, data, impl="modules"),
+            "new loop, fused": goplan_recipe_loop(args, data, impl="fused"),
             "plain torch": plain.run,
             "matmul bound": make_matmul_bound(ops),
         },
@@ -1111,7 +1113,9 @@ def goplan_recipe_loop(args, data: TensorDict, **overrides) -> Callable[[int], N
     """``torchrl-goalplan train goplan --preset quick``'s pretraining step, same settings."""
     from torchrl_goalplan.recipes import GOPlanConfig, GOPlanRecipe
 
-    cfg = GOPlanConfig.from_sources(preset="quick", overrides=overrides)
+    cfg = GOPlanConfig.from_sources(
+        preset="quick", overrides={k: [v] for k, v in overrides.items()}
+    )
     cfg.num_threads, cfg.seed = args.threads, args.seed
     torch.manual_seed(args.seed)
     recipe = GOPlanRecipe(cfg)

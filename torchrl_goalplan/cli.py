@@ -26,9 +26,8 @@ from typing import Any
 import torch  # noqa: F401  (import torch before MuJoCo creates a GL context)
 
 from torchrl_goalplan.recipes import RECIPES, get_recipe
-from torchrl_goalplan.recipes.common import markdown_table
 from torchrl_goalplan.recipes.config import ConfigError, parse_overrides
-from torchrl_goalplan.recipes.engine import RunDirError, restore, train
+from torchrl_goalplan.recipes.engine import Recipe, RunDirError, restore, train
 from torchrl_goalplan.training import atomic_write_text, mean_confidence_interval
 
 __all__ = ["main"]
@@ -45,8 +44,9 @@ USAGE = """usage: torchrl-goalplan {recipes,train,eval,aggregate,collect} ...
 """
 
 
-def _write_results(run_dir: Path, rows: list[dict[str, Any]]) -> str:
-    table = markdown_table(rows)
+def _write_results(recipe: Recipe, rows: list[dict[str, Any]]) -> str:
+    run_dir = recipe.run_dir
+    table = recipe.results_table(rows)
     atomic_write_text(json.dumps(rows, indent=2) + "\n", run_dir / "results.json")
     atomic_write_text(table + "\n", run_dir / "results.md")
     return table
@@ -72,7 +72,7 @@ def _train(argv: list[str]) -> int:
     if recipe.step >= recipe.cfg.steps > 0:
         rows = recipe.evaluate()
         if rows:
-            print(_write_results(recipe.run_dir, rows))
+            print(_write_results(recipe, rows))
     else:
         print(f"stopped at step {recipe.step} of {recipe.cfg.steps}; run again to resume")
     return 0
@@ -98,7 +98,7 @@ def _eval(argv: list[str]) -> int:
     if not rows:
         print(f"recipe {recipe_cls.name} has nothing to evaluate")
         return 0
-    print(_write_results(run_dir, rows))
+    print(_write_results(recipe, rows))
     return 0
 
 

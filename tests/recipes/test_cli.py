@@ -31,7 +31,10 @@ def test_train_help_lists_every_field(capsys):
 @pytest.mark.parametrize(
     "argv, message",
     [
-        (["train", "nope"], "unknown recipe 'nope'; known recipes: ['gcbc', 'goplan', 'mbold']"),
+        (
+            ["train", "nope"],
+            "unknown recipe 'nope'; known recipes: ['gcbc', 'goplan', 'mbold', 'tap']",
+        ),
         (["train", "gcbc", "--preset", "fast"], "unknown preset 'fast'"),
         (["train", "gcbc", "--task", "Reach-v9"], "task:"),
         (["train", "gcbc", "--lrr", "1"], "no field 'lrr' (did you mean ['lr']?)"),

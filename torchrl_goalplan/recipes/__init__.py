@@ -17,10 +17,11 @@ from torchrl_goalplan.recipes.engine import (
 from torchrl_goalplan.recipes.gcbc import GCBCConfig, GCBCRecipe
 from torchrl_goalplan.recipes.goplan import GOPlanConfig, GOPlanRecipe
 from torchrl_goalplan.recipes.mbold import MBOLDConfig, MBOLDRecipe
+from torchrl_goalplan.recipes.tap import TAPConfig, TAPRecipe
 
 #: Recipe name -> class, for ``torchrl-goalplan train NAME``.
 RECIPES: dict[str, type[Recipe]] = {
-    cls.name: cls for cls in (GCBCRecipe, GOPlanRecipe, MBOLDRecipe)
+    cls.name: cls for cls in (GCBCRecipe, GOPlanRecipe, MBOLDRecipe, TAPRecipe)
 }
 
 
@@ -47,6 +48,8 @@ __all__ = [
     "Recipe",
     "RecipeConfig",
     "RunDirError",
+    "TAPConfig",
+    "TAPRecipe",
     "TrainConfig",
     "get_recipe",
     "make_logger",

@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import importlib.util
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Literal
@@ -164,6 +164,12 @@ class Recipe:
     def evaluate(self) -> list[dict[str, Any]] | None:
         """Evaluate the trained models (``None``: nothing to evaluate)."""
         return None
+
+    def results_table(self, rows: Sequence[Mapping[str, Any]]) -> str:
+        """:meth:`evaluate`'s rows as a markdown table (success rates by default)."""
+        from torchrl_goalplan.recipes.common import markdown_table
+
+        return markdown_table(rows)
 
     def state_dict(self) -> dict[str, Any]:
         """Modules' and optimisers' states (what a checkpoint holds besides the RNGs)."""

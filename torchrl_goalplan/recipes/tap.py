@@ -1,0 +1,587 @@
+"""TAP on a gymnasium MuJoCo reward task: trajectory VQ-VAE, latent prior, BC, beam search.
+
+The Trajectory Autoencoding Planner (Jiang et al., "Efficient Planning in a Compact Latent
+Action Space", ICLR 2023, arXiv 2208.10291). The run is one schedule of training steps:
+
+1. ``vqvae_steps`` steps of :class:`~torchrl_goalplan.objectives.vqvae.TrajectoryVQVAELoss`
+   (reconstruction of the standardised tokens ``(s, a, r, R)`` of 24-step chunks, action weight
+   5, plus commitment) on :class:`~torchrl_goalplan.modules.trajectory_vqvae.TrajectoryVQVAE`;
+2. ``prior_steps`` steps of :class:`~torchrl_goalplan.objectives.latent_prior.LatentPriorLoss`
+   (cross-entropy of the transformer prior on the frozen VQ-VAE's codes);
+3. ``bc_steps`` steps of a behaviour-cloning baseline
+   (:class:`~torchrl_goalplan.objectives.GCSLLoss` with ``goal_key=None``).
+
+Both transformers use AdamW (betas 0.9 / 0.95, weight decay 0.1 on weight matrices only) and
+gradient-norm clipping at 1, as the original code. The data is a LeRobot dataset of mixed
+quality: the replay of a short TorchRL SAC run plus random episodes
+(:mod:`torchrl_goalplan.data.reward_tasks`, made in a subprocess when missing); returns-to-go
+use the termination penalty -100 of the original locomotion configs, and chunks may run past a
+terminal step into an absorbing padding (:class:`ChunkSampler`).
+
+Evaluation (``methods``): ``TAP`` (latent beam search, beam 64 x expansion 4, horizon 15,
+probability threshold 0.05 with weight 500), the ablations ``TAP-prior-shooting``,
+``TAP-uniform`` and ``TAP-no-OOD``, and ``BC``; each for ``eval_episodes`` episodes run as one
+batch of envs; the return's mean, std and 95% interval.
+
+Examples:
+    >>> cfg = TAPConfig.from_sources(preset="quick")
+    >>> cfg.steps == cfg.vqvae_steps + cfg.prior_steps + cfg.bc_steps
+    True
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from torchrl_goalplan.recipes.config import ConfigError
+from torchrl_goalplan.recipes.engine import Recipe, TrainConfig
+
+__all__ = ["ChunkSampler", "NormalizedPlanner", "TAPConfig", "TAPRecipe", "transformer_adamw"]
+
+METHODS = ("TAP", "TAP-prior-shooting", "TAP-uniform", "TAP-no-OOD", "BC")
+
+
+class ChunkSampler:
+    """Samples standardised ``[B, T]`` trajectory chunks from a flat transition dataset.
+
+    A chunk starts at any step whose next ``T - 1`` steps are in the same episode; in an episode
+    that ended by termination it may also run past the last step, into an absorbing padding
+    (terminal next state repeated, zero action, reward and return-to-go), which shows the model
+    what termination looks like, as the original code's padded sequences do. Episodes cut by
+    the time limit are never padded (their future is unknown). One gather per batch.
+
+    Args:
+        data: flat transitions with ``observation``, ``action``, ``reward_tok``,
+            ``return_to_go``, ``episode`` and ``("next", "observation" / "terminated")``.
+        horizon: chunk length ``T``.
+        stats: ``{obs, act, rew, rtg}_{mean, std}`` of the standardisation.
+
+    Raises:
+        ValueError: if no chunk of ``horizon`` steps fits in the data.
+
+    Examples:
+        >>> n = 10
+        >>> data = TensorDict({"observation": torch.randn(n, 3), "action": torch.randn(n, 2),
+        ...     "reward_tok": torch.randn(n, 1), "return_to_go": torch.randn(n, 1),
+        ...     "episode": torch.zeros(n, dtype=torch.long),
+        ...     "next": {"observation": torch.randn(n, 3),
+        ...              "terminated": torch.zeros(n, 1, dtype=torch.bool)}}, [n])
+        >>> stats = {f"{k}_{s}": torch.zeros(1) if s == "mean" else torch.ones(1)
+        ...          for k in ("obs", "act", "rew", "rtg") for s in ("mean", "std")}
+        >>> ChunkSampler(data, 4, stats).sample(5).shape
+        torch.Size([5, 4])
+    """
+
+    def __init__(self, data: TensorDictBase, horizon: int, stats: dict[str, torch.Tensor]):
+        n = data.shape[0]
+        episode = data["episode"]
+        idx = torch.arange(n)
+        new = torch.ones(n, dtype=torch.bool)
+        new[1:] = episode[1:] != episode[:-1]
+        seg = new.long().cumsum(0) - 1
+        ends = torch.zeros(int(seg[-1]) + 1, dtype=torch.long).scatter_reduce_(
+            0, seg, idx, reduce="amax", include_self=False
+        )
+        self.end = ends[seg]  # (N,) last index of each step's episode
+        terminal = data["next", "terminated"].reshape(-1)[self.end]  # episode ended terminally
+        self.starts = idx[(idx + horizon - 1 <= self.end) | terminal]
+        if self.starts.numel() == 0:
+            raise ValueError(f"no chunk of {horizon} steps fits in the dataset")
+        self.horizon = horizon
+
+        def norm(x: torch.Tensor, key: str) -> torch.Tensor:
+            return (x - stats[key + "_mean"]) / stats[key + "_std"]
+
+        self.obs = norm(data["observation"], "obs")
+        self.act = norm(data["action"], "act")
+        self.rew = norm(data["reward_tok"], "rew")
+        self.rtg = norm(data["return_to_go"], "rtg")
+        self.pad_obs = norm(data["next", "observation"], "obs")[self.end]  # (N, S)
+        self.pad_act = norm(torch.zeros_like(data["action"][:1]), "act")
+        self.pad_rew = norm(torch.zeros(1, 1), "rew")
+        self.pad_rtg = norm(torch.zeros(1, 1), "rtg")
+
+    def sample(self, batch_size: int) -> TensorDict:
+        """Standardised ``[B, T]`` chunks: ``observation``, ``action``, reward, return-to-go."""
+        s = self.starts[torch.randint(0, self.starts.numel(), (batch_size,))]
+        idx = s[:, None] + torch.arange(self.horizon)  # (B, T)
+        end = self.end[s][:, None]
+        pad = (idx > end)[..., None]  # (B, T, 1)
+        idx = torch.minimum(idx, end)
+        return TensorDict(
+            {
+                "observation": torch.where(pad, self.pad_obs[idx], self.obs[idx]),
+                "action": torch.where(pad, self.pad_act, self.act[idx]),
+                ("next", "reward"): torch.where(pad, self.pad_rew, self.rew[idx]),
+                "return_to_go": torch.where(pad, self.pad_rtg, self.rtg[idx]),
+            },
+            batch_size=[batch_size, self.horizon],
+        )
+
+
+class NormalizedPlanner(TensorDictModuleBase):
+    """A latent planner as a TorchRL policy on raw observations.
+
+    Standardises ``"observation"`` with the dataset statistics, plans, and writes the first
+    planned action, de-standardised and clipped to ``[low, high]``.
+
+    Args:
+        planner: a :class:`~torchrl_goalplan.planners.latent_beam.LatentBeamPlanner`.
+        stats: the standardisation statistics (``obs_mean`` ... ``act_std``).
+        low: lower action bound.
+        high: upper action bound.
+    """
+
+    def __init__(self, planner: Any, stats: dict, low: torch.Tensor, high: torch.Tensor):
+        super().__init__()
+        self.planner = planner
+        self.stats = stats
+        self.low, self.high = low, high
+        self.in_keys, self.out_keys = ["observation"], ["action"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Plans for every env of ``tensordict``."""
+        st = self.stats
+        obs = (tensordict["observation"] - st["obs_mean"]) / st["obs_std"]
+        act = self.planner.plan(obs)["action"] * st["act_std"] + st["act_mean"]
+        tensordict.set("action", act.clamp(self.low, self.high))
+        return tensordict
+
+
+def transformer_adamw(model: torch.nn.Module, lr: float, weight_decay: float) -> torch.optim.AdamW:
+    """AdamW with weight decay on weight matrices only (not biases, norms, embeddings).
+
+    The original code's per-parameter groups, betas ``(0.9, 0.95)``.
+
+    Args:
+        model: the transformer.
+        lr: learning rate.
+        weight_decay: decay of the weight matrices.
+
+    Returns:
+        The optimiser (fused where torch has it for the parameters' device).
+
+    Examples:
+        >>> opt = transformer_adamw(torch.nn.Linear(3, 2), 1e-3, 0.1)
+        >>> [g["weight_decay"] for g in opt.param_groups]
+        [0.1, 0.0]
+    """
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        is_matrix = p.dim() >= 2 and "pos_emb" not in name and "tok_emb" not in name
+        (decay if is_matrix else no_decay).append(p)
+    groups = [
+        {"params": decay, "weight_decay": weight_decay},
+        {"params": no_decay, "weight_decay": 0.0},
+    ]
+    fused = all(p.device.type in ("cpu", "cuda") for p in decay + no_decay)
+    return torch.optim.AdamW(groups, lr=lr, betas=(0.9, 0.95), fused=fused or None)
+
+
+@dataclass
+class TAPConfig(TrainConfig):
+    """TAP on a gymnasium MuJoCo reward task; defaults are the original code's where it has one."""
+
+    steps: int = 0
+    "Set from the schedule: vqvae_steps + prior_steps + bc_steps."
+    checkpoint_every: int = 500
+    "Steps between checkpoints (and one at the end); a multiple of log_every."
+    log_every: int = 50
+    "Steps between logger writes; each write holds the mean over those steps."
+    task: str = "Hopper-v5"
+    "Gymnasium MuJoCo reward task (torchrl_goalplan.data.reward_tasks)."
+    dataset_root: str = ""
+    "LeRobot dataset folder ('' -> outputs/tap_<task>_sac<steps>_random<episodes>_s<data_seed>)."
+    data_seed: int = 0
+    "Seed of the SAC run that makes the dataset."
+    sac_steps: int = 30_000
+    "Env steps of the SAC run whose whole replay is kept."
+    sac_init_random_steps: int = 5_000
+    "Random warm-up steps of SAC."
+    random_episodes: int = 100
+    "Uniformly random episodes added to the replay."
+    discount: float = 0.99
+    "Returns-to-go and planning discount (TAP: 0.99)."
+    termination_penalty: float = -100.0
+    "Added to terminal rewards (TAP's locomotion configs: -100)."
+    horizon: int = 24
+    "Chunk length T (TAP: 24)."
+    latent_step: int = 3
+    "Steps per code L (TAP: 3)."
+    num_codes: int = 512
+    "Codebook size K (TAP: 512)."
+    code_dim: int = 512
+    "Code dimension D (TAP: 512)."
+    embed_dim: int = 128
+    "Transformer width (TAP: 128)."
+    num_layers: int = 4
+    "Blocks of the encoder, the decoder and the prior, each (TAP: 4)."
+    num_heads: int = 4
+    "Attention heads (TAP: 4)."
+    dropout: float = 0.1
+    "Dropout of the transformers."
+    action_weight: float = 5.0
+    "Action reconstruction weight (TAP: 5)."
+    batch_size: int = 512
+    "Chunks per VQ-VAE / prior step (TAP: 512)."
+    lr: float = 2e-4
+    "AdamW learning rate (TAP: 2e-4)."
+    weight_decay: float = 0.1
+    "AdamW weight decay of the weight matrices."
+    vqvae_steps: int = 20_000
+    "VQ-VAE steps."
+    prior_steps: int = 20_000
+    "Prior steps."
+    bc_steps: int = 20_000
+    "Behaviour-cloning steps."
+    bc_batch_size: int = 256
+    "Transitions per BC step."
+    bc_lr: float = 3e-4
+    "Adam lr of BC."
+    bc_cells: int = 256
+    "Hidden width of the BC actor (2 layers)."
+    plan_horizon: int = 15
+    "Planning horizon in steps (TAP: 15 = 5 codes)."
+    beam_width: int = 64
+    "Beam width (TAP: 64)."
+    expansion: int = 4
+    "Expansion factor per code (TAP: 4)."
+    prob_threshold: float = 0.05
+    "Probability threshold of the out-of-distribution penalty beta (TAP: 0.05)."
+    prob_weight: float = 500.0
+    "Weight alpha of the penalty (TAP: 500)."
+    no_ood_threshold: float = 1e-5
+    "beta of the TAP-no-OOD ablation (paper: 1e-5)."
+    methods: tuple[str, ...] = ("TAP", "BC")
+    "Evaluated methods: TAP, TAP-prior-shooting, TAP-uniform, TAP-no-OOD, BC."
+    eval_episodes: int = 10
+    "Episodes per method, run as one batch of envs."
+    eval_max_steps: int = 1000
+    "Cap on the episode length (the env's limit is 1000)."
+    eval_seed: int = 1000
+    "Seed of the evaluation envs."
+
+    presets = {
+        "quick": {
+            "sac_steps": 3000,
+            "sac_init_random_steps": 1000,
+            "random_episodes": 20,
+            "num_codes": 64,
+            "code_dim": 32,
+            "embed_dim": 32,
+            "num_layers": 2,
+            "num_heads": 2,
+            "batch_size": 64,
+            "lr": 1e-3,
+            "vqvae_steps": 400,
+            "prior_steps": 300,
+            "bc_steps": 500,
+            "beam_width": 16,
+            "expansion": 4,
+            "eval_episodes": 4,
+            "eval_max_steps": 150,
+            "checkpoint_every": 200,
+        },
+    }
+
+    @property
+    def phases(self) -> tuple[int, int, int]:
+        """Steps where the prior starts, where BC starts, and the total."""
+        prior = self.vqvae_steps
+        bc = prior + self.prior_steps
+        return prior, bc, bc + self.bc_steps
+
+    @property
+    def dataset_path(self) -> Path:
+        """The dataset folder."""
+        default = (
+            f"outputs/tap_{self.task}_sac{self.sac_steps}_random{self.random_episodes}"
+            f"_s{self.data_seed}"
+        )
+        return Path(self.dataset_root or default)
+
+    def validate(self) -> None:
+        """Check the fields and set ``steps`` from the schedule.
+
+        Raises:
+            ConfigError: naming the field.
+        """
+        self.steps = self.phases[2]
+        super().validate()
+        if self.horizon % self.latent_step or self.plan_horizon % self.latent_step:
+            raise ConfigError(
+                f"horizon ({self.horizon}) and plan_horizon ({self.plan_horizon}) must be "
+                f"multiples of latent_step ({self.latent_step})"
+            )
+        if self.plan_horizon > self.horizon:
+            raise ConfigError(f"plan_horizon ({self.plan_horizon}) > horizon ({self.horizon})")
+        bad = [m for m in self.methods if m not in METHODS]
+        if bad:
+            raise ConfigError(f"methods: unknown {bad}; choose from {list(METHODS)}")
+        for name in ("batch_size", "bc_batch_size", "eval_episodes", "beam_width", "expansion"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("vqvae_steps", "prior_steps", "bc_steps"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+
+
+class TAPRecipe(Recipe):
+    """TAP's VQ-VAE, prior and BC baseline, and the latent beam-search planner it evaluates.
+
+    Args:
+        cfg: the config.
+    """
+
+    name = "tap"
+    config_cls = TAPConfig
+
+    def build(self) -> None:
+        """Load (or make) the dataset, then :meth:`setup`."""
+        import subprocess
+        import sys
+
+        from torchrl_goalplan.data import load_lerobot_dataset, read_sidecar
+
+        cfg = self.cfg
+        root = cfg.dataset_path
+        if not root.exists():  # in a subprocess: torch runs slower after MuJoCo (docs/tap.md)
+            cmd = [
+                sys.executable, "-m", "torchrl_goalplan.data.reward_tasks", "--env", cfg.task,
+                "--root", str(root), "--sac-steps", str(cfg.sac_steps), "--init-random-steps",
+                str(cfg.sac_init_random_steps), "--random-episodes", str(cfg.random_episodes),
+                "--seed", str(cfg.data_seed),
+            ]  # fmt: skip
+            result = subprocess.run(cmd, capture_output=True, text=True)
+            if result.returncode:
+                raise RuntimeError(f"making the dataset failed ({' '.join(cmd)}):\n"
+                                   f"{result.stderr[-2000:]}")  # fmt: skip
+        if (read_sidecar(root) or {}).get("complete") is False:
+            raise RuntimeError(f"{root} is an interrupted collection; remove it or pick another")
+        self.setup(load_lerobot_dataset(root))
+
+    def setup(self, data: TensorDict) -> None:
+        """Tokens, statistics, the chunk sampler, models, losses and optimisers.
+
+        Args:
+            data: flat transitions of a reward task (``observation``, ``action``, ``episode``,
+                ``step``, ``("next", "reward" / "terminated" / "observation")``).
+        """
+        from torchrl_goalplan.modules.gc_actor import GCActor
+        from torchrl_goalplan.modules.latent_prior import LatentPrior
+        from torchrl_goalplan.modules.trajectory_vqvae import TrajectoryVQVAE
+        from torchrl_goalplan.objectives.gcsl import GCSLLoss
+        from torchrl_goalplan.objectives.latent_prior import LatentPriorLoss
+        from torchrl_goalplan.objectives.vqvae import TrajectoryVQVAELoss, compute_returns_to_go
+        from torchrl_goalplan.recipes.common import adam
+
+        cfg = self.cfg
+        torch.set_flush_denormal(True)  # the transformers' tiny activations: ~10x slower otherwise
+        terminated, reward = data["next", "terminated"], data["next", "reward"]
+        data["return_to_go"] = compute_returns_to_go(
+            reward,
+            data["episode"],
+            cfg.discount,
+            terminated=terminated,
+            termination_penalty=cfg.termination_penalty,
+        )
+        data["reward_tok"] = reward + cfg.termination_penalty * terminated.to(reward.dtype)
+        ep_ids = data["episode"] - data["episode"].min()
+        self.dataset_returns = torch.zeros(int(ep_ids.max()) + 1).index_add_(
+            0, ep_ids, reward[:, 0]
+        )
+        self.stats = {}
+        for key, value in (
+            ("obs", data["observation"]),
+            ("act", data["action"]),
+            ("rew", data["reward_tok"]),
+            ("rtg", data["return_to_go"]),
+        ):
+            self.stats[key + "_mean"] = value.mean(0)
+            self.stats[key + "_std"] = value.std(0).clamp_min(1e-6)
+        obs_dim, act_dim = data["observation"].shape[-1], data["action"].shape[-1]
+        self.sampler = ChunkSampler(data, cfg.horizon, self.stats)
+        self.transitions = data.select("observation", "action")
+        self.vqvae = TrajectoryVQVAE(
+            obs_dim,
+            act_dim,
+            horizon=cfg.horizon,
+            latent_step=cfg.latent_step,
+            num_codes=cfg.num_codes,
+            code_dim=cfg.code_dim,
+            embed_dim=cfg.embed_dim,
+            num_layers=cfg.num_layers,
+            num_heads=cfg.num_heads,
+            dropout=cfg.dropout,
+        )
+        self.prior = LatentPrior(
+            obs_dim,
+            cfg.num_codes,
+            max_codes=self.vqvae.num_latents,
+            embed_dim=cfg.embed_dim,
+            num_layers=cfg.num_layers,
+            num_heads=cfg.num_heads,
+            dropout=cfg.dropout,
+        )
+        self.bc_actor = GCActor(obs_dim, 0, act_dim, num_cells=(cfg.bc_cells, cfg.bc_cells))
+        self.bc_actor.fit_normalization(data["observation"])
+        self.vq_loss = TrajectoryVQVAELoss(self.vqvae, action_weight=cfg.action_weight)
+        self.prior_loss = LatentPriorLoss(self.prior, self.vqvae)
+        self.bc_loss = GCSLLoss(self.bc_actor, goal_key=None)
+        for module in (self.vq_loss, self.prior_loss, self.bc_loss):
+            module.to(cfg.device)
+        self.optimizers = {
+            "vqvae": transformer_adamw(self.vqvae, cfg.lr, cfg.weight_decay),
+            "prior": transformer_adamw(self.prior, cfg.lr, cfg.weight_decay),
+            "bc": adam(self.bc_actor.parameters(), cfg.bc_lr),
+        }
+        self.modules = {"vqvae": self.vqvae, "prior": self.prior, "bc": self.bc_actor}
+
+    def update(self, step: int) -> dict[str, torch.Tensor]:
+        """One step of the phase ``step`` falls in (VQ-VAE, prior or BC)."""
+        cfg = self.cfg
+        prior_start, bc_start, _ = cfg.phases
+        if step < prior_start:
+            self.vqvae.train()
+            out = self.vq_loss(self.sampler.sample(cfg.batch_size).to(cfg.device))
+            recon = sum(v for k, v in out.items() if k.startswith("loss_reconstruction"))
+            _clipped_step(self.optimizers["vqvae"], recon + out["loss_commitment"], self.vqvae)
+            return {
+                "vqvae/recon": recon.detach(),
+                "vqvae/commit": out["loss_commitment"].detach(),
+                "vqvae/usage": torch.as_tensor(out["codebook_usage"]).float(),
+                "vqvae/perplexity": torch.as_tensor(out["codebook_perplexity"]).float(),
+            }
+        if step < bc_start:
+            self.prior_loss.train()
+            out = self.prior_loss(self.sampler.sample(cfg.batch_size).to(cfg.device))
+            _clipped_step(self.optimizers["prior"], out["loss_prior"], self.prior)
+            return {
+                "prior/loss": out["loss_prior"].detach(),
+                "prior/accuracy": torch.as_tensor(out["prior_accuracy"]).float(),
+            }
+        self.bc_actor.train()
+        idx = torch.randint(0, self.transitions.shape[0], (cfg.bc_batch_size,))
+        out = self.bc_loss(self.transitions[idx].to(cfg.device))
+        opt = self.optimizers["bc"]
+        opt.zero_grad(set_to_none=True)
+        out["loss_actor"].backward()
+        opt.step()
+        return {"bc/loss": out["loss_actor"].detach()}
+
+    def make_planner(self, method: str, low: torch.Tensor, high: torch.Tensor) -> Any:
+        """The planner of one TAP method (the ablations change its mode or threshold)."""
+        from torchrl_goalplan.planners.latent_beam import DiscountedReturnScore, LatentBeamPlanner
+
+        cfg, st = self.cfg, self.stats
+        score = DiscountedReturnScore(
+            cfg.discount,
+            reward_loc=float(st["rew_mean"]),
+            reward_scale=float(st["rew_std"]),
+            return_loc=float(st["rtg_mean"]),
+            return_scale=float(st["rtg_std"]),
+        )
+        kw: dict[str, Any] = dict(
+            horizon=cfg.plan_horizon,
+            beam_width=cfg.beam_width,
+            expansion=cfg.expansion,
+            discount=cfg.discount,
+            prob_threshold=cfg.prob_threshold,
+            prob_weight=cfg.prob_weight,
+            score_fn=score,
+        )
+        if method == "TAP-prior-shooting":
+            kw["mode"] = "prior_shooting"
+        elif method == "TAP-uniform":
+            kw["mode"] = "uniform"
+        elif method == "TAP-no-OOD":
+            kw["prob_threshold"] = cfg.no_ood_threshold
+        planner = LatentBeamPlanner(
+            self.vqvae, None if method == "TAP-uniform" else self.prior, **kw
+        )
+        return NormalizedPlanner(planner, st, low, high)
+
+    def evaluate(self) -> list[dict[str, Any]]:
+        """Returns of every method (and of the dataset's episodes, for reference)."""
+        from torchrl.envs import SerialEnv
+
+        from torchrl_goalplan.data.reward_tasks import make_reward_env
+
+        cfg = self.cfg
+        for m in (self.vqvae, self.prior, self.bc_actor):
+            m.eval()
+        env0 = make_reward_env(cfg.task)
+        low, high = env0.action_spec.space.low, env0.action_spec.space.high
+        env0.close()
+        rows = [_return_row("dataset (all episodes)", self.dataset_returns.tolist())]
+        for method in cfg.methods:
+            policy = self.bc_actor if method == "BC" else self.make_planner(method, low, high)
+            torch.manual_seed(cfg.eval_seed)
+            env = SerialEnv(cfg.eval_episodes, lambda: make_reward_env(cfg.task))
+            env.set_seed(cfg.eval_seed)
+            t0 = time.perf_counter()
+            try:
+                with torch.no_grad():
+                    ro = env.rollout(
+                        cfg.eval_max_steps, policy, break_when_any_done=False,
+                        break_when_all_done=True,
+                    )  # fmt: skip
+            finally:
+                env.close()
+            wall = time.perf_counter() - t0
+            done = ro["next", "done"][..., 0]  # (n, T): count steps up to the first done
+            alive = (done.long().cumsum(1) - done.long()) == 0
+            returns = (ro["next", "reward"][..., 0] * alive).sum(1)
+            row = _return_row(method, returns.tolist())
+            row["mean_length"] = float(alive.sum(1).float().mean())
+            row["decisions_per_s"] = ro.shape[1] / wall
+            rows.append(row)
+        return rows
+
+    def results_table(self, rows: Sequence[dict[str, Any]]) -> str:
+        """Rows of :meth:`evaluate` as a markdown table."""
+        lines = [
+            "| method | episodes | return | std | 95% interval |",
+            "|---|---|---|---|---|",
+        ]
+        for r in rows:
+            lines.append(
+                f"| {r['method']} | {r['episodes']} | {r['mean_return']:.1f} | "
+                f"{r['return_std']:.1f} | "
+                f"[{r['return_ci95_low']:.1f}, {r['return_ci95_high']:.1f}] |"
+            )
+        return "\n".join(lines)
+
+
+def _clipped_step(optimizer: torch.optim.Optimizer, loss: torch.Tensor, model: torch.nn.Module):
+    """One step with gradient-norm clipping at 1 (the original code)."""
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+    optimizer.step()
+
+
+def _return_row(method: str, returns: list[float]) -> dict[str, Any]:
+    from torchrl_goalplan.training import mean_confidence_interval
+
+    mean, lo, hi = mean_confidence_interval(returns)
+    n = len(returns)
+    std = float(torch.tensor(returns).std()) if n > 1 else 0.0
+    return {
+        "method": method,
+        "episodes": n,
+        "mean_return": mean,
+        "return_std": std,
+        "return_ci95_low": lo,
+        "return_ci95_high": hi,
+    }

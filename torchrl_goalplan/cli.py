@@ -103,7 +103,10 @@ def _eval(argv: list[str]) -> int:
 
 
 def aggregate(run_dirs: Sequence[str | Path]) -> str:
-    """Pool ``results.json`` of several runs: per method, mean rate and 95% interval over runs.
+    """Pool ``results.json`` of several runs: per method, means and 95% intervals over runs.
+
+    The success rate (mean over runs, and pooled over all episodes) where the rows have one,
+    and the mean return per run (its mean over runs, the interval, and each run's value).
 
     Args:
         run_dirs: run folders (one per seed).
@@ -121,19 +124,30 @@ def aggregate(run_dirs: Sequence[str | Path]) -> str:
             raise FileNotFoundError(f"{path} is missing: evaluate that run first")
         for row in json.loads(path.read_text()):
             per_method.setdefault(row["method"], []).append(row)
+
+    def over_runs(values: list[float], scale: float, unit: str, digits: int) -> str:
+        mean, lo, hi = mean_confidence_interval(values)
+        interval = (
+            "-" if len(values) == 1 else f"[{scale * lo:.{digits}f}, {scale * hi:.{digits}f}]"
+        )
+        return f"{scale * mean:.{digits}f}{unit} | {interval}"
+
     lines = [
-        "| method | runs | mean success | 95% interval over runs | pooled success |",
-        "|---|---|---|---|---|",
+        "| method | runs | mean success | 95% interval over runs | pooled success "
+        "| mean return | 95% interval over runs | per-run returns |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for method, rows in per_method.items():
-        rates = [r["success_rate"] for r in rows]
-        mean, lo, hi = mean_confidence_interval(rates)
-        succ, n = sum(r["successes"] for r in rows), sum(r["episodes"] for r in rows)
-        interval = "-" if len(rows) == 1 else f"[{100 * lo:.1f}, {100 * hi:.1f}]"
-        lines.append(
-            f"| {method} | {len(rows)} | {100 * mean:.1f}% | {interval} | "
-            f"{100 * succ / max(n, 1):.1f}% ({succ}/{n}) |"
-        )
+        if "success_rate" in rows[0]:
+            succ, n = sum(r["successes"] for r in rows), sum(r["episodes"] for r in rows)
+            success = over_runs([r["success_rate"] for r in rows], 100, "%", 1)
+            pooled = f"{100 * succ / max(n, 1):.1f}% ({succ}/{n})"
+        else:  # reward tasks: returns only
+            success, pooled = "- | -", "-"
+        returns = [r["mean_return"] for r in rows if "mean_return" in r]
+        ret = over_runs(returns, 1, "", 2) if returns else "- | -"
+        per_run = ", ".join(f"{x:.2f}" for x in returns) or "-"
+        lines.append(f"| {method} | {len(rows)} | {success} | {pooled} | {ret} | {per_run} |")
     return "\n".join(lines)
 
 

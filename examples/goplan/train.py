@@ -73,6 +73,7 @@ from torchrl_goalplan.objectives.gcsl import GCSLLoss, WGCSLLoss
 from torchrl_goalplan.objectives.goal_value import GoalValueLoss
 from torchrl_goalplan.planners.goplan import AchievedGoalThresholdReward, GOPlanPlanner
 from torchrl_goalplan.reanalysis import GOPlanReanalysis, make_reanalysis_buffer
+from torchrl_goalplan.recipes.goplan import achieved_goal_slice
 from torchrl_goalplan.training import (
     atomic_save,
     atomic_write_text,
@@ -232,15 +233,6 @@ def parse_config(argv: list[str] | None = None) -> Config:
 
 
 # ----------------------------------------------------------------------------------- helpers
-def achieved_goal_slice(observation: torch.Tensor, achieved_goal: torch.Tensor) -> slice | None:
-    """The first ``slice(o, o + G)`` with ``observation[:, o:o + G] == achieved_goal``, or None."""
-    g = achieved_goal.shape[-1]
-    for o in range(observation.shape[-1] - g + 1):
-        if torch.allclose(observation[:, o : o + g], achieved_goal):
-            return slice(o, o + g)
-    return None
-
-
 def update(optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> None:
     """One gradient step."""
     optimizer.zero_grad(set_to_none=True)

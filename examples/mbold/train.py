@@ -66,7 +66,14 @@ from torchrl_goalplan.objectives import GCDistanceLoss
 from torchrl_goalplan.objectives.gcsl import GCSLLoss
 from torchrl_goalplan.objectives.prediction import MultiStepPredictionLoss
 from torchrl_goalplan.objectives.temporal_distance import TemporalDistanceLoss
-from torchrl_goalplan.planners import CallableCost, GoalConditionedCEMPlanner, LastStateMSECost
+from torchrl_goalplan.planners import CallableCost, LastStateMSECost
+from torchrl_goalplan.recipes.mbold import (
+    ACHIEVED_SLICES,
+    QShootingPolicy,
+    StandardizedInputs,
+    achieved_slice,
+    make_cem_planner,
+)
 from torchrl_goalplan.training import (
     latest_checkpoint,
     progress_bar,
@@ -87,14 +94,6 @@ METHODS = (
     "random",
 )
 DEFAULT_METHODS = ("cem_distance", "cem_state_mse", "actor", "q_shooting")
-# where the achieved goal sits in the Meta-World state (hand xyz for reach, the object otherwise)
-ACHIEVED = {"reach-v3": (0, 3), "push-v3": (4, 7), "drawer-open-v3": (4, 7)}
-
-
-def achieved_slice(task: str) -> slice:
-    """Indices of the achieved goal inside the flat state of ``task``."""
-    lo, hi = ACHIEVED.get(task, (0, get_task(task).goal_dim))
-    return slice(lo, hi)
 
 
 @dataclass
@@ -353,38 +352,6 @@ class PairMLP(nn.Module):
         """Returns ``(*B, 1)`` distances."""
         x = torch.cat([observation, goal], -1)
         return self.net(x.reshape(-1, x.shape[-1])).reshape(*x.shape[:-1], 1)
-
-
-class StandardizedInputs(nn.Module):
-    """Calls ``net((s - mu_s) / sigma_s, (g - mu_g) / sigma_g, *rest)`` (goal-conditioned nets)."""
-
-    def __init__(
-        self,
-        net: nn.Module,
-        observation: torch.Tensor,
-        goal: torch.Tensor,
-        relative: bool = False,
-        goal_slice: slice = slice(0, 3),
-    ) -> None:
-        super().__init__()
-        self.net = net
-        self.relative = relative
-        self.goal_slice = goal_slice
-        self.default_in_keys = net.default_in_keys
-        for name, x in (("obs", observation), ("goal", goal)):
-            std = x.std(0)
-            self.register_buffer(f"{name}_loc", x.mean(0))
-            self.register_buffer(
-                f"{name}_scale", torch.where(std > 1e-6, std, torch.ones_like(std))
-            )
-
-    def forward(self, observation, goal, *rest):
-        """Standardises the state and goal, then calls the wrapped network."""
-        s = (observation - self.obs_loc) / self.obs_scale
-        g = (goal - self.goal_loc) / self.goal_scale
-        if self.relative:  # goal minus its achieved counterpart in the state, in cm
-            s = torch.cat([s, (goal - observation[..., self.goal_slice]) / 0.01], -1)
-        return self.net(s, g, *rest)
 
 
 def make_models(cfg: Config, data: TensorDict) -> dict:
@@ -652,31 +619,6 @@ def test_goals_for(cfg: Config, run_dir: Path) -> TensorDict:
     return goals
 
 
-class QShootingPolicy:
-    """MBOLD's "Q-function only" random shooting (appendix C.3).
-
-    At every step: ``argmax_a min_i Q_i(s, a, g)`` over ``num_actions`` uniform random actions.
-    """
-
-    def __init__(self, loss: GCDistanceLoss, action_spec, num_actions: int = 100) -> None:
-        self.loss = loss
-        self.num_actions = num_actions
-        a = action_spec.shape[-1]
-        self.low = action_spec.space.low.reshape(-1, a)[0]
-        self.high = action_spec.space.high.reshape(-1, a)[0]
-
-    def __call__(self, td: TensorDict) -> TensorDict:
-        """Writes ``"action"`` for every env of ``td`` (batch ``[B]``)."""
-        b, n = td.shape[0], self.num_actions
-        cand = td.select("observation", "desired_goal").unsqueeze(1).expand(b, n).clone(False)
-        u = torch.rand(b, n, self.low.numel(), device=self.low.device)
-        cand["action"] = self.low + (self.high - self.low) * u  # (B, N, A)
-        q = self.loss.action_value(cand)  # (B, N)
-        best = q.argmax(1)
-        td["action"] = cand["action"][torch.arange(b), best]
-        return td
-
-
 def make_policy(cfg: Config, method: str, m: dict, env) -> object:
     """The controller of one evaluated method."""
     dist_loss = m["distance_loss"]
@@ -717,19 +659,8 @@ def make_policy(cfg: Config, method: str, m: dict, env) -> object:
     else:
         sl = achieved_slice(cfg.task)
         cost = LastStateMSECost(indices=list(range(sl.start, sl.stop)))
-    return GoalConditionedCEMPlanner(
-        m["predictor"],
-        cost,
-        env=env,
-        num_candidates=cfg.cem_candidates,
-        num_iterations=cfg.cem_iterations,
-        num_elites=cfg.cem_elites,
-        horizon=cfg.cem_horizon,
-        replan_every=cfg.cem_replan_every,
-        beta=cfg.cem_beta,
-        warm_start=cfg.cem_warm_start,
-        autocast_dtype=torch.bfloat16 if cfg.cem_bf16 else None,
-    )
+    dtype = torch.bfloat16 if cfg.cem_bf16 else None
+    return make_cem_planner(m["predictor"], cost, env, cfg, autocast_dtype=dtype)
 
 
 @torch.no_grad()
@@ -940,7 +871,7 @@ def parse_args(argv: list[str] | None = None) -> Config:
     p.add_argument("--checkpoint-every", type=int)
     p.add_argument("--cem-candidates", type=int)
     p.add_argument("--methods", nargs="+", choices=METHODS)
-    p.add_argument("--task", choices=tuple(ACHIEVED))
+    p.add_argument("--task", choices=tuple(ACHIEVED_SLICES))
     p.add_argument("--cem-bf16", dest="cem_bf16", action="store_true", default=None)
     p.add_argument("--train-success", choices=("exact", "threshold"))
     p.add_argument("--negative-fraction", type=float)

@@ -57,7 +57,8 @@ from torchrl_goalplan.modules import GCImageActor, GCImageQValue, make_gc_actor,
 from torchrl_goalplan.modules.image_predictor import ConvActionConditionedPredictor
 from torchrl_goalplan.objectives import GCDistanceLoss
 from torchrl_goalplan.objectives.prediction import MultiStepPredictionLoss
-from torchrl_goalplan.planners import CallableCost, GoalConditionedCEMPlanner, LastStateMSECost
+from torchrl_goalplan.planners import CallableCost, LastStateMSECost
+from torchrl_goalplan.recipes.mbold import make_cem_planner
 from torchrl_goalplan.training import (
     latest_checkpoint,
     progress_bar,
@@ -292,15 +293,11 @@ def evaluate(cfg: ImageConfig, m: dict, goals: TensorDict) -> list[dict]:
                 cost = CallableCost(distance)
             else:
                 cost = LastStateMSECost()  # pixel MSE, Visual Foresight
-            policy = GoalConditionedCEMPlanner(
+            policy = make_cem_planner(
                 m["predictor"],
                 cost,
-                env=env,
-                num_candidates=cfg.cem_candidates,
-                num_iterations=cfg.cem_iterations,
-                num_elites=cfg.cem_elites,
-                horizon=cfg.cem_horizon,
-                replan_every=cfg.cem_replan_every,
+                env,
+                cfg,
                 observation_key="pixels",
                 goal_key="goal_pixels",
                 autocast_dtype=torch.bfloat16 if cfg.cem_bf16 else None,

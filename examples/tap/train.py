@@ -53,20 +53,24 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch  # import torch before MuJoCo creates a GL context
-from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
-from torchrl.envs import SerialEnv
+from tensordict import TensorDictBase
 from torchrl.record.loggers import CSVLogger
 
 from torchrl_goalplan.data.lerobot_reader import load_lerobot_dataset, read_sidecar
 from torchrl_goalplan.data.reward_tasks import make_reward_env
 from torchrl_goalplan.modules.gc_actor import GCActor
-from torchrl_goalplan.modules.latent_prior import LatentPrior
-from torchrl_goalplan.modules.trajectory_vqvae import TrajectoryVQVAE
 from torchrl_goalplan.objectives.gcsl import GCSLLoss
 from torchrl_goalplan.objectives.latent_prior import LatentPriorLoss
-from torchrl_goalplan.objectives.vqvae import TrajectoryVQVAELoss, compute_returns_to_go
-from torchrl_goalplan.planners.latent_beam import DiscountedReturnScore, LatentBeamPlanner
+from torchrl_goalplan.objectives.vqvae import TrajectoryVQVAELoss
+from torchrl_goalplan.recipes.tap import (
+    ChunkSampler,
+    NormalizedPlanner,
+    add_return_tokens,
+    build_tap_models,
+    make_tap_planner,
+    rollout_returns,
+)
+from torchrl_goalplan.recipes.tap import transformer_adamw as make_optimizer
 from torchrl_goalplan.training import (
     atomic_write_text,
     latest_checkpoint,
@@ -208,110 +212,7 @@ def parse_dataclass_args(config_cls, quick: dict, argv: list[str] | None, descri
 
 
 # ----------------------------------------------------------------------------------- data
-class ChunkSampler:
-    """Samples standardised ``[B, T]`` trajectory chunks from a flat transition dataset.
-
-    A chunk starts at any step whose next ``T - 1`` steps are in the same episode; in an episode
-    that ended by termination it may also run past the last step, into an absorbing padding
-    (terminal next-state repeated, zero action, reward and return-to-go), which lets the model
-    see what termination looks like, as the original code's padded sequences do. Episodes cut by
-    the time limit are never padded (their future is unknown). Vectorised: one gather per batch.
-    """
-
-    def __init__(self, data: TensorDictBase, horizon: int, stats: dict[str, torch.Tensor]):
-        n = data.shape[0]
-        episode = data["episode"]
-        idx = torch.arange(n)
-        new = torch.ones(n, dtype=torch.bool)
-        new[1:] = episode[1:] != episode[:-1]
-        seg = new.long().cumsum(0) - 1
-        ends = torch.zeros(int(seg[-1]) + 1, dtype=torch.long).scatter_reduce_(
-            0, seg, idx, reduce="amax", include_self=False
-        )
-        self.end = ends[seg]  # (N,) last index of each step's episode
-        terminal = data["next", "terminated"].reshape(-1)[self.end]  # episode ended terminally
-        self.starts = idx[(idx + horizon - 1 <= self.end) | terminal]
-        if self.starts.numel() == 0:
-            raise ValueError(f"no chunk of {horizon} steps fits in the dataset")
-        self.horizon = horizon
-
-        def norm(x: torch.Tensor, key: str) -> torch.Tensor:
-            return (x - stats[key + "_mean"]) / stats[key + "_std"]
-
-        self.obs = norm(data["observation"], "obs")
-        self.act = norm(data["action"], "act")
-        self.rew = norm(data["reward_tok"], "rew")
-        self.rtg = norm(data["return_to_go"], "rtg")
-        self.pad_obs = norm(data["next", "observation"], "obs")[self.end]  # (N, S)
-        self.pad_act = norm(torch.zeros_like(data["action"][:1]), "act")
-        self.pad_rew = norm(torch.zeros(1, 1), "rew")
-        self.pad_rtg = norm(torch.zeros(1, 1), "rtg")
-
-    def sample(self, batch_size: int) -> TensorDict:
-        """Standardised ``[B, T]`` chunks.
-
-        Args:
-            batch_size: ``B``.
-
-        Returns:
-            ``observation``, ``action``, ``("next", "reward")`` and ``return_to_go``.
-        """
-        s = self.starts[torch.randint(0, self.starts.numel(), (batch_size,))]
-        idx = s[:, None] + torch.arange(self.horizon)  # (B, T)
-        end = self.end[s][:, None]
-        pad = (idx > end)[..., None]  # (B, T, 1)
-        idx = torch.minimum(idx, end)
-        obs = torch.where(pad, self.pad_obs[idx], self.obs[idx])
-        return TensorDict(
-            {
-                "observation": obs,
-                "action": torch.where(pad, self.pad_act, self.act[idx]),
-                ("next", "reward"): torch.where(pad, self.pad_rew, self.rew[idx]),
-                "return_to_go": torch.where(pad, self.pad_rtg, self.rtg[idx]),
-            },
-            batch_size=[batch_size, self.horizon],
-        )
-
-
-class NormalizedPlanner(TensorDictModuleBase):
-    """The latent planner as a TorchRL policy on raw observations.
-
-    Standardises ``"observation"`` with the dataset statistics, plans, and writes the first
-    planned action, de-standardised and clipped to ``[low, high]``.
-    """
-
-    def __init__(self, planner: LatentBeamPlanner, stats: dict, low: torch.Tensor, high):
-        super().__init__()
-        self.planner = planner
-        self.stats = stats
-        self.low, self.high = low, high
-        self.in_keys, self.out_keys = ["observation"], ["action"]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Plans for every env of ``tensordict``."""
-        st = self.stats
-        obs = (tensordict["observation"] - st["obs_mean"]) / st["obs_std"]
-        act = self.planner.plan(obs)["action"] * st["act_std"] + st["act_mean"]
-        tensordict.set("action", act.clamp(self.low, self.high))
-        return tensordict
-
-
 # ----------------------------------------------------------------------------------- helpers
-def make_optimizer(model: torch.nn.Module, lr: float, weight_decay: float) -> torch.optim.AdamW:
-    """AdamW with weight decay on weight matrices only (not biases, norms, embeddings)."""
-    decay, no_decay = [], []
-    for name, p in model.named_parameters():
-        if not p.requires_grad:
-            continue
-        is_matrix = p.dim() >= 2 and "pos_emb" not in name and "tok_emb" not in name
-        (decay if is_matrix else no_decay).append(p)
-    groups = [
-        {"params": decay, "weight_decay": weight_decay},
-        {"params": no_decay, "weight_decay": 0.0},
-    ]
-    return torch.optim.AdamW(groups, lr=lr, betas=(0.9, 0.95))
-
-
 def update(optimizer: torch.optim.Optimizer, loss: torch.Tensor, params, clip: float = 1.0):
     """One gradient step with norm clipping (the original code clips at 1)."""
     optimizer.zero_grad(set_to_none=True)
@@ -490,26 +391,7 @@ def train_prior_stage(
 
 def evaluate(policy, cfg: Config, n_eval: int) -> dict:
     """Runs ``n_eval`` episodes in one batch of envs; returns per-episode returns and lengths."""
-    env = SerialEnv(n_eval, lambda: make_reward_env(cfg.env_name))
-    env.set_seed(cfg.eval_seed)
-    t0 = time.perf_counter()
-    with torch.no_grad():
-        ro = env.rollout(
-            cfg.eval_max_steps, policy, break_when_any_done=False, break_when_all_done=True
-        )
-    wall = time.perf_counter() - t0
-    env.close()
-    done = ro["next", "done"][..., 0]  # (n, T)
-    # count every step up to and including the first done of each env
-    alive = (done.long().cumsum(1) - done.long()) == 0
-    rewards = ro["next", "reward"][..., 0] * alive
-    steps = int(ro.shape[1])
-    return {
-        "returns": rewards.sum(1).tolist(),
-        "lengths": alive.sum(1).tolist(),
-        "decisions_per_s": steps / wall,
-        "wall_s": wall,
-    }
+    return rollout_returns(policy, cfg.env_name, n_eval, cfg.eval_max_steps, cfg.eval_seed)
 
 
 def plot_training(curves: dict, path: Path) -> None:
@@ -578,16 +460,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         print("data: " + " ".join(cmd))
         subprocess.run(cmd, check=True)
     data = load_lerobot_dataset(root)
-    terminated = data["next", "terminated"]
+    add_return_tokens(data, cfg.discount, cfg.termination_penalty)
     reward = data["next", "reward"]
-    data["return_to_go"] = compute_returns_to_go(
-        reward,
-        data["episode"],
-        cfg.discount,
-        terminated=terminated,
-        termination_penalty=cfg.termination_penalty,
-    )
-    data["reward_tok"] = reward + cfg.termination_penalty * terminated.to(reward.dtype)
     ep_ids = data["episode"] - data["episode"].min()
     ep_returns = torch.zeros(int(ep_ids.max()) + 1).index_add_(0, ep_ids, reward[:, 0])
     # the dataset's returns with episodes cut at eval_max_steps (same budget as the evaluation)
@@ -612,27 +486,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     )
 
     # ---------------------------------------------------------------- models, losses, optimisers
-    vqvae = TrajectoryVQVAE(
-        obs_dim,
-        act_dim,
-        horizon=cfg.horizon,
-        latent_step=cfg.latent_step,
-        num_codes=cfg.num_codes,
-        code_dim=cfg.code_dim,
-        embed_dim=cfg.embed_dim,
-        num_layers=cfg.num_layers,
-        num_heads=cfg.num_heads,
-        dropout=cfg.dropout,
-    )
-    prior = LatentPrior(
-        obs_dim,
-        cfg.num_codes,
-        max_codes=vqvae.num_latents,
-        embed_dim=cfg.embed_dim,
-        num_layers=cfg.num_layers,
-        num_heads=cfg.num_heads,
-        dropout=cfg.dropout,
-    )
+    vqvae, prior = build_tap_models(obs_dim, act_dim, cfg)
     bc_actor = GCActor(obs_dim, 0, act_dim, num_cells=(cfg.bc_cells, cfg.bc_cells))
     bc_actor.fit_normalization(data["observation"])  # input standardisation (buffers)
     vq_loss = TrajectoryVQVAELoss(vqvae, action_weight=cfg.action_weight)
@@ -697,33 +551,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
     env0 = make_reward_env(cfg.env_name)
     low, high = env0.action_spec.space.low, env0.action_spec.space.high
     env0.close()
-    score = DiscountedReturnScore(
-        cfg.discount,
-        reward_loc=float(stats["rew_mean"]),
-        reward_scale=float(stats["rew_std"]),
-        return_loc=float(stats["rtg_mean"]),
-        return_scale=float(stats["rtg_std"]),
-    )
 
     def make_planner(method: str) -> NormalizedPlanner:
-        kw = dict(
-            horizon=cfg.plan_horizon,
-            beam_width=cfg.beam_width,
-            expansion=cfg.expansion,
-            discount=cfg.discount,
-            prob_threshold=cfg.prob_threshold,
-            prob_weight=cfg.prob_weight,
-            score_fn=score,
-            autocast_dtype=torch.bfloat16 if cfg.bf16 else None,
-        )
-        if method == "TAP-prior-shooting":
-            kw["mode"] = "prior_shooting"
-        elif method == "TAP-uniform":
-            kw["mode"] = "uniform"
-        elif method == "TAP-no-OOD":
-            kw["prob_threshold"] = cfg.no_ood_threshold
-        planner = LatentBeamPlanner(vqvae, None if method == "TAP-uniform" else prior, **kw)
-        return NormalizedPlanner(planner, stats, low, high)
+        dtype = torch.bfloat16 if cfg.bf16 else None
+        return make_tap_planner(method, vqvae, prior, stats, cfg, low, high, dtype)
 
     if not stage_done("eval"):
         t0 = time.perf_counter()

@@ -74,12 +74,11 @@ from torchrl_goalplan.envs import get_task, make_env
 from torchrl_goalplan.envs.adapters import make_goal_env
 from torchrl_goalplan.envs.test_goals import load_test_goals, save_test_goals
 from torchrl_goalplan.modules.gc_actor import GCActor
-from torchrl_goalplan.modules.latent_prior import LatentPrior
-from torchrl_goalplan.modules.trajectory_vqvae import TrajectoryVQVAE
 from torchrl_goalplan.objectives.gcsl import GCSLLoss
 from torchrl_goalplan.objectives.latent_prior import LatentPriorLoss
 from torchrl_goalplan.objectives.vqvae import TrajectoryVQVAELoss
-from torchrl_goalplan.planners.latent_beam import DiscountedReturnScore, LatentBeamPlanner
+from torchrl_goalplan.planners.latent_beam import LatentBeamPlanner
+from torchrl_goalplan.recipes.tap import build_tap_models, return_score, tap_beam_planner
 from torchrl_goalplan.training import (
     atomic_write_text,
     latest_checkpoint,
@@ -535,27 +534,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     )
 
     # ---------------------------------------------------------------- models, losses, optimisers
-    vqvae = TrajectoryVQVAE(
-        obs_dim + goal_dim,
-        act_dim,
-        horizon=cfg.horizon,
-        latent_step=cfg.latent_step,
-        num_codes=cfg.num_codes,
-        code_dim=cfg.code_dim,
-        embed_dim=cfg.embed_dim,
-        num_layers=cfg.num_layers,
-        num_heads=cfg.num_heads,
-        dropout=cfg.dropout,
-    )
-    prior = LatentPrior(
-        obs_dim + goal_dim,
-        cfg.num_codes,
-        max_codes=vqvae.num_latents,
-        embed_dim=cfg.embed_dim,
-        num_layers=cfg.num_layers,
-        num_heads=cfg.num_heads,
-        dropout=cfg.dropout,
-    )
+    vqvae, prior = build_tap_models(obs_dim + goal_dim, act_dim, cfg)
     gcbc = GCActor(obs_dim, goal_dim, act_dim, num_cells=(cfg.bc_cells, cfg.bc_cells))
     gcbc.fit_normalization(data["observation"], data["achieved_goal"])
     vq_loss = TrajectoryVQVAELoss(vqvae, action_weight=cfg.action_weight)
@@ -627,27 +606,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
     else:
         test_goals = make_test_goals(cfg, geometry)
         save_test_goals(test_goals, goals_path, task=cfg.env_name)
-    score = DiscountedReturnScore(
-        cfg.discount,
-        reward_loc=float(stats["rew_mean"]),
-        reward_scale=float(stats["rew_std"]),
-        return_loc=float(stats["rtg_mean"]),
-        return_scale=float(stats["rtg_std"]),
-    )
+    score = return_score(cfg.discount, stats)
 
     def make_planner(method: str) -> GoalNormalizedPlanner:
-        planner = LatentBeamPlanner(
-            vqvae,
-            prior,
-            horizon=cfg.plan_horizon,
-            beam_width=cfg.beam_width,
-            expansion=cfg.expansion,
-            discount=cfg.discount,
-            prob_threshold=cfg.prob_threshold,
-            prob_weight=cfg.prob_weight,
-            score_fn=DecodedDistanceScore(stats) if method == "TAP-distance" else score,
-            goal_key="desired_goal",
-        )
+        score_fn = DecodedDistanceScore(stats) if method == "TAP-distance" else score
+        planner = tap_beam_planner("TAP", vqvae, prior, cfg, score_fn, goal_key="desired_goal")
         return GoalNormalizedPlanner(planner, stats)
 
     # a finished run re-evaluates only the methods it has no results for (added later)

@@ -25,7 +25,14 @@ from tensordict import TensorDict, TensorDictBase
 
 from torchrl_goalplan.training import mean_confidence_interval, wilson_interval
 
-__all__ = ["adam", "evaluate_on_goals", "fixed_test_goals", "load_or_collect", "success_row"]
+__all__ = [
+    "adam",
+    "evaluate_on_goals",
+    "fixed_test_goals",
+    "load_or_collect",
+    "recipe_dataset",
+    "success_row",
+]
 
 
 def adam(params: Iterable[torch.Tensor], lr: float, **kwargs: Any) -> torch.optim.Adam:
@@ -105,6 +112,36 @@ def load_or_collect(
     if sidecar.get("complete") is False:
         raise RuntimeError(f"{root} is an interrupted collection; remove it or pick another root")
     return load_lerobot_dataset(root)
+
+
+def recipe_dataset(
+    recipe: Any, *, policy: str, policy_kwargs: Mapping[str, Any] | None = None
+) -> TensorDict:
+    """:func:`load_or_collect` with a recipe config's data fields.
+
+    Reads ``dataset_root`` (``''``: ``<run_dir>/dataset``), ``task``, ``num_episodes``,
+    ``episode_steps``, ``collect_envs`` and ``seed`` from ``recipe.cfg``.
+
+    Args:
+        recipe: the recipe.
+        policy: behaviour policy name of :func:`~torchrl_goalplan.data.make_policy`.
+        policy_kwargs: its keyword arguments.
+
+    Returns:
+        The dataset, one flat TensorDict of transitions.
+    """
+    cfg = recipe.cfg
+    root = Path(cfg.dataset_root) if cfg.dataset_root else recipe.run_dir / "dataset"
+    return load_or_collect(
+        root,
+        task=cfg.task,
+        policy=policy,
+        num_episodes=cfg.num_episodes,
+        episode_steps=cfg.episode_steps,
+        seed=cfg.seed,
+        num_envs=cfg.collect_envs,
+        policy_kwargs=policy_kwargs,
+    )
 
 
 def fixed_test_goals(run_dir: str | Path, task: str, num_goals: int, seed: int) -> TensorDict:

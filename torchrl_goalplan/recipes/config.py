@@ -225,6 +225,20 @@ class RecipeConfig:
             ConfigError: naming the offending field.
         """
 
+    def check_at_least(self, minimum: float, *names: str) -> None:
+        """Refuse any of the fields ``names`` below ``minimum`` (for :meth:`validate`).
+
+        Args:
+            minimum: the smallest allowed value.
+            *names: field names.
+
+        Raises:
+            ConfigError: naming the first field below ``minimum``.
+        """
+        for name in names:
+            if getattr(self, name) < minimum:
+                raise ConfigError(f"{name} must be >= {minimum}, got {getattr(self, name)}")
+
     # ------------------------------------------------------------------ introspection
     @classmethod
     def field_docs(cls) -> dict[str, str]:

@@ -107,9 +107,7 @@ class TrainConfig(RecipeConfig):
             ConfigError: naming the field.
         """
         super().validate()
-        for name in ("log_every", "checkpoint_every", "keep_checkpoints", "num_threads"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        self.check_at_least(1, "log_every", "checkpoint_every", "keep_checkpoints", "num_threads")
         if self.steps < 0:
             raise ConfigError(f"steps must be >= 0, got {self.steps}")
         if self.checkpoint_every % self.log_every:

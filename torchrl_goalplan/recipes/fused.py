@@ -44,6 +44,7 @@ from torch import Tensor, nn
 
 __all__ = [
     "FusedDistanceUpdate",
+    "distance_step",
     "FusedGOPlanPretrain",
     "FusedPredictionUpdate",
     "UnsupportedModuleError",
@@ -207,7 +208,6 @@ class FusedDistanceUpdate:
         self._sources = [t for layer in self.actor + self.critic for t in layer]
         self._targets = [t for layer in self.target_actor + self.target_critic for t in layer]
         self._losses = torch.compile(self.losses, dynamic=False) if compile else self.losses
-        self._calls = 0
 
     def losses(
         self,
@@ -288,8 +288,13 @@ class FusedDistanceUpdate:
             "q_data": q.detach().mean(),
         }
 
-    def __call__(self, batch: TensorDictBase) -> dict[str, Tensor]:
-        """One update on a sampled batch (GoalRelabelReplayBuffer's keys); detached metrics."""
+    def __call__(self, batch: TensorDictBase, step: int = 0) -> dict[str, Tensor]:
+        """One update on a sampled batch (GoalRelabelReplayBuffer's keys); detached metrics.
+
+        Args:
+            batch: the relabelled transitions.
+            step: the training step (the actor is updated when ``step % policy_delay == 0``).
+        """
         nxt = batch.get("next")
         a = batch.get("action")
         # the reference's draws, in its order: target noise (value loss), then CQL's actions
@@ -306,22 +311,39 @@ class FusedDistanceUpdate:
             normal,
             uniform,
         )
-        update_actor = self._calls % self.policy_delay == 0
-        total = out["loss_qvalue"] + out["loss_cql"] + out["loss_alpha"]
-        if update_actor:
-            total = total + out["loss_actor"]
-        opts = self.optimizers
-        for name in ("critic", "actor", "alpha"):
-            opts[name].zero_grad(set_to_none=True)
-        total.backward()
-        opts["critic"].step()
-        opts["alpha"].step()
-        if update_actor:
-            opts["actor"].step()
+        distance_step(self.optimizers, out, update_actor=step % self.policy_delay == 0)
         with torch.no_grad():
             torch._foreach_lerp_(self._targets, self._sources, 1.0 - self.polyak)
-        self._calls += 1
         return {k: v.detach() for k, v in out.items()}
+
+
+def distance_step(
+    optimizers: Mapping[str, torch.optim.Optimizer],
+    losses: Mapping[str, Tensor],
+    *,
+    update_actor: bool,
+) -> None:
+    """One optimiser step of MBOLD's distance from its four losses (MBOLD appendix A.1).
+
+    The critic, CQL and alpha losses (plus the actor's when ``update_actor``, TD3's delayed
+    policy update) are summed and differentiated once; their parameters are disjoint. The
+    optimisers ``critic``, ``alpha`` and, when updating it, ``actor`` then step.
+
+    Args:
+        optimizers: ``{"critic", "actor", "alpha"}``.
+        losses: ``loss_qvalue``, ``loss_cql``, ``loss_alpha`` and ``loss_actor``.
+        update_actor: include and step the actor.
+    """
+    total = losses["loss_qvalue"] + losses["loss_cql"] + losses["loss_alpha"]
+    if update_actor:
+        total = total + losses["loss_actor"]
+    for name in ("critic", "actor", "alpha"):
+        optimizers[name].zero_grad(set_to_none=True)
+    total.backward()
+    optimizers["critic"].step()
+    optimizers["alpha"].step()
+    if update_actor:
+        optimizers["actor"].step()
 
 
 class FusedPredictionUpdate:

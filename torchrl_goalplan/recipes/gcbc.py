@@ -17,7 +17,6 @@ Examples:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -27,7 +26,7 @@ from torchrl_goalplan.recipes.common import (
     adam,
     evaluate_on_goals,
     fixed_test_goals,
-    load_or_collect,
+    recipe_dataset,
     success_row,
 )
 from torchrl_goalplan.recipes.config import ConfigError
@@ -84,9 +83,9 @@ class GCBCConfig(TrainConfig):
             get_task(self.task)
         except (KeyError, ValueError) as err:
             raise ConfigError(f"task: {err}") from None
-        for name in ("num_episodes", "episode_steps", "batch_size", "num_goals", "eval_envs"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        self.check_at_least(
+            1, "num_episodes", "episode_steps", "batch_size", "num_goals", "eval_envs"
+        )
         if self.lr <= 0:
             raise ConfigError(f"lr must be > 0, got {self.lr}")
 
@@ -111,17 +110,7 @@ class GCBCRecipe(Recipe):
         from torchrl_goalplan.objectives import GCSLLoss
 
         cfg = self.cfg
-        root = Path(cfg.dataset_root) if cfg.dataset_root else self.run_dir / "dataset"
-        data = load_or_collect(
-            root,
-            task=cfg.task,
-            policy=cfg.policy,
-            num_episodes=cfg.num_episodes,
-            episode_steps=cfg.episode_steps,
-            seed=cfg.seed,
-            num_envs=cfg.collect_envs,
-            policy_kwargs=cfg.policy_kwargs,
-        )
+        data = recipe_dataset(self, policy=cfg.policy, policy_kwargs=cfg.policy_kwargs)
         obs_dim, goal_dim = data["observation"].shape[-1], data["achieved_goal"].shape[-1]
         self.actor = GCActor(obs_dim, goal_dim, data["action"].shape[-1], num_cells=cfg.cells)
         self.actor.fit_normalization(data["observation"], data["achieved_goal"])

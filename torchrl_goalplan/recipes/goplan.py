@@ -37,8 +37,7 @@ Examples:
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
-from pathlib import Path
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import torch
@@ -78,7 +77,9 @@ class GOPlanConfig(TrainConfig):
     policy: Literal["correlated_noise", "uniform", "scripted"] = "correlated_noise"
     "Behaviour policy of the collection."
     noise_std: float | None = None
-    "Behaviour noise std (the suboptimal scripted expert: 0.2); None: the policy's default."
+    "Behaviour noise std (the noisy scripted expert: 0.2); None: the policy's default."
+    policy_kwargs: dict = field(default_factory=dict)
+    "More behaviour-policy arguments (a YAML mapping), e.g. {epsilon: 0.5}: half random actions."
     num_episodes: int = 400
     "Episodes collected when the dataset does not exist (paper: 2000)."
     episode_steps: int = 50
@@ -223,12 +224,10 @@ class GOPlanConfig(TrainConfig):
         bad = [m for m in self.methods if m not in METHODS]
         if bad:
             raise ConfigError(f"methods: unknown {bad}; choose from {list(METHODS)}")
-        for name in ("num_episodes", "episode_steps", "batch_size", "num_goals", "eval_envs"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("pretrain_steps", "bc_steps", "finetune_rounds"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+        self.check_at_least(
+            1, "num_episodes", "episode_steps", "batch_size", "num_goals", "eval_envs"
+        )
+        self.check_at_least(0, "pretrain_steps", "bc_steps", "finetune_rounds")
         if self.finetune_rounds and self.finetune_steps < 1:
             raise ConfigError(f"finetune_steps must be >= 1, got {self.finetune_steps}")
         if not 0.0 <= self.finetune_data_fraction < 1.0:
@@ -273,21 +272,13 @@ class GOPlanRecipe(Recipe):
     # ------------------------------------------------------------------ build
     def build(self) -> None:
         """Load (or collect) the dataset, then :meth:`setup`."""
-        from torchrl_goalplan.recipes.common import load_or_collect
+        from torchrl_goalplan.recipes.common import recipe_dataset
 
         cfg = self.cfg
-        root = Path(cfg.dataset_root) if cfg.dataset_root else self.run_dir / "dataset"
-        kwargs = {} if cfg.noise_std is None else {"std": cfg.noise_std}
-        data = load_or_collect(
-            root,
-            task=cfg.task,
-            policy=cfg.policy,
-            num_episodes=cfg.num_episodes,
-            episode_steps=cfg.episode_steps,
-            seed=cfg.seed,
-            num_envs=cfg.collect_envs,
-            policy_kwargs=kwargs,
-        )
+        kwargs = dict(cfg.policy_kwargs)
+        if cfg.noise_std is not None:
+            kwargs["std"] = cfg.noise_std
+        data = recipe_dataset(self, policy=cfg.policy, policy_kwargs=kwargs)
         self.setup(data)
 
     def setup(self, data: TensorDict) -> None:

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import partial
-from pathlib import Path
 from typing import Any, Literal
 
 import torch
@@ -46,11 +45,18 @@ from torch import nn
 from torchrl_goalplan.recipes.config import ConfigError
 from torchrl_goalplan.recipes.engine import Recipe, TrainConfig
 
-__all__ = ["MBOLDConfig", "MBOLDRecipe", "QShootingPolicy", "StandardizedInputs", "achieved_slice"]
+__all__ = [
+    "MBOLDConfig",
+    "MBOLDRecipe",
+    "QShootingPolicy",
+    "StandardizedInputs",
+    "achieved_slice",
+    "make_cem_planner",
+]
 
 METHODS = ("cem_distance", "cem_state_mse", "actor", "q_shooting", "random")
 # where the achieved goal sits in the Meta-World state (hand xyz for reach, the object otherwise)
-_ACHIEVED = {"reach-v3": (0, 3), "push-v3": (4, 7), "drawer-open-v3": (4, 7)}
+ACHIEVED_SLICES = {"reach-v3": (0, 3), "push-v3": (4, 7), "drawer-open-v3": (4, 7)}
 
 
 def achieved_slice(task: str) -> slice:
@@ -62,7 +68,7 @@ def achieved_slice(task: str) -> slice:
     """
     from torchrl_goalplan.envs import get_task
 
-    lo, hi = _ACHIEVED.get(task, (0, get_task(task).goal_dim))
+    lo, hi = ACHIEVED_SLICES.get(task, (0, get_task(task).goal_dim))
     return slice(lo, hi)
 
 
@@ -144,6 +150,40 @@ class QShootingPolicy:
         best = self.loss.action_value(cand).argmax(1)
         td["action"] = cand["action"][torch.arange(b), best]
         return td
+
+
+def make_cem_planner(predictor: nn.Module, cost: Any, env: Any, cfg: Any, **kwargs: Any) -> Any:
+    """MBOLD's CEM planner through ``predictor``, scored by ``cost``, sized by ``cfg``.
+
+    Args:
+        predictor: the action-conditioned prediction model.
+        cost: the planner's cost (learned distance, state MSE, ...).
+        env: the batched env (its specs).
+        cfg: any object with ``cem_candidates``, ``cem_iterations``, ``cem_elites``,
+            ``cem_horizon``, ``cem_replan_every`` (and optionally ``cem_beta``,
+            ``cem_warm_start``), as :class:`MBOLDConfig`.
+        **kwargs: more :class:`~torchrl_goalplan.planners.GoalConditionedCEMPlanner`
+            arguments (keys of image observations, ``autocast_dtype``, ...).
+
+    Returns:
+        The planner, a TorchRL policy.
+    """
+    from torchrl_goalplan.planners import GoalConditionedCEMPlanner
+
+    for name, key in (("cem_beta", "beta"), ("cem_warm_start", "warm_start")):
+        if hasattr(cfg, name):
+            kwargs.setdefault(key, getattr(cfg, name))
+    return GoalConditionedCEMPlanner(
+        predictor,
+        cost,
+        env=env,
+        num_candidates=cfg.cem_candidates,
+        num_iterations=cfg.cem_iterations,
+        num_elites=cfg.cem_elites,
+        horizon=cfg.cem_horizon,
+        replan_every=cfg.cem_replan_every,
+        **kwargs,
+    )
 
 
 @dataclass
@@ -257,9 +297,9 @@ class MBOLDConfig(TrainConfig):
             )
         if self.compile and self.impl != "fused":
             raise ConfigError("compile needs impl: fused (the loss modules do not compile well)")
-        for name in ("distance_batch_size", "predictor_batch_size", "num_goals", "eval_envs"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        self.check_at_least(
+            1, "distance_batch_size", "predictor_batch_size", "num_goals", "eval_envs"
+        )
 
 
 class MBOLDRecipe(Recipe):
@@ -276,21 +316,13 @@ class MBOLDRecipe(Recipe):
     def build(self) -> None:
         """Data, buffers, networks, losses, optimisers and the update path."""
         cfg = self.cfg
-        root = Path(cfg.dataset_root) if cfg.dataset_root else self.run_dir / "dataset"
-        from torchrl_goalplan.recipes.common import load_or_collect
+        from torchrl_goalplan.recipes.common import recipe_dataset
 
         std = None
         if cfg.noise_std is not None:
             std = cfg.noise_std[0] if len(cfg.noise_std) == 1 else list(cfg.noise_std)
-        data = load_or_collect(
-            root,
-            task=cfg.task,
-            policy="correlated_noise",
-            num_episodes=cfg.num_episodes,
-            episode_steps=cfg.episode_steps,
-            seed=cfg.seed,
-            num_envs=cfg.collect_envs,
-            policy_kwargs={} if std is None else {"std": std},
+        data = recipe_dataset(
+            self, policy="correlated_noise", policy_kwargs={} if std is None else {"std": std}
         )
         self.setup(data)
 
@@ -415,7 +447,7 @@ class MBOLDRecipe(Recipe):
         """One distance update and one predictor update."""
         batch, windows = self.sample()
         if self.cfg.impl == "fused":
-            out = self.fused_distance(batch)
+            out = self.fused_distance(batch, step)
             pout = self.fused_prediction(windows)
         else:
             out, pout = self._update_modules(step, batch, windows)
@@ -426,19 +458,11 @@ class MBOLDRecipe(Recipe):
         self, step: int, batch: TensorDictBase, windows: TensorDictBase
     ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         """The reference update through the loss modules."""
+        from torchrl_goalplan.recipes.fused import distance_step
+
         cfg, opts = self.cfg, self.optimizers
         out = self.distance_loss(batch)
-        update_actor = step % cfg.policy_delay == 0
-        total = out["loss_qvalue"] + out["loss_cql"] + out["loss_alpha"]
-        if update_actor:
-            total = total + out["loss_actor"]
-        for name in ("critic", "actor", "alpha"):
-            opts[name].zero_grad(set_to_none=True)
-        total.backward()
-        opts["critic"].step()
-        opts["alpha"].step()
-        if update_actor:
-            opts["actor"].step()
+        distance_step(opts, out, update_actor=step % cfg.policy_delay == 0)
         self.updater.step()
         pout = self.prediction_loss(windows)
         opts["predictor"].zero_grad(set_to_none=True)
@@ -462,11 +486,7 @@ class MBOLDRecipe(Recipe):
 
     def make_policy(self, method: str, env: Any) -> Any:
         """The controller of one evaluated method, for the batched ``env``."""
-        from torchrl_goalplan.planners import (
-            CallableCost,
-            GoalConditionedCEMPlanner,
-            LastStateMSECost,
-        )
+        from torchrl_goalplan.planners import CallableCost, LastStateMSECost
 
         cfg, dl = self.cfg, self.distance_loss
         if method == "actor":
@@ -496,17 +516,7 @@ class MBOLDRecipe(Recipe):
         else:
             sl = achieved_slice(cfg.task)
             cost = LastStateMSECost(indices=list(range(sl.start, sl.stop)))
-        return GoalConditionedCEMPlanner(
-            self.predictor,
-            cost,
-            env=env,
-            num_candidates=cfg.cem_candidates,
-            num_iterations=cfg.cem_iterations,
-            num_elites=cfg.cem_elites,
-            horizon=cfg.cem_horizon,
-            replan_every=cfg.cem_replan_every,
-            beta=cfg.cem_beta,
-        )
+        return make_cem_planner(self.predictor, cost, env, cfg)
 
     def evaluate(self) -> list[dict[str, Any]]:
         """Success of every method in ``methods`` on the run's fixed test goals."""

@@ -44,7 +44,19 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl_goalplan.recipes.config import ConfigError
 from torchrl_goalplan.recipes.engine import Recipe, TrainConfig
 
-__all__ = ["ChunkSampler", "NormalizedPlanner", "TAPConfig", "TAPRecipe", "transformer_adamw"]
+__all__ = [
+    "ChunkSampler",
+    "add_return_tokens",
+    "NormalizedPlanner",
+    "TAPConfig",
+    "TAPRecipe",
+    "build_tap_models",
+    "make_tap_planner",
+    "return_score",
+    "rollout_returns",
+    "tap_beam_planner",
+    "transformer_adamw",
+]
 
 METHODS = ("TAP", "TAP-prior-shooting", "TAP-uniform", "TAP-no-OOD", "BC")
 
@@ -188,6 +200,70 @@ def transformer_adamw(model: torch.nn.Module, lr: float, weight_decay: float) ->
     return torch.optim.AdamW(groups, lr=lr, betas=(0.9, 0.95), fused=fused or None)
 
 
+def add_return_tokens(data: TensorDictBase, discount: float, termination_penalty: float) -> None:
+    """Write TAP's reward and return tokens into ``data`` (in place).
+
+    ``return_to_go``: the discounted return of every step, with ``termination_penalty`` added
+    to terminal rewards (TAP's locomotion configs: -100); ``reward_tok``: the reward with that
+    penalty.
+
+    Args:
+        data: flat transitions (``episode``, ``("next", "reward" / "terminated")``).
+        discount: the discount of the returns.
+        termination_penalty: added to the reward of terminal transitions.
+    """
+    from torchrl_goalplan.objectives.vqvae import compute_returns_to_go
+
+    terminated, reward = data["next", "terminated"], data["next", "reward"]
+    data["return_to_go"] = compute_returns_to_go(
+        reward,
+        data["episode"],
+        discount,
+        terminated=terminated,
+        termination_penalty=termination_penalty,
+    )
+    data["reward_tok"] = reward + termination_penalty * terminated.to(reward.dtype)
+
+
+def build_tap_models(state_dim: int, action_dim: int, cfg: Any) -> tuple[Any, Any]:
+    """TAP's trajectory VQ-VAE and its latent prior, sized by ``cfg``.
+
+    Args:
+        state_dim: size of the conditioning state (goal-conditioned TAP: state and goal).
+        action_dim: size of the action.
+        cfg: any object with ``horizon``, ``latent_step``, ``num_codes``, ``code_dim``,
+            ``embed_dim``, ``num_layers``, ``num_heads`` and ``dropout`` (a :class:`TAPConfig`).
+
+    Returns:
+        ``(vqvae, prior)``: :class:`~torchrl_goalplan.modules.trajectory_vqvae.TrajectoryVQVAE`
+        and :class:`~torchrl_goalplan.modules.latent_prior.LatentPrior` over its codes.
+
+    Examples:
+        >>> cfg = TAPConfig.from_sources(preset="quick")
+        >>> vqvae, prior = build_tap_models(11, 3, cfg)
+        >>> vqvae.num_latents
+        8
+    """
+    from torchrl_goalplan.modules.latent_prior import LatentPrior
+    from torchrl_goalplan.modules.trajectory_vqvae import TrajectoryVQVAE
+
+    size = dict(embed_dim=cfg.embed_dim, num_layers=cfg.num_layers, num_heads=cfg.num_heads)
+    vqvae = TrajectoryVQVAE(
+        state_dim,
+        action_dim,
+        horizon=cfg.horizon,
+        latent_step=cfg.latent_step,
+        num_codes=cfg.num_codes,
+        code_dim=cfg.code_dim,
+        dropout=cfg.dropout,
+        **size,
+    )
+    prior = LatentPrior(
+        state_dim, cfg.num_codes, max_codes=vqvae.num_latents, dropout=cfg.dropout, **size
+    )
+    return vqvae, prior
+
+
 @dataclass
 class TAPConfig(TrainConfig):
     """TAP on a gymnasium MuJoCo reward task; defaults are the original code's where it has one."""
@@ -328,12 +404,10 @@ class TAPConfig(TrainConfig):
         bad = [m for m in self.methods if m not in METHODS]
         if bad:
             raise ConfigError(f"methods: unknown {bad}; choose from {list(METHODS)}")
-        for name in ("batch_size", "bc_batch_size", "eval_episodes", "beam_width", "expansion"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("vqvae_steps", "prior_steps", "bc_steps"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+        self.check_at_least(
+            1, "batch_size", "bc_batch_size", "eval_episodes", "beam_width", "expansion"
+        )
+        self.check_at_least(0, "vqvae_steps", "prior_steps", "bc_steps")
 
 
 class TAPRecipe(Recipe):
@@ -378,24 +452,15 @@ class TAPRecipe(Recipe):
                 ``step``, ``("next", "reward" / "terminated" / "observation")``).
         """
         from torchrl_goalplan.modules.gc_actor import GCActor
-        from torchrl_goalplan.modules.latent_prior import LatentPrior
-        from torchrl_goalplan.modules.trajectory_vqvae import TrajectoryVQVAE
         from torchrl_goalplan.objectives.gcsl import GCSLLoss
         from torchrl_goalplan.objectives.latent_prior import LatentPriorLoss
-        from torchrl_goalplan.objectives.vqvae import TrajectoryVQVAELoss, compute_returns_to_go
+        from torchrl_goalplan.objectives.vqvae import TrajectoryVQVAELoss
         from torchrl_goalplan.recipes.common import adam
 
         cfg = self.cfg
         torch.set_flush_denormal(True)  # the transformers' tiny activations: ~10x slower otherwise
-        terminated, reward = data["next", "terminated"], data["next", "reward"]
-        data["return_to_go"] = compute_returns_to_go(
-            reward,
-            data["episode"],
-            cfg.discount,
-            terminated=terminated,
-            termination_penalty=cfg.termination_penalty,
-        )
-        data["reward_tok"] = reward + cfg.termination_penalty * terminated.to(reward.dtype)
+        add_return_tokens(data, cfg.discount, cfg.termination_penalty)
+        reward = data["next", "reward"]
         ep_ids = data["episode"] - data["episode"].min()
         self.dataset_returns = torch.zeros(int(ep_ids.max()) + 1).index_add_(
             0, ep_ids, reward[:, 0]
@@ -412,27 +477,7 @@ class TAPRecipe(Recipe):
         obs_dim, act_dim = data["observation"].shape[-1], data["action"].shape[-1]
         self.sampler = ChunkSampler(data, cfg.horizon, self.stats)
         self.transitions = data.select("observation", "action")
-        self.vqvae = TrajectoryVQVAE(
-            obs_dim,
-            act_dim,
-            horizon=cfg.horizon,
-            latent_step=cfg.latent_step,
-            num_codes=cfg.num_codes,
-            code_dim=cfg.code_dim,
-            embed_dim=cfg.embed_dim,
-            num_layers=cfg.num_layers,
-            num_heads=cfg.num_heads,
-            dropout=cfg.dropout,
-        )
-        self.prior = LatentPrior(
-            obs_dim,
-            cfg.num_codes,
-            max_codes=self.vqvae.num_latents,
-            embed_dim=cfg.embed_dim,
-            num_layers=cfg.num_layers,
-            num_heads=cfg.num_heads,
-            dropout=cfg.dropout,
-        )
+        self.vqvae, self.prior = build_tap_models(obs_dim, act_dim, cfg)
         self.bc_actor = GCActor(obs_dim, 0, act_dim, num_cells=(cfg.bc_cells, cfg.bc_cells))
         self.bc_actor.fit_normalization(data["observation"])
         self.vq_loss = TrajectoryVQVAELoss(self.vqvae, action_weight=cfg.action_weight)
@@ -480,41 +525,11 @@ class TAPRecipe(Recipe):
         return {"bc/loss": out["loss_actor"].detach()}
 
     def make_planner(self, method: str, low: torch.Tensor, high: torch.Tensor) -> Any:
-        """The planner of one TAP method (the ablations change its mode or threshold)."""
-        from torchrl_goalplan.planners.latent_beam import DiscountedReturnScore, LatentBeamPlanner
-
-        cfg, st = self.cfg, self.stats
-        score = DiscountedReturnScore(
-            cfg.discount,
-            reward_loc=float(st["rew_mean"]),
-            reward_scale=float(st["rew_std"]),
-            return_loc=float(st["rtg_mean"]),
-            return_scale=float(st["rtg_std"]),
-        )
-        kw: dict[str, Any] = dict(
-            horizon=cfg.plan_horizon,
-            beam_width=cfg.beam_width,
-            expansion=cfg.expansion,
-            discount=cfg.discount,
-            prob_threshold=cfg.prob_threshold,
-            prob_weight=cfg.prob_weight,
-            score_fn=score,
-        )
-        if method == "TAP-prior-shooting":
-            kw["mode"] = "prior_shooting"
-        elif method == "TAP-uniform":
-            kw["mode"] = "uniform"
-        elif method == "TAP-no-OOD":
-            kw["prob_threshold"] = cfg.no_ood_threshold
-        planner = LatentBeamPlanner(
-            self.vqvae, None if method == "TAP-uniform" else self.prior, **kw
-        )
-        return NormalizedPlanner(planner, st, low, high)
+        """The planner of one TAP method, as a policy on raw observations."""
+        return make_tap_planner(method, self.vqvae, self.prior, self.stats, self.cfg, low, high)
 
     def evaluate(self) -> list[dict[str, Any]]:
         """Returns of every method (and of the dataset's episodes, for reference)."""
-        from torchrl.envs import SerialEnv
-
         from torchrl_goalplan.data.reward_tasks import make_reward_env
 
         cfg = self.cfg
@@ -527,24 +542,12 @@ class TAPRecipe(Recipe):
         for method in cfg.methods:
             policy = self.bc_actor if method == "BC" else self.make_planner(method, low, high)
             torch.manual_seed(cfg.eval_seed)
-            env = SerialEnv(cfg.eval_episodes, lambda: make_reward_env(cfg.task))
-            env.set_seed(cfg.eval_seed)
-            t0 = time.perf_counter()
-            try:
-                with torch.no_grad():
-                    ro = env.rollout(
-                        cfg.eval_max_steps, policy, break_when_any_done=False,
-                        break_when_all_done=True,
-                    )  # fmt: skip
-            finally:
-                env.close()
-            wall = time.perf_counter() - t0
-            done = ro["next", "done"][..., 0]  # (n, T): count steps up to the first done
-            alive = (done.long().cumsum(1) - done.long()) == 0
-            returns = (ro["next", "reward"][..., 0] * alive).sum(1)
-            row = _return_row(method, returns.tolist())
-            row["mean_length"] = float(alive.sum(1).float().mean())
-            row["decisions_per_s"] = ro.shape[1] / wall
+            res = rollout_returns(
+                policy, cfg.task, cfg.eval_episodes, cfg.eval_max_steps, cfg.eval_seed
+            )
+            row = _return_row(method, res["returns"])
+            row["mean_length"] = sum(res["lengths"]) / len(res["lengths"])
+            row["decisions_per_s"] = res["decisions_per_s"]
             rows.append(row)
         return rows
 
@@ -561,6 +564,139 @@ class TAPRecipe(Recipe):
                 f"[{r['return_ci95_low']:.1f}, {r['return_ci95_high']:.1f}] |"
             )
         return "\n".join(lines)
+
+
+def return_score(discount: float, stats: dict[str, torch.Tensor]) -> Any:
+    """TAP's plan score: the discounted predicted rewards plus the predicted return-to-go.
+
+    Args:
+        discount: the planning discount.
+        stats: the standardisation statistics (``rew_*`` and ``rtg_*`` de-standardise).
+
+    Returns:
+        A :class:`~torchrl_goalplan.planners.latent_beam.DiscountedReturnScore`.
+    """
+    from torchrl_goalplan.planners.latent_beam import DiscountedReturnScore
+
+    return DiscountedReturnScore(
+        discount,
+        reward_loc=float(stats["rew_mean"]),
+        reward_scale=float(stats["rew_std"]),
+        return_loc=float(stats["rtg_mean"]),
+        return_scale=float(stats["rtg_std"]),
+    )
+
+
+def tap_beam_planner(
+    method: str, vqvae: Any, prior: Any, cfg: Any, score_fn: Any, **kwargs: Any
+) -> Any:
+    """The latent beam-search planner of one TAP method (on standardised inputs).
+
+    Args:
+        method: ``TAP`` (or any other name: the default planner), ``TAP-prior-shooting``,
+            ``TAP-uniform`` (no prior) or ``TAP-no-OOD`` (probability threshold
+            ``cfg.no_ood_threshold``).
+        vqvae: the trained trajectory VQ-VAE.
+        prior: its latent prior.
+        cfg: any object with the planner fields of :class:`TAPConfig` (``plan_horizon``,
+            ``beam_width``, ``expansion``, ``discount``, ``prob_threshold``, ``prob_weight``
+            and, for ``TAP-no-OOD``, ``no_ood_threshold``).
+        score_fn: the plan score (:func:`return_score` for reward tasks).
+        **kwargs: more :class:`~torchrl_goalplan.planners.latent_beam.LatentBeamPlanner`
+            arguments (``goal_key``, ``autocast_dtype``, ...).
+
+    Returns:
+        The planner.
+    """
+    from torchrl_goalplan.planners.latent_beam import LatentBeamPlanner
+
+    kw: dict[str, Any] = dict(
+        horizon=cfg.plan_horizon,
+        beam_width=cfg.beam_width,
+        expansion=cfg.expansion,
+        discount=cfg.discount,
+        prob_threshold=cfg.prob_threshold,
+        prob_weight=cfg.prob_weight,
+        score_fn=score_fn,
+        **kwargs,
+    )
+    if method == "TAP-prior-shooting":
+        kw["mode"] = "prior_shooting"
+    elif method == "TAP-uniform":
+        kw["mode"] = "uniform"
+    elif method == "TAP-no-OOD":
+        kw["prob_threshold"] = cfg.no_ood_threshold
+    return LatentBeamPlanner(vqvae, None if method == "TAP-uniform" else prior, **kw)
+
+
+def make_tap_planner(
+    method: str,
+    vqvae: Any,
+    prior: Any,
+    stats: dict[str, torch.Tensor],
+    cfg: Any,
+    low: torch.Tensor,
+    high: torch.Tensor,
+    autocast_dtype: torch.dtype | None = None,
+) -> NormalizedPlanner:
+    """:func:`tap_beam_planner` with :func:`return_score`, as a policy on raw observations.
+
+    Args:
+        method: see :func:`tap_beam_planner`.
+        vqvae: the trained trajectory VQ-VAE.
+        prior: its latent prior.
+        stats: the standardisation statistics of the tokens.
+        cfg: see :func:`tap_beam_planner`.
+        low: lower action bound.
+        high: upper action bound.
+        autocast_dtype: plan under autocast in this dtype (``None``: off).
+
+    Returns:
+        The planner policy.
+    """
+    score = return_score(cfg.discount, stats)
+    planner = tap_beam_planner(method, vqvae, prior, cfg, score, autocast_dtype=autocast_dtype)
+    return NormalizedPlanner(planner, stats, low, high)
+
+
+def rollout_returns(
+    policy: Any, task: str, episodes: int, max_steps: int, seed: int
+) -> dict[str, Any]:
+    """Run ``episodes`` episodes of a reward task as one batch of envs.
+
+    Args:
+        policy: a TorchRL policy.
+        task: the gymnasium MuJoCo task
+            (:func:`~torchrl_goalplan.data.reward_tasks.make_reward_env`).
+        episodes: envs, one episode each.
+        max_steps: cap on the episode length.
+        seed: seed of the envs.
+
+    Returns:
+        ``returns`` and ``lengths`` per episode (each counted up to its first ``done``),
+        ``decisions_per_s`` (batched env steps per second) and ``wall_s``.
+    """
+    from torchrl.envs import SerialEnv
+
+    from torchrl_goalplan.data.reward_tasks import make_reward_env
+
+    env = SerialEnv(episodes, lambda: make_reward_env(task))
+    env.set_seed(seed)
+    t0 = time.perf_counter()
+    try:
+        with torch.no_grad():
+            ro = env.rollout(max_steps, policy, break_when_any_done=False, break_when_all_done=True)
+    finally:
+        env.close()
+    wall = time.perf_counter() - t0
+    done = ro["next", "done"][..., 0]  # (n, T)
+    alive = (done.long().cumsum(1) - done.long()) == 0  # every step up to the first done
+    return {
+        "returns": (ro["next", "reward"][..., 0] * alive).sum(1).tolist(),
+        "lengths": alive.sum(1).tolist(),
+        "decisions_per_s": int(ro.shape[1]) / wall,
+        "wall_s": wall,
+    }
 
 
 def _clipped_step(optimizer: torch.optim.Optimizer, loss: torch.Tensor, model: torch.nn.Module):

@@ -337,7 +337,7 @@ class TAPConfig(TrainConfig):
     prob_weight: float = 500.0
     "Weight alpha of the penalty (TAP: 500)."
     no_ood_threshold: float = 1e-5
-    "beta of the TAP-no-OOD ablation (paper: 1e-5)."
+    "Probability threshold of the TAP-no-OOD ablation (paper: 1e-5)."
     methods: tuple[str, ...] = ("TAP", "BC")
     "Evaluated methods: TAP, TAP-prior-shooting, TAP-uniform, TAP-no-OOD, BC."
     eval_episodes: int = 10

@@ -261,3 +261,26 @@ def test_serial_pixel_envs_render_their_own_scene():
     assert torch.equal(td["goal_pixels"][0, 0], ref_a["goal_pixels"])
     assert td["pixels"].float().mean() > 10
     env.close()
+
+
+def test_black_frame_is_rendered_again_then_refused(monkeypatch):
+    """An all-black frame (a released GL context) is rendered once more; twice is an error."""
+    env = make_env("reach-v3", seed=0, from_pixels=True)
+    adapter = env.base_env._env
+    env.reset()
+    good = adapter.render()
+    assert good.any()
+    calls = []
+    real = adapter.env.render
+
+    def black_once():
+        calls.append(1)
+        return np.zeros_like(good) if len(calls) == 1 else real()
+
+    monkeypatch.setattr(adapter.env, "render", black_once)
+    np.testing.assert_array_equal(adapter.render(), good)  # the retry's frame
+    assert len(calls) == 2
+    monkeypatch.setattr(adapter.env, "render", lambda: np.zeros_like(good))
+    with pytest.raises(RuntimeError, match="all-black frame twice"):
+        adapter.render()
+    env.close()

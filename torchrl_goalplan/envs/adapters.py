@@ -292,7 +292,20 @@ class GoalEnvAdapter(gym.Wrapper):
 
     def _render_raw(self) -> np.ndarray:
         self._make_gl_current()
-        return self.env.render()
+        frame = self.env.render()
+        if not frame.any():
+            # No scene of these tasks renders all black (table, floor, maze, sky): the frame was
+            # read from a released or lost OpenGL context (seen once in a CI run, 2026-12-17,
+            # pixels and goal image both black). Bind the context again and render once more.
+            self._make_gl_current()
+            frame = self.env.render()
+            if not frame.any():
+                raise RuntimeError(
+                    f"{self.spec_.name}: the renderer returned an all-black frame twice; the "
+                    "OpenGL context is not usable (MUJOCO_GL=egl needs a working EGL, e.g. "
+                    "Mesa's libEGL, see docs/envs.md)"
+                )
+        return frame
 
     def render(self) -> np.ndarray:
         """Render the current scene (``rgb_array``)."""

@@ -1,7 +1,7 @@
 """Speed of the goal-conditioned CEM planner at MBOLD's setting, against TorchRL's CEMPlanner.
 
 Setting (MBOLD appendix A.2): 200 samples, 3 iterations, 10 elites, horizon 13, 4-d actions,
-with the parts ``examples/mbold/train.py`` plans with on Meta-World ``reach-v3``:
+with the parts the ``mbold`` recipe plans with on Meta-World ``reach-v3``:
 
 * model: :class:`~torchrl_goalplan.modules.state_predictor.ResidualStatePredictor` on the 36-d
   state (velocity features on, 256 x 256), rolled 13 steps inside the model;

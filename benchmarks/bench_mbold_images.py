@@ -1,6 +1,6 @@
 """Cost of MBOLD's image pipeline at full size on this machine (for the full-scale estimate).
 
-Times, with the networks ``examples/mbold/train_images.py`` uses (the paper's conv critic and
+Times, with the networks the ``mbold-images`` recipe uses (the paper's conv critic and
 actor, :class:`~torchrl_goalplan.modules.image_predictor.ConvActionConditionedPredictor` with
 filters 32-64-128): one distance update (batch 32, CQL with 10 random actions), one predictor
 update (16 windows of 14 frames, Eq. 1) and one CEM decision (200 candidates x 3 iterations,

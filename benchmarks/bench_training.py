@@ -2,7 +2,8 @@ r"""Training throughput (updates/s) of the MBOLD and GOPlan recipes: today's loo
 
 For each recipe, at unchanged settings (same networks, batch and data), one run times:
 
-1. ``today``: the update exactly as the example trainer does it now. The example script is
+1. ``today``: the update exactly as the former example trainer did it before the recipes
+   (read from git at :data:`LEGACY_REV` once the file left the tree). The script is
    loaded as a module and its own ``Config`` and builders are used (MBOLD: ``make_buffers``,
    ``make_models``; GOPlan: its ``Config``, ``QUICK`` preset and ``update``, with the pretrain
    models built by the lines of ``main`` copied here, since ``main`` has no builder function);
@@ -96,9 +97,39 @@ ROOT = Path(__file__).resolve().parents[1]
 RECIPES = ("mbold", "goplan")
 
 
+#: The commit whose example trainers are "today's loop": the last one before the recipes
+#: replaced them (``examples/mbold/train.py``, ``examples/goplan/train.py``).
+LEGACY_REV = "c903167"
+
+
 def load_example(relpath: str, name: str) -> ModuleType:
-    """Imports an example script (e.g. ``examples/mbold/train.py``) as a module."""
-    spec = importlib.util.spec_from_file_location(name, ROOT / relpath)
+    """Imports a former example trainer (e.g. ``examples/mbold/train.py``) as a module.
+
+    The file is read from the working tree if it is still there, else from git at
+    :data:`LEGACY_REV` (``git show``), so "today's loop" stays the loop as it was before the
+    recipes, against the package as it is now.
+
+    Raises:
+        RuntimeError: if the file is neither in the tree nor in git (e.g. a shallow clone).
+    """
+    import subprocess
+    import tempfile
+
+    path = ROOT / relpath
+    if not path.exists():
+        res = subprocess.run(
+            ["git", "-C", str(ROOT), "show", f"{LEGACY_REV}:{relpath}"],
+            capture_output=True,
+            text=True,
+        )
+        if res.returncode:
+            raise RuntimeError(
+                f"{relpath} is not in the tree and `git show {LEGACY_REV}:{relpath}` failed "
+                f"({res.stderr.strip()}); fetch the full history (git fetch --unshallow)"
+            )
+        path = Path(tempfile.mkdtemp(prefix="bench_legacy_")) / Path(relpath).name
+        path.write_text(res.stdout)
+    spec = importlib.util.spec_from_file_location(name, path)
     mod = importlib.util.module_from_spec(spec)
     sys.modules[name] = mod  # dataclasses resolve their module through sys.modules
     spec.loader.exec_module(mod)

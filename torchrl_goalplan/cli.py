@@ -25,9 +25,9 @@ from typing import Any
 
 import torch  # noqa: F401  (import torch before MuJoCo creates a GL context)
 
-from torchrl_goalplan.recipes import RECIPES, get_recipe
+from torchrl_goalplan.recipes import RECIPES, get_recipe, load_run
 from torchrl_goalplan.recipes.config import ConfigError, parse_overrides
-from torchrl_goalplan.recipes.engine import Recipe, RunDirError, restore, train
+from torchrl_goalplan.recipes.engine import Recipe, RunDirError, train
 from torchrl_goalplan.training import atomic_write_text, mean_confidence_interval
 
 __all__ = ["main"]
@@ -79,24 +79,13 @@ def _train(argv: list[str]) -> int:
 
 
 def _eval(argv: list[str]) -> int:
-    import yaml
-
     if len(argv) != 1:
         print("usage: torchrl-goalplan eval RUN_DIR", file=sys.stderr)
         return 2
-    run_dir = Path(argv[0])
-    path = run_dir / "config.yaml"
-    if not path.is_file():
-        raise RunDirError(f"{run_dir} has no config.yaml: not a run of torchrl-goalplan train")
-    saved = yaml.safe_load(path.read_text()) or {}
-    recipe_cls = get_recipe(saved.pop("recipe", ""))
-    cfg = recipe_cls.config_cls.from_dict({**saved, "run_dir": str(run_dir)}, source=str(path))
-    recipe = recipe_cls(cfg)
-    if restore(recipe) == 0:
-        raise RunDirError(f"{run_dir} has no checkpoint to evaluate")
+    recipe = load_run(argv[0])
     rows = recipe.evaluate()
     if not rows:
-        print(f"recipe {recipe_cls.name} has nothing to evaluate")
+        print(f"recipe {recipe.name} has nothing to evaluate")
         return 0
     print(_write_results(recipe, rows))
     return 0

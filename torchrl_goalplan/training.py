@@ -1,12 +1,12 @@
 # SPDX-License-Identifier: MIT
-"""Helpers shared by the example trainers.
+"""Helpers under the training engine and the examples.
 
-Seeding, resumable RNG state, atomic checkpoints and confidence intervals for
+Seeding, resumable RNG state, atomic checkpoints, progress bars and confidence intervals for
 reported numbers.
 
-They are deliberately plain functions: the trainers in ``examples/`` own their
-loops, these only make "stop and resume bit for bit" and "report a number with
-its interval" one line each.
+They are deliberately plain functions: :mod:`torchrl_goalplan.recipes.engine` and the scripts in
+``examples/`` own their loops, these only make "stop and resume bit for bit" and "report a
+number with its interval" one line each.
 
 Example:
     >>> import tempfile, pathlib, torch

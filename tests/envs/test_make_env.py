@@ -284,3 +284,24 @@ def test_black_frame_is_rendered_again_then_refused(monkeypatch):
     with pytest.raises(RuntimeError, match="all-black frame twice"):
         adapter.render()
     env.close()
+
+
+def test_closing_a_pixel_env_leaves_the_others_rendering():
+    """A closed env's MuJoCo render context is freed in its own GL context, not in a live one.
+
+    gymnasium's viewer ``close`` destroys its GL context but keeps its ``MjrContext``, which
+    MuJoCo frees when it is garbage-collected, inside whichever context is current then. The
+    test frees it by hand with a live env's context current, as a late collection would: the
+    live env must keep rendering (before the fix, its frames turned black for good).
+    """
+    old = make_env("reach-v3", seed=0, from_pixels=True)
+    assert old.reset()["pixels"].any()
+    viewer = old.base_env._env.env.unwrapped.mujoco_renderer._get_viewer(render_mode="rgb_array")
+    con = viewer.con
+    old.close()
+    live = make_env("reach-v3", seed=1, from_pixels=True)
+    assert live.reset()["pixels"].any()  # its GL context is current now
+    con.free()  # what garbage collection of the closed viewer does
+    frames = live.rollout(3)["pixels"]
+    assert bool(frames.flatten(1).any(-1).all())
+    live.close()

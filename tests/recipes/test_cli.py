@@ -33,7 +33,8 @@ def test_train_help_lists_every_field(capsys):
     [
         (
             ["train", "nope"],
-            "unknown recipe 'nope'; known recipes: ['gcbc', 'goplan', 'mbold', 'tap']",
+            "unknown recipe 'nope'; known recipes: ['gcbc', 'goplan', 'mbold', 'mbold-images', "
+            "'tap', 'tap-goal']",
         ),
         (["train", "gcbc", "--preset", "fast"], "unknown preset 'fast'"),
         (["train", "gcbc", "--task", "Reach-v9"], "task:"),

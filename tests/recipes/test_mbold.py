@@ -10,8 +10,9 @@ import torch
 
 from torchrl_goalplan.cli import main as cli_main
 from torchrl_goalplan.recipes import ConfigError, MBOLDConfig, MBOLDRecipe, restore, train
-from torchrl_goalplan.recipes.common import load_or_collect
+from torchrl_goalplan.recipes.common import evaluate_on_goals, load_or_collect
 from torchrl_goalplan.recipes.fused import UnsupportedModuleError
+from torchrl_goalplan.recipes.mbold import _zero_actions
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_engine import read_scalar  # noqa: E402
@@ -126,6 +127,8 @@ def test_resume_continues_bit_for_bit(tmp_path, reach_root):
         ({"impl": "modules", "compile": True}, "compile needs impl"),
         ({"cem_horizon": 30}, "episode_steps"),
         ({"noise_std": (0.1, 0.2)}, "noise_std"),
+        ({"random_goal_fraction": 0.6}, "random_goal_fraction"),
+        ({"reset_obj_offset": 0.0}, "reset_obj_offset"),
     ],
 )
 def test_config_errors_name_the_field(override, match):
@@ -144,6 +147,9 @@ def test_cli_trains_and_evaluates(tmp_path, reach_root, capsys):
     assert [r["method"] for r in rows] == ["actor", "random"]
     assert all(r["episodes"] == 2 and 0 <= r["success_rate"] <= 1 for r in rows)
     assert "| actor |" in capsys.readouterr().out
+    maps = torch.load(run / "distance_heatmap.pt")["maps"]  # MBOLD's figure 6, after the methods
+    assert (run / "distance_heatmap.png").is_file()
+    assert maps["learned distance (CQL-TD3)"].shape == (41, 41)
     # a second run of the same command resumes (nothing left to train) and evaluates again
     assert cli_main(args) == 0
     again = json.loads((run / "results.json").read_text())
@@ -151,3 +157,43 @@ def test_cli_trains_and_evaluates(tmp_path, reach_root, capsys):
     assert [{k: v for k, v in r.items() if k not in drop} for r in again] == [
         {k: v for k, v in r.items() if k not in drop} for r in rows
     ]
+
+
+def test_baselines_train_beside_the_distance_and_are_evaluated(tmp_path, reach_root):
+    """cem_temporal and gcbc: trained only when evaluated, logged, planned with, in the heatmap."""
+    cem = dict(cem_candidates=8, cem_iterations=1, cem_elites=2, cem_replan_every=5)
+    cfg = MBOLDConfig(
+        run_dir=str(tmp_path / "run"), dataset_root=str(reach_root), steps=6, log_every=3,
+        checkpoint_every=6, methods=("cem_temporal", "gcbc"), temporal_cells=(16, 16),
+        num_goals=2, eval_envs=2, reset_hand_z=0.1, **TINY, **cem,
+    )  # fmt: skip
+    assert cfg.env_kwargs["hand_low"][2] == cfg.env_kwargs["hand_high"][2] == 0.1
+    recipe = train(MBOLDRecipe(cfg), progress=False)
+    assert set(recipe.optimizers) >= {"temporal", "gcbc"}
+    for key in ("loss_temporal", "loss_gcbc"):
+        assert len(read_scalar(cfg.run_dir, key)) == 2, key
+    before = {k: v.clone() for k, v in recipe.gcbc_loss.actor_network_params.items(True, True)}
+    rows = recipe.evaluate()
+    assert [r["method"] for r in rows] == ["cem_temporal", "gcbc"]
+    assert all(r["episodes"] == 2 and 0 <= r["success_rate"] <= 1 for r in rows)
+    after = recipe.gcbc_loss.actor_network_params
+    assert all(torch.equal(v, after.get(k)) for k, v in before.items())  # evaluation trains nothing
+    maps = torch.load(Path(cfg.run_dir) / "distance_heatmap.pt")["maps"]
+    assert set(maps) == {"learned distance (CQL-TD3)", "temporal regression", "state MSE (x 1e4)"}
+    # the reset override reached the test goals: their rollouts started with the hand at 10 cm
+    goals = recipe.test_goals()
+    z = goals["start_achieved_goal"][:, 2]  # the mocap hand settles within a few mm
+    torch.testing.assert_close(z, torch.full((2,), 0.1), rtol=0, atol=0.01)
+
+
+def test_object_task_test_goals_are_not_reached_by_doing_nothing(tmp_path):
+    cfg = MBOLDConfig(run_dir=str(tmp_path / "push"), task="push-v3", num_goals=1, eval_envs=3)
+    recipe = MBOLDRecipe(cfg)  # test goals need no training
+    goals = recipe.test_goals()  # 3 generated, the first one zero actions do not reach is kept
+    assert goals.shape[0] == 1
+    passive = evaluate_on_goals("push-v3", goals, _zero_actions, num_envs=1, steps=30,
+                                policy_needs_env=True)["final_distance"]  # fmt: skip
+    assert bool((passive > recipe.spec.success_threshold).all())
+    path = tmp_path / "push" / "test_goals_push-v3_n1_seed1234_active.pt"
+    assert path.is_file()
+    assert torch.equal(recipe.test_goals()["desired_goal"], goals["desired_goal"])  # loaded

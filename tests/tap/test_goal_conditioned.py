@@ -1,9 +1,7 @@
-"""TAP's goal-conditioned mode: hindsight chunks, the PointMaze waypoint expert, the trainer."""
+"""TAP's goal-conditioned mode: hindsight chunks and the PointMaze waypoint expert.
 
-import csv
-import importlib.util
-import sys
-from pathlib import Path
+The trainer (the ``tap-goal`` recipe) is tested in ``tests/recipes/test_tap_goal.py``.
+"""
 
 import pytest
 import torch
@@ -20,8 +18,6 @@ from torchrl_goalplan.data.goal_strategies import (
     RandomGoals,
 )
 from torchrl_goalplan.data.maze_expert import MazeGeometry, MazeWaypointPolicy
-
-SCRIPT = Path(__file__).resolve().parents[2] / "examples" / "tap" / "train_goal.py"
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -226,57 +222,3 @@ def test_maze_expert_reaches_targets_in_pointmaze_medium():
     assert policy.targets_reached >= 2  # >= 2 far targets in 400 steps (measured: 3-5)
     visited = geo.cell_index(ro["achieved_goal"]).unique().numel()
     assert visited >= 8
-
-
-# ----------------------------------------------------------------------------- the trainer
-@pytest.fixture(scope="module")
-def script():
-    spec = importlib.util.spec_from_file_location("tap_train_goal_script", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_train_goal_script_end_to_end_and_resume(script, tmp_path):
-    tiny = [
-        "--quick", "--run-dir", str(tmp_path / "run"),
-        "--dataset-root", str(tmp_path / "data"),
-        "--num-episodes", "2", "--episode-steps", "40",
-        "--vqvae-steps", "4", "--prior-steps", "3", "--bc-steps", "3",
-        "--batch-size", "8", "--bc-batch-size", "8", "--num-codes", "16", "--code-dim", "8",
-        "--embed-dim", "16", "--horizon", "6", "--plan-horizon", "6", "--beam-width", "2",
-        "--num-test-goals", "2", "--eval-max-steps", "3", "--checkpoint-every", "2",
-    ]  # fmt: skip
-    first = ["--methods", "TAP,GCBC"]
-    # collect in-process (what the --collect-only subprocess runs), to keep the test fast
-    script.collect(script.parse_config(tiny))
-    assert (tmp_path / "data" / "meta").exists()
-    rows0 = script.main(tiny + first)
-    assert [r["method"] for r in rows0] == ["TAP", "GCBC"]
-    # a re-run of the finished run with one more method resumes and evaluates only that one
-    rows = script.main(tiny + ["--methods", "TAP,TAP-distance,GCBC"])
-    assert [r["method"] for r in rows] == ["TAP", "TAP-distance", "GCBC"]
-    assert [rows[0]["successes"], rows[2]["successes"]] == [r["successes"] for r in rows0]
-    assert all(r["goals"] == 2 and 0 <= r["ci95_low"] <= r["ci95_high"] <= 1 for r in rows)
-    run = tmp_path / "run"
-    for name in ("results.md", "results.csv", "training.png", "test_goals.pt", "config.json"):
-        assert (run / name).exists(), name
-    with open(run / "results.csv") as f:
-        assert len(list(csv.DictReader(f))) == 3
-    goals = torch.load(run / "test_goals.pt", weights_only=False)["tensors"]
-    geo_dist = []
-    from torchrl_goalplan.envs import make_env
-
-    geo = MazeGeometry.from_env(make_env("PointMaze_Medium-v3"))
-    for start, goal in zip(goals["start_achieved_goal"], goals["desired_goal"], strict=True):
-        geo_dist.append(int(geo.distance[geo.cell_index(goal), geo.cell_index(start)]))
-    assert all(2 <= d <= 4 for d in geo_dist)
-    # a re-run resumes from the final checkpoint and gives the same table
-    again = script.main(tiny + ["--methods", "TAP,TAP-distance,GCBC"])
-    assert [r["successes"] for r in again] == [r["successes"] for r in rows]
-    # pooling two copies of the run doubles the counts
-    table = script.aggregate([str(run), str(run)], tmp_path / "agg")
-    k = rows[0]["successes"]
-    assert f"| TAP | 2 | {2 * k} / 4 |" in table
-    assert (tmp_path / "agg" / "aggregate.md").read_text() == table

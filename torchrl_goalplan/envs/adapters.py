@@ -311,6 +311,25 @@ class GoalEnvAdapter(gym.Wrapper):
         """Render the current scene (``rgb_array``)."""
         return np.ascontiguousarray(self._render_raw(), dtype=np.uint8)
 
+    def close(self) -> None:
+        """Free this env's MuJoCo render context inside its own OpenGL context, then close.
+
+        gymnasium's ``OffScreenViewer.close`` destroys the OpenGL context but keeps its
+        ``MjrContext``; when that is garbage-collected later, MuJoCo frees its GL objects by id
+        in whatever context is current then, i.e. another live env's, whose frames turn black
+        for good (measured: 1 to 5 black-frame failures in 12 to 30 repeated pixel evaluations
+        in one process; ``make_env(...).close()`` then a new pixel env failed at once). Freeing
+        it here, with the right context current, removes that.
+        """
+        u = self.env.unwrapped
+        renderer = getattr(getattr(u, "point_env", u), "mujoco_renderer", None)
+        for viewer in getattr(renderer, "_viewers", {}).values():
+            con = getattr(viewer, "con", None)
+            if con is not None:
+                viewer.make_context_current()
+                con.free()
+        super().close()
+
     # ------------------------------------------------------------------ helpers
     def _make_obs(self) -> tuple[dict[str, np.ndarray], bool]:
         raw = self._raw_obs()

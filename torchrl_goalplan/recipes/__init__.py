@@ -5,6 +5,8 @@ A recipe is one algorithm's training (build, one update, evaluate) on top of
 ``torchrl-goalplan train RECIPE`` command runs.
 """
 
+from pathlib import Path
+
 from torchrl_goalplan.recipes.config import ConfigError, RecipeConfig, parse_overrides
 from torchrl_goalplan.recipes.engine import (
     Recipe,
@@ -17,11 +19,21 @@ from torchrl_goalplan.recipes.engine import (
 from torchrl_goalplan.recipes.gcbc import GCBCConfig, GCBCRecipe
 from torchrl_goalplan.recipes.goplan import GOPlanConfig, GOPlanRecipe
 from torchrl_goalplan.recipes.mbold import MBOLDConfig, MBOLDRecipe
+from torchrl_goalplan.recipes.mbold_images import MBOLDImagesConfig, MBOLDImagesRecipe
 from torchrl_goalplan.recipes.tap import TAPConfig, TAPRecipe
+from torchrl_goalplan.recipes.tap_goal import TAPGoalConfig, TAPGoalRecipe
 
 #: Recipe name -> class, for ``torchrl-goalplan train NAME``.
 RECIPES: dict[str, type[Recipe]] = {
-    cls.name: cls for cls in (GCBCRecipe, GOPlanRecipe, MBOLDRecipe, TAPRecipe)
+    cls.name: cls
+    for cls in (
+        GCBCRecipe,
+        GOPlanRecipe,
+        MBOLDRecipe,
+        MBOLDImagesRecipe,
+        TAPRecipe,
+        TAPGoalRecipe,
+    )  # fmt: skip
 }
 
 
@@ -36,6 +48,45 @@ def get_recipe(name: str) -> type[Recipe]:
     return RECIPES[name]
 
 
+def load_run(run_dir: str | Path) -> Recipe:
+    """The recipe of a finished (or stopped) run, rebuilt and restored from its newest checkpoint.
+
+    Reads ``config.yaml`` of ``run_dir``, builds the recipe it names (the dataset is loaded from
+    where the run found it) and loads the checkpoint: parameters, optimiser states and RNGs.
+    This is what ``torchrl-goalplan eval`` evaluates, and the start of any analysis of a run.
+
+    Args:
+        run_dir: a run folder of ``torchrl-goalplan train``.
+
+    Returns:
+        The restored recipe (``recipe.step`` is the checkpoint's step).
+
+    Raises:
+        RunDirError: if the folder has no ``config.yaml`` or no checkpoint.
+        ConfigError: if the config names an unknown recipe or holds a bad value.
+
+    Examples:
+        >>> try:
+        ...     load_run("no/such/run")
+        ... except RunDirError as err:
+        ...     print(err)
+        no/such/run has no config.yaml: not a run of torchrl-goalplan train
+    """
+    import yaml
+
+    run_dir = Path(run_dir)
+    path = run_dir / "config.yaml"
+    if not path.is_file():
+        raise RunDirError(f"{run_dir} has no config.yaml: not a run of torchrl-goalplan train")
+    saved = yaml.safe_load(path.read_text()) or {}
+    recipe_cls = get_recipe(saved.pop("recipe", ""))
+    cfg = recipe_cls.config_cls.from_dict({**saved, "run_dir": str(run_dir)}, source=str(path))
+    recipe = recipe_cls(cfg)
+    if restore(recipe) == 0:
+        raise RunDirError(f"{run_dir} has no checkpoint")
+    return recipe
+
+
 __all__ = [
     "RECIPES",
     "ConfigError",
@@ -44,14 +95,19 @@ __all__ = [
     "GOPlanConfig",
     "GOPlanRecipe",
     "MBOLDConfig",
+    "MBOLDImagesConfig",
+    "MBOLDImagesRecipe",
     "MBOLDRecipe",
     "Recipe",
     "RecipeConfig",
     "RunDirError",
     "TAPConfig",
+    "TAPGoalConfig",
+    "TAPGoalRecipe",
     "TAPRecipe",
     "TrainConfig",
     "get_recipe",
+    "load_run",
     "make_logger",
     "parse_overrides",
     "restore",

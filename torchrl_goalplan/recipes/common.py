@@ -73,6 +73,9 @@ def load_or_collect(
     seed: int,
     num_envs: int = 1,
     policy_kwargs: Mapping[str, Any] | None = None,
+    from_pixels: bool = False,
+    image_size: int = 64,
+    env_kwargs: Mapping[str, Any] | None = None,
 ) -> TensorDict:
     """Load the LeRobot dataset at ``root``, collecting it first if the folder does not exist.
 
@@ -85,6 +88,12 @@ def load_or_collect(
         seed: collection seed.
         num_envs: envs stepped together while collecting.
         policy_kwargs: passed to the behaviour policy (``--policy-kwarg k=v``).
+        from_pixels: also record ``image_size`` x ``image_size`` renders (``"pixels"``) and
+            goal renders (``"goal_pixels"``) (the collector's ``--pixels``); ``("next",
+            "pixels")`` is then built on loading by shifting, dropping each episode's last frame.
+        image_size: side of the renders.
+        env_kwargs: more :func:`~torchrl_goalplan.envs.make_env` arguments of the collection
+            envs (the collector's ``--env-kwarg``), e.g. Meta-World reset ranges.
 
     Returns:
         The dataset, one flat TensorDict of transitions.
@@ -103,8 +112,12 @@ def load_or_collect(
             "--policy", policy, "--num-envs", str(num_envs), "--root", str(root),
             "--seed", str(seed),
         ]  # fmt: skip
+        if from_pixels:
+            cmd += ["--pixels", "--image-size", str(image_size)]
         for key, value in (policy_kwargs or {}).items():
             cmd += ["--policy-kwarg", f"{key}={json.dumps(value)}"]
+        for key, value in (env_kwargs or {}).items():
+            cmd += ["--env-kwarg", f"{key}={json.dumps(value)}"]
         result = subprocess.run(cmd, capture_output=True, text=True)
         if result.returncode:
             raise RuntimeError(f"collection failed ({' '.join(cmd)}):\n{result.stderr[-2000:]}")
@@ -115,7 +128,13 @@ def load_or_collect(
 
 
 def recipe_dataset(
-    recipe: Any, *, policy: str, policy_kwargs: Mapping[str, Any] | None = None
+    recipe: Any,
+    *,
+    policy: str,
+    policy_kwargs: Mapping[str, Any] | None = None,
+    from_pixels: bool = False,
+    image_size: int = 64,
+    env_kwargs: Mapping[str, Any] | None = None,
 ) -> TensorDict:
     """:func:`load_or_collect` with a recipe config's data fields.
 
@@ -126,6 +145,9 @@ def recipe_dataset(
         recipe: the recipe.
         policy: behaviour policy name of :func:`~torchrl_goalplan.data.make_policy`.
         policy_kwargs: its keyword arguments.
+        from_pixels: also record renders and goal renders (see :func:`load_or_collect`).
+        image_size: side of the renders.
+        env_kwargs: more :func:`~torchrl_goalplan.envs.make_env` arguments of the collection.
 
     Returns:
         The dataset, one flat TensorDict of transitions.
@@ -141,6 +163,9 @@ def recipe_dataset(
         seed=cfg.seed,
         num_envs=cfg.collect_envs,
         policy_kwargs=policy_kwargs,
+        from_pixels=from_pixels,
+        image_size=image_size,
+        env_kwargs=env_kwargs,
     )
 
 
@@ -175,6 +200,7 @@ def evaluate_on_goals(
     steps: int,
     seed: int = 0,
     policy_needs_env: bool = False,
+    env_kwargs: Mapping[str, Any] | None = None,
 ) -> dict[str, torch.Tensor | float]:
     """Run one episode per test goal, ``num_envs`` episodes at a time.
 
@@ -191,6 +217,8 @@ def evaluate_on_goals(
         seed: seed of the envs.
         policy_needs_env: ``policy`` is a factory ``policy(env) -> policy`` (a planner built
             on the batched env's specs).
+        env_kwargs: more keyword arguments of :func:`~torchrl_goalplan.envs.make_env`
+            (``from_pixels=True, image_size=64`` for image policies).
 
     Returns:
         ``success`` (bool, per goal, at the last step), ``final_distance`` (per goal),
@@ -212,6 +240,7 @@ def evaluate_on_goals(
                 test_goals=goals,
                 test_goal_offset=i,
                 test_goal_stride=m,
+                **(env_kwargs or {}),
             )
             for i in range(m)
         ],

@@ -205,6 +205,10 @@ def _is_number(word: str) -> bool:
     return True
 
 
+#: Display names of the task families, for error messages.
+_FAMILY_NAMES = {"metaworld": "Meta-World", "fetch": "Fetch", "pointmaze": "PointMaze"}
+
+
 @dataclasses.dataclass
 class RecipeConfig:
     """Base of the recipes' configs: loading, overrides, validation hooks and ``--help`` text.
@@ -238,6 +242,51 @@ class RecipeConfig:
         for name in names:
             if getattr(self, name) < minimum:
                 raise ConfigError(f"{name} must be >= {minimum}, got {getattr(self, name)}")
+
+    def check_choices(
+        self, name: str, choices: Sequence[str], *, allow_empty: bool = False
+    ) -> None:
+        """Refuse values of the field ``name`` (a string or a tuple of them) not in ``choices``.
+
+        Args:
+            name: field name (e.g. ``"methods"``).
+            choices: the allowed values.
+            allow_empty: accept an empty tuple.
+
+        Raises:
+            ConfigError: naming the field, the unknown values and the choices.
+        """
+        value = getattr(self, name)
+        values = (value,) if isinstance(value, str) else tuple(value)
+        bad = [v for v in values if v not in choices]
+        if bad or not (values or allow_empty):
+            raise ConfigError(f"{name}: unknown {bad or 'none given'}; choose from {list(choices)}")
+
+    def check_task(self, *families: str, field: str = "task") -> Any:
+        """The :class:`~torchrl_goalplan.envs.TaskSpec` of the task field, checked.
+
+        Args:
+            *families: the task families the recipe runs (``"metaworld"``, ``"fetch"``,
+                ``"pointmaze"``); none given: any task of the table.
+            field: the field holding the task id.
+
+        Returns:
+            The task's spec.
+
+        Raises:
+            ConfigError: for an unknown task id (listing the known ones) or another family.
+        """
+        from torchrl_goalplan.envs import get_task
+
+        task = getattr(self, field)
+        try:
+            spec = get_task(task)
+        except (KeyError, ValueError) as err:
+            raise ConfigError(f"{field}: {err}") from None
+        if families and spec.family not in families:
+            names = " or ".join(_FAMILY_NAMES.get(f, f) for f in families)
+            raise ConfigError(f"{field}: this recipe runs {names} tasks, not {task!r}")
+        return spec
 
     # ------------------------------------------------------------------ introspection
     @classmethod

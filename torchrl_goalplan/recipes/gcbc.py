@@ -77,12 +77,7 @@ class GCBCConfig(TrainConfig):
             ConfigError: naming the field.
         """
         super().validate()
-        from torchrl_goalplan.envs import get_task
-
-        try:
-            get_task(self.task)
-        except (KeyError, ValueError) as err:
-            raise ConfigError(f"task: {err}") from None
+        self.check_task()
         self.check_at_least(
             1, "num_episodes", "episode_steps", "batch_size", "num_goals", "eval_envs"
         )

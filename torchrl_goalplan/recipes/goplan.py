@@ -62,6 +62,29 @@ _MIX_KEYS = (
 )
 
 
+#: The quick preset: small networks and schedule, a few minutes on 2 CPU cores.
+_QUICK: dict[str, Any] = {
+    "num_episodes": 200,
+    "gan_cells": 128,
+    "value_cells": 128,
+    "dyn_cells": 128,
+    "bc_cells": 128,
+    "noise_dim": 16,
+    "pretrain_steps": 6000,
+    "bc_steps": 3000,
+    "batch_size": 256,
+    "finetune_rounds": 5,
+    "num_intra": 100,
+    "num_inter": 100,
+    "finetune_steps": 400,
+    "num_candidates": 10,
+    "num_copies": 5,
+    "horizon": 10,
+    "num_goals": 10,
+    "checkpoint_every": 1000,
+}
+
+
 @dataclass
 class GOPlanConfig(TrainConfig):
     """GOPlan on a Fetch task; defaults follow GOPlan's code where a CPU allows it."""
@@ -168,25 +191,16 @@ class GOPlanConfig(TrainConfig):
     "Pretraining step: fused (plain tensors, 2 backward passes) or modules (the loss modules)."
 
     presets = {
-        "quick": {
-            "num_episodes": 200,
-            "gan_cells": 128,
-            "value_cells": 128,
-            "dyn_cells": 128,
-            "bc_cells": 128,
-            "noise_dim": 16,
-            "pretrain_steps": 6000,
-            "bc_steps": 3000,
-            "batch_size": 256,
-            "finetune_rounds": 5,
-            "num_intra": 100,
-            "num_inter": 100,
-            "finetune_steps": 400,
-            "num_candidates": 10,
-            "num_copies": 5,
-            "horizon": 10,
-            "num_goals": 10,
-            "checkpoint_every": 1000,
+        "quick": _QUICK,
+        # README command 1: the quick sizes on suboptimal-expert data (half the actions
+        # random), where GOPlan's advantage-weighted prior and planner beat GCSL
+        "quick-suboptimal": {
+            **_QUICK,
+            "policy": "scripted",
+            "noise_std": 0.2,
+            "policy_kwargs": {"epsilon": 0.5},
+            "num_goals": 25,
+            "methods": ("GCSL", "GOPlan2"),
         },
         "paper": {
             "num_episodes": 2000,
@@ -215,15 +229,8 @@ class GOPlanConfig(TrainConfig):
         """
         self.steps = self.phases[2]
         super().validate()
-        from torchrl_goalplan.envs import get_task
-
-        try:
-            get_task(self.task)
-        except (KeyError, ValueError) as err:
-            raise ConfigError(f"task: {err}") from None
-        bad = [m for m in self.methods if m not in METHODS]
-        if bad:
-            raise ConfigError(f"methods: unknown {bad}; choose from {list(METHODS)}")
+        self.check_task()
+        self.check_choices("methods", METHODS, allow_empty=True)
         self.check_at_least(
             1, "num_episodes", "episode_steps", "batch_size", "num_goals", "eval_envs"
         )

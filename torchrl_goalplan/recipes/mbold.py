@@ -23,8 +23,19 @@ the fused one does not cover). Both write the same checkpoints.
 
 Evaluation (``methods``) on fixed test goals: ``cem_distance`` (CEM through the predictor,
 scored by the learned distance of the last predicted state, MBOLD's Eq. 3), ``cem_state_mse``
-(the same CEM scored by the achieved-goal MSE), ``actor`` (the TD3 actor alone), ``q_shooting``
-(argmax of ``min_i Q_i`` over 100 uniform actions per step, appendix C.3) and ``random``.
+(the same CEM scored by the achieved-goal MSE), ``cem_temporal`` (the same CEM scored by a
+temporal-distance regression, MBOLD appendix C.2), ``actor`` (the TD3 actor alone),
+``q_shooting`` (argmax of ``min_i Q_i`` over 100 uniform actions per step, appendix C.3),
+``gcbc`` (goal-conditioned behaviour cloning on future-uniform goals) and ``random``. The
+temporal regression and GCBC are trained only when evaluated, one batch per step beside the
+distance. After the methods, MBOLD's figure-6 heatmap of the distances around test goal 0
+(``heatmap``). Object tasks (push) keep only test goals that zero actions do not reach.
+
+Deviations from MBOLD, all switchable: the critics and the actor see standardised inputs and
+the goal relative to the achieved goal in the state (``input_norm``, ``relative_goal``: without
+them the critic ignores mm-scale goal differences, see ``docs/mbold.md``); optional reset
+overrides of the Meta-World tasks (``reset_hand_z``, ``reset_obj_offset``) and random
+negatives (``random_goal_fraction``).
 
 Examples:
     >>> cfg = MBOLDConfig.from_sources(preset="quick")
@@ -36,6 +47,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import partial
+from pathlib import Path
 from typing import Any, Literal
 
 import torch
@@ -48,13 +60,19 @@ from torchrl_goalplan.recipes.engine import Recipe, TrainConfig
 __all__ = [
     "MBOLDConfig",
     "MBOLDRecipe",
+    "PairMLP",
     "QShootingPolicy",
     "StandardizedInputs",
     "achieved_slice",
+    "actor_policy",
     "make_cem_planner",
+    "make_test_goals",
+    "random_policy",
 ]
 
-METHODS = ("cem_distance", "cem_state_mse", "actor", "q_shooting", "random")
+METHODS = (
+    "cem_distance", "cem_state_mse", "cem_temporal", "actor", "q_shooting", "gcbc", "random",
+)  # fmt: skip
 # where the achieved goal sits in the Meta-World state (hand xyz for reach, the object otherwise)
 ACHIEVED_SLICES = {"reach-v3": (0, 3), "push-v3": (4, 7), "drawer-open-v3": (4, 7)}
 
@@ -85,6 +103,8 @@ class StandardizedInputs(nn.Module):
         goal: ``(N, G)`` goals whose statistics are used.
         relative: append the relative goal.
         goal_slice: where the achieved goal sits in the state.
+        standardize: standardise with the statistics (``False``: raw state and goal, only the
+            relative goal is added; an ablation).
 
     Examples:
         >>> from torchrl_goalplan.modules import GCStateActor
@@ -101,6 +121,7 @@ class StandardizedInputs(nn.Module):
         goal: torch.Tensor,
         relative: bool = False,
         goal_slice: slice = slice(0, 3),
+        standardize: bool = True,
     ) -> None:
         super().__init__()
         self.net = net
@@ -109,10 +130,11 @@ class StandardizedInputs(nn.Module):
         self.default_in_keys = net.default_in_keys
         for name, x in (("obs", observation), ("goal", goal)):
             std = x.std(0)
-            self.register_buffer(f"{name}_loc", x.mean(0))
-            self.register_buffer(
-                f"{name}_scale", torch.where(std > 1e-6, std, torch.ones_like(std))
-            )
+            loc, scale = x.mean(0), torch.where(std > 1e-6, std, torch.ones_like(std))
+            if not standardize:
+                loc, scale = torch.zeros_like(loc), torch.ones_like(scale)
+            self.register_buffer(f"{name}_loc", loc)
+            self.register_buffer(f"{name}_scale", scale)
 
     def forward(self, observation: torch.Tensor, goal: torch.Tensor, *rest: torch.Tensor):
         """Standardises the state and goal, then calls the wrapped network."""
@@ -121,6 +143,39 @@ class StandardizedInputs(nn.Module):
         if self.relative:
             s = torch.cat([s, (goal - observation[..., self.goal_slice]) / 0.01], -1)
         return self.net(s, g, *rest)
+
+
+class PairMLP(nn.Module):
+    """``d(s, g) = MLP([s, g])``, batch norm and ReLU after each hidden layer (MBOLD C.2).
+
+    The network of MBOLD's temporal-distance regression baseline.
+
+    Args:
+        obs_dim: size of the state input.
+        goal_dim: size of the goal input.
+        cells: hidden widths (MBOLD: 5 x 256).
+
+    Examples:
+        >>> PairMLP(6, 3, (16, 16))(torch.randn(5, 6), torch.randn(5, 3)).shape
+        torch.Size([5, 1])
+    """
+
+    default_in_keys = ("observation", "desired_goal")
+
+    def __init__(self, obs_dim: int, goal_dim: int, cells: tuple[int, ...]) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        width = obs_dim + goal_dim
+        for c in cells:
+            layers += [nn.Linear(width, c), nn.BatchNorm1d(c), nn.ReLU()]
+            width = c
+        layers.append(nn.Linear(width, 1))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """``(*B, 1)`` distances."""
+        x = torch.cat([observation, goal], -1)
+        return self.net(x.reshape(-1, x.shape[-1])).reshape(*x.shape[:-1], 1)
 
 
 class QShootingPolicy:
@@ -186,6 +241,121 @@ def make_cem_planner(predictor: nn.Module, cost: Any, env: Any, cfg: Any, **kwar
     )
 
 
+def make_test_goals(
+    run_dir: str | Path,
+    task: str,
+    num_goals: int,
+    goal_seed: int,
+    *,
+    eval_steps: int = 30,
+    eval_envs: int = 10,
+    seed: int = 0,
+    horizon: int | None = None,
+    noise_std: tuple[float, ...] | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+) -> TensorDict:
+    """MBOLD's fixed test goals of a run: loaded from ``run_dir``, made and saved the first time.
+
+    Reach: the final achieved goals of held-out random rollouts
+    (:func:`~torchrl_goalplan.recipes.common.fixed_test_goals` when nothing is overridden).
+    Object tasks (push): after some resets the object slides several cm on its own, so a goal
+    could be reached with zero actions; 3x the goals are generated (60-step rollouts unless
+    ``horizon`` says otherwise) and the first ``num_goals`` that zero actions (over
+    ``eval_steps``) do *not* reach are kept, so fewer may come back.
+
+    Args:
+        run_dir: the run folder.
+        task: a Meta-World task id.
+        num_goals: how many goals.
+        goal_seed: seed of the generator (held out from the data's seed).
+        eval_steps: steps of the zero-action check (the test episodes' length).
+        eval_envs: envs stepped together for that check.
+        seed: seed of those envs.
+        horizon: steps of the goal-making rollouts (``None``: the episode length; object
+            tasks 60).
+        noise_std: std of the rollouts' correlated noise (``None``: the generator's default).
+        env_kwargs: reset overrides of :func:`~torchrl_goalplan.envs.make_env`.
+
+    Returns:
+        The goals, with the simulator states they were taken from (``goal_qpos`` /
+        ``goal_qvel``), which pixel envs render as goal images.
+    """
+    from torchrl_goalplan.envs import (
+        generate_test_goals,
+        get_task,
+        load_test_goals,
+        save_test_goals,
+    )
+    from torchrl_goalplan.recipes.common import evaluate_on_goals, fixed_test_goals
+
+    obj = achieved_slice(task).start != 0
+    if not obj and horizon is None and not env_kwargs and noise_std is None:
+        return fixed_test_goals(run_dir, task, num_goals, goal_seed)
+    suffix = "_active" if obj else ""
+    path = Path(run_dir) / f"test_goals_{task}_n{num_goals}_seed{goal_seed}{suffix}.pt"
+    if path.exists():
+        return load_test_goals(path, task=task)
+    kwargs = dict(seed=goal_seed, noise_std=noise_std, **(env_kwargs or {}))
+    if not obj:
+        goals = generate_test_goals(task, num_goals, horizon=horizon, **kwargs)
+    else:
+        pool = generate_test_goals(task, 3 * num_goals, horizon=horizon or 60, **kwargs)
+        passive = evaluate_on_goals(
+            task, pool, _zero_actions, num_envs=eval_envs, steps=eval_steps, seed=seed,
+            policy_needs_env=True, env_kwargs=env_kwargs,
+        )["final_distance"]  # fmt: skip
+        goals = pool[passive > get_task(task).success_threshold][:num_goals]
+    save_test_goals(goals, path, task=task)
+    return goals
+
+
+def _zero_actions(env: Any) -> Any:
+    """A policy doing nothing (zero actions) in the batched ``env``."""
+    zeros = env.action_spec.zero()
+
+    def policy(td: TensorDictBase) -> TensorDictBase:
+        td["action"] = zeros.clone()
+        return td
+
+    return policy
+
+
+def actor_policy(loss: nn.Module) -> Any:
+    """The actor of a trained loss module as a TensorDict policy.
+
+    Args:
+        loss: a :class:`~torchrl_goalplan.objectives.GCDistanceLoss` (its TD3 actor), or any
+            loss with ``actor_network`` and ``actor_network_params`` (e.g. GCSL's).
+
+    Returns:
+        ``policy(td) -> td`` with ``"action"`` written.
+    """
+    actor, params = loss.actor_network, loss.actor_network_params
+
+    def policy(td: TensorDictBase) -> TensorDictBase:
+        with params.to_module(actor):
+            return actor(td)
+
+    return policy
+
+
+def random_policy(action_spec: Any) -> Any:
+    """Uniform random actions from ``action_spec``: the chance level of the test goals.
+
+    Args:
+        action_spec: the (batched) env's action spec.
+
+    Returns:
+        ``policy(td) -> td`` with ``"action"`` written.
+    """
+
+    def policy(td: TensorDictBase) -> TensorDictBase:
+        td["action"] = action_spec.rand()
+        return td
+
+    return policy
+
+
 @dataclass
 class MBOLDConfig(TrainConfig):
     """MBOLD on flat Meta-World states; defaults are MBOLD's where it has one."""
@@ -202,6 +372,10 @@ class MBOLDConfig(TrainConfig):
     "Envs stepped together while collecting."
     noise_std: tuple[float, ...] | None = None
     "Std of the correlated-noise collection policy, 1 or action_dim values (None: its default)."
+    reset_hand_z: float | None = None
+    "Meta-World initial hand height (m) of collection, test goals and evaluation (None: default)."
+    reset_obj_offset: float | None = None
+    "push: the puck resets within +-this (m) of the hand's initial xy (None: the env default)."
     distance_cells: tuple[int, ...] = (256, 256)
     "Hidden widths of the critics and the actor."
     distance_batch_size: int = 64
@@ -222,6 +396,14 @@ class MBOLDConfig(TrainConfig):
     "p of the geometric future offset of positive goals (MBOLD: 0.3)."
     negative_fraction: float = 0.5
     "Fraction of proprio nearest-neighbour negative goals per batch (MBOLD: 0.5)."
+    random_goal_fraction: float = 0.0
+    "Part of negative_fraction drawn uniformly from the whole dataset instead (not MBOLD's: 0)."
+    train_success: Literal["exact", "threshold"] = "exact"
+    "Goal indicator: exact (next state's achieved goal equals the goal, MBOLD) or threshold."
+    relative_goal: bool = True
+    "Also feed (goal - achieved goal in the state) / 1 cm to critics and actor (not MBOLD's)."
+    input_norm: bool = True
+    "Standardise state and goal with the dataset's statistics before the MLPs (not MBOLD's)."
     predictor_cells: tuple[int, ...] = (256, 256)
     "Hidden widths of the residual state predictor."
     predictor_batch_size: int = 64
@@ -241,7 +423,7 @@ class MBOLDConfig(TrainConfig):
     eval_steps: int = 30
     "Steps per test episode (MBOLD: 30)."
     methods: tuple[str, ...] = ("cem_distance", "cem_state_mse", "actor", "q_shooting")
-    "Evaluated methods: cem_distance, cem_state_mse, actor, q_shooting, random."
+    "Evaluated: cem_distance, cem_state_mse, cem_temporal, actor, q_shooting, gcbc, random."
     cem_candidates: int = 200
     "CEM samples per iteration."
     cem_iterations: int = 3
@@ -254,8 +436,20 @@ class MBOLDConfig(TrainConfig):
     "Actions executed per plan."
     cem_beta: float = 0.5
     "Correlated-noise coefficient of the CEM samples."
+    cem_bf16: bool = False
+    "Plan under bfloat16 autocast (faster only with native bfloat16 matmuls: GPUs, AMX CPUs)."
     shooting_actions: int = 100
     "Uniform actions per step of q_shooting (MBOLD C.3: 100)."
+    temporal_maxdist: float = 10.0
+    "cem_temporal: clip of the regressed step count (MBOLD C.2: 10)."
+    temporal_cells: tuple[int, ...] = (256,) * 5
+    "cem_temporal: hidden widths of the regression MLP (MBOLD C.2: 5 x 256, batch norm)."
+    test_goal_horizon: int | None = None
+    "Steps of the random rollouts that make test goals (None: episode length; object tasks 60)."
+    heatmap: bool = True
+    "Write MBOLD's figure-6 heatmap of the distances around test goal 0 (distance_heatmap.png)."
+    heatmap_half_width: float = 0.1
+    "Half width (m) of the heatmap's x-y grid."
 
     presets = {
         "quick": {"num_episodes": 200, "steps": 3000, "checkpoint_every": 1000, "num_goals": 20},
@@ -269,19 +463,19 @@ class MBOLDConfig(TrainConfig):
             ConfigError: naming the field.
         """
         super().validate()
-        from torchrl_goalplan.envs import get_task
-
-        try:
-            spec = get_task(self.task)
-        except (KeyError, ValueError) as err:
-            raise ConfigError(f"task: {err}") from None
-        if spec.family != "metaworld":
-            raise ConfigError(f"task: MBOLD on states runs Meta-World tasks, not {self.task!r}")
-        bad = [m for m in self.methods if m not in METHODS]
-        if bad:
-            raise ConfigError(f"methods: unknown {bad}; choose from {list(METHODS)}")
+        spec = self.check_task("metaworld")
+        self.check_choices("methods", METHODS, allow_empty=True)
         if not 0.0 <= self.negative_fraction <= 1.0:
             raise ConfigError(f"negative_fraction must be in [0, 1], got {self.negative_fraction}")
+        if not 0.0 <= self.random_goal_fraction <= self.negative_fraction:
+            raise ConfigError(
+                f"random_goal_fraction must be in [0, negative_fraction = "
+                f"{self.negative_fraction}], got {self.random_goal_fraction}"
+            )
+        if self.reset_obj_offset is not None and self.reset_obj_offset <= 0:
+            raise ConfigError(f"reset_obj_offset must be > 0, got {self.reset_obj_offset}")
+        if self.heatmap_half_width <= 0:
+            raise ConfigError(f"heatmap_half_width must be > 0, got {self.heatmap_half_width}")
         if not 0.0 < self.geometric_p < 1.0:
             raise ConfigError(f"geometric_p must be in (0, 1), got {self.geometric_p}")
         if self.noise_std is not None and (
@@ -300,6 +494,20 @@ class MBOLDConfig(TrainConfig):
         self.check_at_least(
             1, "distance_batch_size", "predictor_batch_size", "num_goals", "eval_envs"
         )
+
+    @property
+    def env_kwargs(self) -> dict[str, Any]:
+        """Reset overrides passed to ``make_env`` and the test-goal generator ({}: defaults)."""
+        from torchrl_goalplan.envs.adapters import default_metaworld_reset_config
+
+        kwargs: dict[str, Any] = {}
+        if self.reset_hand_z is not None:
+            base = default_metaworld_reset_config(self.task)
+            kwargs["hand_low"] = [*base.hand_low[:2], self.reset_hand_z]
+            kwargs["hand_high"] = [*base.hand_high[:2], self.reset_hand_z]
+        if self.reset_obj_offset is not None:
+            kwargs["obj_offset"] = self.reset_obj_offset
+        return kwargs
 
 
 class MBOLDRecipe(Recipe):
@@ -322,7 +530,10 @@ class MBOLDRecipe(Recipe):
         if cfg.noise_std is not None:
             std = cfg.noise_std[0] if len(cfg.noise_std) == 1 else list(cfg.noise_std)
         data = recipe_dataset(
-            self, policy="correlated_noise", policy_kwargs={} if std is None else {"std": std}
+            self,
+            policy="correlated_noise",
+            policy_kwargs={} if std is None else {"std": std},
+            env_kwargs=cfg.env_kwargs,
         )
         self.setup(data)
 
@@ -334,8 +545,10 @@ class MBOLDRecipe(Recipe):
                 :func:`~torchrl_goalplan.data.load_lerobot_dataset` (``observation``,
                 ``achieved_goal``, ``proprio``, ``action``, ``episode`` and ``("next", ...)``).
         """
+        self.data = data
         self._build_buffers(data)
         self._build_models(data)
+        self._build_baselines(data)
 
     def _build_buffers(self, data: TensorDict) -> None:
         from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
@@ -345,15 +558,21 @@ class MBOLDRecipe(Recipe):
             FutureGeometricGoals,
             GoalRelabelReplayBuffer,
             ProprioNeighborGoals,
+            RandomGoals,
+            ThresholdSuccess,
         )
 
         cfg, n = self.cfg, data.shape[0]
-        strategies = {FutureGeometricGoals(cfg.geometric_p): 1.0 - cfg.negative_fraction}
-        if cfg.negative_fraction > 0:
-            strategies[ProprioNeighborGoals(1)] = cfg.negative_fraction
+        neg, rand = cfg.negative_fraction, cfg.random_goal_fraction
+        strategies = {FutureGeometricGoals(cfg.geometric_p): 1.0 - neg}
+        if neg - rand > 0:
+            strategies[ProprioNeighborGoals(1)] = neg - rand
+        if rand > 0:
+            strategies[RandomGoals()] = rand
+        exact = cfg.train_success == "exact"
         self.distance_rb = GoalRelabelReplayBuffer(
             strategies,
-            success_fn=ExactMatchSuccess(),
+            success_fn=ExactMatchSuccess() if exact else ThresholdSuccess.for_task(cfg.task),
             terminate_on_success=True,
             storage=LazyTensorStorage(n),
             batch_size=cfg.distance_batch_size,
@@ -385,15 +604,9 @@ class MBOLDRecipe(Recipe):
         cfg = self.cfg
         spec = get_task(cfg.task)
         obs_dim, goal_dim, act_dim = spec.obs_dim, spec.goal_dim, spec.action_dim
-        obs, goal, sl = data["observation"], data["achieved_goal"], achieved_slice(cfg.task)
+        in_dim = obs_dim + (goal_dim if cfg.relative_goal else 0)
         nets = [
-            StandardizedInputs(
-                cls(obs_dim + goal_dim, goal_dim, act_dim, num_cells=cfg.distance_cells),
-                obs,
-                goal,
-                relative=True,
-                goal_slice=sl,
-            )
+            self._inputs(cls(in_dim, goal_dim, act_dim, num_cells=cfg.distance_cells), data)
             for cls in (GCStateActor, GCStateQValue)
         ]
         self.distance_loss = GCDistanceLoss(
@@ -435,6 +648,80 @@ class MBOLDRecipe(Recipe):
                 self.prediction_loss, self.optimizers["predictor"]
             )
 
+    def _inputs(self, net: nn.Module, data: TensorDict) -> StandardizedInputs:
+        """``net`` behind the config's input normalisation (and relative goal)."""
+        cfg = self.cfg
+        return StandardizedInputs(
+            net,
+            data["observation"],
+            data["achieved_goal"],
+            relative=cfg.relative_goal,
+            goal_slice=achieved_slice(cfg.task),
+            standardize=cfg.input_norm,
+        )
+
+    def _build_baselines(self, data: TensorDict) -> None:
+        """The temporal-regression distance (MBOLD C.2) and GCBC, when they are evaluated.
+
+        Both train on pairs ``(s_t, g = achieved goal of s_t')`` with ``t'`` uniform after ``t``
+        (``FutureUniformGoals``), one batch per step beside the distance and the predictor.
+        """
+        from tensordict.nn import TensorDictModule
+        from torchrl.data import LazyTensorStorage
+
+        from torchrl_goalplan.data import FutureUniformGoals, GoalRelabelReplayBuffer
+        from torchrl_goalplan.envs import get_task
+        from torchrl_goalplan.modules import GCStateActor, make_gc_actor
+        from torchrl_goalplan.objectives.gcsl import GCSLLoss
+        from torchrl_goalplan.objectives.temporal_distance import TemporalDistanceLoss
+        from torchrl_goalplan.recipes.common import adam
+
+        cfg, spec = self.cfg, get_task(self.cfg.task)
+        self.temporal_loss = self.gcbc_loss = self.pairs_rb = None
+        if "cem_temporal" not in cfg.methods and "gcbc" not in cfg.methods:
+            return
+        self.pairs_rb = GoalRelabelReplayBuffer(
+            {FutureUniformGoals(): 1.0},
+            storage=LazyTensorStorage(data.shape[0]),
+            batch_size=cfg.distance_batch_size,
+        )
+        self.pairs_rb.extend(data)
+        in_dim = spec.obs_dim + (spec.goal_dim if cfg.relative_goal else 0)
+        if "cem_temporal" in cfg.methods:
+            net = self._inputs(PairMLP(in_dim, spec.goal_dim, cfg.temporal_cells), data)
+            module = TensorDictModule(net, ["observation", "desired_goal"], ["distance"])
+            self.temporal_loss = TemporalDistanceLoss(module, maxdist=cfg.temporal_maxdist)
+            self.temporal_loss.to(cfg.device)
+            params = self.temporal_loss.distance_network_params.values(True, True)
+            self.optimizers["temporal"] = adam(params, cfg.distance_lr)
+            self.modules["temporal_loss"] = self.temporal_loss
+        if "gcbc" in cfg.methods:
+            net = GCStateActor(in_dim, spec.goal_dim, spec.action_dim, num_cells=cfg.distance_cells)
+            self.gcbc_loss = GCSLLoss(make_gc_actor(self._inputs(net, data))).to(cfg.device)
+            params = self.gcbc_loss.actor_network_params.values(True, True)
+            self.optimizers["gcbc"] = adam(params, cfg.distance_lr)
+            self.modules["gcbc_loss"] = self.gcbc_loss
+
+    def _baseline_step(self) -> dict[str, torch.Tensor]:
+        """One step of each trained baseline on a batch of future-uniform pairs."""
+        metrics: dict[str, torch.Tensor] = {}
+        if self.pairs_rb is None:
+            return metrics
+        pairs = self.pairs_rb.sample().to(self.cfg.device)
+        for name, loss_module, key in (
+            ("temporal", self.temporal_loss, "loss_distance"),
+            ("gcbc", self.gcbc_loss, "loss_actor"),
+        ):
+            if loss_module is None:
+                continue
+            loss = loss_module(pairs)[key]
+            opt = self.optimizers[name]
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            metrics[f"loss_{name}"] = loss.detach()
+        return metrics
+
     # ------------------------------------------------------------------ update
     def sample(self) -> tuple[TensorDictBase, TensorDictBase]:
         """A relabelled distance batch and ``[B, h + 1]`` predictor windows, on the device."""
@@ -452,7 +739,7 @@ class MBOLDRecipe(Recipe):
         else:
             out, pout = self._update_modules(step, batch, windows)
         success = batch.get(("next", "success")).float().mean()
-        return {**out, **pout, "success_fraction": success}
+        return {**out, **pout, **self._baseline_step(), "success_fraction": success}
 
     def _update_modules(
         self, step: int, batch: TensorDictBase, windows: TensorDictBase
@@ -478,32 +765,33 @@ class MBOLDRecipe(Recipe):
 
     # ------------------------------------------------------------------ evaluation
     def test_goals(self) -> TensorDict:
-        """The run's test goals (generated once, saved in the run folder)."""
-        from torchrl_goalplan.recipes.common import fixed_test_goals
-
+        """The run's test goals (made once, saved in the run folder; :func:`make_test_goals`)."""
         cfg = self.cfg
-        return fixed_test_goals(self.run_dir, cfg.task, cfg.num_goals, cfg.goal_seed)
+        noise = None
+        if cfg.noise_std is not None:  # the data's random policy (MBOLD: held-out rollouts)
+            noise = tuple(cfg.noise_std) * (self.spec.action_dim if len(cfg.noise_std) == 1 else 1)
+        return make_test_goals(
+            self.run_dir, cfg.task, cfg.num_goals, cfg.goal_seed, eval_steps=cfg.eval_steps,
+            eval_envs=cfg.eval_envs, seed=cfg.seed, horizon=cfg.test_goal_horizon,
+            noise_std=noise, env_kwargs=cfg.env_kwargs,
+        )  # fmt: skip
+
+    @property
+    def spec(self) -> Any:
+        """The task's spec (dimensions, success threshold)."""
+        from torchrl_goalplan.envs import get_task
+
+        return get_task(self.cfg.task)
 
     def make_policy(self, method: str, env: Any) -> Any:
         """The controller of one evaluated method, for the batched ``env``."""
         from torchrl_goalplan.planners import CallableCost, LastStateMSECost
 
         cfg, dl = self.cfg, self.distance_loss
-        if method == "actor":
-            actor, params = dl.actor_network, dl.actor_network_params
-
-            def policy(td: TensorDictBase) -> TensorDictBase:
-                with params.to_module(actor):
-                    return actor(td)
-
-            return policy
+        if method in ("actor", "gcbc"):
+            return actor_policy(dl if method == "actor" else self.gcbc_loss)
         if method == "random":
-
-            def random_policy(td: TensorDictBase) -> TensorDictBase:
-                td["action"] = env.action_spec.rand()
-                return td
-
-            return random_policy
+            return random_policy(env.action_spec)
         if method == "q_shooting":
             return QShootingPolicy(dl, env.action_spec, cfg.shooting_actions)
         if method == "cem_distance":
@@ -513,10 +801,19 @@ class MBOLDRecipe(Recipe):
                 return dl.distance(td)  # learned steps-to-goal, MBOLD Eq. 3
 
             cost = CallableCost(distance)
+        elif method == "cem_temporal":
+            temporal = self.temporal_loss
+
+            def regressed(state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+                td = TensorDict(observation=state, desired_goal=goal, batch_size=state.shape[:1])
+                return temporal.distance(td)  # regressed min(steps, maxdist), MBOLD C.2
+
+            cost = CallableCost(regressed)
         else:
             sl = achieved_slice(cfg.task)
             cost = LastStateMSECost(indices=list(range(sl.start, sl.stop)))
-        return make_cem_planner(self.predictor, cost, env, cfg)
+        dtype = torch.bfloat16 if cfg.cem_bf16 else None
+        return make_cem_planner(self.predictor, cost, env, cfg, autocast_dtype=dtype)
 
     def evaluate(self) -> list[dict[str, Any]]:
         """Success of every method in ``methods`` on the run's fixed test goals."""
@@ -524,8 +821,10 @@ class MBOLDRecipe(Recipe):
 
         cfg = self.cfg
         goals = self.test_goals()
-        self.distance_loss.eval()
-        self.predictor.eval()
+        nets = [self.distance_loss, self.predictor, self.temporal_loss, self.gcbc_loss]
+        nets = [n for n in nets if n is not None]
+        for net in nets:
+            net.eval()
         rows = []
         try:
             for method in cfg.methods:
@@ -538,9 +837,73 @@ class MBOLDRecipe(Recipe):
                     steps=cfg.eval_steps,
                     seed=cfg.seed,
                     policy_needs_env=True,
+                    env_kwargs=cfg.env_kwargs,
                 )
                 rows.append(success_row(method, result))
+            if cfg.heatmap and self.spec.family == "metaworld":
+                self.distance_heatmap(goals)
         finally:
-            self.distance_loss.train()
-            self.predictor.train()
+            for net in nets:
+                net.train()
         return rows
+
+    @torch.no_grad()
+    def distance_heatmap(self, goals: TensorDict) -> dict[str, torch.Tensor]:
+        """MBOLD's figure 6: the distances as the hand (reach) or object (push) moves.
+
+        The goal is test goal 0; the state is the first dataset state with its achieved-goal
+        part (current and previous frame, i.e. at rest) moved to each point of a 41 x 41 x-y
+        grid at the goal's height. Panels: the learned distance, the temporal regression when
+        trained, and the state MSE. Writes ``distance_heatmap.png`` and ``distance_heatmap.pt``
+        (grid, maps, goal) into the run folder.
+
+        Args:
+            goals: the test goals.
+
+        Returns:
+            The maps, name -> ``(41, 41)`` (rows: y, columns: x).
+        """
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        cfg, sl = self.cfg, achieved_slice(self.cfg.task)
+        goal = goals["desired_goal"][0].to(cfg.device)
+        w, n = cfg.heatmap_half_width, 41
+        xs = torch.linspace(-w, w, n) + float(goal[0])
+        ys = torch.linspace(-w, w, n) + float(goal[1])
+        gx, gy = torch.meshgrid(xs, ys, indexing="xy")
+        pos = torch.stack([gx, gy, torch.full_like(gx, float(goal[2]))], -1).reshape(-1, 3)
+        pos = pos.to(cfg.device)
+        obs = self.data["observation"][0].to(cfg.device).expand(pos.shape[0], -1).clone()
+        half = self.spec.obs_dim // 2  # Meta-World: [frame t, frame t - 1]
+        obs[:, sl] = pos
+        obs[:, half + sl.start : half + sl.stop] = pos
+        td = TensorDict(observation=obs, desired_goal=goal.expand(pos.shape[0], -1),
+                        batch_size=obs.shape[:1])  # fmt: skip
+        panels = {"learned distance (CQL-TD3)": self.distance_loss.distance(td)}
+        if self.temporal_loss is not None:
+            panels["temporal regression"] = self.temporal_loss.distance(td)
+        panels["state MSE (x 1e4)"] = 1e4 * (pos - goal).pow(2).mean(-1)
+        maps = {k: v.reshape(n, n).cpu() for k, v in panels.items()}
+        torch.save({"x": xs, "y": ys, "maps": maps, "goal": goal.cpu()},
+                   self.run_dir / "distance_heatmap.pt")  # fmt: skip
+        what = "hand" if sl.start == 0 else "object"
+        fig, axes = plt.subplots(1, len(maps), figsize=(4.2 * len(maps), 3.6), squeeze=False)
+        for ax, (name, dist) in zip(axes[0], maps.items(), strict=True):
+            log = name.startswith("learned")
+            im = ax.imshow(
+                dist.clamp_min(1.0 if log else 0.0).numpy(), origin="lower", cmap="viridis",
+                norm=matplotlib.colors.LogNorm() if log else None,
+                extent=[float(xs[0]), float(xs[-1]), float(ys[0]), float(ys[-1])],
+            )  # fmt: skip
+            ax.plot(float(goal[0]), float(goal[1]), marker="*", color="red", markersize=12)
+            ax.set_xlabel(f"{what} x (m)")
+            ax.set_ylabel(f"{what} y (m)")
+            ax.set_title(name + (" (log)" if log else ""), fontsize=9)
+            fig.colorbar(im, ax=ax)
+        fig.tight_layout()
+        fig.savefig(self.run_dir / "distance_heatmap.png", dpi=120)
+        plt.close(fig)
+        return maps

@@ -49,6 +49,7 @@ __all__ = [
     "add_return_tokens",
     "NormalizedPlanner",
     "TAPConfig",
+    "TAPModelConfig",
     "TAPRecipe",
     "build_tap_models",
     "make_tap_planner",
@@ -265,8 +266,12 @@ def build_tap_models(state_dim: int, action_dim: int, cfg: Any) -> tuple[Any, An
 
 
 @dataclass
-class TAPConfig(TrainConfig):
-    """TAP on a gymnasium MuJoCo reward task; defaults are the original code's where it has one."""
+class TAPModelConfig(TrainConfig):
+    """The fields TAP's recipes share: data seed, the VQ-VAE, the prior, BC and the planner.
+
+    Defaults are the original code's locomotion ones where it has one. The schedule is
+    ``vqvae_steps``, then ``prior_steps``, then ``bc_steps``; ``steps`` is derived from it.
+    """
 
     steps: int = 0
     "Set from the schedule: vqvae_steps + prior_steps + bc_steps."
@@ -274,22 +279,12 @@ class TAPConfig(TrainConfig):
     "Steps between checkpoints (and one at the end); a multiple of log_every."
     log_every: int = 50
     "Steps between logger writes; each write holds the mean over those steps."
-    task: str = "Hopper-v5"
-    "Gymnasium MuJoCo reward task (torchrl_goalplan.data.reward_tasks)."
     dataset_root: str = ""
-    "LeRobot dataset folder ('' -> outputs/tap_<task>_sac<steps>_random<episodes>_s<data_seed>)."
+    "LeRobot dataset folder, made if missing ('' -> under outputs/, named by the data settings)."
     data_seed: int = 0
-    "Seed of the SAC run that makes the dataset."
-    sac_steps: int = 30_000
-    "Env steps of the SAC run whose whole replay is kept."
-    sac_init_random_steps: int = 5_000
-    "Random warm-up steps of SAC."
-    random_episodes: int = 100
-    "Uniformly random episodes added to the replay."
+    "Seed of the dataset's collection (training and evaluation use seed)."
     discount: float = 0.99
     "Returns-to-go and planning discount (TAP: 0.99)."
-    termination_penalty: float = -100.0
-    "Added to terminal rewards (TAP's locomotion configs: -100)."
     horizon: int = 24
     "Chunk length T (TAP: 24)."
     latent_step: int = 3
@@ -336,6 +331,52 @@ class TAPConfig(TrainConfig):
     "Probability threshold of the out-of-distribution penalty beta (TAP: 0.05)."
     prob_weight: float = 500.0
     "Weight alpha of the penalty (TAP: 500)."
+
+    @property
+    def phases(self) -> tuple[int, int, int]:
+        """Steps where the prior starts, where behaviour cloning starts, and the total."""
+        prior = self.vqvae_steps
+        bc = prior + self.prior_steps
+        return prior, bc, bc + self.bc_steps
+
+    def validate(self) -> None:
+        """Check the shared fields and set ``steps`` from the schedule.
+
+        Raises:
+            ConfigError: naming the field.
+        """
+        self.steps = self.phases[2]
+        super().validate()
+        if self.horizon % self.latent_step or self.plan_horizon % self.latent_step:
+            raise ConfigError(
+                f"horizon ({self.horizon}) and plan_horizon ({self.plan_horizon}) must be "
+                f"multiples of latent_step ({self.latent_step})"
+            )
+        if self.plan_horizon > self.horizon:
+            raise ConfigError(f"plan_horizon ({self.plan_horizon}) > horizon ({self.horizon})")
+        if not 0.0 <= self.discount <= 1.0:
+            raise ConfigError(f"discount must be in [0, 1], got {self.discount}")
+        for name in ("lr", "bc_lr"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
+        self.check_at_least(1, "batch_size", "bc_batch_size", "bc_cells", "beam_width", "expansion")
+        self.check_at_least(0, "vqvae_steps", "prior_steps", "bc_steps")
+
+
+@dataclass
+class TAPConfig(TAPModelConfig):
+    """TAP on a gymnasium MuJoCo reward task; defaults are the original code's where it has one."""
+
+    task: str = "Hopper-v5"
+    "Gymnasium MuJoCo reward task (torchrl_goalplan.data.reward_tasks)."
+    sac_steps: int = 30_000
+    "Env steps of the SAC run whose whole replay is kept."
+    sac_init_random_steps: int = 5_000
+    "Random warm-up steps of SAC."
+    random_episodes: int = 100
+    "Uniformly random episodes added to the replay."
+    termination_penalty: float = -100.0
+    "Added to terminal rewards (TAP's locomotion configs: -100)."
     no_ood_threshold: float = 1e-5
     "Probability threshold of the TAP-no-OOD ablation (paper: 1e-5)."
     methods: tuple[str, ...] = ("TAP", "BC")
@@ -346,6 +387,10 @@ class TAPConfig(TrainConfig):
     "Cap on the episode length (the env's limit is 1000)."
     eval_seed: int = 1000
     "Seed of the evaluation envs."
+    train_bf16: bool = False
+    "bfloat16 autocast for the VQ-VAE and prior updates (not TAP's; parameters stay float32)."
+    bf16: bool = False
+    "Plan under bfloat16 autocast (faster only with native bfloat16 matmuls: GPUs, AMX CPUs)."
 
     presets = {
         "quick": {
@@ -371,13 +416,6 @@ class TAPConfig(TrainConfig):
     }
 
     @property
-    def phases(self) -> tuple[int, int, int]:
-        """Steps where the prior starts, where BC starts, and the total."""
-        prior = self.vqvae_steps
-        bc = prior + self.prior_steps
-        return prior, bc, bc + self.bc_steps
-
-    @property
     def dataset_path(self) -> Path:
         """The dataset folder."""
         default = (
@@ -387,27 +425,14 @@ class TAPConfig(TrainConfig):
         return Path(self.dataset_root or default)
 
     def validate(self) -> None:
-        """Check the fields and set ``steps`` from the schedule.
+        """Check the fields (and, through the base, set ``steps`` from the schedule).
 
         Raises:
             ConfigError: naming the field.
         """
-        self.steps = self.phases[2]
         super().validate()
-        if self.horizon % self.latent_step or self.plan_horizon % self.latent_step:
-            raise ConfigError(
-                f"horizon ({self.horizon}) and plan_horizon ({self.plan_horizon}) must be "
-                f"multiples of latent_step ({self.latent_step})"
-            )
-        if self.plan_horizon > self.horizon:
-            raise ConfigError(f"plan_horizon ({self.plan_horizon}) > horizon ({self.horizon})")
-        bad = [m for m in self.methods if m not in METHODS]
-        if bad:
-            raise ConfigError(f"methods: unknown {bad}; choose from {list(METHODS)}")
-        self.check_at_least(
-            1, "batch_size", "bc_batch_size", "eval_episodes", "beam_width", "expansion"
-        )
-        self.check_at_least(0, "vqvae_steps", "prior_steps", "bc_steps")
+        self.check_choices("methods", METHODS, allow_empty=True)
+        self.check_at_least(1, "eval_episodes")
 
 
 class TAPRecipe(Recipe):
@@ -498,7 +523,8 @@ class TAPRecipe(Recipe):
         prior_start, bc_start, _ = cfg.phases
         if step < prior_start:
             self.vqvae.train()
-            out = self.vq_loss(self.sampler.sample(cfg.batch_size).to(cfg.device))
+            with self._autocast():
+                out = self.vq_loss(self.sampler.sample(cfg.batch_size).to(cfg.device))
             recon = sum(v for k, v in out.items() if k.startswith("loss_reconstruction"))
             _clipped_step(self.optimizers["vqvae"], recon + out["loss_commitment"], self.vqvae)
             return {
@@ -509,7 +535,8 @@ class TAPRecipe(Recipe):
             }
         if step < bc_start:
             self.prior_loss.train()
-            out = self.prior_loss(self.sampler.sample(cfg.batch_size).to(cfg.device))
+            with self._autocast():
+                out = self.prior_loss(self.sampler.sample(cfg.batch_size).to(cfg.device))
             _clipped_step(self.optimizers["prior"], out["loss_prior"], self.prior)
             return {
                 "prior/loss": out["loss_prior"].detach(),
@@ -524,9 +551,17 @@ class TAPRecipe(Recipe):
         opt.step()
         return {"bc/loss": out["loss_actor"].detach()}
 
+    def _autocast(self) -> torch.autocast:
+        """bfloat16 autocast of the transformer updates when ``train_bf16`` (else a no-op)."""
+        device_type = torch.device(self.cfg.device).type
+        return torch.autocast(device_type, dtype=torch.bfloat16, enabled=self.cfg.train_bf16)
+
     def make_planner(self, method: str, low: torch.Tensor, high: torch.Tensor) -> Any:
         """The planner of one TAP method, as a policy on raw observations."""
-        return make_tap_planner(method, self.vqvae, self.prior, self.stats, self.cfg, low, high)
+        dtype = torch.bfloat16 if self.cfg.bf16 else None
+        return make_tap_planner(
+            method, self.vqvae, self.prior, self.stats, self.cfg, low, high, autocast_dtype=dtype
+        )
 
     def evaluate(self) -> list[dict[str, Any]]:
         """Returns of every method (and of the dataset's episodes, for reference)."""

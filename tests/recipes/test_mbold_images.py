@@ -1,0 +1,145 @@
+"""The mbold-images recipe: config checks, a tiny run end to end, bit-for-bit resume."""
+
+import sys
+from dataclasses import fields, replace
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from torchrl_goalplan.recipes import ConfigError, train
+from torchrl_goalplan.recipes.mbold_images import METHODS, MBOLDImagesConfig, MBOLDImagesRecipe
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_engine import read_scalar  # noqa: E402
+
+EPISODE_STEPS = 8
+LOSSES = ("loss_qvalue", "loss_cql", "loss_actor", "loss_alpha", "loss_prediction")
+# toy networks and planners: the checks are about the recipe's plumbing, not its results
+TINY = dict(
+    episode_steps=EPISODE_STEPS,
+    q_layers=2,
+    actor_layers=2,
+    head_width=16,
+    distance_batch_size=4,
+    cql_actions=2,
+    predictor_filters=(4, 8),
+    predictor_batch_size=2,
+    cem_horizon=3,
+    cem_replan_every=2,
+    cem_candidates=6,
+    cem_elites=2,
+    cem_iterations=1,
+    shooting_actions=4,
+    num_goals=2,
+    eval_envs=2,
+    eval_steps=3,
+)
+
+
+@pytest.fixture(scope="module")
+def pixel_root(tmp_path_factory):
+    """2 random reach-v3 episodes of 8 steps with 64x64 renders (collected once, in-process)."""
+    from torchrl_goalplan.data import collect_dataset
+
+    root = tmp_path_factory.mktemp("mbold_images") / "dataset"
+    collect_dataset(
+        "reach-v3",
+        "correlated_noise",
+        root=root,
+        num_episodes=2,
+        episode_steps=EPISODE_STEPS,
+        seed=0,
+        from_pixels=True,
+        progress=False,
+    )
+    return root
+
+
+def make_cfg(tmp_path, name, root, **kw):
+    return MBOLDImagesConfig(run_dir=str(tmp_path / name), dataset_root=str(root), **{**TINY, **kw})
+
+
+@pytest.mark.parametrize(
+    ("override", "match"),
+    [
+        ({"task": "FetchReach-v4"}, "task: this recipe runs Meta-World tasks"),
+        ({"methods": ("cem_distance", "teleport")}, "methods: unknown"),
+        ({"cem_horizon": 29}, "episode_steps"),
+        ({"image_size": 60}, "image_size"),
+        ({"q_layers": 1}, "q_layers"),
+        ({"gamma": 0.95}, "gamma"),
+        ({"cem_elites": 1}, "cem_elites"),
+        ({"cem_replan_every": 14}, "cem_replan_every"),
+        ({"predictor_lr": 0.0}, "predictor_lr"),
+        ({"negative_fraction": 1.5}, "negative_fraction"),
+    ],
+)
+def test_config_errors_name_the_field(override, match):
+    with pytest.raises(ConfigError, match=match):
+        replace(MBOLDImagesConfig(), **override).validate()
+
+
+def test_presets_and_field_docs():
+    docs = MBOLDImagesConfig.field_docs()
+    assert all(docs.get(f.name) for f in fields(MBOLDImagesConfig)), "a field has no docstring"
+    quick = MBOLDImagesConfig.from_sources(preset="quick")
+    assert (quick.num_episodes, quick.steps, quick.num_goals) == (10, 20, 2)
+    assert quick.predictor_filters == (8, 16, 32)
+    paper = MBOLDImagesConfig.from_sources(preset="paper")
+    assert (paper.num_episodes, paper.steps, paper.num_goals) == (10000, 200_000, 100)
+    assert MBOLDImagesConfig.from_dict(yaml.safe_load(quick.to_yaml())) == quick  # run dirs
+
+
+def test_tiny_run_trains_checkpoints_and_evaluates(tmp_path, pixel_root):
+    # two methods in one env each (each costs ~4 s of env construction and resets on 2 CPU
+    # cores); test_every_policy_writes_bounded_actions covers all of them on a batch of 2
+    methods = ("cem_distance", "q_shooting")
+    kw = dict(steps=4, log_every=2, checkpoint_every=2, methods=methods, eval_envs=1)
+    cfg = make_cfg(tmp_path, "run", pixel_root, **kw)
+    recipe = train(MBOLDImagesRecipe(cfg), progress=False)
+    assert recipe.step == 4
+    ckpts = sorted(p.name for p in (tmp_path / "run" / "checkpoints").glob("step_*.pt"))
+    assert ckpts == [f"step_{2:09d}.pt", f"step_{4:09d}.pt"]
+    for key in (*LOSSES, "cql_penalty", "alpha", "prediction_error_last", "success_fraction"):
+        logged = read_scalar(cfg.run_dir, key)
+        assert sorted(logged) == [2, 4] and all(
+            torch.isfinite(torch.tensor(v)) for v in logged.values()
+        ), key
+    assert recipe.distance_loss.training and recipe.predictor.training
+    rows = recipe.evaluate()
+    assert [r["method"] for r in rows] == list(methods)
+    assert all(r["episodes"] == 2 and 0.0 <= r["success_rate"] <= 1.0 for r in rows)
+    assert recipe.distance_loss.training and recipe.predictor.training  # back to training mode
+    assert "| cem_distance |" in recipe.results_table(rows)
+
+
+def test_resume_reproduces_the_uninterrupted_losses(tmp_path, pixel_root):
+    kw = dict(steps=4, log_every=1, checkpoint_every=2)
+    ref = train(MBOLDImagesRecipe(make_cfg(tmp_path, "ref", pixel_root, **kw)), progress=False)
+    split = make_cfg(tmp_path, "split", pixel_root, **kw)
+    assert train(MBOLDImagesRecipe(split), progress=False, stop_after=2).step == 2
+    assert train(MBOLDImagesRecipe(split), progress=False).step == 4
+    for key in LOSSES:
+        assert read_scalar(split.run_dir, key) == read_scalar(ref.run_dir, key), key
+
+
+def test_every_policy_writes_bounded_actions(tmp_path, pixel_root):
+    """Each method's controller on a batch of 2 image observations (no env: its specs only)."""
+    from types import SimpleNamespace
+
+    from torchrl.data import Bounded, Composite
+
+    recipe = MBOLDImagesRecipe(make_cfg(tmp_path, "policies", pixel_root, steps=0))
+    train(recipe, progress=False)
+    spec = Bounded(-1.0, 1.0, shape=(2, 4))
+    env = SimpleNamespace(action_spec=spec, full_action_spec=Composite(action=spec, shape=(2,)))
+    obs = recipe.distance_rb.sample()[:2].select("pixels", "goal_pixels")  # relabelled goals
+    dl, predictor = recipe.distance_loss.eval(), recipe.predictor.eval()
+    for method in METHODS:
+        policy = recipe.make_policy(method, env, dl, predictor)
+        td = obs.clone().set("is_init", torch.ones(2, 1, dtype=torch.bool))
+        with torch.no_grad():
+            action = policy(td)["action"]
+        assert action.shape == (2, 4) and spec.is_in(action), method

@@ -1,0 +1,188 @@
+"""The goal-conditioned TAP recipe: config errors, the three phases, resume, evaluation."""
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchrl_goalplan.data import SIDECAR_PATH
+from torchrl_goalplan.data.maze_expert import MazeGeometry, MazeWaypointPolicy
+from torchrl_goalplan.envs import make_env
+from torchrl_goalplan.recipes import ConfigError, tap_goal, train
+from torchrl_goalplan.recipes.tap_goal import TAPGoalConfig, TAPGoalRecipe, load_or_collect_waypoint
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_engine import read_scalar  # noqa: E402
+
+TASK = "PointMaze_Medium-v3"
+# tiny data, networks and schedule: 10 VQ-VAE, 10 prior and 10 GCBC steps
+TINY = dict(
+    num_episodes=4,
+    episode_steps=30,
+    stats_chunks=256,
+    horizon=6,
+    plan_horizon=6,
+    num_codes=16,
+    code_dim=8,
+    embed_dim=16,
+    num_layers=1,
+    num_heads=2,
+    batch_size=16,
+    vqvae_steps=10,
+    prior_steps=10,
+    bc_steps=10,
+    bc_batch_size=16,
+    bc_cells=16,
+    beam_width=4,
+    expansion=2,
+    num_goals=2,
+    eval_max_steps=8,
+    methods=("TAP", "TAP-distance", "GCBC"),
+    log_every=5,
+    checkpoint_every=10,
+)
+SCALARS = (
+    "vqvae/recon",
+    "vqvae/commit",
+    "vqvae/usage",
+    "vqvae/perplexity",
+    "prior/loss",
+    "prior/accuracy",
+    "gcbc/loss",
+)
+
+
+@pytest.fixture(scope="module")
+def maze_data():
+    """4 episodes of 30 steps of the noisy waypoint controller, in memory (collected once).
+
+    The controller and seeds of the recipe's collector, without its LeRobot writer, whose
+    import alone takes ~15 s on our CPUs; the collection path itself is tested below.
+    """
+    env = make_env(TASK, seed=0, max_episode_steps=30)
+    policy = MazeWaypointPolicy(MazeGeometry.from_env(env), noise_std=0.3, seed=0)
+    with torch.no_grad():
+        episodes = [env.rollout(30, policy) for _ in range(4)]
+    env.close()
+    for k, ep in enumerate(episodes):
+        ep["episode"] = torch.full((ep.shape[0],), k)
+    keys = ("observation", "achieved_goal", "action", "episode", ("next", "achieved_goal"))
+    return torch.cat(episodes).select(*keys)
+
+
+def recipe(tmp_path, name, data, **kw):
+    """The recipe with ``data`` in place of its dataset folder."""
+    cfg = TAPGoalConfig(run_dir=str(tmp_path / name), **{**TINY, **kw})
+    out = TAPGoalRecipe(cfg)
+    out.build = lambda: out.setup(data.clone())
+    return out
+
+
+@pytest.fixture(scope="module")
+def ref_run(tmp_path_factory, maze_data):
+    """The uninterrupted tiny run (30 steps)."""
+    return train(recipe(tmp_path_factory.mktemp("tap_goal"), "ref", maze_data), progress=False)
+
+
+def test_collection_runs_the_waypoint_collector_in_a_subprocess(tmp_path, monkeypatch):
+    """The command calls collect_waypoint_dataset with the arguments; its errors surface."""
+    commands, collected = [], []
+
+    def fake_run(cmd, **kwargs):
+        commands.append(cmd)
+        return subprocess.CompletedProcess(cmd, 1, "", "no GL context")
+
+    monkeypatch.setattr(tap_goal.subprocess, "run", fake_run)
+    kw = dict(task=TASK, num_episodes=3, episode_steps=40, noise_std=0.2, seed=7)
+    with pytest.raises(RuntimeError, match="no GL context"):
+        load_or_collect_waypoint(tmp_path / "data", **kw)
+    [cmd] = commands
+    assert cmd[:2] == [sys.executable, "-c"]
+    monkeypatch.setattr(tap_goal, "collect_waypoint_dataset", lambda **a: collected.append(a))
+    monkeypatch.setattr(sys, "argv", ["-c", *cmd[3:]])
+    exec(cmd[2], {})  # what the subprocess runs, with a stub collector
+    assert collected == [{"root": str(tmp_path / "data"), **kw}]
+    # an interrupted collection is refused, and an existing folder is not collected again
+    (tmp_path / "data" / SIDECAR_PATH).parent.mkdir(parents=True)
+    (tmp_path / "data" / SIDECAR_PATH).write_text(json.dumps({"complete": False}))
+    with pytest.raises(RuntimeError, match="interrupted"):
+        load_or_collect_waypoint(tmp_path / "data", **kw)
+    assert len(commands) == 1
+
+
+@pytest.mark.parametrize(
+    ("override", "match"),
+    [
+        ({"task": "FetchReach-v4"}, "PointMaze"),
+        ({"plan_horizon": 16}, "multiples of latent_step"),
+        ({"plan_horizon": 18}, "plan_horizon"),
+        ({"episode_steps": 10}, "episode_steps"),
+        ({"methods": ("TAP", "TAP-magic")}, "TAP-magic"),
+        ({"goal_strategy": "past"}, "goal_strategy"),
+        ({"goal_min_cells": 5}, "goal_min_cells"),
+        ({"max_return_steps": 5}, "max_return_steps"),
+        ({"beam_width": 0}, "beam_width"),
+        ({"bc_lr": 0.0}, "bc_lr"),
+    ],
+)
+def test_config_errors_name_the_field(override, match):
+    with pytest.raises(ConfigError, match=match):
+        replace(TAPGoalConfig(), **override).validate()
+
+
+def test_quick_preset_and_command_line():
+    cfg = TAPGoalConfig.from_sources(preset="quick", overrides=["--bc-steps", "100"])
+    assert cfg.steps == 800 + 500 + 100 and cfg.discount == 0.99 and cfg.num_goals == 20
+    with pytest.raises(ConfigError, match="return_mode"):
+        TAPGoalConfig.from_sources(overrides=["--return-mode", "sideways"])
+
+
+def test_trains_the_three_phases_and_checkpoints(ref_run):
+    cfg = ref_run.cfg
+    assert cfg.steps == ref_run.step == 30
+    for key in SCALARS[:4]:
+        assert set(read_scalar(cfg.run_dir, key)) == {5, 10}, key
+    assert set(read_scalar(cfg.run_dir, "prior/loss")) == {15, 20}
+    assert set(read_scalar(cfg.run_dir, "gcbc/loss")) == {25, 30}
+    ckpts = sorted(p.name for p in (Path(cfg.run_dir) / "checkpoints").iterdir())
+    assert ckpts == ["step_000000020.pt", "step_000000030.pt"]
+    state = torch.load(Path(cfg.run_dir) / "checkpoints" / ckpts[-1], weights_only=False)
+    assert set(state["recipe"]["modules"]) == {"vqvae", "prior", "gcbc"}
+    assert set(state["recipe"]["stats"]) >= {"obs_mean", "goal_std", "rtg_mean", "rew_std"}
+
+
+def test_resume_mid_phase_matches_the_uninterrupted_run(tmp_path, maze_data, ref_run):
+    first = train(recipe(tmp_path, "split", maze_data), progress=False, stop_after=15)
+    assert first.step == 15  # inside the prior phase
+    resumed = train(recipe(tmp_path, "split", maze_data), progress=False)
+    assert resumed.step == 30
+    for key in SCALARS:
+        assert read_scalar(resumed.cfg.run_dir, key) == read_scalar(ref_run.cfg.run_dir, key), key
+    for name in ("vqvae", "prior", "gcbc"):
+        a, b = resumed.modules[name].state_dict(), ref_run.modules[name].state_dict()
+        for k in a:
+            assert torch.equal(a[k], b[k]), f"{name}.{k}"
+
+
+def test_evaluates_every_method_on_maze_test_goals(ref_run):
+    rows = ref_run.evaluate()
+    assert [r["method"] for r in rows] == ["TAP", "TAP-distance", "GCBC"]
+    for r in rows:
+        assert r["episodes"] == 2 and len(r["success_per_goal"]) == 2
+        assert 0 <= r["ci95_low"] <= r["success_rate"] <= r["ci95_high"] <= 1
+        assert r["decisions_per_s"] > 0
+    assert "| GCBC | 2 |" in ref_run.results_table(rows)
+    # the goals, saved in the run folder, lie 2-4 cells along the maze from the start
+    goals = ref_run.test_goals()
+    assert list(Path(ref_run.cfg.run_dir).glob("test_goals_*.pt"))
+    env = make_env(TASK)
+    geo = MazeGeometry.from_env(env)
+    env.close()
+    cells = geo.distance[
+        geo.cell_index(goals["desired_goal"]), geo.cell_index(goals["start_achieved_goal"])
+    ]
+    assert ((cells >= 2) & (cells <= 4)).all(), cells

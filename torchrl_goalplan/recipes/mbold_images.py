@@ -1,0 +1,567 @@
+"""MBOLD from 64x64 images: a conv CQL-TD3 distance, a conv frame predictor, CEM on frames.
+
+Tian et al., "Model-Based Visual Planning with Self-Supervised Functional Distances", ICLR 2021
+(arXiv 2012.15373), in its image setting (table 1), on a Meta-World task rendered at
+``image_size`` (64) pixels. It replaces the former ``examples/mbold/train_images.py`` (last at
+commit ``c903167``), with its algorithm and defaults; its ``--tiny`` settings are the
+``quick`` preset.
+
+Data: a random correlated-noise LeRobot dataset with renders (``pixels``) and goal renders
+(``goal_pixels``), collected once (:func:`~torchrl_goalplan.recipes.common.recipe_dataset`).
+One training step is one distance update and one predictor update, through the loss modules:
+
+* the distance: :class:`~torchrl_goalplan.objectives.GCDistanceLoss` (TD3 with twin critics,
+  rewards ``(1, 10)``, gamma 0.8, Lagrangian CQL over ``cql_actions`` uniform actions with tau
+  3.0, ``SoftUpdate(eps=0.995)``) with MBOLD's conv networks,
+  :class:`~torchrl_goalplan.modules.GCImageQValue` (encoder [8, 16, 32, 64] on the stacked
+  6-channel image pair, 6 x 128 head) and :class:`~torchrl_goalplan.modules.GCImageActor`
+  (10 x 128), on batches of a :class:`~torchrl_goalplan.data.GoalRelabelReplayBuffer`: goal
+  frames 50% geometric future (p = 0.3), 50% proprio nearest-neighbour negatives, the goal
+  indicator an exact match of the next frame with the goal frame (MBOLD's ``1[s_{t+1} = g]``);
+* the predictor: the deterministic action-conditioned
+  :class:`~torchrl_goalplan.modules.image_predictor.ConvActionConditionedPredictor` with
+  :class:`~torchrl_goalplan.objectives.prediction.MultiStepPredictionLoss` (Eq. 1, errors in
+  units of 255) on ``[B, h + 1]`` frame windows of TorchRL's ``SliceSampler``.
+
+Evaluation (``methods``) on fixed test goals rendered as goal images (the simulator state of the
+goal is stored with it): ``cem_distance`` (CEM through the frame predictor, scored by the
+learned distance of the last predicted frame to the goal image, MBOLD's Eq. 3),
+``cem_pixel_mse`` (the same CEM scored by the pixel MSE, Visual Foresight), ``actor`` (the conv
+actor alone), ``q_shooting`` (argmax of ``min_i Q_i`` over ``shooting_actions`` uniform actions
+per step, appendix C.3, with the conv critics) and ``random`` (chance level).
+
+Deviations from the paper (``docs/mbold.md`` has the measurements): the frame predictor is a
+deterministic conv encoder-decoder with a conv GRU and mask compositing, not SAVP; the conv
+encoder pads its convolutions (64 -> 32 -> 16 -> 8 -> 4) and the actor counts its output layer
+among its 10 (see :mod:`torchrl_goalplan.modules.gc_networks`); CEM warm-starts each replan
+from the shifted previous plan; the default budget (2,000 episodes, 20k steps) is below MBOLD's
+10,000 episodes and 300 epochs (the ``paper`` preset has those sizes: GPU work). Deviations from
+the old script: Adam is :func:`~torchrl_goalplan.recipes.common.adam` (fused, same algorithm);
+the data are collected in a subprocess; the test goals are the state recipe's
+(:func:`~torchrl_goalplan.recipes.mbold.make_test_goals`: on object tasks such as push-v3,
+only goals that zero actions do not reach);
+``q_shooting`` and ``random`` are new; the evaluation runs on the CPU (on copies of the
+networks when they train on another device).
+
+Examples:
+    >>> cfg = MBOLDImagesConfig.from_sources(preset="quick")
+    >>> cfg.task, cfg.steps, cfg.image_size, cfg.methods
+    ('reach-v3', 20, 64, ('cem_distance', 'cem_pixel_mse', 'actor'))
+    >>> MBOLDImagesRecipe.name
+    'mbold-images'
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from functools import partial
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+
+from torchrl_goalplan.recipes.config import ConfigError
+from torchrl_goalplan.recipes.engine import Recipe, TrainConfig
+from torchrl_goalplan.recipes.mbold import (
+    QShootingPolicy,
+    actor_policy,
+    make_cem_planner,
+    make_test_goals,
+    random_policy,
+)
+
+__all__ = ["ImageQShootingPolicy", "MBOLDImagesConfig", "MBOLDImagesRecipe"]
+
+METHODS = ("cem_distance", "cem_pixel_mse", "actor", "q_shooting", "random")
+#: The image keys of the envs and of the dataset.
+PIXELS, GOAL_PIXELS = "pixels", "goal_pixels"
+
+
+class ImageQShootingPolicy(QShootingPolicy):
+    """:class:`~torchrl_goalplan.recipes.mbold.QShootingPolicy` on image observations.
+
+    At every step: ``argmax_a min_i Q_i(pixels, a, goal_pixels)`` over ``num_actions`` uniform
+    actions, one batched critic call of ``B x num_actions`` image pairs.
+
+    Args:
+        loss: the trained :class:`~torchrl_goalplan.objectives.GCDistanceLoss` with image
+            critics (in eval mode: they have batch-norm).
+        action_spec: the env's action spec (bounds of the uniform actions).
+        num_actions: candidates per step.
+
+    Examples:
+        >>> from torchrl.data import Bounded
+        >>> from torchrl_goalplan.modules import (
+        ...     GCImageActor, GCImageQValue, make_gc_actor, make_gc_qvalue)
+        >>> from torchrl_goalplan.objectives import GCDistanceLoss
+        >>> loss = GCDistanceLoss(make_gc_actor(GCImageActor(4, num_layers=2, width=8)),
+        ...                       make_gc_qvalue(GCImageQValue(4, num_layers=2, width=8))).eval()
+        >>> policy = ImageQShootingPolicy(loss, Bounded(-1, 1, shape=(2, 4)), num_actions=5)
+        >>> img = torch.zeros(2, 64, 64, 3, dtype=torch.uint8)
+        >>> td = TensorDict(pixels=img, goal_pixels=img, batch_size=[2])
+        >>> policy(td)["action"].shape
+        torch.Size([2, 4])
+    """
+
+    def __call__(self, td: TensorDictBase) -> TensorDictBase:
+        """Writes ``"action"`` for every env of ``td`` (batch ``[B]``)."""
+        b, n = td.shape[0], self.num_actions
+        cand = td.select(PIXELS, GOAL_PIXELS).unsqueeze(1).expand(b, n).clone(False)
+        u = torch.rand(b, n, self.low.numel(), device=self.low.device)
+        cand["action"] = self.low + (self.high - self.low) * u  # (B, N, A)
+        best = self.loss.action_value(cand).argmax(1)
+        td["action"] = cand["action"][torch.arange(b), best]
+        return td
+
+
+@dataclass
+class MBOLDImagesConfig(TrainConfig):
+    """MBOLD on 64x64 Meta-World renders; defaults are MBOLD's where it has one."""
+
+    task: str = "reach-v3"
+    "Task id of torchrl_goalplan.envs.make_env (a Meta-World task)."
+    dataset_root: str = ""
+    "LeRobot dataset folder with renders; collected there if missing ('' -> <run_dir>/dataset)."
+    num_episodes: int = 2000
+    "Random episodes collected when the dataset does not exist (MBOLD: 10,000)."
+    episode_steps: int = 30
+    "Steps per collected episode (MBOLD: 30); the last frame of each is dropped on loading."
+    collect_envs: int = 1
+    "Envs stepped together while collecting."
+    image_size: int = 64
+    "Side of the renders (MBOLD: 64); a multiple of 2**len(predictor_filters)."
+    q_layers: int = 6
+    "Linear layers of the Q head, output included (MBOLD A.1: 6 x 128); at least 2."
+    actor_layers: int = 10
+    "Linear layers of the actor, output included (MBOLD A.1: 10 x 128)."
+    head_width: int = 128
+    "Width of the Q and actor heads (MBOLD: 128)."
+    distance_batch_size: int = 32
+    "Relabelled transitions per distance update (MBOLD: 32-64)."
+    distance_lr: float = 3e-4
+    "Adam lr of critics and actor (MBOLD: 3e-4)."
+    alpha_lr: float = 1e-3
+    "Adam lr of the CQL log-alpha (MBOLD: 1e-3)."
+    gamma: float = 0.8
+    "Discount (MBOLD: 0.8); below 0.9 for the (1, 10) rewards to encode distances."
+    cql_tau: float = 3.0
+    "Lagrangian CQL slack (MBOLD: 3.0)."
+    cql_actions: int = 10
+    "Uniform actions per state in the CQL penalty (MBOLD's code: 10)."
+    polyak: float = 0.995
+    "SoftUpdate eps of the target networks (MBOLD: 0.995)."
+    policy_delay: int = 1
+    "Actor update every N critic updates (MBOLD's code: 1)."
+    geometric_p: float = 0.3
+    "p of the geometric future offset of positive goal frames (MBOLD: 0.3)."
+    negative_fraction: float = 0.5
+    "Fraction of proprio nearest-neighbour negative goals per batch (MBOLD: 0.5)."
+    predictor_filters: tuple[int, ...] = (32, 64, 128)
+    "Encoder widths of the frame predictor (one stride-2 conv each)."
+    predictor_batch_size: int = 16
+    "Windows of cem_horizon + 1 frames per predictor update."
+    predictor_lr: float = 1e-3
+    "Adam lr of the frame predictor."
+    num_goals: int = 100
+    "Fixed test goals (MBOLD: 100)."
+    goal_seed: int = 1234
+    "Seed of the test goals (held out: not the collection seed)."
+    eval_envs: int = 10
+    "Envs stepped together during evaluation."
+    eval_steps: int = 30
+    "Steps per test episode (MBOLD: 30)."
+    methods: tuple[str, ...] = ("cem_distance", "cem_pixel_mse", "actor")
+    "Evaluated methods: cem_distance, cem_pixel_mse, actor, q_shooting, random."
+    cem_candidates: int = 200
+    "CEM samples per iteration (MBOLD: 200)."
+    cem_iterations: int = 3
+    "CEM iterations (MBOLD: 3)."
+    cem_elites: int = 10
+    "CEM elites (MBOLD: 10)."
+    cem_horizon: int = 13
+    "Planned actions = predictor horizon (MBOLD: 13)."
+    cem_replan_every: int = 6
+    "Actions executed per plan (MBOLD: 6)."
+    cem_beta: float = 0.5
+    "Correlated-noise coefficient of the CEM samples."
+    cem_bf16: bool = False
+    "Run the predictor's and the cost's matmuls in bfloat16 during CEM."
+    shooting_actions: int = 100
+    "Uniform actions per step of q_shooting (MBOLD C.3: 100)."
+
+    presets = {
+        "quick": {  # the former train_images.py --tiny: every stage at toy size
+            "num_episodes": 10,
+            "steps": 20,
+            "checkpoint_every": 10,
+            "log_every": 10,
+            "num_goals": 2,
+            "eval_envs": 2,
+            "eval_steps": 6,
+            "q_layers": 2,
+            "actor_layers": 2,
+            "predictor_filters": (8, 16, 32),
+            "distance_batch_size": 8,
+            "predictor_batch_size": 2,
+            "cem_candidates": 20,
+            "cem_elites": 4,
+            "cem_iterations": 2,
+        },
+        "paper": {
+            "num_episodes": 10000,
+            "steps": 200_000,
+            "checkpoint_every": 5000,
+            "num_goals": 100,
+        },
+    }
+
+    def validate(self) -> None:
+        """Check the fields.
+
+        Raises:
+            ConfigError: naming the field.
+        """
+        super().validate()
+        self.check_task("metaworld")
+        self.check_choices("methods", METHODS, allow_empty=True)
+        self.check_at_least(
+            1,
+            "num_episodes",
+            "collect_envs",
+            "actor_layers",
+            "head_width",
+            "distance_batch_size",
+            "cql_actions",
+            "policy_delay",
+            "predictor_batch_size",
+            "num_goals",
+            "eval_envs",
+            "eval_steps",
+            "cem_iterations",
+            "cem_horizon",
+            "shooting_actions",
+        )
+        self.check_at_least(2, "q_layers")  # the action enters the head's second layer
+        if not self.predictor_filters or min(self.predictor_filters) < 1:
+            raise ConfigError(f"predictor_filters must be positive, got {self.predictor_filters}")
+        div = 2 ** len(self.predictor_filters)
+        if self.image_size < 16 or self.image_size % div:
+            raise ConfigError(
+                f"image_size must be >= 16 and a multiple of 2**len(predictor_filters) = {div}, "
+                f"got {self.image_size}"
+            )
+        for name in ("distance_lr", "alpha_lr", "predictor_lr"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not 0.0 < self.gamma < 0.9:
+            raise ConfigError(
+                f"gamma must be in (0, 0.9) for the (1, 10) rewards to encode distances, "
+                f"got {self.gamma}"
+            )
+        if not 0.0 <= self.negative_fraction <= 1.0:
+            raise ConfigError(f"negative_fraction must be in [0, 1], got {self.negative_fraction}")
+        if not 0.0 < self.geometric_p < 1.0:
+            raise ConfigError(f"geometric_p must be in (0, 1), got {self.geometric_p}")
+        if not 0.0 <= self.polyak < 1.0:
+            raise ConfigError(f"polyak must be in [0, 1), got {self.polyak}")
+        if self.cem_horizon + 2 > self.episode_steps:
+            raise ConfigError(
+                f"cem_horizon + 2 = {self.cem_horizon + 2} does not fit in "
+                f"{self.episode_steps}-step episodes (episode_steps): a window holds "
+                "cem_horizon + 1 frames and the last frame of each episode is dropped"
+            )
+        if not 2 <= self.cem_elites <= self.cem_candidates:
+            raise ConfigError(
+                f"cem_elites must be in [2, cem_candidates = {self.cem_candidates}], "
+                f"got {self.cem_elites}"
+            )
+        if not 1 <= self.cem_replan_every <= self.cem_horizon:
+            raise ConfigError(
+                f"cem_replan_every must be in [1, cem_horizon = {self.cem_horizon}], "
+                f"got {self.cem_replan_every}"
+            )
+
+
+class MBOLDImagesRecipe(Recipe):
+    """MBOLD's image distance and frame predictor training, and the planners it evaluates.
+
+    Args:
+        cfg: the config.
+    """
+
+    name = "mbold-images"
+    config_cls = MBOLDImagesConfig
+
+    # ------------------------------------------------------------------ build
+    def build(self) -> None:
+        """Data (collected with renders if missing), buffers, networks, losses, optimisers."""
+        from torchrl_goalplan.recipes.common import recipe_dataset
+
+        cfg = self.cfg
+        data = recipe_dataset(
+            self, policy="correlated_noise", from_pixels=True, image_size=cfg.image_size
+        )
+        self.setup(data)
+
+    def setup(self, data: TensorDict) -> None:
+        """Buffers, networks, losses and optimisers on a loaded dataset.
+
+        Args:
+            data: flat transitions with the keys of
+                :func:`~torchrl_goalplan.data.load_lerobot_dataset` for an image dataset
+                (``pixels``, ``goal_pixels``, ``achieved_goal``, ``proprio``, ``action``,
+                ``episode`` and ``("next", ...)``, ``("next", "pixels")`` included).
+
+        Raises:
+            ValueError: if the dataset has no renders of ``image_size``.
+        """
+        size = self.cfg.image_size
+        if PIXELS not in data.keys() or tuple(data[PIXELS].shape[1:]) != (size, size, 3):
+            got = tuple(data[PIXELS].shape[1:]) if PIXELS in data.keys() else "no pixels"
+            raise ValueError(
+                f"the dataset needs ({size}, {size}, 3) renders under 'pixels', got {got}"
+            )
+        self._build_buffers(data)
+        self._build_models()
+
+    def _build_buffers(self, data: TensorDict) -> None:
+        from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
+
+        from torchrl_goalplan.data import (
+            ExactMatchSuccess,
+            FutureGeometricGoals,
+            GoalRelabelReplayBuffer,
+            ProprioNeighborGoals,
+        )
+
+        cfg, n = self.cfg, data.shape[0]
+        strategies = {FutureGeometricGoals(cfg.geometric_p): 1.0 - cfg.negative_fraction}
+        if cfg.negative_fraction > 0:
+            strategies[ProprioNeighborGoals(1)] = cfg.negative_fraction
+        self.distance_rb = GoalRelabelReplayBuffer(
+            strategies,
+            goal_keys={"desired_goal": "achieved_goal", GOAL_PIXELS: PIXELS},
+            success_fn=ExactMatchSuccess(achieved_key=("next", PIXELS), goal_key=GOAL_PIXELS),
+            terminate_on_success=True,
+            storage=LazyTensorStorage(n),
+            batch_size=cfg.distance_batch_size,
+        )
+        self.distance_rb.extend(data)
+        window = cfg.cem_horizon + 1
+        self.predictor_rb = TensorDictReplayBuffer(
+            storage=LazyTensorStorage(n),
+            sampler=SliceSampler(slice_len=window, traj_key="episode", strict_length=True),
+            batch_size=cfg.predictor_batch_size * window,
+        )
+        self.predictor_rb.extend(data.select(PIXELS, "action", "episode"))
+
+    def _build_models(self) -> None:
+        from torchrl.objectives import SoftUpdate
+
+        from torchrl_goalplan.envs import get_task
+        from torchrl_goalplan.modules import (
+            GCConvEncoder,
+            GCImageActor,
+            GCImageQValue,
+            make_gc_actor,
+            make_gc_qvalue,
+        )
+        from torchrl_goalplan.modules.image_predictor import ConvActionConditionedPredictor
+        from torchrl_goalplan.objectives import GCDistanceLoss
+        from torchrl_goalplan.objectives.prediction import MultiStepPredictionLoss
+        from torchrl_goalplan.recipes.common import adam
+
+        cfg = self.cfg
+        act_dim = get_task(cfg.task).action_dim
+        actor = GCImageActor(
+            act_dim,
+            encoder=GCConvEncoder(cfg.image_size),
+            num_layers=cfg.actor_layers,
+            width=cfg.head_width,
+        )
+        qvalue = GCImageQValue(
+            act_dim,
+            encoder=GCConvEncoder(cfg.image_size),
+            num_layers=cfg.q_layers,
+            width=cfg.head_width,
+        )
+        self.distance_loss = GCDistanceLoss(
+            make_gc_actor(actor),
+            make_gc_qvalue(qvalue),
+            gamma=cfg.gamma,
+            cql_tau=cfg.cql_tau,
+            num_random_actions=cfg.cql_actions,
+        ).to(cfg.device)
+        self.updater = SoftUpdate(self.distance_loss, eps=cfg.polyak)
+        self.predictor = ConvActionConditionedPredictor(
+            act_dim, image_size=cfg.image_size, filters=cfg.predictor_filters
+        ).to(cfg.device)
+        self.prediction_loss = MultiStepPredictionLoss(
+            self.predictor, horizon=cfg.cem_horizon, error_scale=torch.tensor(255.0)
+        ).to(cfg.device)
+        self.prediction_loss.set_keys(observation=PIXELS)
+        dl = self.distance_loss
+        self.optimizers = {
+            "critic": adam(dl.qvalue_network_params.values(True, True), cfg.distance_lr),
+            "actor": adam(dl.actor_network_params.values(True, True), cfg.distance_lr),
+            "alpha": adam([dl.log_alpha], cfg.alpha_lr),
+            "predictor": adam(self.predictor.parameters(), cfg.predictor_lr),
+        }
+        self.modules = {"distance_loss": dl, "predictor": self.predictor}
+        self.distance_loss.train()
+        self.predictor.train()
+
+    # ------------------------------------------------------------------ update
+    def sample(self) -> tuple[TensorDictBase, TensorDictBase]:
+        """A relabelled distance batch and ``[B, h + 1]`` frame windows, on the device."""
+        device = self.cfg.device
+        batch = self.distance_rb.sample().to(device)
+        windows = self.predictor_rb.sample().to(device).reshape(-1, self.cfg.cem_horizon + 1)
+        return batch, windows
+
+    def update(self, step: int) -> dict[str, torch.Tensor]:
+        """One distance update and one predictor update (see :meth:`update_distance`)."""
+        batch, windows = self.sample()
+        metrics = self.update_distance(step, batch)
+        metrics.update(self.update_predictor(windows))
+        metrics["success_fraction"] = batch.get(("next", "success")).float().mean()
+        return metrics
+
+    def update_distance(self, step: int, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+        """One CQL-TD3 step of the conv critics, actor and log-alpha, then the target update.
+
+        The four losses of :class:`~torchrl_goalplan.objectives.GCDistanceLoss` are summed and
+        differentiated once (the actor's every ``policy_delay`` steps), each optimiser steps,
+        then :class:`~torchrl.objectives.SoftUpdate` moves the targets.
+
+        Args:
+            step: the 0-based step (for ``policy_delay``).
+            batch: a relabelled batch of :attr:`distance_rb`, on the device.
+
+        Returns:
+            The losses, the CQL penalty, alpha and the mean Q of the data actions (detached).
+        """
+        from torchrl_goalplan.recipes.fused import distance_step
+
+        out = self.distance_loss(batch)
+        distance_step(self.optimizers, out, update_actor=step % self.cfg.policy_delay == 0)
+        self.updater.step()
+        keys = ("loss_actor", "loss_qvalue", "loss_cql", "loss_alpha", "cql_penalty", "alpha")
+        metrics = {k: out[k].detach() for k in keys}
+        metrics["q_data"] = out["pred_value"].detach().mean()
+        return metrics
+
+    def update_predictor(self, windows: TensorDictBase) -> dict[str, torch.Tensor]:
+        """One Eq. 1 step of the frame predictor on ``[B, h + 1]`` windows.
+
+        Args:
+            windows: frame windows of :attr:`predictor_rb`, on the device.
+
+        Returns:
+            ``loss_prediction`` and ``prediction_error_last`` (the error of step ``h``).
+        """
+        pout = self.prediction_loss(windows)
+        opt = self.optimizers["predictor"]
+        opt.zero_grad(set_to_none=True)
+        pout["loss_prediction"].backward()
+        opt.step()
+        return {
+            "loss_prediction": pout["loss_prediction"].detach(),
+            "prediction_error_last": pout["error_last"].detach(),
+        }
+
+    # ------------------------------------------------------------------ evaluation
+    def test_goals(self) -> TensorDict:
+        """The run's test goals (generated once, saved in the run folder).
+
+        Each goal holds the simulator state it was taken from (``goal_qpos`` /
+        ``goal_qvel``), from which the evaluation envs render its goal image. They are the
+        state recipe's (:func:`~torchrl_goalplan.recipes.mbold.make_test_goals`): on object tasks,
+        only goals that zero actions do not reach.
+        """
+        cfg = self.cfg
+        return make_test_goals(
+            self.run_dir, cfg.task, cfg.num_goals, cfg.goal_seed, eval_steps=cfg.eval_steps,
+            eval_envs=cfg.eval_envs, seed=cfg.seed,
+        )  # fmt: skip
+
+    def make_policy(
+        self, method: str, env: Any, distance_loss: nn.Module, predictor: nn.Module
+    ) -> Any:
+        """The controller of one evaluated method, for the batched pixel ``env``.
+
+        Args:
+            method: one of ``methods``.
+            env: the batched evaluation env (its specs).
+            distance_loss: the trained distance loss (eval mode).
+            predictor: the trained frame predictor (eval mode).
+
+        Returns:
+            A TensorDict policy writing ``"action"``.
+        """
+        from torchrl_goalplan.planners import CallableCost, LastStateMSECost
+
+        cfg = self.cfg
+        if method == "actor":
+            return actor_policy(distance_loss)
+        if method == "random":
+            return random_policy(env.action_spec)
+        if method == "q_shooting":
+            return ImageQShootingPolicy(distance_loss, env.action_spec, cfg.shooting_actions)
+        if method == "cem_distance":
+
+            def distance(frame: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+                td = TensorDict({PIXELS: frame, GOAL_PIXELS: goal}, batch_size=frame.shape[:1])
+                return distance_loss.distance(td)  # MBOLD Eq. 3 on the last predicted frame
+
+            cost = CallableCost(distance)
+        else:
+            cost = LastStateMSECost()  # pixel MSE, Visual Foresight
+        return make_cem_planner(
+            predictor,
+            cost,
+            env,
+            cfg,
+            observation_key=PIXELS,
+            goal_key=GOAL_PIXELS,
+            autocast_dtype=torch.bfloat16 if cfg.cem_bf16 else None,
+        )
+
+    def evaluate(self) -> list[dict[str, Any]]:
+        """Success of every method in ``methods`` on the run's fixed test goals (pixel envs)."""
+        from torchrl_goalplan.recipes.common import evaluate_on_goals, success_row
+
+        cfg = self.cfg
+        goals = self.test_goals()
+        on_cpu = torch.device(cfg.device).type == "cpu"
+        # the envs give CPU tensors: evaluate CPU copies, leaving the trained modules as they are
+        dl = self.distance_loss if on_cpu else copy.deepcopy(self.distance_loss).cpu()
+        predictor = self.predictor if on_cpu else copy.deepcopy(self.predictor).cpu()
+        dl.eval()
+        predictor.eval()
+        rows = []
+        try:
+            for method in cfg.methods:
+                torch.manual_seed(cfg.seed)
+                result = evaluate_on_goals(
+                    cfg.task,
+                    goals,
+                    partial(self._policy_factory, method, dl, predictor),
+                    num_envs=cfg.eval_envs,
+                    steps=cfg.eval_steps,
+                    seed=cfg.seed,
+                    policy_needs_env=True,
+                    env_kwargs={"from_pixels": True, "image_size": cfg.image_size},
+                )
+                rows.append(success_row(method, result))
+        finally:
+            self.distance_loss.train()
+            self.predictor.train()
+        return rows
+
+    def _policy_factory(
+        self, method: str, distance_loss: nn.Module, predictor: nn.Module, env: Any
+    ) -> Any:
+        return self.make_policy(method, env, distance_loss, predictor)

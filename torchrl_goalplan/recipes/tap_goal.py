@@ -1,0 +1,813 @@
+"""TAP in goal-conditioned mode on PointMaze, against GCBC trained on the same data.
+
+The Trajectory Autoencoding Planner (Jiang et al. 2022, "Efficient Planning in a Compact Latent
+Action Space", ICLR 2023, arXiv 2208.10291) on a goal-reaching task, set up like the original
+code's AntMaze variant: the goal is appended to the state, and plans are scored by the predicted
+return of the sparse 0/1 goal reward. It replaces the former ``examples/tap/train_goal.py``
+(last at commit ``c903167``), with the same algorithm, defaults and ``quick`` preset.
+
+Data: a LeRobot dataset of long episodes driven by a noisy waypoint controller
+(:class:`~torchrl_goalplan.data.maze_expert.MazeWaypointPolicy`, D4RL maze2d-style: shortest cell
+path to a random target cell, PD control, Gaussian action noise, a new target once reached),
+collected with :func:`~torchrl_goalplan.data.collect.collect_dataset` in a subprocess when its
+folder is missing (:func:`load_or_collect_waypoint`). Chunks of ``horizon`` steps get one
+hindsight goal each (:class:`~torchrl_goalplan.data.goal_chunks.GoalChunkSampler`: an achieved
+goal of the chunk's own future, drawn by ``goal_strategy``; reward 1 when the next achieved goal
+is within the task's 0.45 m of it; discounted returns-to-go on that reward); the tokens
+``(s ++ g, a, r, R)`` are standardised (states and actions with the data's statistics, rewards
+and returns with those of ``stats_chunks`` sampled chunks, since they depend on the goals).
+
+The run is one schedule of training steps:
+
+1. ``vqvae_steps`` steps of the trajectory VQ-VAE
+   (:class:`~torchrl_goalplan.objectives.vqvae.TrajectoryVQVAELoss`, action weight 5, plus
+   commitment);
+2. ``prior_steps`` steps of the latent prior on the frozen VQ-VAE's codes
+   (:class:`~torchrl_goalplan.objectives.latent_prior.LatentPriorLoss`);
+3. ``bc_steps`` steps of GCBC (:class:`~torchrl_goalplan.objectives.gcsl.GCSLLoss`, a
+   deterministic tanh MLP, on single transitions relabelled with the same goal strategy).
+
+Both transformers use AdamW (betas 0.9 / 0.95, weight decay on weight matrices only) and
+gradient-norm clipping at 1, as the original code.
+
+Evaluation (``methods``) on fixed test goals (saved in the run folder; for each seeded reset,
+the centre of a free cell ``goal_min_cells`` to ``goal_max_cells`` cells along the maze from the
+start cell, :func:`maze_test_goals`): ``TAP`` (latent beam search with ``goal_key``, TAP's
+return score on the decoded relabelled rewards and returns), ``GCBC``, and the optional variant
+``TAP-distance`` (the score replaced by minus the decoded final position's distance to the goal,
+:class:`DecodedDistanceScore`; **not TAP's** score). Every goal runs once, all in one batch of
+envs; success = the goal reached at any step within ``eval_max_steps``
+(:func:`evaluate_reach`). Rows: success rate with its Wilson 95% interval, mean steps to
+success, planner decisions per second.
+
+Deviations from TAP, all inherited from the old script: model sizes are smaller than TAP's
+AntMaze ones (K 512 instead of 8192, 2 layers, beam 32) to fit a 2-core CPU; the chunk is 15
+steps (AntMaze: a 16-step sequence); the ``quick`` preset uses discount 0.99 instead of TAP's
+0.998 (measured better on this task, docs/tap.md).
+
+Differences from the old script: with the same seed and dataset, the statistics, the VQ-VAE and
+the prior come out bit for bit the same, so do TAP's results; GCBC's Adam is the fused
+implementation (the same algorithm; it rounds differently, so GCBC's weights differ slightly).
+Losses are logged as means over ``log_every`` steps, not single steps; the old flags
+``env_name``, ``threads``, ``num_test_goals`` and ``test_goal_*`` are ``task``, ``num_threads``,
+``num_goals``, ``goal_seed``, ``goal_min_cells`` and ``goal_max_cells``; there is no
+``training.png`` (the logger's scalars hold the curves); re-evaluating a run evaluates every
+method again; runs are pooled by ``torchrl-goalplan aggregate``, without the old paired counts
+against GCBC (the rows keep ``success_per_goal`` for them).
+
+Examples:
+    >>> cfg = TAPGoalConfig.from_sources(preset="quick")
+    >>> cfg.steps, cfg.phases
+    (3300, (800, 1300, 3300))
+    >>> cfg.dataset_path.name
+    'tapgc_data_PointMaze_Medium-v3_50x400_noise0.3_s0'
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from torchrl_goalplan.recipes.config import ConfigError
+from torchrl_goalplan.recipes.engine import Recipe
+from torchrl_goalplan.recipes.tap import (
+    TAPModelConfig,
+    _clipped_step,
+    build_tap_models,
+    return_score,
+    tap_beam_planner,
+    transformer_adamw,
+)
+
+__all__ = [
+    "DecodedDistanceScore",
+    "GoalNormalizedPlanner",
+    "TAPGoalConfig",
+    "TAPGoalRecipe",
+    "collect_waypoint_dataset",
+    "evaluate_reach",
+    "load_or_collect_waypoint",
+    "maze_test_goals",
+    "reach_row",
+]
+
+METHODS = ("TAP", "TAP-distance", "GCBC")
+GOAL_STRATEGIES = ("future_uniform", "future_geometric")
+RETURN_MODES = ("first_hit", "cumulative")
+
+
+# ----------------------------------------------------------------------------------- data
+def collect_waypoint_dataset(
+    root: str | Path,
+    *,
+    task: str,
+    num_episodes: int,
+    episode_steps: int,
+    noise_std: float,
+    seed: int,
+) -> Any:
+    """Collect a LeRobot dataset of the noisy maze waypoint controller, in this process.
+
+    :func:`load_or_collect_waypoint` runs it in a subprocess.
+
+    Args:
+        root: the dataset folder to create.
+        task: a PointMaze task id.
+        num_episodes: episodes to collect.
+        episode_steps: steps per episode.
+        noise_std: std of the controller's Gaussian action noise.
+        seed: seed of the env and of the controller.
+
+    Returns:
+        The collector's :class:`~torchrl_goalplan.data.collect.CollectionResult`.
+    """
+    from torchrl_goalplan.data.collect import collect_dataset
+    from torchrl_goalplan.data.maze_expert import MazeGeometry, MazeWaypointPolicy
+    from torchrl_goalplan.envs import make_env
+
+    probe = make_env(task)
+    geometry = MazeGeometry.from_env(probe)
+    probe.close()
+    policy = MazeWaypointPolicy(geometry, noise_std=noise_std, seed=seed)
+    return collect_dataset(
+        task,
+        policy,
+        root=root,
+        num_episodes=num_episodes,
+        episode_steps=episode_steps,
+        seed=seed,
+        progress=False,
+    )
+
+
+def load_or_collect_waypoint(
+    root: str | Path,
+    *,
+    task: str,
+    num_episodes: int,
+    episode_steps: int,
+    noise_std: float,
+    seed: int,
+) -> TensorDict:
+    """Load the waypoint-controller dataset at ``root``, collecting it first if it is missing.
+
+    The collection (:func:`collect_waypoint_dataset`) runs in a subprocess: training in the
+    process that stepped MuJoCo ran much slower on our CPUs (docs/goplan_example.md).
+
+    Args:
+        root: the dataset folder.
+        task: a PointMaze task id.
+        num_episodes: episodes to collect.
+        episode_steps: steps per episode.
+        noise_std: std of the controller's action noise.
+        seed: collection seed.
+
+    Returns:
+        The dataset, one flat TensorDict of transitions.
+
+    Raises:
+        RuntimeError: if the collection failed or ``root`` holds an interrupted collection.
+    """
+    from torchrl_goalplan.data import load_lerobot_dataset, read_sidecar
+
+    root = Path(root)
+    if not root.exists():
+        kwargs = dict(
+            root=str(root),
+            task=task,
+            num_episodes=num_episodes,
+            episode_steps=episode_steps,
+            noise_std=noise_std,
+            seed=seed,
+        )
+        code = (
+            "import json, sys; from torchrl_goalplan.recipes.tap_goal import "
+            "collect_waypoint_dataset as f; f(**json.loads(sys.argv[1]))"
+        )
+        cmd = [sys.executable, "-c", code, json.dumps(kwargs)]
+        result = subprocess.run(cmd, capture_output=True, text=True)
+        if result.returncode:
+            raise RuntimeError(
+                f"collecting {root} failed (collect_waypoint_dataset(**{kwargs})):\n"
+                f"{result.stderr[-2000:]}"
+            )
+    if (read_sidecar(root) or {}).get("complete") is False:
+        raise RuntimeError(f"{root} is an interrupted collection; remove it or pick another root")
+    return load_lerobot_dataset(root)
+
+
+# ----------------------------------------------------------------------------------- test goals
+def maze_test_goals(
+    task: str, num_goals: int, *, seed: int, min_cells: int, max_cells: int
+) -> TensorDict:
+    """Seeded resets, each with a goal at the centre of a free cell a few cells from the start.
+
+    The start is the env's own seeded reset; the goal cell is drawn (with a generator seeded by
+    the reset seed) among the free cells whose shortest path from the start cell is between
+    ``min_cells`` and ``max_cells`` cells long. Resets without such a cell are skipped.
+
+    Args:
+        task: a PointMaze task id.
+        num_goals: how many goals.
+        seed: seed of the reset seeds.
+        min_cells: shortest allowed path, in cells.
+        max_cells: longest allowed path, in cells.
+
+    Returns:
+        The goals (batch size ``[num_goals]``): ``reset_seed``, ``desired_goal``,
+        ``start_achieved_goal``, as :func:`~torchrl_goalplan.envs.generate_test_goals`.
+
+    Raises:
+        RuntimeError: if fewer than ``num_goals`` of ``20 * num_goals`` resets had such a cell.
+    """
+    import numpy as np
+
+    from torchrl_goalplan.data.maze_expert import MazeGeometry
+    from torchrl_goalplan.envs import get_task
+    from torchrl_goalplan.envs.adapters import make_goal_env
+
+    env = make_goal_env(get_task(task))
+    try:
+        geometry = MazeGeometry.from_env(env)
+        seeds = np.random.SeedSequence(seed).generate_state(num_goals * 20, dtype=np.uint32)
+        rows: dict[str, list] = {"reset_seed": [], "desired_goal": [], "start_achieved_goal": []}
+        for s in seeds:
+            obs, _ = env.reset(seed=int(s))
+            start = torch.as_tensor(obs["achieved_goal"], dtype=torch.float32)
+            dist = geometry.distance[:, int(geometry.cell_index(start))]
+            ok = ((dist >= min_cells) & (dist <= max_cells)).nonzero()
+            if ok.numel() == 0:
+                continue
+            pick = int(ok[np.random.default_rng(int(s)).integers(ok.shape[0]), 0])
+            rows["reset_seed"].append(int(s))
+            rows["desired_goal"].append(geometry.centers[pick])
+            rows["start_achieved_goal"].append(start)
+            if len(rows["reset_seed"]) == num_goals:
+                break
+    finally:
+        env.close()
+    if len(rows["reset_seed"]) < num_goals:
+        raise RuntimeError(
+            f"only {len(rows['reset_seed'])} of {num_goals * 20} resets of {task} have a free cell "
+            f"{min_cells}-{max_cells} cells away"
+        )
+    return TensorDict(
+        {
+            "reset_seed": torch.tensor(rows["reset_seed"], dtype=torch.int64),
+            "desired_goal": torch.stack(rows["desired_goal"]),
+            "start_achieved_goal": torch.stack(rows["start_achieved_goal"]),
+        },
+        batch_size=[num_goals],
+    )
+
+
+# ----------------------------------------------------------------------------------- evaluation
+def evaluate_reach(
+    policy: Callable[[TensorDictBase], TensorDictBase],
+    task: str,
+    goals: TensorDictBase,
+    max_steps: int,
+    *,
+    device: str | torch.device = "cpu",
+) -> dict[str, Any]:
+    """Run every test goal once, in one batch of envs; success = reached at any step.
+
+    Envs that have reached their goal stop asking the policy for actions (they get zero actions
+    until the batch ends), and the batch stops when every env has succeeded.
+
+    Args:
+        policy: a TensorDict policy (reads the env's keys, writes ``"action"``).
+        task: task id.
+        goals: the test goals (:func:`maze_test_goals`).
+        max_steps: steps per episode.
+        device: where the policy runs (the envs' tensors are moved there and back).
+
+    Returns:
+        ``success`` (bool, per goal), ``steps_to_success`` (per goal, ``-1``: not reached),
+        ``decisions_per_s`` (policy decisions per second of policy time) and ``wall_s``.
+
+    Raises:
+        RuntimeError: if the envs did not run the goals in order.
+    """
+    from torchrl.envs import SerialEnv
+    from torchrl.envs.utils import step_mdp
+
+    from torchrl_goalplan.envs import make_env
+
+    n = goals.shape[0]
+    env = SerialEnv(
+        n,
+        [
+            lambda i=i: make_env(
+                task,
+                test_goals=goals,
+                test_goal_offset=i,
+                test_goal_stride=n,
+                max_episode_steps=max_steps,
+            )
+            for i in range(n)
+        ],
+    )
+    success = torch.zeros(n, dtype=torch.bool)
+    first = torch.full((n,), -1, dtype=torch.long)
+    decisions, t_policy = 0, 0.0
+    t0 = time.perf_counter()
+    try:
+        with torch.no_grad():
+            td = env.reset()
+            if not torch.allclose(td["desired_goal"], goals["desired_goal"].to(td.device)):
+                raise RuntimeError("the envs did not run the test goals in order")
+            for t in range(max_steps):
+                active = ~success
+                action = torch.zeros(n, *env.action_spec.shape[1:])
+                t1 = time.perf_counter()
+                sub = policy(td[active].clone().to(device))
+                t_policy += time.perf_counter() - t1
+                decisions += int(active.sum())
+                action[active] = sub["action"].to(action.device, action.dtype)
+                td["action"] = action
+                td = env.step(td)
+                hit = td["next", "success"].reshape(n).bool() & ~success
+                first[hit] = t + 1
+                success |= hit
+                td = step_mdp(td)
+                if bool(success.all()):
+                    break
+    finally:
+        env.close()
+    return {
+        "success": success,
+        "steps_to_success": first,
+        "decisions_per_s": decisions / max(t_policy, 1e-9),
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def reach_row(method: str, result: dict[str, Any]) -> dict[str, Any]:
+    """A result row of :func:`evaluate_reach`: successes with their Wilson 95% interval.
+
+    Args:
+        method: the method's name.
+        result: from :func:`evaluate_reach`.
+
+    Returns:
+        ``method``, ``successes``, ``episodes``, ``success_rate``, ``ci95_low``,
+        ``ci95_high``, ``mean_steps_to_success`` (``None`` without a success),
+        ``decisions_per_s``, ``eval_seconds`` and ``success_per_goal`` (0/1 per goal).
+
+    Examples:
+        >>> res = {"success": torch.tensor([True, False]),
+        ...        "steps_to_success": torch.tensor([7, -1]),
+        ...        "decisions_per_s": 10.0, "wall_s": 1.0}
+        >>> row = reach_row("GCBC", res)
+        >>> row["success_rate"], row["mean_steps_to_success"], row["success_per_goal"]
+        (0.5, 7.0, [1, 0])
+    """
+    from torchrl_goalplan.training import wilson_interval
+
+    success = result["success"]
+    k, n = int(success.sum()), int(success.numel())
+    lo, hi = wilson_interval(k, n)
+    steps = result["steps_to_success"][success]
+    return {
+        "method": method,
+        "successes": k,
+        "episodes": n,
+        "success_rate": k / max(n, 1),
+        "ci95_low": lo,
+        "ci95_high": hi,
+        "mean_steps_to_success": float(steps.float().mean()) if k else None,
+        "decisions_per_s": float(result["decisions_per_s"]),
+        "eval_seconds": float(result["wall_s"]),
+        "success_per_goal": success.int().tolist(),
+    }
+
+
+# ----------------------------------------------------------------------------------- planning
+class GoalNormalizedPlanner(TensorDictModuleBase):
+    """The goal-conditioned latent planner as a TorchRL policy on raw observations and goals.
+
+    Standardises ``"observation"`` and ``"desired_goal"`` with the dataset statistics, plans
+    (the planner appends the goal to the observation), and writes the first planned action,
+    de-standardised and clipped to ``[low, high]``.
+
+    Args:
+        planner: a :class:`~torchrl_goalplan.planners.latent_beam.LatentBeamPlanner` built with
+            a ``goal_key``.
+        stats: ``{obs, goal, act}_{mean, std}`` of the standardisation.
+        low: lower action bound.
+        high: upper action bound.
+    """
+
+    def __init__(
+        self,
+        planner: Any,
+        stats: dict[str, torch.Tensor],
+        low: float = -1.0,
+        high: float = 1.0,
+    ) -> None:
+        super().__init__()
+        self.planner = planner
+        self.stats = stats
+        self.low, self.high = low, high
+        self.in_keys, self.out_keys = ["observation", "desired_goal"], ["action"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Plans for every env of ``tensordict``."""
+        obs = tensordict["observation"]
+        st = {k: v.to(obs.device) for k, v in self.stats.items()}
+        obs = (obs - st["obs_mean"]) / st["obs_std"]
+        goal = (tensordict["desired_goal"] - st["goal_mean"]) / st["goal_std"]
+        act = self.planner.plan(obs, goal)["action"] * st["act_std"] + st["act_mean"]
+        tensordict.set("action", act.clamp(self.low, self.high))
+        return tensordict
+
+
+class DecodedDistanceScore(torch.nn.Module):
+    """Variant score (not TAP's): minus the distance of the decoded final position to the goal.
+
+    Reads the planner's decoded trajectory, whose ``"observation"`` (goal removed) and
+    ``"goal"`` are standardised; de-standardises both and takes the achieved goal as
+    ``observation[..., :goal_dim]`` (PointMaze: the ball's x, y).
+
+    Args:
+        stats: ``{obs, goal}_{mean, std}`` of the standardisation.
+
+    Examples:
+        >>> stats = {"obs_mean": torch.zeros(4), "obs_std": torch.ones(4),
+        ...          "goal_mean": torch.zeros(2), "goal_std": torch.ones(2)}
+        >>> traj = TensorDict({"observation": torch.zeros(1, 3, 4),
+        ...                    "goal": torch.tensor([[[3.0, 4.0]] * 3])}, [1, 3])
+        >>> DecodedDistanceScore(stats)(traj)
+        tensor([-5.])
+    """
+
+    def __init__(self, stats: dict[str, torch.Tensor]) -> None:
+        super().__init__()
+        self.stats = stats
+
+    def forward(self, trajectory: TensorDictBase) -> torch.Tensor:
+        """``(M,)`` scores of ``[M, T]`` decoded trajectories."""
+        obs = trajectory["observation"][:, -1]
+        st = {k: v.to(obs.device) for k, v in self.stats.items()}
+        g = st["goal_mean"].numel()
+        pos = obs * st["obs_std"] + st["obs_mean"]
+        goal = trajectory["goal"][:, -1] * st["goal_std"] + st["goal_mean"]
+        return -(pos[..., :g] - goal).norm(dim=-1)
+
+
+# ----------------------------------------------------------------------------------- config
+@dataclass
+class TAPGoalConfig(TAPModelConfig):
+    """Goal-conditioned TAP and GCBC on PointMaze; TAP's AntMaze variant, sized for a CPU."""
+
+    task: str = "PointMaze_Medium-v3"
+    "PointMaze task id of torchrl_goalplan.envs.make_env."
+    num_episodes: int = 100
+    "Waypoint-controller episodes collected when the dataset does not exist."
+    episode_steps: int = 500
+    "Steps per collected episode."
+    expert_noise: float = 0.3
+    "Std of the waypoint controller's Gaussian action noise."
+    goal_strategy: Literal["future_uniform", "future_geometric"] = "future_uniform"
+    "Hindsight goals of chunks and GCBC transitions: a uniform or geometric future offset."
+    geometric_p: float = 0.01
+    "Success probability p of future_geometric."
+    discount: float = 0.998
+    "Discount of the relabelled returns-to-go and of planning (TAP AntMaze: 0.998)."
+    return_mode: Literal["first_hit", "cumulative"] = "first_hit"
+    "first_hit: reaching the goal ends the return; cumulative: every visit of the goal counts."
+    max_return_steps: int = 0
+    "Cap on the steps summed into a return (0: to the episode's end)."
+    stats_chunks: int = 20_000
+    "Chunks sampled for the reward / return standardisation statistics."
+    horizon: int = 15
+    "Chunk length T (TAP AntMaze: sequence 16)."
+    code_dim: int = 128
+    "Code dimension D."
+    num_layers: int = 2
+    "Blocks of the encoder, the decoder and the prior, each."
+    batch_size: int = 256
+    "Chunks per VQ-VAE / prior step."
+    lr: float = 5e-4
+    "AdamW learning rate of the VQ-VAE and the prior."
+    vqvae_steps: int = 3000
+    "VQ-VAE steps."
+    prior_steps: int = 3000
+    "Prior steps."
+    bc_steps: int = 10_000
+    "GCBC steps."
+    beam_width: int = 32
+    "Beam width (TAP: 64)."
+    methods: tuple[str, ...] = ("TAP", "GCBC")
+    "Evaluated methods: TAP, TAP-distance (a variant score, not TAP's), GCBC."
+    num_goals: int = 50
+    "Fixed test goals (one episode each, all in one batch of envs)."
+    goal_seed: int = 1000
+    "Seed of the test goals' resets."
+    goal_min_cells: int = 2
+    "A test goal's cell is at least this many cells along the maze from the start cell."
+    goal_max_cells: int = 4
+    "A test goal's cell is at most this many cells along the maze from the start cell."
+    eval_max_steps: int = 200
+    "Steps per test episode (success: the goal reached at any step)."
+
+    presets = {
+        "quick": {
+            "num_episodes": 50,
+            "episode_steps": 400,
+            "discount": 0.99,
+            "num_codes": 64,
+            "code_dim": 64,
+            "embed_dim": 64,
+            "num_layers": 2,
+            "num_heads": 2,
+            "batch_size": 64,
+            "lr": 1e-3,
+            "vqvae_steps": 800,
+            "prior_steps": 500,
+            "bc_steps": 2000,
+            "beam_width": 8,
+            "expansion": 2,
+            "num_goals": 20,
+            "eval_max_steps": 150,
+            "checkpoint_every": 200,
+        },
+    }
+
+    @property
+    def dataset_path(self) -> Path:
+        """The dataset folder (the old script's default, so both share a collection)."""
+        default = (
+            f"outputs/tapgc_data_{self.task}_{self.num_episodes}x{self.episode_steps}"
+            f"_noise{self.expert_noise}_s{self.data_seed}"
+        )
+        return Path(self.dataset_root or default)
+
+    def validate(self) -> None:
+        """Check the fields (and, through the base, set ``steps`` from the schedule).
+
+        Raises:
+            ConfigError: naming the field.
+        """
+        super().validate()
+        self.check_task("pointmaze")
+        if self.episode_steps < self.horizon:
+            raise ConfigError(f"episode_steps ({self.episode_steps}) < horizon ({self.horizon})")
+        self.check_choices("methods", METHODS)
+        if self.goal_strategy not in GOAL_STRATEGIES:
+            raise ConfigError(f"goal_strategy: {self.goal_strategy!r} not in {GOAL_STRATEGIES}")
+        if self.return_mode not in RETURN_MODES:
+            raise ConfigError(f"return_mode: {self.return_mode!r} not in {RETURN_MODES}")
+        if not 0 < self.goal_min_cells <= self.goal_max_cells:
+            raise ConfigError(
+                f"need 0 < goal_min_cells ({self.goal_min_cells}) <= goal_max_cells "
+                f"({self.goal_max_cells})"
+            )
+        if self.max_return_steps and self.max_return_steps < self.horizon:
+            raise ConfigError(
+                f"max_return_steps ({self.max_return_steps}) must be 0 or >= horizon "
+                f"({self.horizon})"
+            )
+        if not 0.0 < self.geometric_p <= 1.0:
+            raise ConfigError(f"geometric_p must be in (0, 1], got {self.geometric_p}")
+        if self.expert_noise < 0:
+            raise ConfigError(f"expert_noise must be >= 0, got {self.expert_noise}")
+        self.check_at_least(1, "num_episodes", "num_goals", "eval_max_steps", "stats_chunks")
+
+
+# ----------------------------------------------------------------------------------- recipe
+class TAPGoalRecipe(Recipe):
+    """Goal-conditioned TAP (VQ-VAE, prior, latent beam search) and GCBC on PointMaze.
+
+    Args:
+        cfg: the config.
+    """
+
+    name = "tap-goal"
+    config_cls = TAPGoalConfig
+
+    def build(self) -> None:
+        """Load (or collect) the dataset, then :meth:`setup`."""
+        cfg = self.cfg
+        data = load_or_collect_waypoint(
+            cfg.dataset_path,
+            task=cfg.task,
+            num_episodes=cfg.num_episodes,
+            episode_steps=cfg.episode_steps,
+            noise_std=cfg.expert_noise,
+            seed=cfg.data_seed,
+        )
+        self.setup(data)
+
+    def setup(self, data: TensorDict) -> None:
+        """The chunk sampler, the statistics, models, losses and optimisers.
+
+        Args:
+            data: flat transitions of a goal task (``observation``, ``achieved_goal``,
+                ``action``, ``episode``, ``("next", "achieved_goal")``).
+        """
+        from torchrl_goalplan.data.goal_chunks import GoalChunkSampler
+        from torchrl_goalplan.data.goal_strategies import FutureGeometricGoals, FutureUniformGoals
+        from torchrl_goalplan.envs import get_task
+        from torchrl_goalplan.modules.gc_actor import GCActor
+        from torchrl_goalplan.objectives.gcsl import GCSLLoss
+        from torchrl_goalplan.objectives.latent_prior import LatentPriorLoss
+        from torchrl_goalplan.objectives.vqvae import TrajectoryVQVAELoss
+        from torchrl_goalplan.recipes.common import adam
+
+        cfg = self.cfg
+        torch.set_flush_denormal(True)  # the transformers' tiny activations: ~10x slower otherwise
+        strategy = (
+            FutureUniformGoals()
+            if cfg.goal_strategy == "future_uniform"
+            else FutureGeometricGoals(cfg.geometric_p)
+        )
+        self.sampler = GoalChunkSampler(
+            data,
+            cfg.horizon,
+            strategy,
+            success_threshold=get_task(cfg.task).success_threshold,
+            discount=cfg.discount,
+            return_mode=cfg.return_mode,
+            max_return_steps=cfg.max_return_steps or None,
+        )
+        obs_dim, act_dim = data["observation"].shape[-1], data["action"].shape[-1]
+        goal_dim = self.sampler.goal_dim
+        # states and actions: the data's statistics; relabelled rewards and returns: those of
+        # sampled chunks (they depend on the goal distribution)
+        probe = self.sampler.sample(cfg.stats_chunks)
+        self._set_stats(
+            {
+                "obs_mean": data["observation"].mean(0),
+                "obs_std": data["observation"].std(0).clamp_min(1e-6),
+                "goal_mean": data["achieved_goal"].mean(0),
+                "goal_std": data["achieved_goal"].std(0).clamp_min(1e-6),
+                "act_mean": data["action"].mean(0),
+                "act_std": data["action"].std(0).clamp_min(1e-6),
+                "rew_mean": probe["next", "reward"].mean(),
+                "rew_std": probe["next", "reward"].std().clamp_min(1e-6),
+                "rtg_mean": probe["return_to_go"].mean(),
+                "rtg_std": probe["return_to_go"].std().clamp_min(1e-6),
+            }
+        )
+        del probe
+        self.vqvae, self.prior = build_tap_models(obs_dim + goal_dim, act_dim, cfg)
+        self.gcbc = GCActor(obs_dim, goal_dim, act_dim, num_cells=(cfg.bc_cells, cfg.bc_cells))
+        self.gcbc.fit_normalization(data["observation"], data["achieved_goal"])
+        self.vq_loss = TrajectoryVQVAELoss(self.vqvae, action_weight=cfg.action_weight)
+        self.prior_loss = LatentPriorLoss(self.prior, self.vqvae)
+        self.gcbc_loss = GCSLLoss(self.gcbc)  # goal "desired_goal", MSE on the action
+        for module in (self.vq_loss, self.prior_loss, self.gcbc_loss):
+            module.to(cfg.device)
+        self.optimizers = {
+            "vqvae": transformer_adamw(self.vqvae, cfg.lr, cfg.weight_decay),
+            "prior": transformer_adamw(self.prior, cfg.lr, cfg.weight_decay),
+            "gcbc": adam(self.gcbc.parameters(), cfg.bc_lr),
+        }
+        self.modules = {"vqvae": self.vqvae, "prior": self.prior, "gcbc": self.gcbc}
+
+    def _set_stats(self, stats: dict[str, torch.Tensor]) -> None:
+        self.stats = stats
+        self._state_mean = torch.cat([stats["obs_mean"], stats["goal_mean"]])
+        self._state_std = torch.cat([stats["obs_std"], stats["goal_std"]])
+
+    def state_dict(self) -> dict[str, Any]:
+        """Modules, optimisers and the standardisation statistics."""
+        return {**super().state_dict(), "stats": dict(self.stats)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`'s output (the models were trained on its statistics)."""
+        super().load_state_dict(state)
+        self._set_stats(dict(state["stats"]))
+
+    def chunk_batch(self, batch_size: int) -> TensorDict:
+        """Standardised ``[B, T]`` chunks ``(s ++ g, a, r, R)`` with hindsight goals."""
+        st = self.stats
+        c = self.sampler.sample(batch_size)
+        return TensorDict(
+            {
+                "observation": (c["observation"] - self._state_mean) / self._state_std,
+                "action": (c["action"] - st["act_mean"]) / st["act_std"],
+                ("next", "reward"): (c["next", "reward"] - st["rew_mean"]) / st["rew_std"],
+                "return_to_go": (c["return_to_go"] - st["rtg_mean"]) / st["rtg_std"],
+            },
+            batch_size=c.batch_size,
+        ).to(self.cfg.device)
+
+    def update(self, step: int) -> dict[str, torch.Tensor]:
+        """One step of the phase ``step`` falls in (VQ-VAE, prior or GCBC)."""
+        cfg = self.cfg
+        prior_start, bc_start, _ = cfg.phases
+        if step < prior_start:
+            self.vqvae.train()
+            out = self.vq_loss(self.chunk_batch(cfg.batch_size))
+            recon = sum(v for k, v in out.items() if k.startswith("loss_reconstruction"))
+            _clipped_step(self.optimizers["vqvae"], recon + out["loss_commitment"], self.vqvae)
+            return {
+                "vqvae/recon": recon.detach(),
+                "vqvae/commit": out["loss_commitment"].detach(),
+                "vqvae/usage": torch.as_tensor(out["codebook_usage"]).float(),
+                "vqvae/perplexity": torch.as_tensor(out["codebook_perplexity"]).float(),
+            }
+        if step < bc_start:
+            self.prior_loss.train()
+            out = self.prior_loss(self.chunk_batch(cfg.batch_size))
+            _clipped_step(self.optimizers["prior"], out["loss_prior"], self.prior)
+            return {
+                "prior/loss": out["loss_prior"].detach(),
+                "prior/accuracy": torch.as_tensor(out["prior_accuracy"]).float(),
+            }
+        self.gcbc.train()
+        batch = self.sampler.sample_transitions(cfg.bc_batch_size).to(cfg.device)
+        loss = self.gcbc_loss(batch)["loss_actor"]
+        opt = self.optimizers["gcbc"]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        return {"gcbc/loss": loss.detach()}
+
+    def test_goals(self) -> TensorDict:
+        """The run's test goals: loaded from the run folder, drawn and saved the first time."""
+        from torchrl_goalplan.envs import load_test_goals, save_test_goals
+
+        cfg = self.cfg
+        path = self.run_dir / (
+            f"test_goals_{cfg.task}_n{cfg.num_goals}_seed{cfg.goal_seed}"
+            f"_cells{cfg.goal_min_cells}-{cfg.goal_max_cells}.pt"
+        )
+        if path.exists():
+            return load_test_goals(path, task=cfg.task)
+        goals = maze_test_goals(
+            cfg.task,
+            cfg.num_goals,
+            seed=cfg.goal_seed,
+            min_cells=cfg.goal_min_cells,
+            max_cells=cfg.goal_max_cells,
+        )
+        save_test_goals(goals, path, task=cfg.task)
+        return goals
+
+    def make_planner(self, method: str) -> GoalNormalizedPlanner:
+        """The planner of ``TAP`` or ``TAP-distance``, as a policy on raw observations and goals.
+
+        Args:
+            method: ``TAP`` (TAP's return score) or ``TAP-distance``
+                (:class:`DecodedDistanceScore`).
+
+        Returns:
+            The planner policy.
+        """
+        if method == "TAP-distance":
+            score = DecodedDistanceScore(self.stats)
+        else:
+            score = return_score(self.cfg.discount, self.stats)
+        planner = tap_beam_planner(
+            "TAP", self.vqvae, self.prior, self.cfg, score, goal_key="desired_goal"
+        )
+        return GoalNormalizedPlanner(planner, self.stats)
+
+    def evaluate(self) -> list[dict[str, Any]]:
+        """Success of every method on the run's fixed test goals (one row per method)."""
+        cfg = self.cfg
+        goals = self.test_goals()
+        for module in self.modules.values():
+            module.eval()
+        rows = []
+        for method in cfg.methods:
+            policy = self.gcbc if method == "GCBC" else self.make_planner(method)
+            torch.manual_seed(cfg.seed)
+            result = evaluate_reach(policy, cfg.task, goals, cfg.eval_max_steps, device=cfg.device)
+            rows.append(reach_row(method, result))
+        return rows
+
+    def results_table(self, rows: Sequence[dict[str, Any]]) -> str:
+        """Rows of :meth:`evaluate` as a markdown table, under a line naming the setting."""
+        cfg = self.cfg
+        lines = [
+            f"{cfg.task}: {cfg.num_goals} test goals {cfg.goal_min_cells}-{cfg.goal_max_cells} "
+            f"cells away, at most {cfg.eval_max_steps} steps; discount {cfg.discount}, beam "
+            f"{cfg.beam_width} x {cfg.expansion}, plan horizon {cfg.plan_horizon}",
+            "",
+            "| method | goals | success rate | Wilson 95% CI | mean steps to success "
+            "| decisions/s |",
+            "|---|---|---|---|---|---|",
+        ]
+        for r in rows:
+            steps = r["mean_steps_to_success"]
+            lines.append(
+                f"| {r['method']} | {r['episodes']} | {r['success_rate']:.2f} ({r['successes']}) "
+                f"| [{r['ci95_low']:.2f}, {r['ci95_high']:.2f}] | "
+                f"{'-' if steps is None else f'{steps:.0f}'} | {r['decisions_per_s']:.1f} |"
+            )
+        return "\n".join(lines)

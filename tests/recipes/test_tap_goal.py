@@ -1,7 +1,5 @@
 """The goal-conditioned TAP recipe: config errors, the three phases, resume, evaluation."""
 
-import json
-import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -9,11 +7,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from torchrl_goalplan.data import SIDECAR_PATH
+from torchrl_goalplan.data import make_policy
 from torchrl_goalplan.data.maze_expert import MazeGeometry, MazeWaypointPolicy
 from torchrl_goalplan.envs import make_env
-from torchrl_goalplan.recipes import ConfigError, tap_goal, train
-from torchrl_goalplan.recipes.tap_goal import TAPGoalConfig, TAPGoalRecipe, load_or_collect_waypoint
+from torchrl_goalplan.recipes import ConfigError, common, train
+from torchrl_goalplan.recipes.tap_goal import TAPGoalConfig, TAPGoalRecipe
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_engine import read_scalar  # noqa: E402
@@ -61,7 +59,7 @@ def maze_data():
     """4 episodes of 30 steps of the noisy waypoint controller, in memory (collected once).
 
     The controller and seeds of the recipe's collector, without its LeRobot writer, whose
-    import alone takes ~15 s on our CPUs; the collection path itself is tested below.
+    import alone takes ~15 s on our CPUs; the collection path is tested below.
     """
     env = make_env(TASK, seed=0, max_episode_steps=30)
     policy = MazeWaypointPolicy(MazeGeometry.from_env(env), noise_std=0.3, seed=0)
@@ -88,30 +86,40 @@ def ref_run(tmp_path_factory, maze_data):
     return train(recipe(tmp_path_factory.mktemp("tap_goal"), "ref", maze_data), progress=False)
 
 
-def test_collection_runs_the_waypoint_collector_in_a_subprocess(tmp_path, monkeypatch):
-    """The command calls collect_waypoint_dataset with the arguments; its errors surface."""
-    commands, collected = [], []
+def test_build_collects_the_waypoint_controller_through_the_collector(tmp_path, monkeypatch):
+    """build() asks the package's load-or-collect for the maze_waypoint behaviour policy."""
+    calls = []
 
-    def fake_run(cmd, **kwargs):
-        commands.append(cmd)
-        return subprocess.CompletedProcess(cmd, 1, "", "no GL context")
+    def fake_load_or_collect(root, **kwargs):
+        calls.append((root, kwargs))
+        raise RuntimeError("stop here")
 
-    monkeypatch.setattr(tap_goal.subprocess, "run", fake_run)
-    kw = dict(task=TASK, num_episodes=3, episode_steps=40, noise_std=0.2, seed=7)
-    with pytest.raises(RuntimeError, match="no GL context"):
-        load_or_collect_waypoint(tmp_path / "data", **kw)
-    [cmd] = commands
-    assert cmd[:2] == [sys.executable, "-c"]
-    monkeypatch.setattr(tap_goal, "collect_waypoint_dataset", lambda **a: collected.append(a))
-    monkeypatch.setattr(sys, "argv", ["-c", *cmd[3:]])
-    exec(cmd[2], {})  # what the subprocess runs, with a stub collector
-    assert collected == [{"root": str(tmp_path / "data"), **kw}]
-    # an interrupted collection is refused, and an existing folder is not collected again
-    (tmp_path / "data" / SIDECAR_PATH).parent.mkdir(parents=True)
-    (tmp_path / "data" / SIDECAR_PATH).write_text(json.dumps({"complete": False}))
-    with pytest.raises(RuntimeError, match="interrupted"):
-        load_or_collect_waypoint(tmp_path / "data", **kw)
-    assert len(commands) == 1
+    monkeypatch.setattr(common, "load_or_collect", fake_load_or_collect)
+    cfg = TAPGoalConfig(run_dir=str(tmp_path / "run"), expert_noise=0.2, data_seed=7, **TINY)
+    with pytest.raises(RuntimeError, match="stop here"):
+        TAPGoalRecipe(cfg).build()
+    [(root, kwargs)] = calls
+    assert root == cfg.dataset_path
+    assert kwargs == dict(
+        task=TASK, policy="maze_waypoint", num_episodes=cfg.num_episodes,
+        episode_steps=cfg.episode_steps, seed=7, policy_kwargs={"std": 0.2},
+    )  # fmt: skip
+
+
+def test_maze_waypoint_is_a_named_behaviour_policy():
+    """make_policy("maze_waypoint") is the fixture's controller: the same actions, seed for seed."""
+    actions = []
+    for build in (
+        lambda env: make_policy("maze_waypoint", env, task=TASK, std=0.3, seed=0),
+        lambda env: MazeWaypointPolicy(MazeGeometry.from_env(env), noise_std=0.3, seed=0),
+    ):
+        env = make_env(TASK, seed=0, max_episode_steps=10)
+        with torch.no_grad():
+            actions.append(env.rollout(10, build(env))["action"])
+        env.close()
+    assert torch.equal(actions[0], actions[1])
+    with pytest.raises(ValueError, match="needs task"):
+        make_policy("maze_waypoint", env)
 
 
 @pytest.mark.parametrize(

@@ -285,7 +285,7 @@ def collect_dataset(
         if isinstance(policy, str):
             policy_name = policy
             policy_kwargs.setdefault("seed", seed)
-            if policy == "scripted":
+            if policy in ("scripted", "maze_waypoint"):  # task-specific experts
                 policy_kwargs.setdefault("task", env_name)
             policy_mod = make_policy(policy, benv, **policy_kwargs)
         else:

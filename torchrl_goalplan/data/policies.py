@@ -31,7 +31,7 @@ __all__ = [
 ]
 
 #: Names accepted by :func:`make_policy`.
-POLICY_NAMES: tuple[str, ...] = ("correlated_noise", "uniform", "scripted")
+POLICY_NAMES: tuple[str, ...] = ("correlated_noise", "uniform", "scripted", "maze_waypoint")
 
 
 def _action_bounds(spec: TensorSpec, action_key: NestedKey) -> tuple[torch.Tensor, torch.Tensor]:
@@ -272,7 +272,9 @@ def make_policy(name: str, env: Any, **kwargs: Any) -> TensorDictModuleBase:
             ``"uniform"`` (:class:`UniformRandomPolicy`) or ``"scripted"`` (the noisy scripted
             Fetch expert :class:`~torchrl_goalplan.data.scripted.FetchScriptedExpert`, imported
             lazily; needs ``task=<Fetch task name>``; ``std`` becomes its ``noise_std`` and
-            ``seed`` seeds its generator).
+            ``seed`` seeds its generator) or ``"maze_waypoint"`` (the noisy PointMaze
+            waypoint controller :class:`~torchrl_goalplan.data.maze_expert.MazeWaypointPolicy`
+            on the maze of ``task=<PointMaze task name>``; ``std`` becomes its ``noise_std``).
         env: the TorchRL env (batched or not) the policy will act in; its action spec and
             ``action_key`` are used.
         **kwargs: forwarded to the policy's constructor (e.g. ``std``, ``beta``, ``seed``).
@@ -314,4 +316,21 @@ def make_policy(name: str, env: Any, **kwargs: Any) -> TensorDictModuleBase:
         if seed is not None:
             kwargs["generator"] = _make_generator(seed)
         return FetchScriptedExpert(task, **kwargs)
+    if name == "maze_waypoint":
+        from torchrl_goalplan.data.maze_expert import MazeGeometry, MazeWaypointPolicy
+        from torchrl_goalplan.envs import make_env
+
+        task = kwargs.pop("task", None)
+        if task is None:
+            raise ValueError("make_policy('maze_waypoint', ...) needs task=<PointMaze task name>.")
+        probe = make_env(task)
+        try:
+            geometry = MazeGeometry.from_env(probe)
+        finally:
+            probe.close()
+        if "std" in kwargs:  # the CLI's --noise-std
+            std = torch.as_tensor(kwargs.pop("std"), dtype=torch.float32).flatten()
+            kwargs["noise_std"] = float(std[0])
+        kwargs.pop("beta", None)
+        return MazeWaypointPolicy(geometry, **kwargs)
     raise ValueError(f"Unknown policy {name!r}; expected one of {POLICY_NAMES}.")

@@ -65,8 +65,11 @@ __all__ = [
     "StandardizedInputs",
     "achieved_slice",
     "actor_policy",
+    "distance_update",
+    "goal_strategies",
     "make_cem_planner",
     "make_test_goals",
+    "prediction_update",
     "random_policy",
 ]
 
@@ -189,6 +192,9 @@ class QShootingPolicy:
         num_actions: candidates per step.
     """
 
+    #: The observation keys the critics read (the image recipe's subclass: the frames).
+    keys: tuple[str, ...] = ("observation", "desired_goal")
+
     def __init__(self, loss: nn.Module, action_spec: Any, num_actions: int = 100) -> None:
         self.loss = loss
         self.num_actions = num_actions
@@ -199,7 +205,7 @@ class QShootingPolicy:
     def __call__(self, td: TensorDictBase) -> TensorDictBase:
         """Writes ``"action"`` for every env of ``td`` (batch ``[B]``)."""
         b, n = td.shape[0], self.num_actions
-        cand = td.select("observation", "desired_goal").unsqueeze(1).expand(b, n).clone(False)
+        cand = td.select(*self.keys).unsqueeze(1).expand(b, n).clone(False)
         u = torch.rand(b, n, self.low.numel(), device=self.low.device)
         cand["action"] = self.low + (self.high - self.low) * u  # (B, N, A)
         best = self.loss.action_value(cand).argmax(1)
@@ -239,6 +245,88 @@ def make_cem_planner(predictor: nn.Module, cost: Any, env: Any, cfg: Any, **kwar
         replan_every=cfg.cem_replan_every,
         **kwargs,
     )
+
+
+def goal_strategies(
+    geometric_p: float, negative_fraction: float, random_fraction: float = 0.0
+) -> dict[Any, float]:
+    """MBOLD's goal mix of a distance batch: geometric future positives and negatives.
+
+    Args:
+        geometric_p: ``p`` of the geometric future offset of the positives (MBOLD: 0.3).
+        negative_fraction: share of proprio nearest-neighbour negatives (MBOLD: 0.5).
+        random_fraction: part of that share drawn uniformly from the dataset instead (not
+            MBOLD's; 0).
+
+    Returns:
+        ``{strategy: weight}`` for :class:`~torchrl_goalplan.data.GoalRelabelReplayBuffer`.
+
+    Examples:
+        >>> sorted(type(s).__name__ for s in goal_strategies(0.3, 0.5, 0.2))
+        ['FutureGeometricGoals', 'ProprioNeighborGoals', 'RandomGoals']
+    """
+    from torchrl_goalplan.data import FutureGeometricGoals, ProprioNeighborGoals, RandomGoals
+
+    strategies: dict[Any, float] = {FutureGeometricGoals(geometric_p): 1.0 - negative_fraction}
+    if negative_fraction - random_fraction > 0:
+        strategies[ProprioNeighborGoals(1)] = negative_fraction - random_fraction
+    if random_fraction > 0:
+        strategies[RandomGoals()] = random_fraction
+    return strategies
+
+
+def distance_update(
+    loss: nn.Module,
+    updater: Any,
+    optimizers: dict[str, torch.optim.Optimizer],
+    batch: TensorDictBase,
+    *,
+    update_actor: bool,
+) -> dict[str, torch.Tensor]:
+    """One reference CQL-TD3 step of MBOLD's distance through the loss module, then the targets.
+
+    Args:
+        loss: the :class:`~torchrl_goalplan.objectives.GCDistanceLoss`.
+        updater: its :class:`~torchrl.objectives.SoftUpdate`.
+        optimizers: ``{"critic", "actor", "alpha"}`` (more are ignored).
+        batch: a relabelled batch.
+        update_actor: include the actor (TD3's delayed policy update).
+
+    Returns:
+        The four losses, the CQL penalty, alpha and the mean Q of the data actions (detached).
+    """
+    from torchrl_goalplan.recipes.fused import distance_step
+
+    out = loss(batch)
+    distance_step(optimizers, out, update_actor=update_actor)
+    updater.step()
+    keys = ("loss_actor", "loss_qvalue", "loss_cql", "loss_alpha", "cql_penalty", "alpha")
+    metrics = {k: out[k].detach() for k in keys}
+    metrics["q_data"] = out["pred_value"].detach().mean()
+    return metrics
+
+
+def prediction_update(
+    loss: nn.Module, optimizer: torch.optim.Optimizer, windows: TensorDictBase
+) -> dict[str, torch.Tensor]:
+    """One step of the multi-step prediction loss (MBOLD Eq. 1) on ``[B, h + 1]`` windows.
+
+    Args:
+        loss: the :class:`~torchrl_goalplan.objectives.prediction.MultiStepPredictionLoss`.
+        optimizer: the predictor's optimiser.
+        windows: the windows.
+
+    Returns:
+        ``loss_prediction`` and ``prediction_error_last`` (the error of step ``h``), detached.
+    """
+    out = loss(windows)
+    optimizer.zero_grad(set_to_none=True)
+    out["loss_prediction"].backward()
+    optimizer.step()
+    return {
+        "loss_prediction": out["loss_prediction"].detach(),
+        "prediction_error_last": out["error_last"].detach(),
+    }
 
 
 def make_test_goals(
@@ -555,23 +643,14 @@ class MBOLDRecipe(Recipe):
 
         from torchrl_goalplan.data import (
             ExactMatchSuccess,
-            FutureGeometricGoals,
             GoalRelabelReplayBuffer,
-            ProprioNeighborGoals,
-            RandomGoals,
             ThresholdSuccess,
         )
 
         cfg, n = self.cfg, data.shape[0]
-        neg, rand = cfg.negative_fraction, cfg.random_goal_fraction
-        strategies = {FutureGeometricGoals(cfg.geometric_p): 1.0 - neg}
-        if neg - rand > 0:
-            strategies[ProprioNeighborGoals(1)] = neg - rand
-        if rand > 0:
-            strategies[RandomGoals()] = rand
         exact = cfg.train_success == "exact"
         self.distance_rb = GoalRelabelReplayBuffer(
-            strategies,
+            goal_strategies(cfg.geometric_p, cfg.negative_fraction, cfg.random_goal_fraction),
             success_fn=ExactMatchSuccess() if exact else ThresholdSuccess.for_task(cfg.task),
             terminate_on_success=True,
             storage=LazyTensorStorage(n),
@@ -745,23 +824,12 @@ class MBOLDRecipe(Recipe):
         self, step: int, batch: TensorDictBase, windows: TensorDictBase
     ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         """The reference update through the loss modules."""
-        from torchrl_goalplan.recipes.fused import distance_step
-
-        cfg, opts = self.cfg, self.optimizers
-        out = self.distance_loss(batch)
-        distance_step(opts, out, update_actor=step % cfg.policy_delay == 0)
-        self.updater.step()
-        pout = self.prediction_loss(windows)
-        opts["predictor"].zero_grad(set_to_none=True)
-        pout["loss_prediction"].backward()
-        opts["predictor"].step()
-        keys = ("loss_actor", "loss_qvalue", "loss_cql", "loss_alpha", "cql_penalty", "alpha")
-        metrics = {k: out[k].detach() for k in keys}
-        metrics["q_data"] = out["pred_value"].detach().mean()
-        return metrics, {
-            "loss_prediction": pout["loss_prediction"].detach(),
-            "prediction_error_last": pout["error_last"],
-        }
+        opts = self.optimizers
+        update_actor = step % self.cfg.policy_delay == 0
+        out = distance_update(
+            self.distance_loss, self.updater, opts, batch, update_actor=update_actor
+        )
+        return out, prediction_update(self.prediction_loss, opts["predictor"], windows)
 
     # ------------------------------------------------------------------ evaluation
     def test_goals(self) -> TensorDict:

@@ -67,8 +67,11 @@ from torchrl_goalplan.recipes.engine import Recipe, TrainConfig
 from torchrl_goalplan.recipes.mbold import (
     QShootingPolicy,
     actor_policy,
+    distance_update,
+    goal_strategies,
     make_cem_planner,
     make_test_goals,
+    prediction_update,
     random_policy,
 )
 
@@ -105,15 +108,7 @@ class ImageQShootingPolicy(QShootingPolicy):
         torch.Size([2, 4])
     """
 
-    def __call__(self, td: TensorDictBase) -> TensorDictBase:
-        """Writes ``"action"`` for every env of ``td`` (batch ``[B]``)."""
-        b, n = td.shape[0], self.num_actions
-        cand = td.select(PIXELS, GOAL_PIXELS).unsqueeze(1).expand(b, n).clone(False)
-        u = torch.rand(b, n, self.low.numel(), device=self.low.device)
-        cand["action"] = self.low + (self.high - self.low) * u  # (B, N, A)
-        best = self.loss.action_value(cand).argmax(1)
-        td["action"] = cand["action"][torch.arange(b), best]
-        return td
+    keys = (PIXELS, GOAL_PIXELS)
 
 
 @dataclass
@@ -329,19 +324,11 @@ class MBOLDImagesRecipe(Recipe):
     def _build_buffers(self, data: TensorDict) -> None:
         from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 
-        from torchrl_goalplan.data import (
-            ExactMatchSuccess,
-            FutureGeometricGoals,
-            GoalRelabelReplayBuffer,
-            ProprioNeighborGoals,
-        )
+        from torchrl_goalplan.data import ExactMatchSuccess, GoalRelabelReplayBuffer
 
         cfg, n = self.cfg, data.shape[0]
-        strategies = {FutureGeometricGoals(cfg.geometric_p): 1.0 - cfg.negative_fraction}
-        if cfg.negative_fraction > 0:
-            strategies[ProprioNeighborGoals(1)] = cfg.negative_fraction
         self.distance_rb = GoalRelabelReplayBuffer(
-            strategies,
+            goal_strategies(cfg.geometric_p, cfg.negative_fraction),
             goal_keys={"desired_goal": "achieved_goal", GOAL_PIXELS: PIXELS},
             success_fn=ExactMatchSuccess(achieved_key=("next", PIXELS), goal_key=GOAL_PIXELS),
             terminate_on_success=True,
@@ -443,15 +430,10 @@ class MBOLDImagesRecipe(Recipe):
         Returns:
             The losses, the CQL penalty, alpha and the mean Q of the data actions (detached).
         """
-        from torchrl_goalplan.recipes.fused import distance_step
-
-        out = self.distance_loss(batch)
-        distance_step(self.optimizers, out, update_actor=step % self.cfg.policy_delay == 0)
-        self.updater.step()
-        keys = ("loss_actor", "loss_qvalue", "loss_cql", "loss_alpha", "cql_penalty", "alpha")
-        metrics = {k: out[k].detach() for k in keys}
-        metrics["q_data"] = out["pred_value"].detach().mean()
-        return metrics
+        update_actor = step % self.cfg.policy_delay == 0
+        return distance_update(
+            self.distance_loss, self.updater, self.optimizers, batch, update_actor=update_actor
+        )
 
     def update_predictor(self, windows: TensorDictBase) -> dict[str, torch.Tensor]:
         """One Eq. 1 step of the frame predictor on ``[B, h + 1]`` windows.
@@ -462,15 +444,7 @@ class MBOLDImagesRecipe(Recipe):
         Returns:
             ``loss_prediction`` and ``prediction_error_last`` (the error of step ``h``).
         """
-        pout = self.prediction_loss(windows)
-        opt = self.optimizers["predictor"]
-        opt.zero_grad(set_to_none=True)
-        pout["loss_prediction"].backward()
-        opt.step()
-        return {
-            "loss_prediction": pout["loss_prediction"].detach(),
-            "prediction_error_last": pout["error_last"].detach(),
-        }
+        return prediction_update(self.prediction_loss, self.optimizers["predictor"], windows)
 
     # ------------------------------------------------------------------ evaluation
     def test_goals(self) -> TensorDict:

@@ -141,30 +141,47 @@ class ChunkSampler:
 
 
 class NormalizedPlanner(TensorDictModuleBase):
-    """A latent planner as a TorchRL policy on raw observations.
+    """A latent planner as a TorchRL policy on raw observations (and goals).
 
-    Standardises ``"observation"`` with the dataset statistics, plans, and writes the first
-    planned action, de-standardised and clipped to ``[low, high]``.
+    Standardises ``"observation"`` (and, with ``goal_key``, the goal) with the dataset
+    statistics, plans (a goal-conditioned planner appends the goal to the observation), and
+    writes the first planned action, de-standardised and clipped to ``[low, high]``.
 
     Args:
-        planner: a :class:`~torchrl_goalplan.planners.latent_beam.LatentBeamPlanner`.
-        stats: the standardisation statistics (``obs_mean`` ... ``act_std``).
+        planner: a :class:`~torchrl_goalplan.planners.latent_beam.LatentBeamPlanner` (built with
+            a ``goal_key`` when this one has one).
+        stats: the standardisation statistics (``obs_mean`` ... ``act_std``; ``goal_mean`` and
+            ``goal_std`` with ``goal_key``).
         low: lower action bound.
         high: upper action bound.
+        goal_key: the goal's key (``None``: a reward task, no goal).
     """
 
-    def __init__(self, planner: Any, stats: dict, low: torch.Tensor, high: torch.Tensor):
+    def __init__(
+        self,
+        planner: Any,
+        stats: dict[str, torch.Tensor],
+        low: torch.Tensor | float,
+        high: torch.Tensor | float,
+        goal_key: str | None = None,
+    ) -> None:
         super().__init__()
         self.planner = planner
         self.stats = stats
         self.low, self.high = low, high
-        self.in_keys, self.out_keys = ["observation"], ["action"]
+        self.goal_key = goal_key
+        self.in_keys = ["observation"] + ([goal_key] if goal_key is not None else [])
+        self.out_keys = ["action"]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Plans for every env of ``tensordict``."""
-        st = self.stats
-        obs = (tensordict["observation"] - st["obs_mean"]) / st["obs_std"]
-        act = self.planner.plan(obs)["action"] * st["act_std"] + st["act_mean"]
+        obs = tensordict["observation"]
+        st = {k: v.to(obs.device) for k, v in self.stats.items()}
+        obs = (obs - st["obs_mean"]) / st["obs_std"]
+        goal = None
+        if self.goal_key is not None:
+            goal = (tensordict[self.goal_key] - st["goal_mean"]) / st["goal_std"]
+        act = self.planner.plan(obs, goal)["action"] * st["act_std"] + st["act_mean"]
         tensordict.set("action", act.clamp(self.low, self.high))
         return tensordict
 

@@ -9,10 +9,11 @@ return of the sparse 0/1 goal reward. It replaces the former ``examples/tap/trai
 Data: a LeRobot dataset of long episodes driven by a noisy waypoint controller
 (:class:`~torchrl_goalplan.data.maze_expert.MazeWaypointPolicy`, D4RL maze2d-style: shortest cell
 path to a random target cell, PD control, Gaussian action noise, a new target once reached),
-collected with :func:`~torchrl_goalplan.data.collect.collect_dataset` in a subprocess when its
-folder is missing (:func:`load_or_collect_waypoint`). Chunks of ``horizon`` steps get one
-hindsight goal each (:class:`~torchrl_goalplan.data.goal_chunks.GoalChunkSampler`: an achieved
-goal of the chunk's own future, drawn by ``goal_strategy``; reward 1 when the next achieved goal
+collected by the package's collector (behaviour policy ``maze_waypoint``) in a subprocess when
+its folder is missing (:func:`~torchrl_goalplan.recipes.common.load_or_collect`). Chunks of
+``horizon`` steps get one hindsight goal each
+(:class:`~torchrl_goalplan.data.goal_chunks.GoalChunkSampler`: an achieved goal of the chunk's own
+future, drawn by ``goal_strategy``; reward 1 when the next achieved goal
 is within the task's 0.45 m of it; discounted returns-to-go on that reward); the tokens
 ``(s ++ g, a, r, R)`` are standardised (states and actions with the data's statistics, rewards
 and returns with those of ``stats_chunks`` sampled chunks, since they depend on the goals).
@@ -65,9 +66,6 @@ Examples:
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -76,11 +74,11 @@ from typing import Any, Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 
 from torchrl_goalplan.recipes.config import ConfigError
 from torchrl_goalplan.recipes.engine import Recipe
 from torchrl_goalplan.recipes.tap import (
+    NormalizedPlanner,
     TAPModelConfig,
     _clipped_step,
     build_tap_models,
@@ -91,12 +89,9 @@ from torchrl_goalplan.recipes.tap import (
 
 __all__ = [
     "DecodedDistanceScore",
-    "GoalNormalizedPlanner",
     "TAPGoalConfig",
     "TAPGoalRecipe",
-    "collect_waypoint_dataset",
     "evaluate_reach",
-    "load_or_collect_waypoint",
     "maze_test_goals",
     "reach_row",
 ]
@@ -104,106 +99,6 @@ __all__ = [
 METHODS = ("TAP", "TAP-distance", "GCBC")
 GOAL_STRATEGIES = ("future_uniform", "future_geometric")
 RETURN_MODES = ("first_hit", "cumulative")
-
-
-# ----------------------------------------------------------------------------------- data
-def collect_waypoint_dataset(
-    root: str | Path,
-    *,
-    task: str,
-    num_episodes: int,
-    episode_steps: int,
-    noise_std: float,
-    seed: int,
-) -> Any:
-    """Collect a LeRobot dataset of the noisy maze waypoint controller, in this process.
-
-    :func:`load_or_collect_waypoint` runs it in a subprocess.
-
-    Args:
-        root: the dataset folder to create.
-        task: a PointMaze task id.
-        num_episodes: episodes to collect.
-        episode_steps: steps per episode.
-        noise_std: std of the controller's Gaussian action noise.
-        seed: seed of the env and of the controller.
-
-    Returns:
-        The collector's :class:`~torchrl_goalplan.data.collect.CollectionResult`.
-    """
-    from torchrl_goalplan.data.collect import collect_dataset
-    from torchrl_goalplan.data.maze_expert import MazeGeometry, MazeWaypointPolicy
-    from torchrl_goalplan.envs import make_env
-
-    probe = make_env(task)
-    geometry = MazeGeometry.from_env(probe)
-    probe.close()
-    policy = MazeWaypointPolicy(geometry, noise_std=noise_std, seed=seed)
-    return collect_dataset(
-        task,
-        policy,
-        root=root,
-        num_episodes=num_episodes,
-        episode_steps=episode_steps,
-        seed=seed,
-        progress=False,
-    )
-
-
-def load_or_collect_waypoint(
-    root: str | Path,
-    *,
-    task: str,
-    num_episodes: int,
-    episode_steps: int,
-    noise_std: float,
-    seed: int,
-) -> TensorDict:
-    """Load the waypoint-controller dataset at ``root``, collecting it first if it is missing.
-
-    The collection (:func:`collect_waypoint_dataset`) runs in a subprocess: training in the
-    process that stepped MuJoCo ran much slower on our CPUs (docs/goplan_example.md).
-
-    Args:
-        root: the dataset folder.
-        task: a PointMaze task id.
-        num_episodes: episodes to collect.
-        episode_steps: steps per episode.
-        noise_std: std of the controller's action noise.
-        seed: collection seed.
-
-    Returns:
-        The dataset, one flat TensorDict of transitions.
-
-    Raises:
-        RuntimeError: if the collection failed or ``root`` holds an interrupted collection.
-    """
-    from torchrl_goalplan.data import load_lerobot_dataset, read_sidecar
-
-    root = Path(root)
-    if not root.exists():
-        kwargs = dict(
-            root=str(root),
-            task=task,
-            num_episodes=num_episodes,
-            episode_steps=episode_steps,
-            noise_std=noise_std,
-            seed=seed,
-        )
-        code = (
-            "import json, sys; from torchrl_goalplan.recipes.tap_goal import "
-            "collect_waypoint_dataset as f; f(**json.loads(sys.argv[1]))"
-        )
-        cmd = [sys.executable, "-c", code, json.dumps(kwargs)]
-        result = subprocess.run(cmd, capture_output=True, text=True)
-        if result.returncode:
-            raise RuntimeError(
-                f"collecting {root} failed (collect_waypoint_dataset(**{kwargs})):\n"
-                f"{result.stderr[-2000:]}"
-            )
-    if (read_sidecar(root) or {}).get("complete") is False:
-        raise RuntimeError(f"{root} is an interrupted collection; remove it or pick another root")
-    return load_lerobot_dataset(root)
 
 
 # ----------------------------------------------------------------------------------- test goals
@@ -394,45 +289,6 @@ def reach_row(method: str, result: dict[str, Any]) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------------------------- planning
-class GoalNormalizedPlanner(TensorDictModuleBase):
-    """The goal-conditioned latent planner as a TorchRL policy on raw observations and goals.
-
-    Standardises ``"observation"`` and ``"desired_goal"`` with the dataset statistics, plans
-    (the planner appends the goal to the observation), and writes the first planned action,
-    de-standardised and clipped to ``[low, high]``.
-
-    Args:
-        planner: a :class:`~torchrl_goalplan.planners.latent_beam.LatentBeamPlanner` built with
-            a ``goal_key``.
-        stats: ``{obs, goal, act}_{mean, std}`` of the standardisation.
-        low: lower action bound.
-        high: upper action bound.
-    """
-
-    def __init__(
-        self,
-        planner: Any,
-        stats: dict[str, torch.Tensor],
-        low: float = -1.0,
-        high: float = 1.0,
-    ) -> None:
-        super().__init__()
-        self.planner = planner
-        self.stats = stats
-        self.low, self.high = low, high
-        self.in_keys, self.out_keys = ["observation", "desired_goal"], ["action"]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Plans for every env of ``tensordict``."""
-        obs = tensordict["observation"]
-        st = {k: v.to(obs.device) for k, v in self.stats.items()}
-        obs = (obs - st["obs_mean"]) / st["obs_std"]
-        goal = (tensordict["desired_goal"] - st["goal_mean"]) / st["goal_std"]
-        act = self.planner.plan(obs, goal)["action"] * st["act_std"] + st["act_mean"]
-        tensordict.set("action", act.clamp(self.low, self.high))
-        return tensordict
-
-
 class DecodedDistanceScore(torch.nn.Module):
     """Variant score (not TAP's): minus the distance of the decoded final position to the goal.
 
@@ -599,14 +455,17 @@ class TAPGoalRecipe(Recipe):
 
     def build(self) -> None:
         """Load (or collect) the dataset, then :meth:`setup`."""
+        from torchrl_goalplan.recipes.common import load_or_collect
+
         cfg = self.cfg
-        data = load_or_collect_waypoint(
+        data = load_or_collect(
             cfg.dataset_path,
             task=cfg.task,
+            policy="maze_waypoint",
             num_episodes=cfg.num_episodes,
             episode_steps=cfg.episode_steps,
-            noise_std=cfg.expert_noise,
             seed=cfg.data_seed,
+            policy_kwargs={"std": cfg.expert_noise},
         )
         self.setup(data)
 
@@ -758,7 +617,7 @@ class TAPGoalRecipe(Recipe):
         save_test_goals(goals, path, task=cfg.task)
         return goals
 
-    def make_planner(self, method: str) -> GoalNormalizedPlanner:
+    def make_planner(self, method: str) -> NormalizedPlanner:
         """The planner of ``TAP`` or ``TAP-distance``, as a policy on raw observations and goals.
 
         Args:
@@ -775,7 +634,7 @@ class TAPGoalRecipe(Recipe):
         planner = tap_beam_planner(
             "TAP", self.vqvae, self.prior, self.cfg, score, goal_key="desired_goal"
         )
-        return GoalNormalizedPlanner(planner, self.stats)
+        return NormalizedPlanner(planner, self.stats, -1.0, 1.0, goal_key="desired_goal")
 
     def evaluate(self) -> list[dict[str, Any]]:
         """Success of every method on the run's fixed test goals (one row per method)."""

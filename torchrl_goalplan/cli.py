@@ -9,6 +9,7 @@
     torchrl-goalplan eval outputs/gcbc_s1                     # re-evaluate a run's checkpoint
     torchrl-goalplan aggregate outputs/gcbc_s*                # pool runs' results over seeds
     torchrl-goalplan collect --env FetchReach-v4 ...          # the LeRobot collector
+    torchrun --nproc_per_node 2 -m torchrl_goalplan.cli train gcbc --preset quick  # 2 processes
 
 A run folder holds ``config.yaml`` (the recipe's name and every field), ``checkpoints/``, the
 logger's files and, after evaluation, ``results.json`` and ``results.md``. Re-running ``train``
@@ -23,7 +24,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import torch  # noqa: F401  (import torch before MuJoCo creates a GL context)
+import torch  # (import torch before MuJoCo creates a GL context)
 
 from torchrl_goalplan.recipes import RECIPES, get_recipe, load_run
 from torchrl_goalplan.recipes.config import ConfigError, parse_overrides
@@ -68,13 +69,19 @@ def _train(argv: list[str]) -> int:
     config = values.pop("config", [None])[0]
     stop_after = values.pop("stop_after", [None])[0]
     cfg = recipe_cls.config_cls.from_sources(preset=preset, yaml_path=config, overrides=values)
-    recipe = train(recipe_cls(cfg), stop_after=None if stop_after is None else int(stop_after))
-    if recipe.step >= recipe.cfg.steps > 0:
-        rows = recipe.evaluate()
-        if rows:
-            print(_write_results(recipe, rows))
-    else:
-        print(f"stopped at step {recipe.step} of {recipe.cfg.steps}; run again to resume")
+    try:
+        recipe = train(recipe_cls(cfg), stop_after=None if stop_after is None else int(stop_after))
+        if not recipe.world.is_main:  # under torchrun rank 0 alone evaluates and writes results
+            return 0
+        if recipe.step >= recipe.cfg.steps > 0:
+            rows = recipe.evaluate()
+            if rows:
+                print(_write_results(recipe, rows))
+        else:
+            print(f"stopped at step {recipe.step} of {recipe.cfg.steps}; run again to resume")
+    finally:
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
     return 0
 
 

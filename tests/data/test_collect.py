@@ -204,3 +204,38 @@ def test_collect_episodes_of_different_lengths(tmp_path):
         assert done[-1] and not done[:-1].any()
         assert torch.equal(ep["next", "observation"][:-1], ep["observation"][1:])
     assert data["step"].tolist() == sum((list(range(n)) for n in lengths), [])
+
+
+def test_collect_with_worker_processes_writes_one_complete_dataset(tmp_path):
+    """ParallelEnv workers step the envs, one writer writes: every episode once, in order."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    kw = dict(
+        num_episodes=5,
+        episode_steps=10,
+        num_envs=2,
+        seed=0,
+        policy_kwargs={"std": [0.6, 0.6, 0.3, 0.3]},
+        keep_episodes=True,
+        progress=False,
+    )
+    res = collect_dataset("FetchReach-v4", "correlated_noise", root=tmp_path / "par",
+                          parallel=True, **kw)  # fmt: skip
+    ref = collect_dataset("FetchReach-v4", "correlated_noise", root=tmp_path / "ser", **kw)
+    assert (res.num_episodes, res.num_frames) == (5, 50)
+    data = load_lerobot_dataset(res.root)
+    _assert_equal_to(data, res.episodes)
+    # contiguous indices: episode k holds rows 10k .. 10k + 9, steps 0 .. 9
+    assert data["episode"].tolist() == [k for k in range(5) for _ in range(10)]
+    assert data["step"].tolist() == list(range(10)) * 5
+    # none duplicated: five different goals, and five different states after 5 noisy steps
+    # (Fetch always starts the gripper at the same pose)
+    assert torch.unique(data["desired_goal"][::10], dim=0).shape[0] == 5
+    assert torch.unique(data["observation"][5::10], dim=0).shape[0] == 5
+    # none lost or reordered: the same episodes as the in-process SerialEnv with the same seeds
+    _assert_equal_to(data, ref.episodes)
+    # lerobot's own reader agrees
+    lr = LeRobotDataset("local/torchrl_goalplan", root=res.root, video_backend="pyav")
+    assert (lr.num_episodes, lr.num_frames) == (5, 50)
+    assert [int(lr[i]["episode_index"]) for i in (0, 9, 10, 49)] == [0, 0, 1, 4]
+    torch.testing.assert_close(lr[23]["observation.state"], data["observation"][23])

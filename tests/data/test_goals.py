@@ -131,15 +131,16 @@ def test_random_goals_cover_the_dataset():
     assert (out["goal_info", "offset"] == -1).all()
 
 
-def test_geometric_offsets_follow_geometric_distribution():
+def test_geometric_offsets_follow_geometric_distribution(device, on_device):
     # one very long episode so that clamping at the end is negligible (P(Delta > 2000) ~ 0)
     p = 0.3
-    data = make_data([2100])
+    data = make_data([2100]).to(device)
     n = 200_000
-    idx = torch.zeros(n, dtype=torch.long)
-    gen = torch.Generator().manual_seed(0)
+    idx = torch.zeros(n, dtype=torch.long, device=device)
+    gen = torch.Generator().manual_seed(0)  # a CPU generator: the same draws on every device
     relabeler = GoalRelabeler({FutureGeometricGoals(p): 1.0}, success_fn=ThresholdSuccess(0.0))
     out = relabeler(data, idx, generator=gen)
+    on_device(out)
     delta = out["goal_info", "offset"].double()
     # mean 1/p: standard error sqrt(1-p)/p/sqrt(n) ~ 0.0063; tolerance 5 standard errors
     se = math.sqrt(1 - p) / p / math.sqrt(n)
@@ -216,16 +217,17 @@ def test_neighbours_bad_input():
         cross_episode_neighbors(keys, torch.arange(10) // 5, backend="annoy")
 
 
-def test_mixing_fractions_hold_exactly():
+def test_mixing_fractions_hold_exactly(device, on_device):
     data = make_data(LENGTHS)
     rb = GoalRelabelReplayBuffer(
         {FutureGeometricGoals(0.3): 0.5, ProprioNeighborGoals(1): 0.3, FinalGoals(): 0.1},
         success_fn=ThresholdSuccess(0.0),
-        storage=LazyTensorStorage(data.shape[0]),
+        storage=LazyTensorStorage(data.shape[0], device=device),  # sampled onto the device
     )
     rb.extend(data)
     for batch_size in (10, 64, 257):
         batch = rb.sample(batch_size)
+        on_device(batch.exclude("index"))
         sid = batch["goal_info", "strategy"]
         counts = [(sid == s).sum().item() for s in (0, 1, 2, -1)]
         fr = [0.5, 0.3, 0.1]
@@ -279,13 +281,16 @@ def test_image_goals_from_dataset_frames():
     assert torch.equal(out["next", "success"].squeeze(-1), reached)
 
 
-def test_pack_and_per_key_gather_agree():
-    data = make_data(LENGTHS, pixels=True)
+def test_pack_and_per_key_gather_agree(device, on_device):
+    data = make_data(LENGTHS, pixels=True).to(device)
     idx = torch.randint(data.shape[0], (300,), generator=torch.Generator().manual_seed(5))
+    idx = idx.to(device)
     outs = []
     for pack in (True, False):
         relabeler = GoalRelabeler({FutureGeometricGoals(0.3): 0.7}, pack=pack)
         outs.append(relabeler(data, idx, generator=torch.Generator().manual_seed(0)))
+        assert (relabeler._pack is not None) == pack
+    on_device(*outs)
     assert (outs[0] == outs[1]).all()
     assert outs[0]["step"].dtype == torch.int64 and outs[0]["next", "done"].dtype == torch.bool
 

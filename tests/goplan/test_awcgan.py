@@ -48,8 +48,9 @@ def make_nets(seed: int = 0, action_key: str = "action"):
     return gen, disc, value
 
 
-def make_loss(seed: int = 0, **kwargs) -> AdvantageWeightedCGANLoss:
-    return AdvantageWeightedCGANLoss(*make_nets(seed), **kwargs)
+def make_loss(seed: int = 0, device: str = "cpu", **kwargs) -> AdvantageWeightedCGANLoss:
+    nets = [net.to(device) for net in make_nets(seed)]
+    return AdvantageWeightedCGANLoss(*nets, **kwargs).to(device)
 
 
 def grads(params) -> dict:
@@ -78,16 +79,19 @@ def test_generator_sample_matches_forward_on_repeated_inputs():
     assert not torch.allclose(many[:, 0], many[:, 1])
 
 
-def test_generator_rng_and_deterministic_mode():
-    gen = CGANGenerator(OBS, GOAL, ACT, noise_dim=NOISE, num_cells=(16,)).eval()
-    s, g = torch.randn(3, OBS), torch.randn(3, GOAL)
+def test_generator_rng_and_deterministic_mode(device, on_device, tol):
+    gen = CGANGenerator(OBS, GOAL, ACT, noise_dim=NOISE, num_cells=(16,)).eval().to(device)
+    s, g = torch.randn(3, OBS).to(device), torch.randn(3, GOAL).to(device)
+    # a CPU generator seeds the noise whatever the device
     a1 = gen.sample(s, g, 4, generator=torch.Generator().manual_seed(3))
     a2 = gen.sample(s, g, 4, generator=torch.Generator().manual_seed(3))
+    on_device(a1, a2)
     torch.testing.assert_close(a1, a2)
     gen.deterministic = True
     td = TensorDict({"observation": s, "desired_goal": g}, [3])
     out = gen(td.clone())["action"]
-    torch.testing.assert_close(out, gen.module(s, g, torch.zeros(3, NOISE)))
+    on_device(out)
+    torch.testing.assert_close(out, gen.module(s, g, torch.zeros(3, NOISE, device=device)), **tol)
     torch.testing.assert_close(gen.sample(s, g, 2)[:, 0], gen.sample(s, g, 2)[:, 1])
 
 
@@ -152,10 +156,12 @@ def test_precomputed_advantage_and_discriminator_loss_formula():
 
 # ---------------------------------------------------------------------------- invariants
 @pytest.mark.parametrize("term", ["loss_generator", "loss_discriminator"])
-def test_each_term_updates_only_its_network(term):
-    loss = make_loss()
-    out = loss(make_batch())
+def test_each_term_updates_only_its_network(term, device, on_device):
+    loss = make_loss(device=device)
+    out = loss(make_batch().to(device))
+    on_device(out[term])
     out[term].backward()
+    on_device(*(g for g in grads(loss.generator_network_params).values() if g is not None))
     gen_grad = has_grad(loss.generator_network_params)
     disc_grad = has_grad(loss.discriminator_network_params)
     assert gen_grad == (term == "loss_generator")

@@ -36,10 +36,11 @@ def layer_grads(model: DynamicsEnsemble) -> list[torch.Tensor]:
 
 
 # ---------------------------------------------------------------------------- module
-def test_members_are_independent():
-    model = make_model()
-    td = make_batch()
+def test_members_are_independent(device, on_device):
+    model = make_model().to(device)
+    td = make_batch().to(device)
     preds = model.predict_all(td["observation"], td["action"])
+    on_device(preds)
     assert preds.shape == (N, B, OBS)
     for i in range(N):
         for j in range(i + 1, N):
@@ -47,6 +48,7 @@ def test_members_are_independent():
     for i in range(N):
         model.zero_grad()
         model.predict_all(td["observation"], td["action"])[i].pow(2).sum().backward()
+        on_device(*layer_grads(model))
         for grad in layer_grads(model):
             assert grad[i].abs().sum() > 0
             others = torch.cat([grad[:i], grad[i + 1 :]])
@@ -154,18 +156,20 @@ def test_member_loss_touches_only_its_member():
     torch.testing.assert_close(out["loss_dynamics"], loss.member_errors(td).sum())
 
 
-def test_same_batch_vs_bootstrap():
+def test_same_batch_vs_bootstrap(device, on_device, tol):
     model = make_model()
     with torch.no_grad():
         for layer in model.net.layers:
             layer.weight.copy_(layer.weight[:1].expand_as(layer.weight))
             layer.bias.copy_(layer.bias[:1].expand_as(layer.bias))
-    td = make_batch(64)
+    model.to(device)
+    td = make_batch(64).to(device)
     same = DynamicsEnsembleLoss(model).member_errors(td).detach()
-    torch.testing.assert_close(same, same[:1].expand(N))  # identical members, same batch
-    boot = DynamicsEnsembleLoss(
+    torch.testing.assert_close(same, same[:1].expand(N), **tol)  # identical members, same batch
+    boot = DynamicsEnsembleLoss(  # a CPU generator for the bootstrap indices, on any device
         model, bootstrap=True, generator=torch.Generator().manual_seed(0)
     ).member_errors(td)
+    on_device(same, boot)
     assert boot.detach().unique().numel() == N  # each member sees its own resample
 
 
@@ -251,14 +255,15 @@ def test_training_on_linear_system_reduces_error(single_thread):
 
 
 @pytest.mark.parametrize("rows", [10, 12])
-def test_grouped_prediction_one_balanced_member_per_row(rows):
+def test_grouped_prediction_one_balanced_member_per_row(rows, device, on_device):
     torch.manual_seed(0)
-    model = DynamicsEnsemble(3, 2, num_members=4, num_cells=(16,))
-    s, a = torch.randn(rows, 3), torch.rand(rows, 2)
+    model = DynamicsEnsemble(3, 2, num_members=4, num_cells=(16,)).to(device)
+    s, a = torch.randn(rows, 3).to(device), torch.rand(rows, 2).to(device)
     all_preds = model.predict_all(s, a)  # (4, rows, 3)
-    used = torch.zeros(4, rows)
+    used = torch.zeros(4, rows, device=device)
     for seed in range(40):
         out = model.predict_grouped(s, a, generator=torch.Generator().manual_seed(seed))
+        on_device(out)
         match = (all_preds - out).abs().amax(-1) < 1e-5  # (4, rows)
         assert bool((match.sum(0) == 1).all())  # every row is one member's prediction
         counts = match.sum(1)
@@ -266,7 +271,9 @@ def test_grouped_prediction_one_balanced_member_per_row(rows):
         used += match
     assert bool((used > 0).all())  # over draws every member serves every row
     # batch dims, the TensorDict mode and the planner's direct path agree in shape
-    assert model.predict_grouped(torch.randn(2, 5, 3), torch.rand(2, 5, 2)).shape == (2, 5, 3)
+    wide = model.predict_grouped(torch.randn(2, 5, 3).to(device), torch.rand(2, 5, 2).to(device))
+    assert wide.shape == (2, 5, 3)
     model.mode = "grouped"
     td = model(TensorDict({"observation": s, "action": a}, [rows]))
     assert td["next", "observation"].shape == (rows, 3)
+    on_device(wide, td["next", "observation"])

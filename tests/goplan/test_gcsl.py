@@ -107,8 +107,8 @@ def test_advantage_weight_and_clip_from_precomputed_advantage():
     torch.testing.assert_close(out["advantage"], adv.mean())
 
 
-def test_best_advantage_filter_schedule_and_threshold():
-    actor = make_actor()
+def test_best_advantage_filter_schedule_and_threshold(device, on_device, tol):
+    actor = make_actor().to(device)
     loss = GCSLLoss(
         actor,
         best_advantage_filter=True,
@@ -116,25 +116,27 @@ def test_best_advantage_filter_schedule_and_threshold():
         filter_percentile_max=50.0,
         filter_min_weight=0.1,
         filter_queue_size=B,
-    )
-    td = make_batch()
-    adv = torch.arange(B, dtype=torch.float32)
+    ).to(device)  # the queue and the schedule are buffers: they move with the loss
+    on_device(loss.advantage_queue, loss.filter_percentile, loss.queue_cursor)
+    td = make_batch().to(device)
+    adv = torch.arange(B, dtype=torch.float32, device=device)
     td["advantage"] = adv[:, None]
     per_sample = (actor(td.clone())["action"] - td["action"]).pow(2).sum(-1).detach()
     percentiles, thresholds, losses = [], [], []
     for _ in range(3):
         out = loss(td)
+        on_device(out)
         percentiles.append(float(out["filter_percentile"]))
         thresholds.append(float(out["filter_threshold"]))
         losses.append(out["loss_actor"].detach())
     assert percentiles == [25.0, 50.0, 50.0]  # rises by delta per call, capped
     # thresholds use the percentile before the call: 0, 25, 50 % of 0..15
     torch.testing.assert_close(
-        torch.tensor(thresholds), torch.quantile(adv, torch.tensor([0, 0.25, 0.5]))
+        torch.tensor(thresholds), torch.quantile(adv.cpu(), torch.tensor([0, 0.25, 0.5]))
     )
     keep = adv >= torch.quantile(adv, 0.5)
     expected = (torch.where(keep, 1.0, 0.1) * per_sample).mean()
-    torch.testing.assert_close(losses[2], expected)
+    torch.testing.assert_close(losses[2], expected, **tol)
     # evaluation mode: the schedule and the queue stay put
     state = {k: v.clone() for k, v in loss.state_dict().items() if "queue" in k or "percent" in k}
     loss.eval()
@@ -143,17 +145,19 @@ def test_best_advantage_filter_schedule_and_threshold():
         torch.testing.assert_close(loss.state_dict()[k], v)
 
 
-def test_wgcsl_gradients_reach_the_actor_only_and_input_unchanged():
-    value = GoalValue(OBS, GOAL, num_cells=(16,))
-    loss = WGCSLLoss(make_actor(), value)
-    td = make_batch()
+def test_wgcsl_gradients_reach_the_actor_only_and_input_unchanged(device, on_device, tol):
+    value = GoalValue(OBS, GOAL, num_cells=(16,)).to(device)
+    loss = WGCSLLoss(make_actor().to(device), value).to(device)
+    td = make_batch().to(device)
     before = td.clone()
     out = loss(td)
+    on_device(out)
     assert (td == before).all()
     out["loss_actor"].backward()
     assert all(
         g is not None and g.abs().sum() > 0 for g in grads(loss.actor_network_params).values()
     )
+    on_device(*grads(loss.actor_network_params).values())
     assert all(g is None for g in grads(loss.value_network_params).values())
     # the advantage comes from V: A = r + (1 - r) gamma V(s', g) - V(s, g)
     with torch.no_grad():
@@ -163,7 +167,7 @@ def test_wgcsl_gradients_reach_the_actor_only_and_input_unchanged():
         v_next = value(nxt)["state_value"]
         r = td["next", "reward"]
         expected = r + (1 - r) * 0.98 * v_next - v
-    torch.testing.assert_close(loss.advantage(td), expected)
+    torch.testing.assert_close(loss.advantage(td), expected, **tol)
     for key in ("observation", "desired_goal", ("next", "observation"), ("next", "reward")):
         assert key in loss.in_keys
 

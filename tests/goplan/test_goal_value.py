@@ -32,9 +32,10 @@ def make_batch(b: int = B, reward: torch.Tensor | None = None, seed: int = 0) ->
     )
 
 
-def make_loss(**kwargs) -> GoalValueLoss:
+def make_loss(device: str = "cpu", **kwargs) -> GoalValueLoss:
     torch.manual_seed(0)
-    loss = GoalValueLoss(GoalValue(OBS, GOAL, num_cells=(16, 16)), **kwargs)
+    value = GoalValue(OBS, GOAL, num_cells=(16, 16)).to(device)
+    loss = GoalValueLoss(value, **kwargs).to(device)
     SoftUpdate(loss, tau=0.005)
     return loss
 
@@ -98,12 +99,13 @@ def test_loss_value_is_mse_to_target():
     assert set(out.keys()) == set(loss.out_keys)
 
 
-def test_gradients_only_to_value_network_not_target():
-    loss = make_loss()
-    loss(make_batch())["loss_value"].backward()
+def test_gradients_only_to_value_network_not_target(device, on_device):
+    loss = make_loss(device)
+    loss(make_batch().to(device))["loss_value"].backward()
     for p in loss.value_network_params.values(True, True):
         if isinstance(p, torch.nn.Parameter):
             assert p.grad is not None and p.grad.abs().sum() > 0
+            on_device(p, p.grad)
     for p in loss.target_value_network_params.values(True, True):
         assert not p.requires_grad and p.grad is None
 

@@ -20,7 +20,7 @@ def gaussian_policy(std=0.5):
     """Stochastic proposal: a ~ N(0, std^2) per row, whatever the state and goal."""
 
     def policy(obs, goal):
-        return std * torch.randn(obs.shape[0], 1, dtype=obs.dtype)
+        return std * torch.randn(obs.shape[0], 1, dtype=obs.dtype, device=obs.device)
 
     return policy
 
@@ -59,12 +59,12 @@ def latch_td(goals):
 
 
 @pytest.mark.parametrize("batch", [(), (5,), (2, 3)])
-def test_action_in_spec_batched(batch):
+def test_action_in_spec_batched(batch, device, on_device):
     torch.manual_seed(0)
     spec = Bounded(torch.tensor([-0.5, -1.0]), torch.tensor([1.0, 0.2]), shape=(2,))
 
     def wild_policy(obs, goal):  # proposals far outside the bounds
-        return 5.0 * torch.randn(obs.shape[0], 2)
+        return 5.0 * torch.randn(obs.shape[0], 2, device=obs.device)
 
     planner = GOPlanPlanner(
         wild_policy,
@@ -78,13 +78,15 @@ def test_action_in_spec_batched(batch):
     td = TensorDict(
         {"observation": torch.randn(*batch, 3), "desired_goal": torch.randn(*batch, 2)},
         batch_size=batch,
-    )
+    ).to(device)
     before = td.clone()
-    out = planner(td)
+    out = planner.to(device)(td)
     action = out["action"]
+    on_device(action, planner.action_low)
     assert action.shape == (*batch, 2)
     assert spec.is_in(action.reshape(-1, 2)[0])
-    assert bool((action >= spec.space.low).all() and (action <= spec.space.high).all())
+    low, high = spec.space.low.to(device), spec.space.high.to(device)
+    assert bool((action >= low).all() and (action <= high).all())
     # input keys untouched
     assert (out["observation"] == before["observation"]).all()
     assert (out["desired_goal"] == before["desired_goal"]).all()
@@ -203,7 +205,7 @@ def test_ensemble_dynamics_and_gaussian_point_mass():
 
 
 @pytest.mark.parametrize("prior", ["cvae", "gaussian"])
-def test_package_priors_as_proposals(prior):
+def test_package_priors_as_proposals(prior, device, on_device):
     """The table-2 prior variants plug in as proposals: actions inside the spec, every row."""
     from torchrl_goalplan.modules.gc_actor import GCCVAEActor, GCGaussianActor
 
@@ -220,7 +222,8 @@ def test_package_priors_as_proposals(prior):
         horizon=4,
     )
     td = TensorDict({"observation": torch.zeros(5, 1), "desired_goal": torch.ones(5, 1)}, [5])
-    action = planner(td)["action"]
+    action = planner.to(device)(td.to(device))["action"]  # moves the policy with the planner
+    on_device(action, *policy.parameters())
     assert action.shape == (5, 1) and bool((action.abs() <= 0.5).all())
 
 
@@ -254,8 +257,8 @@ def test_bf16_autocast_keeps_states_and_output_in_float32():
 class PointMassEnv(EnvBase):
     """1-D point mass, batch [B], x' = x + a, goal reached within 0.25."""
 
-    def __init__(self, num_envs=4):
-        super().__init__(batch_size=torch.Size([num_envs]))
+    def __init__(self, num_envs=4, device="cpu"):
+        super().__init__(batch_size=torch.Size([num_envs]), device=device)
         bs = self.batch_size
         self.observation_spec = Composite(
             observation=Unbounded(shape=(*bs, 1)), desired_goal=Unbounded(shape=(*bs, 1)), shape=bs
@@ -274,7 +277,7 @@ class PointMassEnv(EnvBase):
                 "terminated": torch.zeros(n, 1, dtype=torch.bool),
             },
             self.batch_size,
-        )
+        ).to(self.device)
 
     def _step(self, tensordict):
         x = tensordict["observation"] + tensordict["action"]
@@ -295,9 +298,9 @@ class PointMassEnv(EnvBase):
         return seed
 
 
-def test_env_rollout():
+def test_env_rollout(device, on_device):
     torch.manual_seed(0)
-    env = PointMassEnv(4)
+    env = PointMassEnv(4, device=device)
     planner = GOPlanPlanner(
         lambda s, g: (g - s).clamp(-1, 1) + 0.5 * torch.randn_like(s),  # noisy prior
         lambda s, a: s + a,
@@ -308,8 +311,9 @@ def test_env_rollout():
         horizon=4,
         kappa=5.0,
     )
-    traj = env.rollout(8, policy=planner)
+    traj = env.rollout(8, policy=planner.to(device))
     assert traj.shape == (4, 8)
+    on_device(traj)
     action = traj["action"]
     assert bool((action.abs() <= 1).all())
     start = (traj[:, 0]["observation"] - traj[:, 0]["desired_goal"]).abs()

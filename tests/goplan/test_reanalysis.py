@@ -94,18 +94,22 @@ def test_requires_predict_all():
 # ---------------------------------------------------------------- intra-trajectory: a-1 a-2 a-3
 
 
-def test_intra_three_cases_in_one_batch():
+def test_intra_three_cases_in_one_batch(device, on_device):
     rea = make()
     # row 0, a-1: tau_0 from x=0 to the hindsight goal x=2 (k=4 data steps); the actor needs 2
     # row 1, a-2: tau_1 from x=0 to x=3 (k=3); the actor needs 3 = k steps: not fewer
     # row 2, a-3: tau_2 from x=3 to x=6 (k=6); the actor steps 3 -> 4 -> 5, then U(5) > u
     out, counts = rea.intra(
-        TRAJS, torch.tensor([0, 1, 2]), torch.tensor([0, 0, 0]), torch.tensor([4, 3, 6])
+        [t.to(device) for t in TRAJS],
+        torch.tensor([0, 1, 2]),
+        torch.tensor([0, 0, 0]),
+        torch.tensor([4, 3, 6]),
     )
+    on_device(out)
     assert counts == {"a-1": 1, "a-2": 1, "a-3": 1}
-    stored = contents(rea)
+    stored = contents(rea)  # the reanalysis buffer stores on the CPU
     assert stored.shape == (2 + 3 + 6,)
-    assert (stored == out).all()
+    assert (stored == out.cpu()).all()
     case = stored["reanalysis", "case"]
     assert flat(case) == [0] * 2 + [1] * 3 + [2] * 6
     assert flat(stored["reanalysis", "imagined"]) == [True] * 2 + [False] * 9
@@ -239,16 +243,18 @@ def random_world(n=6, t=10, seed=0):
     )
 
 
-def test_samplers():
-    trajs = random_world()
+def test_samplers(device, on_device):
+    trajs = random_world().to(device)
     rea = GOPlanReanalysis(greedy_policy(0.5), ENSEMBLE, AchievedGoalThresholdReward(None, 0.05))
-    g = torch.Generator().manual_seed(1)
+    g = torch.Generator().manual_seed(1)  # a CPU generator: the same draws on every device
     tr, t, k = rea.sample_intra(trajs, 200, generator=g)
+    assert tr.device.type == t.device.type == k.device.type == "cpu"  # indices on the host
     assert len(tr) > 150
     assert bool((k >= 1).all() and (t + k <= 10).all() and (tr < 6).all())
     states = torch.cat([trajs["observation"], trajs["next", "observation"][:, -1:]], 1)
     assert bool(((states[tr, t] - states[tr, t + k]).norm(dim=-1) > 0.05).all())
     tr, t, goal = rea.sample_inter(trajs, 200, generator=g)
+    on_device(goal)
     assert goal.shape == (len(tr), 2) and bool((t <= 10).all())
     # every goal is a state of another trajectory
     d = (goal[:, None, None] - states[None]).norm(dim=-1)  # (M, N, S)

@@ -20,19 +20,20 @@ from torchrl_goalplan.objectives.prediction import MultiStepPredictionLoss
 from torchrl_goalplan.planners import CallableCost, GoalConditionedCEMPlanner
 
 
-def test_image_predictor_shapes_range_and_causality():
+def test_image_predictor_shapes_range_and_causality(device, on_device, tol):
     torch.manual_seed(0)
-    model = ConvActionConditionedPredictor(4, image_size=16, filters=(4, 8))
-    frames = torch.randint(0, 256, (3, 16, 16, 3), dtype=torch.uint8)
-    actions = torch.rand(3, 5, 4) * 2 - 1
+    model = ConvActionConditionedPredictor(4, image_size=16, filters=(4, 8)).to(device)
+    frames = torch.randint(0, 256, (3, 16, 16, 3), dtype=torch.uint8).to(device)
+    actions = (torch.rand(3, 5, 4) * 2 - 1).to(device)
     pred = model(frames, actions)
+    on_device(pred)
     assert pred.shape == (3, 5, 16, 16, 3) and pred.dtype == torch.float32
     assert pred.min() >= 0 and pred.max() <= 255
     # frame k depends on actions[:, :k + 1] only
     changed = actions.clone()
     changed[:, 3:] = -changed[:, 3:]
     pred2 = model(frames, changed)
-    torch.testing.assert_close(pred[:, :3], pred2[:, :3])
+    torch.testing.assert_close(pred[:, :3], pred2[:, :3], **tol)
     assert not torch.allclose(pred[:, 3:], pred2[:, 3:])
     # leading batch dims; bad shapes raise with the expected layout in the message
     assert model(frames[None], actions[None]).shape == (1, 3, 5, 16, 16, 3)
@@ -44,15 +45,17 @@ def test_image_predictor_shapes_range_and_causality():
         ConvActionConditionedPredictor(4, image_size=18, filters=(4, 8))
 
 
-def test_image_predictor_learns_with_the_multistep_loss():
+def test_image_predictor_learns_with_the_multistep_loss(device, on_device):
     # Eq. 1 on image windows [B, h + 1]: a few Adam steps lower the loss on a fixed batch and
     # every parameter gets a gradient; the input tensordict is not modified.
     torch.manual_seed(0)
-    model = ConvActionConditionedPredictor(2, image_size=16, filters=(4, 8))
-    loss = MultiStepPredictionLoss(model, horizon=3, error_scale=torch.tensor(255.0))
+    model = ConvActionConditionedPredictor(2, image_size=16, filters=(4, 8)).to(device)
+    loss = MultiStepPredictionLoss(model, horizon=3, error_scale=torch.tensor(255.0)).to(device)
+    on_device(loss.error_scale)  # a buffer: it moves with the loss
     # a static scene: the next frames equal the first one (learnable through the mask)
     frames = torch.randint(0, 256, (4, 1, 16, 16, 3), dtype=torch.uint8).expand(4, 4, 16, 16, 3)
     td = TensorDict(observation=frames, action=torch.randn(4, 4, 2), batch_size=[4, 4])
+    td = td.to(device)
     before = td.clone()
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     first = None
@@ -61,8 +64,10 @@ def test_image_predictor_learns_with_the_multistep_loss():
         opt.zero_grad()
         out["loss_prediction"].backward()
         if first is None:
+            on_device(out)
             first = float(out["loss_prediction"].detach())
             assert all(p.grad is not None for p in model.parameters())
+            on_device(*(p.grad for p in model.parameters()))
         opt.step()
     assert float(loss(td)["loss_prediction"].detach()) < 0.5 * first
     assert (td == before).all()

@@ -33,25 +33,28 @@ def test_shapes_and_zero_init():
         model(torch.randn(5, 3), torch.randn(4, 7, 2))
 
 
-def test_autoregressive_consistency_and_causality():
+def test_autoregressive_consistency_and_causality(device, on_device, tol):
     torch.manual_seed(0)
     model = ResidualStatePredictor(3, 2, num_cells=(16,))
     torch.nn.init.normal_(model.net[-1].weight, std=0.3)
-    model.fit_normalization(torch.randn(50, 3) * 2 + 1, torch.randn(50, 3))
-    obs, act = torch.randn(4, 3), torch.randn(4, 5, 2)
+    model.to(device)
+    model.fit_normalization((torch.randn(50, 3) * 2 + 1).to(device), torch.randn(50, 3).to(device))
+    on_device(model.obs_loc, model.obs_scale, model.delta_scale)
+    obs, act = torch.randn(4, 3).to(device), torch.randn(4, 5, 2).to(device)
     pred = model(obs, act)
+    on_device(pred)
     state = obs
     for k in range(5):
         step = model.step(state, act[:, k])
         # residual form with the fitted scales
         x = torch.cat([(state - model.obs_loc) / model.obs_scale, act[:, k]], -1)
-        torch.testing.assert_close(step, state + model.delta_scale * model.net(x))
-        torch.testing.assert_close(pred[:, k], step)
+        torch.testing.assert_close(step, state + model.delta_scale * model.net(x), **tol)
+        torch.testing.assert_close(pred[:, k], step, **tol)
         state = step
     # prediction k depends on actions[:, :k + 1] only
     act2 = act.clone()
     act2[:, 3:] = 0.0
-    torch.testing.assert_close(model(obs, act2)[:, :3], pred[:, :3])
+    torch.testing.assert_close(model(obs, act2)[:, :3], pred[:, :3], **tol)
 
 
 def test_fit_normalization_constant_dims():
@@ -64,22 +67,24 @@ def test_fit_normalization_constant_dims():
     assert "obs_scale" in model.state_dict()
 
 
-def test_loss_outputs_gradients_and_input_unchanged():
+def test_loss_outputs_gradients_and_input_unchanged(device, on_device, tol):
     torch.manual_seed(0)
     model = ResidualStatePredictor(3, 2, num_cells=(16,))
     other = torch.nn.Linear(2, 2)
-    loss = MultiStepPredictionLoss(model)
-    td = _windows()
+    loss = MultiStepPredictionLoss(model.to(device)).to(device)
+    td = _windows().to(device)
     before = td.clone()
     out = loss(td)
+    on_device(out)
     assert set(out.keys()) == {"loss_prediction", "error_per_step", "error_last", "valid_fraction"}
     assert out["error_per_step"].shape == (4,) and not out["error_per_step"].requires_grad
     # Eq. 1 by hand: (1/h) sum_k ||s_hat_k - s_k||^2, batch mean
     pred = model(td["observation"][:, 0], td["action"][:, :-1])
     manual = (pred - td["observation"][:, 1:]).pow(2).sum(-1).mean()
-    torch.testing.assert_close(out["loss_prediction"], manual)
+    torch.testing.assert_close(out["loss_prediction"], manual, **tol)
     out["loss_prediction"].backward()
     assert all(p.grad is not None for p in model.parameters())
+    on_device(*(p.grad for p in model.parameters()))
     assert other.weight.grad is None
     assert (td == before).all()
     assert set(td.keys(True, True)) == set(before.keys(True, True))

@@ -22,10 +22,12 @@ class PairMLP(nn.Module):
         return self.net(torch.cat([s, g], -1))
 
 
-def make_loss(obs_key="observation", goal_key="desired_goal", out_key="distance", **kw):
+def make_loss(
+    obs_key="observation", goal_key="desired_goal", out_key="distance", device="cpu", **kw
+):
     torch.manual_seed(0)
-    net = TensorDictModule(PairMLP(), [obs_key, goal_key], [out_key])
-    return TemporalDistanceLoss(net, **kw)
+    net = TensorDictModule(PairMLP(), [obs_key, goal_key], [out_key]).to(device)
+    return TemporalDistanceLoss(net, **kw).to(device)
 
 
 def make_batch(n=8, offsets=None):
@@ -71,13 +73,14 @@ def test_keys_configurable_and_unknown_or_missing_keys_raise():
         make_loss(maxdist=0)
 
 
-def test_gradients_reach_only_the_network_and_input_is_unchanged():
-    loss = make_loss()
-    td = make_batch()
+def test_gradients_reach_only_the_network_and_input_is_unchanged(device, on_device):
+    loss = make_loss(device=device)
+    td = make_batch().to(device)
     before = td.clone()
     loss(td)["loss_distance"].backward()
     grads = [p.grad for p in loss.distance_network_params.values(True, True)]
     assert grads and all(g is not None and torch.isfinite(g).all() for g in grads)
+    on_device(*grads)
     assert (td == before).all()
     assert set(td.keys(True, True)) == set(before.keys(True, True))
 

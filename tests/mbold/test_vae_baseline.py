@@ -24,18 +24,21 @@ def test_conv_vae_shapes_range_and_errors():
         ConvVAE(6, image_size=18, filters=(4, 8))
 
 
-def test_loss_terms_gradients_keys_and_input_unchanged():
+def test_loss_terms_gradients_keys_and_input_unchanged(device, on_device):
     torch.manual_seed(0)
-    vae = ConvVAE(4, image_size=16, filters=(4, 8))
-    loss = VAELoss(vae, beta=0.5, scale=255.0)
+    vae = ConvVAE(4, image_size=16, filters=(4, 8)).to(device)
+    loss = VAELoss(vae, beta=0.5, scale=255.0).to(device)
     loss.set_keys(observation="pixels")
     td = TensorDict(pixels=torch.randint(0, 256, (4, 16, 16, 3), dtype=torch.uint8), batch_size=[4])
+    td = td.to(device)
     before = td.clone()
     out = loss(td)
+    on_device(out)
     torch.testing.assert_close(out["loss_kl"], 0.5 * out["kl"])
     (out["loss_reconstruction"] + out["loss_kl"]).backward()
     grads = [p.grad for p in loss.vae_network_params.values(True, True)]
     assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    on_device(*grads)
     assert (td == before).all()
     with pytest.raises(KeyError, match="pixels"):
         loss(TensorDict(observation=td["pixels"], batch_size=[4]))

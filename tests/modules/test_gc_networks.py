@@ -69,14 +69,18 @@ def test_encoder_rejects_bad_config():
         GCConvEncoder(image_size=8)
 
 
-def test_image_qvalue_forward_backward():
+def test_image_qvalue_forward_backward(device, on_device):
     q = GCImageQValue(4)
     assert count(q, nn.Linear) == 6 and count(q, nn.BatchNorm1d) == 5
     assert [layer[0].in_features for layer in q.layers][:2] == [1024, 128 + 4]
-    out = q(images(2), images(2, seed=1), torch.rand(2, 4) * 2 - 1)
+    q.to(device)
+    action = (torch.rand(2, 4) * 2 - 1).to(device)
+    out = q(images(2).to(device), images(2, seed=1).to(device), action)
+    on_device(out)
     assert out.shape == (2, 1) and out.dtype == torch.float32
     out.sum().backward()
     assert all(p.grad is not None for p in q.parameters())
+    on_device(*(p.grad for p in q.parameters()))
     q0 = GCImageQValue(4, action_layer=0, num_layers=3, width=8)
     assert q0.layers[0][0].in_features == 1024 + 4
     with pytest.raises(ValueError):

@@ -64,9 +64,9 @@ def make_data(n=16, seed=0, *, keys=None):
     )
 
 
-def make_loss(seed=0, **kwargs):
+def make_loss(seed=0, device="cpu", **kwargs):
     actor, qvalue = make_nets(seed)
-    return GCDistanceLoss(actor, qvalue, **kwargs)
+    return GCDistanceLoss(actor.to(device), qvalue.to(device), **kwargs).to(device)
 
 
 LOSS_TERMS = ("loss_qvalue", "loss_cql", "loss_actor", "loss_alpha")
@@ -147,9 +147,10 @@ def test_invalid_arguments_raise(kwargs):
 
 # ---------------------------------------------------------------- invariants
 @pytest.mark.parametrize("term", LOSS_TERMS)
-def test_each_term_sends_gradients_only_to_its_own_parameters(term):
-    loss = make_loss()
-    out = loss(make_data())
+def test_each_term_sends_gradients_only_to_its_own_parameters(term, device, on_device):
+    loss = make_loss(device=device)
+    out = loss(make_data().to(device))
+    on_device(out)
     loss.zero_grad(set_to_none=True)
     out[term].backward()
     owner = {
@@ -165,6 +166,7 @@ def test_each_term_sends_gradients_only_to_its_own_parameters(term):
         seen.add(group)
         if group == owner:
             assert p.grad is not None, name
+            on_device(p, p.grad)
         else:
             assert not has_grad, f"{term} sent a gradient to {name}"
     assert {"qvalue_network_params", "actor_network_params", "log_alpha"} <= seen
@@ -427,11 +429,11 @@ def test_action_value_is_min_of_twin_critics_on_the_given_action():
 
 
 # ---------------------------------------------------------------- images
-def test_image_networks_in_the_loss():
+def test_image_networks_in_the_loss(device, on_device):
     torch.manual_seed(0)
-    actor = make_gc_actor(GCImageActor(4, num_layers=2, width=16))
-    qvalue = make_gc_qvalue(GCImageQValue(4, num_layers=2, width=16))
-    loss = GCDistanceLoss(actor, qvalue, num_random_actions=3)
+    actor = make_gc_actor(GCImageActor(4, num_layers=2, width=16)).to(device)
+    qvalue = make_gc_qvalue(GCImageQValue(4, num_layers=2, width=16)).to(device)
+    loss = GCDistanceLoss(actor, qvalue, num_random_actions=3).to(device)
     n = 2
     img = lambda: torch.randint(0, 256, (n, 64, 64, 3), dtype=torch.uint8)  # noqa: E731
     success = torch.tensor([[True], [False]])
@@ -448,14 +450,18 @@ def test_image_networks_in_the_loss():
             ("next", "done"): success,
         },
         [n],
-    )
+    ).to(device)
     out = loss(data)
+    on_device(out)
     sum(out[k] for k in LOSS_TERMS).backward()
     grads = [p.grad for p in loss.qvalue_network_params.values(True, True) if p.requires_grad]
     assert all(g is not None for g in grads)
+    on_device(*grads)
     loss.eval()
     with torch.no_grad():
-        assert loss.distance(data).shape == (n,)
+        distance = loss.distance(data)
+        on_device(distance)
+        assert distance.shape == (n,)
 
 
 # ---------------------------------------------------------------- end to end

@@ -39,8 +39,8 @@ class CountingModel(nn.Module):
 class PointMassEnv(EnvBase):
     """Batched 2-d point mass, s' = s + a, with a goal; the test env for rollouts."""
 
-    def __init__(self, batch_size=(4,), seed=0):
-        super().__init__(batch_size=torch.Size(batch_size))
+    def __init__(self, batch_size=(4,), seed=0, device="cpu"):
+        super().__init__(batch_size=torch.Size(batch_size), device=device)
         bs = self.batch_size
         self.observation_spec = Composite(
             observation=Unbounded((*bs, 2)), desired_goal=Unbounded((*bs, 2)), shape=bs
@@ -57,7 +57,7 @@ class PointMassEnv(EnvBase):
         return TensorDict(
             {"observation": obs, "desired_goal": goal, "done": done, "terminated": done.clone()},
             bs,
-        )
+        ).to(self.device)
 
     def _step(self, td):
         obs = td["observation"] + td["action"].clamp(-1, 1)
@@ -117,7 +117,7 @@ def test_invalid_arguments_raise():
 
 
 @pytest.mark.parametrize("batch", [(), (5,), (2, 3)])
-def test_action_inside_bounded_spec(batch):
+def test_action_inside_bounded_spec(batch, device, on_device):
     low, high = -0.3, 0.5
     spec = Bounded(low, high, shape=(*batch, 2))
     planner = GoalConditionedCEMPlanner(
@@ -131,23 +131,27 @@ def test_action_inside_bounded_spec(batch):
     )
     obs = torch.randn(*batch, 2)
     goal = obs + torch.randn(*batch, 2) * 10  # mostly out of reach: pushes onto the bounds
-    out = planner(td_of(obs, goal))
+    out = planner(td_of(obs.to(device), goal.to(device)))  # the spec stays on the CPU
     assert out["action"].shape == (*batch, 2)
     assert spec.is_in(out["action"])
     res = planner.last_result
     assert (res.actions >= low).all() and (res.actions <= high).all()
+    on_device(out["action"], *res)
 
 
 # --------------------------------------------------------------------------- optimisation
-def test_finds_known_optimum_on_point_mass():
+def test_finds_known_optimum_on_point_mass(device, on_device):
     # MBOLD's settings (3 iterations, beta 0.5): the last predicted state reaches a goal that is
     # reachable in h steps.
     torch.manual_seed(0)
     h = 5
-    obs = torch.tensor([[0.0, 0.0], [0.5, -0.5], [-1.0, 2.0]])
-    goal = obs + torch.tensor([[2.0, -1.5], [-2.5, 0.5], [0.5, 2.5]])
-    planner = make_planner(horizon=h)
-    res = planner.plan(obs, goal)
+    obs = torch.tensor([[0.0, 0.0], [0.5, -0.5], [-1.0, 2.0]], device=device)
+    goal = obs + torch.tensor([[2.0, -1.5], [-2.5, 0.5], [0.5, 2.5]], device=device)
+    planner = make_planner(horizon=h).to(device)
+    # the noise plan() would draw on the CPU, drawn here: the same candidates on every device
+    noise = torch.randn(3, planner.num_iterations, planner.num_candidates, h, 2)
+    res = planner.plan(obs, goal, noise=noise.to(device))
+    on_device(*res)
     final = point_mass(obs, res.actions)[:, -1]
     assert (final - goal).norm(dim=-1).max() < 0.1
 
@@ -224,15 +228,27 @@ def test_mean_return_mode_and_min_std():
 
 
 # --------------------------------------------------------------------------- correlated noise
-def test_filter_matrix_matches_recursion():
+def test_filter_matrix_matches_recursion(device, on_device, tol):
     beta, h = 0.5, 13
     n = torch.randn(7, h, 4)
     u = torch.empty_like(n)
     u[:, 0] = n[:, 0]
     for t in range(1, h):
         u[:, t] = beta * n[:, t] + (1 - beta) * u[:, t - 1]
-    torch.testing.assert_close(CorrelatedNoiseSampler(beta).filter(n), u)
-    torch.testing.assert_close(correlated_noise_filter_matrix(h, 1.0), torch.eye(h))
+    filtered = CorrelatedNoiseSampler(beta).filter(n.to(device))
+    on_device(filtered)
+    torch.testing.assert_close(filtered.cpu(), u, **tol)
+    identity = correlated_noise_filter_matrix(h, 1.0, device=device)
+    on_device(identity)
+    torch.testing.assert_close(identity.cpu(), torch.eye(h))
+    # a seeded CPU generator gives the same correlated noise on every device
+    std = torch.tensor(MBOLD_INIT_STD, device=device)
+    a = CorrelatedNoiseSampler(beta)((3, h, 4), std, generator=torch.Generator().manual_seed(0))
+    b = CorrelatedNoiseSampler(beta)(
+        (3, h, 4), std.cpu(), generator=torch.Generator().manual_seed(0)
+    )
+    on_device(a)
+    torch.testing.assert_close(a.cpu(), b, **tol)
 
 
 def test_correlated_sampler_lag1_autocorrelation():
@@ -302,31 +318,35 @@ def test_warm_start_shifts_previous_solution():
     torch.testing.assert_close(seen[1], torch.zeros(3, h, 2))
 
 
-def test_is_init_and_reset_restart_plans():
+def test_is_init_and_reset_restart_plans(device, on_device):
     torch.manual_seed(5)
     model = CountingModel()
-    planner = make_planner(model, horizon=5, replan_every=4, num_iterations=1)
-    not_init = torch.zeros(2, 1, dtype=torch.bool)
-    td = td_of(torch.zeros(2, 2), torch.ones(2, 2), is_init=torch.ones(2, 1, dtype=torch.bool))
+    planner = make_planner(model, horizon=5, replan_every=4, num_iterations=1).to(device)
+    not_init = torch.zeros(2, 1, dtype=torch.bool, device=device)
+    td = td_of(torch.zeros(2, 2), torch.ones(2, 2), is_init=torch.ones(2, 1, dtype=torch.bool)).to(
+        device
+    )
     planner(td.clone())
     plan0 = planner.last_result.actions.clone()
     td["is_init"] = not_init
     planner(td.clone())
     assert model.calls == 1
     # env 1 resets: a replan happens, env 1 restarts from the prior, env 0 keeps its plan
-    td["is_init"] = torch.tensor([[False], [True]])
+    td["is_init"] = torch.tensor([[False], [True]], device=device)
     a = planner(td.clone())["action"]
     assert model.calls == 2
+    on_device(a, plan0)
     torch.testing.assert_close(a[0], plan0[0, 2])
     torch.testing.assert_close(a[1], planner.last_result.actions[1, 0])
     # without is_init: reset() forces a replan of every env on the next call
-    td = td_of(torch.zeros(2, 2), torch.ones(2, 2))
+    td = td_of(torch.zeros(2, 2), torch.ones(2, 2)).to(device)
     planner.reset()
     planner(td.clone())
     assert model.calls == 3
-    planner.reset(torch.tensor([True, False]))
+    planner.reset(torch.tensor([True, False], device=device))
     planner(td.clone())
     assert model.calls == 4
+    on_device(planner._cold, planner._steps)
 
 
 def test_sync_replan_keeps_envs_in_phase():
@@ -341,12 +361,13 @@ def test_sync_replan_keeps_envs_in_phase():
 
 
 # --------------------------------------------------------------------------- batching
-def test_batched_envs_are_independent():
-    obs = torch.tensor([[0.0, 0.0], [1.0, 1.0]])
-    goal = torch.tensor([[2.0, -1.0], [3.0, 3.0]])
-    planner = make_planner(horizon=5)
-    g = torch.Generator().manual_seed(0)
+def test_batched_envs_are_independent(device, on_device, tol):
+    obs = torch.tensor([[0.0, 0.0], [1.0, 1.0]], device=device)
+    goal = torch.tensor([[2.0, -1.0], [3.0, 3.0]], device=device)
+    planner = make_planner(horizon=5).to(device)
+    g = torch.Generator().manual_seed(0)  # a CPU generator, whatever the device
     ref = planner.plan(obs, goal, generator=g)
+    on_device(*ref)
     # same noise, other inputs for env 1: env 0's result must not move at all
     obs2, goal2 = obs.clone(), goal.clone()
     obs2[1], goal2[1] = -5.0, 7.0
@@ -355,11 +376,16 @@ def test_batched_envs_are_independent():
     for a, b in zip(ref, other, strict=True):
         assert torch.equal(a[0], b[0])
     # env 0 alone, with env 0's noise, gives env 0's result of the batch
-    eps = torch.randn(2, planner.num_iterations, planner.num_candidates, 5, 2)
+    eps = torch.randn(2, planner.num_iterations, planner.num_candidates, 5, 2).to(device)
     alone = planner.plan(obs[:1], goal[:1], noise=eps[:1])
     batch = planner.plan(obs, goal, noise=eps)
     for a, b in zip(alone, batch, strict=True):
-        torch.testing.assert_close(a[0], b[0])
+        torch.testing.assert_close(a[0], b[0], **tol)
+    if device != "cpu":  # the CPU generator's noise gives the CPU plan (up to rounding)
+        cpu = make_planner(horizon=5).plan(
+            obs.cpu(), goal.cpu(), generator=torch.Generator().manual_seed(0)
+        )
+        torch.testing.assert_close(ref.best_cost.cpu(), cpu.best_cost, **tol)
     # env 0 alone reaches the same optimum as env 0 inside a batch of 4
     torch.manual_seed(6)
     alone = planner.plan(obs[:1], goal[:1])
@@ -436,16 +462,17 @@ def test_state_dict_holds_model_parameters():
 
 
 # --------------------------------------------------------------------------- TorchRL envs
-def test_policy_in_env_rollout():
+def test_policy_in_env_rollout(device, on_device):
     torch.manual_seed(7)
-    env = TransformedEnv(PointMassEnv(batch_size=(4,)), InitTracker())
+    env = TransformedEnv(PointMassEnv(batch_size=(4,), device=device), InitTracker())
     # cost on the whole predicted trajectory: get to the goal fast and stay there
     cost = CallableCost(lambda s, g: (s - g.unsqueeze(1)).pow(2).sum((-1, -2)), last_only=False)
     planner = GoalConditionedCEMPlanner(
         point_mass, cost, env=env, init_std=0.5, horizon=6, replan_every=3
     )
-    ro = env.rollout(9, planner)
+    ro = env.rollout(9, planner.to(device))
     assert ro.batch_size == (4, 9)
+    on_device(ro["action"], ro["is_init"], *planner.last_result)
     assert (ro["action"].abs() <= 1).all()
     start = (ro["observation"][:, 0] - ro["desired_goal"][:, 0]).norm(dim=-1)
     end = (ro["next", "observation"][:, -1] - ro["desired_goal"][:, 0]).norm(dim=-1)

@@ -131,3 +131,26 @@ def test_schedule_validation_and_loggers(tmp_path):
         except ImportError:
             with pytest.raises(ConfigError, match=f"pip install {package}"):
                 make_logger(kind, tmp_path)
+
+
+class _AutocastProbe(ToyRecipe):
+    def update(self, step):
+        x = torch.ones(2, 3) @ torch.ones(3, 4)  # a matmul inside the update
+        out = super().update(step)
+        out["bf16_matmul"] = torch.tensor(float(x.dtype == torch.bfloat16))
+        out["weight_fp32"] = torch.tensor(
+            float(next(self.actor.parameters()).dtype == torch.float32)
+        )
+        return out
+
+
+@pytest.mark.parametrize("autocast", ["none", "bf16"])
+def test_autocast_option_runs_updates_in_bfloat16_and_keeps_float32_weights(tmp_path, autocast):
+    cfg = ToyConfig(run_dir=str(tmp_path / "run"), steps=4, log_every=2, autocast=autocast)
+    train(_AutocastProbe(cfg), progress=False)
+    assert read_scalar(cfg.run_dir, "bf16_matmul") == {
+        2: float(autocast == "bf16"),
+        4: float(autocast == "bf16"),
+    }
+    assert read_scalar(cfg.run_dir, "weight_fp32") == {2: 1.0, 4: 1.0}
+    assert torch.isfinite(torch.tensor(list(read_scalar(cfg.run_dir, "loss_actor").values()))).all()

@@ -25,6 +25,7 @@ TINY = dict(
     distance_batch_size=16,
     predictor_batch_size=4,
     cem_horizon=5,
+    cem_replan_every=5,
 )
 
 
@@ -126,6 +127,7 @@ def test_resume_continues_bit_for_bit(tmp_path, reach_root):
         ({"methods": ("cem_distance", "teleport")}, "teleport"),
         ({"impl": "modules", "compile": True}, "compile needs impl"),
         ({"cem_horizon": 30}, "episode_steps"),
+        ({"cem_horizon": 5, "cem_replan_every": 6}, "cem_replan_every"),
         ({"noise_std": (0.1, 0.2)}, "noise_std"),
         ({"random_goal_fraction": 0.6}, "random_goal_fraction"),
         ({"reset_obj_offset": 0.0}, "reset_obj_offset"),
@@ -161,7 +163,7 @@ def test_cli_trains_and_evaluates(tmp_path, reach_root, capsys):
 
 def test_baselines_train_beside_the_distance_and_are_evaluated(tmp_path, reach_root):
     """cem_temporal and gcbc: trained only when evaluated, logged, planned with, in the heatmap."""
-    cem = dict(cem_candidates=8, cem_iterations=1, cem_elites=2, cem_replan_every=5)
+    cem = dict(cem_candidates=8, cem_iterations=1, cem_elites=2)
     cfg = MBOLDConfig(
         run_dir=str(tmp_path / "run"), dataset_root=str(reach_root), steps=6, log_every=3,
         checkpoint_every=6, methods=("cem_temporal", "gcbc"), temporal_cells=(16, 16),

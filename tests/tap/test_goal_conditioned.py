@@ -62,16 +62,15 @@ def brute_returns(reward, discount, first_hit):
 
 # ----------------------------------------------------------------------------- returns
 @pytest.mark.parametrize("discount", [0.0, 0.5, 0.998, 1.0])
-def test_returns_match_their_definitions(discount):
+def test_returns_match_their_definitions(discount, device, on_device, tol):
     g = torch.Generator().manual_seed(0)
     reward = (torch.rand(6, 12, generator=g) < 0.2).float()
     valid = torch.ones_like(reward, dtype=torch.bool)
-    torch.testing.assert_close(
-        relabelled_returns_to_go(reward, valid, discount), brute_returns(reward, discount, False)
-    )
-    torch.testing.assert_close(
-        first_hit_returns_to_go(reward, valid, discount), brute_returns(reward, discount, True)
-    )
+    relabelled = relabelled_returns_to_go(reward.to(device), valid.to(device), discount)
+    first_hit = first_hit_returns_to_go(reward.to(device), valid.to(device), discount)
+    on_device(relabelled, first_hit)
+    torch.testing.assert_close(relabelled.cpu(), brute_returns(reward, discount, False), **tol)
+    torch.testing.assert_close(first_hit.cpu(), brute_returns(reward, discount, True), **tol)
 
 
 def test_returns_ignore_steps_past_the_episode_end():
@@ -85,8 +84,8 @@ def test_returns_ignore_steps_past_the_episode_end():
 
 # ----------------------------------------------------------------------------- chunks
 @pytest.mark.parametrize("mode", ["first_hit", "cumulative"])
-def test_chunks_rewards_returns_and_goals_on_a_hand_built_episode(mode):
-    data = line_episodes([20, 30])
+def test_chunks_rewards_returns_and_goals_on_a_hand_built_episode(mode, device, on_device):
+    data = line_episodes([20, 30]).to(device)
     gamma, eps, horizon = 0.9, 0.5, 6
     sampler = GoalChunkSampler(
         data,
@@ -95,9 +94,10 @@ def test_chunks_rewards_returns_and_goals_on_a_hand_built_episode(mode):
         success_threshold=eps,
         discount=gamma,
         return_mode=mode,
-        generator=torch.Generator().manual_seed(0),
+        generator=torch.Generator().manual_seed(0),  # a CPU generator, whatever the device
     )
     chunk = sampler.sample(64)
+    on_device(chunk)
     assert chunk.batch_size == torch.Size([64, horizon])
     assert chunk["observation"].shape == (64, horizon, 3 + 2)
     assert chunk["return_to_go"].dtype == torch.float32
@@ -119,7 +119,7 @@ def test_chunks_rewards_returns_and_goals_on_a_hand_built_episode(mode):
     torch.testing.assert_close(chunk["next", "reward"][..., 0], expected_r)
     # returns-to-go: the goal is hit once, after transition j = goal_step, so R_t = g^(j - t)
     j = chunk["goal_step"][:, :1]
-    expected = torch.where(step <= j, gamma ** (j - step).float(), torch.zeros(()))
+    expected = torch.where(step <= j, gamma ** (j - step).float(), torch.zeros((), device=device))
     torch.testing.assert_close(chunk["return_to_go"][..., 0], expected)
 
 

@@ -23,10 +23,13 @@ class ToyDecoder(nn.Module):
 
     def __init__(self, reward, value=None, latent_step=1, bonus=0.0, move=None):
         super().__init__()
-        self.reward = torch.as_tensor(reward, dtype=torch.float32)
+        # buffers: the toy moves with .to(device) like a real decoder
+        self.register_buffer("reward", torch.as_tensor(reward, dtype=torch.float32))
         k = self.reward.shape[0]
-        self.value = torch.zeros(k) if value is None else torch.as_tensor(value).float()
-        self.move = torch.zeros(k) if move is None else torch.as_tensor(move).float()
+        value = torch.zeros(k) if value is None else torch.as_tensor(value).float()
+        move = torch.zeros(k) if move is None else torch.as_tensor(move).float()
+        self.register_buffer("value", value)
+        self.register_buffer("move", move)
         self.latent_step = latent_step
         self.num_codes = k
         self.bonus = bonus
@@ -53,8 +56,8 @@ class ToyPrior(nn.Module):
 
     def __init__(self, first, trans):
         super().__init__()
-        self.first = torch.as_tensor(first, dtype=torch.float32)
-        self.trans = torch.as_tensor(trans, dtype=torch.float32)
+        self.register_buffer("first", torch.as_tensor(first, dtype=torch.float32))
+        self.register_buffer("trans", torch.as_tensor(trans, dtype=torch.float32))
 
     def next_log_prob(self, codes, state):
         if codes.shape[1] == 0:
@@ -95,9 +98,11 @@ def random_problem(k=3, seed=0, latent_step=1, bonus=0.0):
 
 @pytest.mark.parametrize("latent_step", [1, 3])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_exhaustive_beam_matches_brute_force(seed, latent_step):
+def test_exhaustive_beam_matches_brute_force(seed, latent_step, device, on_device):
     k, m = 3, 3
     decoder, prior = random_problem(k, seed, latent_step)
+    state = torch.zeros(1, 2)
+    codes, val = brute_force(decoder, prior, state[0], m, 0.9, 2.0, 0.3)  # on the CPU
     planner = LatentBeamPlanner(
         decoder,
         prior,
@@ -108,10 +113,9 @@ def test_exhaustive_beam_matches_brute_force(seed, latent_step):
         discount=0.9,
         prob_threshold=0.3,
         prob_weight=2.0,
-    )
-    state = torch.zeros(1, 2)
-    out = planner.plan(state)
-    codes, val = brute_force(decoder, prior, state[0], m, 0.9, 2.0, 0.3)
+    ).to(device)
+    out = planner.plan(state.to(device))
+    on_device(out)
     assert out["codes"][0].tolist() == codes
     assert out["objective"][0].item() == pytest.approx(val, abs=1e-5)
     assert out["action"][0].item() == codes[0]
@@ -202,9 +206,9 @@ def test_shooting_modes(mode):
     assert planner.num_samples == 64
 
 
-def test_policy_interface_and_action_projection():
+def test_policy_interface_and_action_projection(device, on_device):
     decoder, prior = ood_problem()
-    spec = Bounded(-0.5, 0.5, shape=(1,))
+    spec = Bounded(-0.5, 0.5, shape=(1,))  # on the CPU, whatever the planner's device
     planner = LatentBeamPlanner(
         decoder,
         prior,
@@ -214,13 +218,15 @@ def test_policy_interface_and_action_projection():
         prob_weight=0.0,
         replacement=False,
         action_spec=spec,
-    )
+    ).to(device)
     assert planner.in_keys == ["observation"] and planner.out_keys == ["action"]
-    td = TensorDict({"observation": torch.zeros(5, 1)}, batch_size=[5])
+    td = TensorDict({"observation": torch.zeros(5, 1)}, batch_size=[5]).to(device)
     out = planner(td)
     assert out is td
+    on_device(td["action"])
     assert (td["action"] == 0.5).all()  # code 2 as action, clipped to the spec
-    single = planner(TensorDict({"observation": torch.zeros(1)}, batch_size=[]))
+    single = planner(TensorDict({"observation": torch.zeros(1)}, batch_size=[]).to(device))
+    on_device(single["action"])
     assert single["action"].shape == (1,) and spec.is_in(single["action"])
 
 
@@ -382,8 +388,9 @@ def test_prior_step_equals_next_log_prob():
 
 
 @pytest.mark.parametrize("exhaustive", [True, False])
-def test_cached_beam_search_equals_uncached(exhaustive):
+def test_cached_beam_search_equals_uncached(exhaustive, device, on_device):
     vqvae, prior = small_real_models(k=4 if exhaustive else 8)
+    vqvae.to(device), prior.to(device)
     kw = dict(horizon=6, replacement=False, prob_weight=0.5, prob_threshold=0.3)
     if exhaustive:  # K = 4, M = 3: B = K^2 and E = K enumerate every plan
         kw.update(beam_width=16, expansion=4)
@@ -393,11 +400,12 @@ def test_cached_beam_search_equals_uncached(exhaustive):
     uncached = LatentBeamPlanner(vqvae, prior, use_cache=False, **kw)
     assert cached.use_cache and not uncached.use_cache
     assert LatentBeamPlanner(vqvae, prior, **kw).use_cache  # the default with real models
-    states = torch.randn(5, 3)
+    states = torch.randn(5, 3).to(device)
     torch.manual_seed(1)
     a = cached.plan(states)
     torch.manual_seed(1)
     b = uncached.plan(states)
+    on_device(a, b)
     assert torch.equal(a["codes"], b["codes"])
     torch.testing.assert_close(a["objective"], b["objective"], rtol=1e-5, atol=1e-4)
     torch.testing.assert_close(a["log_prob"], b["log_prob"], rtol=1e-5, atol=1e-5)

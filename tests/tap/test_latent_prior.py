@@ -93,15 +93,16 @@ def test_prior_loss_is_cross_entropy_on_vqvae_codes():
     assert not out["prior_perplexity"].requires_grad
 
 
-def test_gradients_reach_only_the_prior_and_codebook_frozen():
+def test_gradients_reach_only_the_prior_and_codebook_frozen(device, on_device):
     vqvae, prior = tiny_vqvae(), tiny_prior()
-    loss = LatentPriorLoss(prior, vqvae)
+    loss = LatentPriorLoss(prior, vqvae).to(device)
     loss.train()
     assert prior.training and not vqvae.training
     codebook = vqvae.quantizer.codebook.clone()
-    loss(batch())["loss_prior"].backward()
+    loss(batch().to(device))["loss_prior"].backward()
     assert all(p.grad is None for p in vqvae.parameters())
     assert all(p.grad is not None for p in prior.parameters())
+    on_device(codebook, *(p.grad for p in prior.parameters()))
     torch.testing.assert_close(vqvae.quantizer.codebook, codebook)
 
 

@@ -40,21 +40,23 @@ def set_codebook(vq: VectorQuantizerEMA, codes: torch.Tensor) -> None:
     vq.cluster_size.fill_(1.0)
 
 
-def test_ema_update_matches_hand_computation():
-    vq = VectorQuantizerEMA(3, 2, decay=0.5, epsilon=0.0)
-    set_codebook(vq, torch.tensor([[0.0, 0.0], [1.0, 1.0], [4.0, 4.0]]))
-    x = torch.tensor([[0.2, 0.0], [0.8, 1.2], [1.0, 0.8]])
+def test_ema_update_matches_hand_computation(device, on_device, tol):
+    vq = VectorQuantizerEMA(3, 2, decay=0.5, epsilon=0.0).to(device)
+    set_codebook(vq, torch.tensor([[0.0, 0.0], [1.0, 1.0], [4.0, 4.0]], device=device))
+    x = torch.tensor([[0.2, 0.0], [0.8, 1.2], [1.0, 0.8]], device=device)
     _, idx, quantized = vq(x)
+    on_device(idx, quantized, *vq.buffers())
     # nearest codes: 0, 1, 1 (code 2 unused)
     assert idx.tolist() == [0, 1, 1]
     # N = 0.5 * 1 + 0.5 * [1, 2, 0] = [1, 1.5, 0.5]
-    torch.testing.assert_close(vq.cluster_size, torch.tensor([1.0, 1.5, 0.5]))
+    torch.testing.assert_close(vq.cluster_size.cpu(), torch.tensor([1.0, 1.5, 0.5]), **tol)
     # m = 0.5 * e + 0.5 * [[0.2, 0], [1.8, 2.0], [0, 0]] = [[0.1, 0], [1.4, 1.5], [2, 2]]
-    torch.testing.assert_close(vq.embed_sum, torch.tensor([[0.1, 0.0], [1.4, 1.5], [2.0, 2.0]]))
+    embed_sum = torch.tensor([[0.1, 0.0], [1.4, 1.5], [2.0, 2.0]])
+    torch.testing.assert_close(vq.embed_sum.cpu(), embed_sum, **tol)
     # e = m / N (epsilon = 0: no smoothing)
     expected = torch.tensor([[0.1, 0.0], [1.4 / 1.5, 1.0], [4.0, 4.0]])
-    torch.testing.assert_close(vq.codebook, expected)
-    torch.testing.assert_close(quantized, expected[[0, 1, 1]])
+    torch.testing.assert_close(vq.codebook.cpu(), expected, **tol)
+    torch.testing.assert_close(quantized.cpu(), expected[[0, 1, 1]], **tol)
     assert vq.steps_unused.tolist() == [0, 0, 1]
 
 
@@ -94,20 +96,23 @@ def test_dead_code_reinitialised_from_batch():
     assert vq.steps_unused[2] == 0 and vq.cluster_size[2] == 1.0
 
 
-def test_straight_through_gradients_reach_encoder():
-    model = tiny_vqvae()
-    td = batch()
+def test_straight_through_gradients_reach_encoder(device, on_device, tol):
+    model = tiny_vqvae().to(device)
+    td = batch().to(device)
     out = model(td["observation"], td["action"], td["next", "reward"], td["return_to_go"])
+    on_device(out)
     out["action"].pow(2).sum().backward()
     for p in (model.embed.weight, model.to_code.weight, model.encoder[0].attn.qkv.weight):
         assert p.grad is not None and p.grad.abs().sum() > 0
+        on_device(p.grad)
     assert not any(b.requires_grad for b in model.quantizer.buffers())
     # value of the straight-through tensor is the code
     feats = model.encode(
         model.make_tokens(td["observation"], td["action"], td["next", "reward"], td["return_to_go"])
     )
     z_st, idx, _ = model.quantizer.eval()(feats)
-    torch.testing.assert_close(z_st, model.quantizer.codebook[idx])
+    on_device(z_st, idx)
+    torch.testing.assert_close(z_st, model.quantizer.codebook[idx], **tol)
 
 
 # --------------------------------------------------------------------------- causality

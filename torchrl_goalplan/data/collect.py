@@ -337,12 +337,19 @@ def collect_dataset(
         history: list[TensorDictBase] = []  # one [B] transition TensorDict per step
         offset = 0  # global step index of history[0]
         starts = [0] * num_workers  # global step index where each worker's episode began
+        # a policy's own state (e.g. the correlated-noise filter) rides in the TensorDict;
+        # ParallelEnv returns only the env's keys, so the collector carries the rest
+        action_key = getattr(policy_mod, "action_key", "action")
+        carry = [k for k in getattr(policy_mod, "out_keys", []) if k != action_key]
         td = benv.reset()
         t_loop = time.perf_counter()
         with bar, torch.no_grad():
             while writer.num_episodes < num_episodes:
                 td = policy_mod(td)
                 transition, td = benv.step_and_maybe_reset(td)
+                for key in carry:
+                    if key not in td.keys(True) and key in transition.keys(True):
+                        td.set(key, transition.get(key))
                 step = offset + len(history)
                 history.append(transition.select(*keys).clone())
                 steps_taken += num_workers

@@ -32,6 +32,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
+from torchrl_goalplan._sampling import draw
 from torchrl_goalplan.data.goal_strategies import EpisodeBounds, GoalStrategy
 
 __all__ = ["GoalChunkSampler", "first_hit_returns_to_go", "relabelled_returns_to_go"]
@@ -71,7 +72,9 @@ def first_hit_returns_to_go(
     hit = (reward > 0) & valid
     big = torch.full_like(steps, w + 1)
     nxt = torch.where(hit, steps, big).flip(-1).cummin(-1).values.flip(-1)  # h(u)
-    ret = torch.tensor(discount, dtype=torch.float64) ** (nxt - steps).double()
+    ret = (
+        torch.tensor(discount, dtype=torch.float64, device=reward.device) ** (nxt - steps).double()
+    )
     return torch.where((nxt <= w) & valid, ret, torch.zeros_like(ret))
 
 
@@ -100,7 +103,9 @@ def relabelled_returns_to_go(
     if discount == 0.0:
         return r
     # R_u = (sum_{k>=u} gamma^k r_k) / gamma^u, in float64 (gamma^W stays representable)
-    powers = torch.tensor(discount, dtype=torch.float64) ** torch.arange(w, dtype=torch.float64)
+    powers = torch.tensor(discount, dtype=torch.float64, device=r.device) ** torch.arange(
+        w, dtype=torch.float64, device=r.device
+    )
     tail = (r * powers).flip(-1).cumsum(-1).flip(-1)
     return torch.where(valid, tail / powers, torch.zeros_like(tail))
 
@@ -207,7 +212,7 @@ class GoalChunkSampler:
                 )
         self.bounds = EpisodeBounds.from_data(data, episode_key=episode_key)
         n = data.shape[0]
-        idx = torch.arange(n)
+        idx = torch.arange(n, device=self.bounds.end.device)
         self.starts = idx[idx + horizon - 1 <= self.bounds.end]
         if self.starts.numel() == 0:
             longest = int((self.bounds.end - self.bounds.start).max()) + 1
@@ -256,11 +261,19 @@ class GoalChunkSampler:
         """
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        pick = torch.randint(0, self.starts.numel(), (batch_size,), generator=self.generator)
-        s = self.starts[pick]
+        starts = self.starts
+        pick = draw(
+            torch.randint,
+            0,
+            starts.numel(),
+            (batch_size,),
+            generator=self.generator,
+            device=starts.device,
+        )
+        s = starts[pick]
         goal, goal_step = self._goals(s)
         w = self.window
-        k = s[:, None] + torch.arange(w)  # (B, W) transitions s .. s + W - 1
+        k = s[:, None] + torch.arange(w, device=s.device)  # (B, W) transitions s .. s + W - 1
         end = self.bounds.end[s][:, None]
         valid = k <= end
         k = torch.minimum(k, end)
@@ -309,7 +322,14 @@ class GoalChunkSampler:
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         n = self.observation.shape[0]
-        idx = torch.randint(0, n, (batch_size,), generator=self.generator)
+        idx = draw(
+            torch.randint,
+            0,
+            n,
+            (batch_size,),
+            generator=self.generator,
+            device=self.observation.device,
+        )
         goal, goal_step = self._goals(idx)
         dist = (self.next_achieved_goal[idx] - goal).norm(dim=-1, keepdim=True)
         return TensorDict(

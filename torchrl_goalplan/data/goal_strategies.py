@@ -17,6 +17,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
+from torchrl_goalplan._sampling import draw
 from torchrl_goalplan.data.knn import cross_episode_neighbors
 
 __all__ = [
@@ -82,8 +83,7 @@ class EpisodeBounds:
             KeyError: when neither ``episode_key`` nor an end flag is in ``data``.
         """
         n = data.shape[0]
-        device = data.device if data.device is not None else torch.device("cpu")
-        last = torch.zeros(n, dtype=torch.bool, device=device)
+        last = torch.zeros(n, dtype=torch.bool, device=_data_device(data))
         ep = data.get(episode_key, None) if episode_key is not None else None
         if ep is not None:
             ep = ep.reshape(n)
@@ -111,6 +111,14 @@ class EpisodeBounds:
         ends = last.nonzero().squeeze(-1)
         starts = torch.cat([ends.new_zeros(1), ends[:-1] + 1])
         return cls(start=starts[run], end=ends[run], episode=run)
+
+
+def _data_device(data: TensorDictBase) -> torch.device:
+    """``data.device``, else (a TensorDict built without one) the device of its first leaf."""
+    if data.device is not None:
+        return data.device
+    leaf = next(iter(data.values(True, True)), None)
+    return leaf.device if isinstance(leaf, torch.Tensor) else torch.device("cpu")
 
 
 class GoalStrategy:
@@ -167,7 +175,7 @@ class FutureGeometricGoals(GoalStrategy):
         self.p = _check_p(p)
 
     def sample(self, idx, bounds, generator=None):  # noqa: D102
-        u = torch.rand(idx.shape, device=idx.device, generator=generator)
+        u = draw(torch.rand, idx.shape, device=idx.device, generator=generator)
         if self.p == 1.0:
             delta = torch.ones_like(idx)
         else:
@@ -196,7 +204,7 @@ class FutureUniformGoals(GoalStrategy):
 
     def sample(self, idx, bounds, generator=None):  # noqa: D102
         span = bounds.end.index_select(0, idx) - idx + 1  # number of future states
-        u = torch.rand(idx.shape, device=idx.device, generator=generator)
+        u = draw(torch.rand, idx.shape, device=idx.device, generator=generator)
         j = idx + (u * span).long().clamp_max(span - 1)
         return j, torch.ones_like(idx, dtype=torch.bool)
 
@@ -220,7 +228,7 @@ class EpisodeGoals(GoalStrategy):
     def sample(self, idx, bounds, generator=None):  # noqa: D102
         start = bounds.start.index_select(0, idx)
         span = bounds.end.index_select(0, idx) - start + 2  # T + 1 states
-        u = torch.rand(idx.shape, device=idx.device, generator=generator)
+        u = draw(torch.rand, idx.shape, device=idx.device, generator=generator)
         k = (u * span).long().clamp_max(span - 1)  # state index s_k inside the episode
         from_next = k > 0
         return start + (k - 1).clamp_min(0), from_next
@@ -236,7 +244,7 @@ class RandomGoals(GoalStrategy):
 
     def sample(self, idx, bounds, generator=None):  # noqa: D102
         n = bounds.start.shape[0]
-        j = torch.randint(n, idx.shape, device=idx.device, generator=generator)
+        j = draw(torch.randint, n, idx.shape, device=idx.device, generator=generator)
         return j, torch.zeros_like(idx, dtype=torch.bool)
 
     def __repr__(self) -> str:
@@ -298,8 +306,8 @@ class ProprioNeighborGoals(GoalStrategy):
         if self.num_neighbors == 1:
             j = self.neighbors[idx, 0]
         else:
-            col = torch.randint(
-                self.num_neighbors, idx.shape, device=idx.device, generator=generator
+            col = draw(
+                torch.randint, self.num_neighbors, idx.shape, device=idx.device, generator=generator
             )
             j = self.neighbors[idx, col]
         return j, torch.zeros_like(idx, dtype=torch.bool)

@@ -41,7 +41,12 @@ from torchrl.data import TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import RandomSampler, Sampler
 
 from torchrl_goalplan import compat
-from torchrl_goalplan.data.goal_strategies import EpisodeBounds, GoalStrategy, _next
+from torchrl_goalplan.data.goal_strategies import (
+    EpisodeBounds,
+    GoalStrategy,
+    _data_device,
+    _next,
+)
 from torchrl_goalplan.data.goal_success import ThresholdSuccess
 
 __all__ = ["GoalRelabeler", "GoalRelabelReplayBuffer"]
@@ -243,6 +248,10 @@ class GoalRelabeler:
             pack = not memmap and nbytes <= 4 * 2**30
         if not pack or not all(type(v) is torch.Tensor for _, v in leaves):
             return
+        devices = {v.device for _, v in leaves}
+        if len(devices) > 1:  # leaves on several devices: gathered per key
+            return
+        device = devices.pop() if devices else _data_device(data)
         n = data.shape[0]
         offset = 0
         columns = []
@@ -256,7 +265,7 @@ class GoalRelabeler:
             cur, nxt = data.get(src).reshape(n, -1), data.get(_next(src)).reshape(n, -1)
             if cur.dtype == nxt.dtype and cur.shape == nxt.shape:
                 self._goal_packs[src] = torch.cat([cur, nxt], 1)
-        packed = torch.zeros(n, max(offset, 8), dtype=torch.uint8, device=data.device)
+        packed = torch.zeros(n, max(offset, 8), dtype=torch.uint8, device=device)
         for start, raw in columns:
             packed[:, start : start + raw.shape[1]] = raw
         self._pack = packed
@@ -549,7 +558,7 @@ class GoalRelabelReplayBuffer(TensorDictReplayBuffer):
             info["index"] = index
             flat, row_length, cursor, key = self._flat_storage()
             self.relabeler.prepare(flat, cache_key=key, row_length=row_length, cursor=cursor)
-            flat_index = self._flat_index(index).to(flat.device or "cpu")
+            flat_index = self._flat_index(index).to(_data_device(flat))
             data = self.relabeler(flat, flat_index, generator=self._rng)
         data = self._collate_fn(data)
         if self._transform is not None and len(self._transform):

@@ -29,6 +29,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.modules import MLP
 
+from torchrl_goalplan._sampling import draw
 from torchrl_goalplan.modules.goal_value import (
     DeterministicModeMixin,
     GoalNormalizationMixin,
@@ -130,7 +131,7 @@ class CGANGeneratorNet(nn.Module):
         # drawn in at least float32 (bfloat16 normal sampling is ~10x slower on CPU, and
         # under autocast ``like`` is bfloat16)
         dtype = torch.promote_types(like.dtype, torch.float32)
-        return torch.randn(shape, generator=generator, device=like.device, dtype=dtype)
+        return draw(torch.randn, shape, generator=generator, device=like.device, dtype=dtype)
 
     def forward(
         self,

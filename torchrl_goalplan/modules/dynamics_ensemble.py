@@ -43,6 +43,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 
+from torchrl_goalplan._sampling import draw
 from torchrl_goalplan.modules.goal_value import Standardize
 
 __all__ = ["EnsembleLinear", "EnsembleMLP", "DynamicsEnsemble"]
@@ -319,8 +320,8 @@ class DynamicsEnsemble(TensorDictModuleBase):
         generator: torch.Generator | None = None,
     ) -> Tensor:
         """Uniform random member index per row, int64 of shape ``batch_shape``."""
-        return torch.randint(
-            self.num_members, tuple(batch_shape), generator=generator, device=device
+        return draw(
+            torch.randint, self.num_members, tuple(batch_shape), generator=generator, device=device
         )
 
     def predict_sampled(
@@ -380,7 +381,7 @@ class DynamicsEnsemble(TensorDictModuleBase):
         obs = observation.reshape(-1, observation.shape[-1])
         act = action.reshape(-1, action.shape[-1]).to(obs.dtype)
         m, n = obs.shape[0], self.num_members
-        perm = torch.randperm(m, generator=generator, device=obs.device)
+        perm = draw(torch.randperm, m, generator=generator, device=obs.device)
         pad = (-m) % n
         idx = torch.cat([perm, perm[:pad]]) if pad else perm
         # slot k of the permutation goes to member k % N: the padding spreads over members

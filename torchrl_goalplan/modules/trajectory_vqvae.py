@@ -29,6 +29,8 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from torch import Tensor, nn
 
+from torchrl_goalplan.distributed import all_reduce_sum_, broadcast_
+
 __all__ = [
     "CausalSelfAttention",
     "GPTBlock",
@@ -359,9 +361,12 @@ class VectorQuantizerEMA(nn.Module):
         x = x.reshape(-1, self.code_dim).to(self.codebook.dtype)
         indices = indices.reshape(-1)
         onehot = F.one_hot(indices, self.num_codes).to(x.dtype)  # (N, K)
-        counts = onehot.sum(0)  # (K,)
+        # counts and sums over the global batch under torchrun (one all-reduce), so that every
+        # rank keeps the codebook a one-process run would have
+        stats = all_reduce_sum_(torch.cat([onehot.sum(0)[:, None], onehot.t() @ x], 1))
+        counts, sums = stats[:, 0], stats[:, 1:]  # (K,), (K, D)
         self.cluster_size.mul_(self.decay).add_(counts, alpha=1.0 - self.decay)
-        self.embed_sum.mul_(self.decay).add_(onehot.t() @ x, alpha=1.0 - self.decay)
+        self.embed_sum.mul_(self.decay).add_(sums, alpha=1.0 - self.decay)
         total = self.cluster_size.sum()
         smoothed = (
             (self.cluster_size + self.epsilon) / (total + self.num_codes * self.epsilon) * total
@@ -373,6 +378,7 @@ class VectorQuantizerEMA(nn.Module):
         if self.dead_code_patience is not None and x.shape[0] > 0:
             dead = self.steps_unused >= self.dead_code_patience  # (K,)
             picks = x[torch.randint(0, x.shape[0], (self.num_codes,), device=x.device)]
+            broadcast_(picks)  # rank 0's restarts on every rank
             self.codebook.copy_(torch.where(dead[:, None], picks, self.codebook))
             self.embed_sum.copy_(torch.where(dead[:, None], picks, self.embed_sum))
             self.cluster_size.copy_(

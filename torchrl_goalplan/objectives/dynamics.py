@@ -25,6 +25,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.objectives.common import LossModule
 
+from torchrl_goalplan._sampling import draw
 from torchrl_goalplan.modules.dynamics_ensemble import DynamicsEnsemble
 
 __all__ = ["DynamicsEnsembleLoss"]
@@ -131,8 +132,8 @@ class DynamicsEnsembleLoss(LossModule):
             target = model.residual_target(obs, next_obs)  # (*B, D)
             if self.bootstrap:
                 flat = obs.shape[:-1].numel()
-                idx = torch.randint(
-                    flat, (n, flat), generator=self._generator, device=obs.device
+                idx = draw(
+                    torch.randint, flat, (n, flat), generator=self._generator, device=obs.device
                 )  # (N, M)
                 obs_b = obs.reshape(flat, -1)[idx]
                 act_b = action.reshape(flat, -1)[idx]

@@ -30,12 +30,14 @@ from torchrl.data import Bounded, Composite, TensorSpec
 from torchrl.modules import SafeModule
 from torchrl.modules.planners.common import MPCPlannerBase
 
+from torchrl_goalplan._sampling import draw
 from torchrl_goalplan.planners.common import (
     CorrelatedNoiseSampler,
     as_tensor_callable,
     check_finite,
     correlated_noise_filter_matrix,
     planner_autocast,
+    project_action,
 )
 
 __all__ = ["MBOLD_INIT_STD", "CEMResult", "GoalConditionedCEMPlanner"]
@@ -146,7 +148,11 @@ class GoalConditionedCEMPlanner(MPCPlannerBase):
 
     Everything is batched over envs and candidates; the optimisation (:meth:`plan`) has no host
     synchronisation and can be compiled (``compile=True``). :meth:`planning` makes one host sync
-    per env step (``need_replan.any()``) so that the model is not called between replans.
+    per env step (``need_replan.any()``) so that the model is not called between replans (none
+    with ``replan_every=1``, where every step replans); the projection onto a
+    :class:`~torchrl.data.Bounded` spec is a clamp, without the sync of ``spec.project``. On an
+    accelerator, move the planner with the models (``planner.to(device)``): its buffers (bounds,
+    prior mean and std) are otherwise copied to the observation's device at every call.
 
     Args:
         model: predictive model ``model(obs (M, *obs_shape), actions (M, h, A)) -> (M, h,
@@ -291,6 +297,7 @@ class GoalConditionedCEMPlanner(MPCPlannerBase):
         self.register_buffer(
             "init_mean", _per_dim(init_mean, action_dim, "init_mean"), persistent=False
         )
+        self._spec_cache: dict = {}  # the spec's bounds on the actions' device
         if compile:
             kwargs = compile if isinstance(compile, dict) else {}
             self._optimize_fn = torch.compile(self._optimize, **kwargs)
@@ -359,8 +366,8 @@ class GoalConditionedCEMPlanner(MPCPlannerBase):
         filt = correlated_noise_filter_matrix(
             h, self.sampler.beta, device=eps.device, dtype=eps.dtype
         )
-        low = self.low.to(eps.dtype)
-        high = self.high.to(eps.dtype)
+        low = self.low.to(device=eps.device, dtype=eps.dtype)
+        high = self.high.to(device=eps.device, dtype=eps.dtype)
         best_cost = torch.full((b,), float("inf"), device=eps.device, dtype=eps.dtype)
         best_actions = mean
         best_hist, elite_hist = [], []
@@ -405,7 +412,8 @@ class GoalConditionedCEMPlanner(MPCPlannerBase):
             init_std: ``(B, h, A)`` (or broadcastable) initial std; default ``init_std``.
             noise: optional white noise ``(B, I, N, h, A)`` to use instead of sampling (the
                 filter and the std are applied to it).
-            generator: optional random generator for the noise.
+            generator: optional random generator for the noise, on any device (a CPU
+                generator draws the same noise whatever the observation's device).
 
         Returns:
             A :class:`CEMResult`.
@@ -424,7 +432,8 @@ class GoalConditionedCEMPlanner(MPCPlannerBase):
         mean = (self.init_mean if init_mean is None else init_mean).to(device, dtype).expand(shape)
         std = (self.init_std if init_std is None else init_std).to(device, dtype).expand(shape)
         if noise is None:
-            noise = torch.randn(
+            noise = draw(
+                torch.randn,
                 (b, self.num_iterations, self.num_candidates, h, a),
                 generator=generator,
                 device=device,
@@ -460,7 +469,9 @@ class GoalConditionedCEMPlanner(MPCPlannerBase):
         need = cold | (self._steps >= self.replan_every)
         if self.sync_replan:
             need = need | need.any()
-        if bool(need.any()):  # one host sync per env step; none inside the optimisation
+        # one host sync per env step, none inside the optimisation; with replan_every=1 every
+        # step replans (``need`` is all True), so the check is skipped
+        if self.replan_every == 1 or bool(need.any()):
             mean0 = self.init_mean.to(device).expand(b, self.horizon, self.action_dim)
             if self.warm_start:
                 shifted = self._shift(self._mean, self._steps, self.init_mean.to(device))
@@ -476,3 +487,28 @@ class GoalConditionedCEMPlanner(MPCPlannerBase):
         action = self._plan.gather(1, step[:, None, None].expand(b, 1, self.action_dim))
         self._steps = self._steps + 1
         return action.reshape(*batch, self.action_dim)
+
+    def forward(
+        self,
+        tensordict: TensorDictBase,
+        tensordict_out: TensorDictBase | None = None,
+        **kwargs,
+    ) -> TensorDictBase:
+        """Writes the action of :meth:`planning`, projected onto the action spec.
+
+        As :meth:`torchrl.modules.MPCPlannerBase.forward`, except that a
+        :class:`~torchrl.data.Bounded` spec is applied as a clamp (the same values) instead of
+        ``spec.project``, whose ``is_in`` check synchronises with the device at every step.
+
+        Args:
+            tensordict: the input (see :meth:`planning`).
+            tensordict_out: optional output TensorDict.
+            **kwargs: refused (``params`` / ``vmap``: no functional calls).
+
+        Returns:
+            The TensorDict holding ``action_key``.
+        """
+        if "params" in kwargs or "vmap" in kwargs:
+            raise ValueError("MPCPlannerBase does not currently support functional programming.")
+        action = project_action(self.action_spec, self.planning(tensordict), self._spec_cache)
+        return self._write_to_tensordict(tensordict, (action,), tensordict_out)

@@ -31,6 +31,9 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
+from torchrl.data import Bounded, TensorSpec
+
+from torchrl_goalplan._sampling import draw
 
 __all__ = [
     "PredictiveModel",
@@ -43,9 +46,11 @@ __all__ = [
     "CorrelatedNoiseSampler",
     "correlated_noise_filter_matrix",
     "bfloat16_matmul_speedup",
+    "cached_to",
     "check_finite",
     "cpu_has_native_bfloat16",
     "planner_autocast",
+    "project_action",
 ]
 
 
@@ -352,6 +357,99 @@ def check_finite(name: str, value: Tensor) -> None:
         )
 
 
+def _version(tensor: Tensor) -> int:
+    try:
+        return tensor._version
+    except RuntimeError:  # inference tensors have no version counter (and cannot change)
+        return -1
+
+
+def cached_to(
+    cache: dict,
+    key: str,
+    tensor: Tensor,
+    device: torch.device,
+    dtype: torch.dtype | None = None,
+) -> Tensor:
+    """``tensor.to(device, dtype)``, copied once and reused at the next calls.
+
+    A planner's bounds live on the host when the planner itself was not moved with
+    ``.to(device)``; a blocking host-to-device copy at every planning step waits for the device
+    each time. The copy is kept in ``cache`` under ``key`` and reused while ``tensor`` is the
+    same object, unmodified (same version counter), and ``device`` / ``dtype`` do not change.
+
+    Args:
+        cache: a dict owned by the caller (one per planner).
+        key: the entry of ``tensor`` in ``cache``.
+        tensor: the source tensor.
+        device: the target device.
+        dtype: the target dtype; default ``tensor.dtype``.
+
+    Returns:
+        ``tensor`` itself when it already matches, else the (cached) copy.
+
+    Examples:
+        >>> cache, low = {}, torch.zeros(2)
+        >>> cached_to(cache, "low", low, torch.device("cpu")) is low
+        True
+        >>> a = cached_to(cache, "low", low, torch.device("cpu"), torch.float64)
+        >>> a is cached_to(cache, "low", low, torch.device("cpu"), torch.float64)
+        True
+        >>> _ = low.add_(1.0)  # an in-place change invalidates the copy
+        >>> cached_to(cache, "low", low, torch.device("cpu"), torch.float64).tolist()
+        [1.0, 1.0]
+    """
+    dtype = tensor.dtype if dtype is None else dtype
+    if tensor.device == device and tensor.dtype == dtype:
+        return tensor
+    hit = cache.get(key)
+    if hit is not None:
+        source, version, out = hit
+        if (
+            source is tensor
+            and version == _version(tensor)
+            and out.device == device
+            and out.dtype == dtype
+        ):
+            return out
+    out = tensor.to(device=device, dtype=dtype)
+    cache[key] = (tensor, _version(tensor), out)
+    return out
+
+
+def project_action(spec: TensorSpec | None, action: Tensor, cache: dict) -> Tensor:
+    """``spec.project(action)`` without TorchRL's host synchronisation for bounded boxes.
+
+    :meth:`~torchrl.data.TensorSpec.project` first evaluates ``spec.is_in(action)``, a Python
+    ``bool`` of a comparison on the action's device: one host-device synchronisation per call,
+    i.e. per environment step in a planner. For a :class:`~torchrl.data.Bounded` spec the
+    projection is a clamp to the box, which leaves in-box actions unchanged, so clamping
+    directly gives the same values without the check; the bounds are moved to the action's
+    device once (:func:`cached_to`). Other specs go through ``spec.project``.
+
+    Args:
+        spec: the action spec, or ``None`` (no projection).
+        action: the planned action, ``spec``'s shape (or broadcastable to it).
+        cache: the caller's dict for the moved bounds.
+
+    Returns:
+        The projected action.
+
+    Examples:
+        >>> from torchrl.data import Bounded
+        >>> spec = Bounded(-1.0, 1.0, shape=(2,))
+        >>> project_action(spec, torch.tensor([[0.5, 3.0]]), {})
+        tensor([[0.5000, 1.0000]])
+    """
+    if spec is None:
+        return action
+    if not isinstance(spec, Bounded):
+        return spec.project(action)
+    low = cached_to(cache, "spec_low", spec.space.low, action.device)
+    high = cached_to(cache, "spec_high", spec.space.high, action.device)
+    return torch.clamp(action, low.expand_as(action), high.expand_as(action))
+
+
 def _best_matmul_seconds(dtype: torch.dtype, rows: int, width: int, repeats: int) -> float:
     gen = torch.Generator().manual_seed(0)  # never the global RNG: callers' draws stay the same
     x = torch.randn(rows, width, generator=gen).to(dtype)
@@ -552,7 +650,8 @@ class CorrelatedNoiseSampler(nn.Module):
             shape: ``(..., h, A)`` output shape.
             std: standard deviation of ``n_t``, broadcastable to ``shape`` (e.g. ``(A,)`` per
                 action dimension or ``(B, 1, h, A)`` per env and time step).
-            generator: optional random generator.
+            generator: optional random generator, on any device (a CPU generator gives the
+                same noise on every device).
             device: device of the result (default: that of ``std`` if a tensor, else CPU).
             dtype: dtype of the result.
 
@@ -561,5 +660,5 @@ class CorrelatedNoiseSampler(nn.Module):
         """
         if device is None and isinstance(std, Tensor):
             device = std.device
-        white = torch.randn(tuple(shape), generator=generator, device=device, dtype=dtype)
+        white = draw(torch.randn, tuple(shape), generator=generator, device=device, dtype=dtype)
         return self.filter(white * std)

@@ -65,6 +65,7 @@ from torch import Tensor, nn
 from torchrl_goalplan.planners.common import (
     _select,
     as_tensor_callable,
+    cached_to,
     check_finite,
     planner_autocast,
 )
@@ -396,6 +397,7 @@ class GOPlanPlanner(TensorDictModuleBase):
         bounds = _bounds_from_spec(action_spec) if action_spec is not None else None
         self.register_buffer("action_low", None if bounds is None else bounds[0])
         self.register_buffer("action_high", None if bounds is None else bounds[1])
+        self._bounds_cache: dict = {}  # the bounds on the actions' device and dtype
         self.num_candidates = int(num_candidates)
         self.num_copies = int(num_copies)
         self.horizon = int(horizon)
@@ -415,7 +417,12 @@ class GOPlanPlanner(TensorDictModuleBase):
     def _clip(self, action: Tensor) -> Tensor:
         if self.action_low is None:
             return action
-        return torch.clamp(action, self.action_low.to(action), self.action_high.to(action))
+        # K + 2 clips per decision: a planner left on the host copies its bounds once, not at
+        # every clip (a blocking copy to an accelerator waits for it)
+        dev, dtype, cache = action.device, action.dtype, self._bounds_cache
+        low = cached_to(cache, "low", self.action_low, dev, dtype)
+        high = cached_to(cache, "high", self.action_high, dev, dtype)
+        return torch.clamp(action, low, high)
 
     def score_candidates(self, observation: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
         """Samples the candidate first actions and estimates their returns.

@@ -55,7 +55,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.data import TensorSpec
 
-from torchrl_goalplan.planners.common import check_finite, planner_autocast
+from torchrl_goalplan.planners.common import check_finite, planner_autocast, project_action
 
 __all__ = ["DiscountedReturnScore", "LatentBeamPlanner"]
 
@@ -160,7 +160,8 @@ class LatentBeamPlanner(TensorDictModuleBase):
         score_fn: ``score_fn(trajectory) -> (M,)``, higher is better, on decoded trajectories of
             batch size ``[M, T]`` (keys of ``vqvae.decode_indices``, plus ``"goal"`` in
             goal-conditioned mode); default :class:`DiscountedReturnScore` with ``discount``.
-        action_spec: optional spec to project the action onto (``spec.project``).
+        action_spec: optional spec to project the action onto (``spec.project``; a clamp for a
+            :class:`~torchrl.data.Bounded` box, without ``project``'s host synchronisation).
         observation_key: the observation key.
         goal_key: the goal key; ``None`` (default) for a non-goal-conditioned planner.
         action_key: where the action is written.
@@ -244,6 +245,7 @@ class LatentBeamPlanner(TensorDictModuleBase):
         self.replacement = replacement
         self.score_fn = DiscountedReturnScore(discount) if score_fn is None else score_fn
         self.action_spec = action_spec
+        self._spec_cache: dict = {}  # the spec's bounds on the actions' device
         self.observation_key = observation_key
         self.goal_key = goal_key
         self.action_key = action_key
@@ -458,9 +460,7 @@ class LatentBeamPlanner(TensorDictModuleBase):
             codes, logp, objective, traj = self._beam(state, goal_flat)
         else:
             codes, logp, objective, traj = self._shooting(state, goal_flat)
-        action = traj.get("action")[:, 0]
-        if self.action_spec is not None:
-            action = self.action_spec.project(action)
+        action = project_action(self.action_spec, traj.get("action")[:, 0], self._spec_cache)
         out = TensorDict(
             {
                 "action": action,

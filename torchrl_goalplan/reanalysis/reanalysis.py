@@ -80,6 +80,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
+from torchrl_goalplan._sampling import draw
 from torchrl_goalplan.planners.common import as_tensor_callable
 from torchrl_goalplan.planners.goplan import GOPlanPlanner, as_policy_fn
 
@@ -492,10 +493,10 @@ class GOPlanReanalysis:
         if s < 2:
             raise ValueError("intra-trajectory reanalysis needs at least two states.")
 
-        def draw(size):
-            tr = torch.randint(n, (size,), generator=generator)
-            t = (torch.rand(size, generator=generator) * (s - 1)).long()
-            k = 1 + (torch.rand(size, generator=generator) * (s - 1 - t)).long()
+        def draw_samples(size):  # on the host, whatever the generator's device
+            tr = draw(torch.randint, n, (size,), generator=generator, device="cpu")
+            t = (draw(torch.rand, size, generator=generator, device="cpu") * (s - 1)).long()
+            k = 1 + (draw(torch.rand, size, generator=generator, device="cpu") * (s - 1 - t)).long()
             return tr, t, k
 
         def bad(tr, t, k):
@@ -503,7 +504,7 @@ class GOPlanReanalysis:
             tr, t, k = tr.to(dev), t.to(dev), k.to(dev)
             return (self.reward(states[tr, t], ags[tr, t + k]) > 0).cpu()
 
-        return _rejection(draw, bad, num_samples, self.max_resample)
+        return _rejection(draw_samples, bad, num_samples, self.max_resample)
 
     # ------------------------------------------------------------------ inter-trajectory
     def inter(
@@ -571,11 +572,11 @@ class GOPlanReanalysis:
         if n < 2:
             raise ValueError("inter-trajectory reanalysis needs at least two trajectories.")
 
-        def draw(size):
-            tr = torch.randint(n, (size,), generator=generator)
-            t = torch.randint(s, (size,), generator=generator)
-            tr2 = (tr + torch.randint(1, n, (size,), generator=generator)) % n
-            tg = torch.randint(s, (size,), generator=generator)
+        def draw_samples(size):  # on the host, whatever the generator's device
+            tr = draw(torch.randint, n, (size,), generator=generator, device="cpu")
+            t = draw(torch.randint, s, (size,), generator=generator, device="cpu")
+            tr2 = (tr + draw(torch.randint, 1, n, (size,), generator=generator, device="cpu")) % n
+            tg = draw(torch.randint, s, (size,), generator=generator, device="cpu")
             return tr, t, tr2 * s + tg
 
         def bad(tr, t, flat):
@@ -583,7 +584,7 @@ class GOPlanReanalysis:
             goal = ags.reshape(n * s, -1)[flat.to(dev)]
             return (self.reward(states[tr.to(dev), t.to(dev)], goal) > 0).cpu()
 
-        tr, t, flat = _rejection(draw, bad, num_samples, self.max_resample)
+        tr, t, flat = _rejection(draw_samples, bad, num_samples, self.max_resample)
         return tr, t, ags.reshape(n * s, -1)[flat.to(states.device)]
 
     # ------------------------------------------------------------------ both
@@ -631,14 +632,14 @@ def _pad(x: Tensor, size: int, fill: float | None = None, like: Tensor | None = 
     return torch.cat([x, tail.expand(x.shape[0], size - n, *x.shape[2:])], 1)
 
 
-def _rejection(draw, bad, num: int, rounds: int):
-    out = list(draw(num))
+def _rejection(sample, bad, num: int, rounds: int):
+    out = list(sample(num))
     rejected = bad(*out)
     for _ in range(rounds):
         if not bool(rejected.any()):
             break
         idx = rejected.nonzero().squeeze(-1)
-        new = draw(idx.numel())
+        new = sample(idx.numel())
         for o, v in zip(out, new, strict=True):
             o[idx] = v
         rejected[idx] = bad(*new)

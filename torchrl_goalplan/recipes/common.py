@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import subprocess
 import sys
@@ -72,6 +73,7 @@ def load_or_collect(
     episode_steps: int,
     seed: int,
     num_envs: int = 1,
+    parallel: bool = False,
     policy_kwargs: Mapping[str, Any] | None = None,
     from_pixels: bool = False,
     image_size: int = 64,
@@ -87,6 +89,7 @@ def load_or_collect(
         episode_steps: steps per episode.
         seed: collection seed.
         num_envs: envs stepped together while collecting.
+        parallel: step them in worker processes (the collector's ``--parallel``).
         policy_kwargs: passed to the behaviour policy (``--policy-kwarg k=v``).
         from_pixels: also record ``image_size`` x ``image_size`` renders (``"pixels"``) and
             goal renders (``"goal_pixels"``) (the collector's ``--pixels``); ``("next",
@@ -112,6 +115,8 @@ def load_or_collect(
             "--policy", policy, "--num-envs", str(num_envs), "--root", str(root),
             "--seed", str(seed),
         ]  # fmt: skip
+        if parallel:
+            cmd.append("--parallel")
         if from_pixels:
             cmd += ["--pixels", "--image-size", str(image_size)]
         for key, value in (policy_kwargs or {}).items():
@@ -162,6 +167,7 @@ def recipe_dataset(
         episode_steps=cfg.episode_steps,
         seed=cfg.seed,
         num_envs=cfg.collect_envs,
+        parallel=getattr(cfg, "env_workers", False),
         policy_kwargs=policy_kwargs,
         from_pixels=from_pixels,
         image_size=image_size,
@@ -201,6 +207,7 @@ def evaluate_on_goals(
     seed: int = 0,
     policy_needs_env: bool = False,
     env_kwargs: Mapping[str, Any] | None = None,
+    parallel: bool = False,
 ) -> dict[str, torch.Tensor | float]:
     """Run one episode per test goal, ``num_envs`` episodes at a time.
 
@@ -219,21 +226,25 @@ def evaluate_on_goals(
             on the batched env's specs).
         env_kwargs: more keyword arguments of :func:`~torchrl_goalplan.envs.make_env`
             (``from_pixels=True, image_size=64`` for image policies).
+        parallel: step the envs in worker processes (:class:`~torchrl.envs.ParallelEnv`)
+            instead of in this one (:class:`~torchrl.envs.SerialEnv`); the episodes are the
+            same, the policy still runs here, batched over the envs.
 
     Returns:
         ``success`` (bool, per goal, at the last step), ``final_distance`` (per goal),
         ``return`` (sum of rewards, per goal) and ``seconds``.
     """
-    from torchrl.envs import SerialEnv
+    from torchrl.envs import ParallelEnv, SerialEnv
 
     from torchrl_goalplan.envs import get_task, make_env
 
     n = goals.shape[0]
     m = max(d for d in range(1, min(num_envs, n) + 1) if n % d == 0)
-    env = SerialEnv(
+    env = (ParallelEnv if parallel and m > 1 else SerialEnv)(
         m,
-        [
-            lambda i=i: make_env(
+        [  # partials, not lambdas: ParallelEnv pickles them without building an env here
+            functools.partial(
+                make_env,
                 task,
                 seed=seed + i,
                 max_episode_steps=steps,

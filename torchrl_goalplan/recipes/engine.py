@@ -10,7 +10,16 @@ is; :func:`train` does the rest, the same way for all of them:
   after ``kill -9`` (checkpoints are written atomically);
 * the loop keeps each update's metrics as tensors and moves them to the host once every
   ``log_every`` steps (one sync), logs their means through a TorchRL logger (CSV by default,
-  TensorBoard or W&B offline), and shows a progress bar that stays readable in a log file.
+  TensorBoard or W&B offline), and shows a progress bar that stays readable in a log file;
+* ``autocast="bf16"`` runs every update under :func:`torch.autocast` with bfloat16: the
+  networks' matmuls run in bfloat16, parameters, gradients and optimiser states stay float32,
+  and no loss scaling is needed. The whole update is wrapped, its backward pass included (the
+  engine cannot tell a recipe's forward from its backward); autograd runs each backward op in
+  its forward op's dtype either way;
+* under ``torchrun`` with several processes, the same loop trains data-parallel
+  (:mod:`torchrl_goalplan.distributed`): ``batch_size`` stays the global batch, gradients are
+  averaged over the ranks, rank 0 alone writes the run folder, the logs and the checkpoints,
+  and a checkpoint resumes on any number of processes.
 
 Examples:
     >>> import tempfile, torch
@@ -39,15 +48,26 @@ Examples:
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
+import os
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar, Literal, TypeVar
 
 import torch
+import torch.distributed as dist
 
+from torchrl_goalplan.distributed import (
+    BatchSharder,
+    GradientAverager,
+    ProcessInfo,
+    average_buffers,
+    broadcast_modules,
+    init_process_group,
+)
 from torchrl_goalplan.recipes.config import ConfigError, RecipeConfig
 from torchrl_goalplan.training import (
     atomic_write_text,
@@ -68,6 +88,8 @@ __all__ = [
     "restore",
     "train",
 ]
+
+T = TypeVar("T")
 
 #: Stored in every checkpoint; a file without it is not one of ours and is never loaded.
 CHECKPOINT_FORMAT = "torchrl_goalplan.recipes checkpoint v1"
@@ -99,6 +121,12 @@ class TrainConfig(RecipeConfig):
     "Newest checkpoints kept on disk."
     logger: Literal["csv", "tensorboard", "wandb"] = "csv"
     "TorchRL logger: csv (no extra package), tensorboard, or wandb in offline mode."
+    env_workers: bool = False
+    "Step collection and evaluation envs in worker processes (ParallelEnv; not TAP's)."
+    autocast: Literal["none", "bf16"] = "none"
+    "Run each update under bfloat16 autocast (for CUDA; slow on CPUs without native bf16)."
+    deterministic: bool = False
+    "Deterministic kernels (torch.use_deterministic_algorithms): slower; ops without one raise."
 
     def validate(self) -> None:
         """Check the schedule fields.
@@ -141,6 +169,8 @@ class Recipe:
         self.modules: dict[str, torch.nn.Module] = {}
         self.optimizers: dict[str, torch.optim.Optimizer] = {}
         self.step = 0
+        self.world = ProcessInfo()
+        self.sharder = BatchSharder(self.world)
 
     @property
     def run_dir(self) -> Path:
@@ -158,6 +188,18 @@ class Recipe:
             step: the 0-based index of this step.
         """
         raise NotImplementedError
+
+    def draw(self, sample: Callable[[], T]) -> T:
+        """A training batch: ``sample()`` in one process, this rank's share of it under torchrun.
+
+        Recipes draw every training batch through this method, so that data-parallel runs
+        see the one-process run's global batches
+        (:class:`~torchrl_goalplan.distributed.BatchSharder`).
+
+        Args:
+            sample: draws one global batch (batch dimension first).
+        """
+        return self.sharder.draw(sample)
 
     def evaluate(self) -> list[dict[str, Any]] | None:
         """Evaluate the trained models (``None``: nothing to evaluate)."""
@@ -256,18 +298,42 @@ def restore(recipe: Recipe) -> int:
         RunDirError: if the run folder belongs to something else, or a checkpoint is not ours.
     """
     cfg = recipe.cfg
-    ckpt = _prepare_run_dir(recipe, recipe.run_dir)
+    info = init_process_group(cfg.device)
+    recipe.world, recipe.sharder = info, BatchSharder(info)
+    ckpt = _prepare_run_dir(recipe, recipe.run_dir) if info.is_main else None
+    if info.distributed:
+        dist.barrier()  # rank 0 has checked and written the run folder
+        ckpt = latest_checkpoint(recipe.run_dir / "checkpoints")
     torch.set_num_threads(cfg.num_threads)
+    if cfg.deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+        torch.use_deterministic_algorithms(True)
+        torch.backends.cudnn.benchmark = False
     seed_everything(cfg.seed)
-    recipe.build()
+    if info.distributed:  # rank 0 builds first: it alone collects a missing dataset
+        if info.is_main:
+            recipe.build()
+        dist.barrier()
+        if not info.is_main:
+            recipe.build()
+        broadcast_modules(recipe.modules)  # one set of initial weights, as DDP starts
+        shared = [rng_state()]
+        dist.broadcast_object_list(shared, src=0)
+        set_rng_state(shared[0])
+        GradientAverager(recipe.optimizers)
+    else:
+        recipe.build()
     recipe.step = 0
+    rank_states = None
     if ckpt is not None:
         state = torch.load(ckpt, map_location="cpu", weights_only=False)
         if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
             raise RunDirError(f"{ckpt} is not a checkpoint of torchrl_goalplan.recipes")
         recipe.load_state_dict(state["recipe"])
         set_rng_state(state["rng"])
+        rank_states = state.get("rank_rng")
         recipe.step = int(state["step"])
+    recipe.sharder.split_streams(cfg.seed, recipe.step, rank_states)
     return recipe.step
 
 
@@ -295,35 +361,68 @@ def train(recipe: Recipe, *, progress: bool = True, stop_after: int | None = Non
         end = min(cfg.steps, -(-(start + stop_after) // cfg.log_every) * cfg.log_every)
     if start >= end:
         return recipe
-    logger = make_logger(cfg.logger, run_dir)
+    world = recipe.world
+    logger = make_logger(cfg.logger, run_dir) if world.is_main else None
+    # gloo reduces host tensors, nccl device ones
+    comm_device = (
+        torch.device(cfg.device)
+        if dist.is_initialized() and (dist.get_backend() == "nccl")
+        else torch.device("cpu")
+    )
 
     def checkpoint(step: int) -> None:
-        payload = {
-            "format": CHECKPOINT_FORMAT,
-            "recipe_name": recipe.name,
-            "step": step,
-            "config": cfg.to_dict(),
-            "recipe": recipe.state_dict(),
-            "rng": rng_state(),
-        }
-        save_checkpoint(run_dir / "checkpoints", step, payload, cfg.keep_checkpoints)
+        rank_states = None
+        if world.distributed:
+            average_buffers(recipe.modules)
+            rank_states = [None] * world.world_size
+            dist.all_gather_object(rank_states, rng_state())
+        if world.is_main:
+            payload = {
+                "format": CHECKPOINT_FORMAT,
+                "recipe_name": recipe.name,
+                "step": step,
+                "config": cfg.to_dict(),
+                "recipe": recipe.state_dict(),
+                "rng": recipe.sharder.state(),
+                "rank_rng": rank_states,
+                "world_size": world.world_size,
+            }
+            save_checkpoint(run_dir / "checkpoints", step, payload, cfg.keep_checkpoints)
+        if world.distributed:
+            dist.barrier()  # no rank runs ahead of a checkpoint being written
 
     window: dict[str, list[torch.Tensor]] = {}
     bar = progress_bar(
-        range(start, end), desc=recipe.name, initial=start, total=cfg.steps, disable=not progress
+        range(start, end),
+        desc=recipe.name,
+        initial=start,
+        total=cfg.steps,
+        disable=not (progress and world.is_main),
     )
     t0, last = time.perf_counter(), start
+    amp = (
+        torch.autocast(torch.device(cfg.device).type, dtype=torch.bfloat16)
+        if cfg.autocast == "bf16"
+        else contextlib.nullcontext()
+    )
     for step in bar:
-        for key, value in recipe.update(step).items():
+        with amp:
+            metrics = recipe.update(step)
+        for key, value in metrics.items():
             window.setdefault(key, []).append(value.detach())
         done = step + 1
         if done % cfg.log_every == 0 or done == end:
             names = list(window)
             means = torch.stack([torch.stack(window[k]).float().mean() for k in names])
-            for key, value in zip(names, means.tolist(), strict=True):  # the one host sync
-                logger.log_scalar(key, value, step=done)
+            if world.distributed:  # the ranks' mean
+                means = means.to(comm_device)
+                dist.all_reduce(means)
+                means = means / world.world_size
             now = time.perf_counter()
-            logger.log_scalar("updates_per_second", (done - last) / (now - t0), step=done)
+            if logger is not None:
+                for key, value in zip(names, means.tolist(), strict=True):  # the one host sync
+                    logger.log_scalar(key, value, step=done)
+                logger.log_scalar("updates_per_second", (done - last) / (now - t0), step=done)
             t0, last = now, done
             window.clear()
         if done % cfg.checkpoint_every == 0 or done == end:

@@ -122,7 +122,7 @@ class GCBCRecipe(Recipe):
 
     def update(self, step: int) -> dict[str, torch.Tensor]:
         """One GCSL step on a relabelled batch."""
-        batch = self.buffer.sample().to(self.cfg.device)
+        batch = self.draw(self.buffer.sample).to(self.cfg.device)
         loss = self.loss(batch)["loss_actor"]
         opt = self.optimizers["actor"]
         opt.zero_grad(set_to_none=True)
@@ -137,7 +137,8 @@ class GCBCRecipe(Recipe):
         self.actor.eval()
         actor = self.actor.cpu()
         result = evaluate_on_goals(
-            cfg.task, goals, actor, num_envs=cfg.eval_envs, steps=cfg.episode_steps, seed=cfg.seed
-        )
+            cfg.task, goals, actor, num_envs=cfg.eval_envs, steps=cfg.episode_steps,
+            seed=cfg.seed, parallel=cfg.env_workers,
+        )  # fmt: skip
         self.actor.to(cfg.device)
         return [success_row("gcbc", result)]

@@ -353,6 +353,14 @@ class GOPlanRecipe(Recipe):
             net.fit_normalization(obs, ag)  # goals are achieved goals after relabelling
         self.wgcsl_actor.fit_normalization(obs, ag)
         self.dynamics.fit_normalization(obs, data["next", "observation"])
+        # networks first, then the losses: a loss module's .to() moves its functional copies of
+        # the parameters but not the wrapped network's buffers (normalisation statistics), which
+        # the planner and the reanalysis read through the networks themselves
+        for net in (
+            self.generator, self.discriminator, self.value, self.dynamics, self.gcsl_actor,
+            self.wgcsl_actor,
+        ):  # fmt: skip
+            net.to(cfg.device)
         self.finetuned = copy.deepcopy(self.generator)  # overwritten when pretraining ends
         self.value_loss = GoalValueLoss(self.value, gamma=cfg.gamma)
         self.target_updater = SoftUpdate(self.value_loss, tau=cfg.tau)
@@ -457,7 +465,7 @@ class GOPlanRecipe(Recipe):
         for m in (self.generator, self.discriminator, self.value, self.dynamics):
             m.train()
         if batch is None:
-            batch = self.rb.sample().to(self.cfg.device)
+            batch = self.draw(self.rb.sample).to(self.cfg.device)
         if self.fused_pretrain is not None:
             return self.fused_pretrain(step, batch)
         dyn = self.dynamics_loss(batch)
@@ -484,7 +492,7 @@ class GOPlanRecipe(Recipe):
         self.gcsl_actor.train()
         self.wgcsl_loss.train()
         self.value.eval()  # WGCSL's advantage comes from the pretrained V
-        batch = self.rb.sample().to(self.cfg.device)  # the same batch for both baselines
+        batch = self.draw(self.rb.sample).to(self.cfg.device)  # the same batch for both baselines
         gcsl = self.gcsl_loss(batch)
         _step(self.optimizers["gcsl"], gcsl["loss_actor"])
         wgcsl = self.wgcsl_loss(batch)
@@ -547,9 +555,10 @@ class GOPlanRecipe(Recipe):
         cfg = self.cfg
         n_data = round(cfg.batch_size * cfg.finetune_data_fraction)
         if n_data == 0:
-            return self.reanalysis_buffer.sample().to(cfg.device)
-        re = self.reanalysis_buffer.sample(batch_size=cfg.batch_size - n_data).select(*_MIX_KEYS)
-        ds = self.rb.sample(batch_size=n_data).select(*_MIX_KEYS)
+            return self.draw(self.reanalysis_buffer.sample).to(cfg.device)
+        re = self.draw(lambda: self.reanalysis_buffer.sample(batch_size=cfg.batch_size - n_data))
+        ds = self.draw(lambda: self.rb.sample(batch_size=n_data))
+        re, ds = re.select(*_MIX_KEYS), ds.select(*_MIX_KEYS)
         for key in (("next", "success"), ("next", "reward")):
             ds[key] = ds[key].to(re[key].dtype)
         return torch.cat([re, ds], 0).to(cfg.device)
@@ -601,6 +610,7 @@ class GOPlanRecipe(Recipe):
                 goals,
                 policy,
                 num_envs=cfg.eval_envs,
+                parallel=cfg.env_workers,
                 steps=cfg.episode_steps,
                 seed=cfg.seed,
             )

@@ -577,6 +577,11 @@ class MBOLDConfig(TrainConfig):
                 f"cem_horizon + 1 = {self.cem_horizon + 1} does not fit in "
                 f"{self.episode_steps}-step episodes (episode_steps)"
             )
+        if not 1 <= self.cem_replan_every <= self.cem_horizon:  # checked before training
+            raise ConfigError(
+                f"cem_replan_every must be in [1, cem_horizon = {self.cem_horizon}], "
+                f"got {self.cem_replan_every}"
+            )
         if self.compile and self.impl != "fused":
             raise ConfigError("compile needs impl: fused (the loss modules do not compile well)")
         self.check_at_least(
@@ -688,6 +693,8 @@ class MBOLDRecipe(Recipe):
             self._inputs(cls(in_dim, goal_dim, act_dim, num_cells=cfg.distance_cells), data)
             for cls in (GCStateActor, GCStateQValue)
         ]
+        # networks before losses: a loss's .to() leaves the network's own buffers behind
+        nets = [net.to(cfg.device) for net in nets]
         self.distance_loss = GCDistanceLoss(
             make_gc_actor(nets[0]), make_gc_qvalue(nets[1]), gamma=cfg.gamma, cql_tau=cfg.cql_tau
         ).to(cfg.device)
@@ -768,6 +775,7 @@ class MBOLDRecipe(Recipe):
         in_dim = spec.obs_dim + (spec.goal_dim if cfg.relative_goal else 0)
         if "cem_temporal" in cfg.methods:
             net = self._inputs(PairMLP(in_dim, spec.goal_dim, cfg.temporal_cells), data)
+            net = net.to(cfg.device)
             module = TensorDictModule(net, ["observation", "desired_goal"], ["distance"])
             self.temporal_loss = TemporalDistanceLoss(module, maxdist=cfg.temporal_maxdist)
             self.temporal_loss.to(cfg.device)
@@ -776,7 +784,8 @@ class MBOLDRecipe(Recipe):
             self.modules["temporal_loss"] = self.temporal_loss
         if "gcbc" in cfg.methods:
             net = GCStateActor(in_dim, spec.goal_dim, spec.action_dim, num_cells=cfg.distance_cells)
-            self.gcbc_loss = GCSLLoss(make_gc_actor(self._inputs(net, data))).to(cfg.device)
+            net = self._inputs(net, data).to(cfg.device)
+            self.gcbc_loss = GCSLLoss(make_gc_actor(net)).to(cfg.device)
             params = self.gcbc_loss.actor_network_params.values(True, True)
             self.optimizers["gcbc"] = adam(params, cfg.distance_lr)
             self.modules["gcbc_loss"] = self.gcbc_loss
@@ -786,7 +795,7 @@ class MBOLDRecipe(Recipe):
         metrics: dict[str, torch.Tensor] = {}
         if self.pairs_rb is None:
             return metrics
-        pairs = self.pairs_rb.sample().to(self.cfg.device)
+        pairs = self.draw(self.pairs_rb.sample).to(self.cfg.device)
         for name, loss_module, key in (
             ("temporal", self.temporal_loss, "loss_distance"),
             ("gcbc", self.gcbc_loss, "loss_actor"),
@@ -805,8 +814,9 @@ class MBOLDRecipe(Recipe):
     def sample(self) -> tuple[TensorDictBase, TensorDictBase]:
         """A relabelled distance batch and ``[B, h + 1]`` predictor windows, on the device."""
         device = self.cfg.device
-        batch = self.distance_rb.sample().to(device)
-        windows = self.predictor_rb.sample().to(device).reshape(-1, self.cfg.cem_horizon + 1)
+        batch = self.draw(self.distance_rb.sample).to(device)
+        h = self.cfg.cem_horizon
+        windows = self.draw(lambda: self.predictor_rb.sample().reshape(-1, h + 1)).to(device)
         return batch, windows
 
     def update(self, step: int) -> dict[str, torch.Tensor]:
@@ -902,6 +912,7 @@ class MBOLDRecipe(Recipe):
                     goals,
                     partial(self.make_policy, method),
                     num_envs=cfg.eval_envs,
+                    parallel=cfg.env_workers,
                     steps=cfg.eval_steps,
                     seed=cfg.seed,
                     policy_needs_env=True,

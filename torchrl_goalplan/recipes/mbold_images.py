@@ -374,6 +374,8 @@ class MBOLDImagesRecipe(Recipe):
             num_layers=cfg.q_layers,
             width=cfg.head_width,
         )
+        # networks before losses: a loss's .to() leaves the network's own buffers behind
+        actor, qvalue = actor.to(cfg.device), qvalue.to(cfg.device)
         self.distance_loss = GCDistanceLoss(
             make_gc_actor(actor),
             make_gc_qvalue(qvalue),
@@ -404,8 +406,9 @@ class MBOLDImagesRecipe(Recipe):
     def sample(self) -> tuple[TensorDictBase, TensorDictBase]:
         """A relabelled distance batch and ``[B, h + 1]`` frame windows, on the device."""
         device = self.cfg.device
-        batch = self.distance_rb.sample().to(device)
-        windows = self.predictor_rb.sample().to(device).reshape(-1, self.cfg.cem_horizon + 1)
+        batch = self.draw(self.distance_rb.sample).to(device)
+        h = self.cfg.cem_horizon
+        windows = self.draw(lambda: self.predictor_rb.sample().reshape(-1, h + 1)).to(device)
         return batch, windows
 
     def update(self, step: int) -> dict[str, torch.Tensor]:
@@ -524,6 +527,7 @@ class MBOLDImagesRecipe(Recipe):
                     goals,
                     partial(self._policy_factory, method, dl, predictor),
                     num_envs=cfg.eval_envs,
+                    parallel=cfg.env_workers,
                     steps=cfg.eval_steps,
                     seed=cfg.seed,
                     policy_needs_env=True,

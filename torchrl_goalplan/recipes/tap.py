@@ -522,6 +522,9 @@ class TAPRecipe(Recipe):
         self.vqvae, self.prior = build_tap_models(obs_dim, act_dim, cfg)
         self.bc_actor = GCActor(obs_dim, 0, act_dim, num_cells=(cfg.bc_cells, cfg.bc_cells))
         self.bc_actor.fit_normalization(data["observation"])
+        # networks before losses: a loss's .to() leaves the network's own buffers behind
+        for net in (self.vqvae, self.prior, self.bc_actor):
+            net.to(cfg.device)
         self.vq_loss = TrajectoryVQVAELoss(self.vqvae, action_weight=cfg.action_weight)
         self.prior_loss = LatentPriorLoss(self.prior, self.vqvae)
         self.bc_loss = GCSLLoss(self.bc_actor, goal_key=None)
@@ -541,7 +544,8 @@ class TAPRecipe(Recipe):
         if step < prior_start:
             self.vqvae.train()
             with self._autocast():
-                out = self.vq_loss(self.sampler.sample(cfg.batch_size).to(cfg.device))
+                batch = self.draw(lambda: self.sampler.sample(cfg.batch_size))
+                out = self.vq_loss(batch.to(cfg.device))
             recon = sum(v for k, v in out.items() if k.startswith("loss_reconstruction"))
             _clipped_step(self.optimizers["vqvae"], recon + out["loss_commitment"], self.vqvae)
             return {
@@ -553,14 +557,16 @@ class TAPRecipe(Recipe):
         if step < bc_start:
             self.prior_loss.train()
             with self._autocast():
-                out = self.prior_loss(self.sampler.sample(cfg.batch_size).to(cfg.device))
+                batch = self.draw(lambda: self.sampler.sample(cfg.batch_size))
+                out = self.prior_loss(batch.to(cfg.device))
             _clipped_step(self.optimizers["prior"], out["loss_prior"], self.prior)
             return {
                 "prior/loss": out["loss_prior"].detach(),
                 "prior/accuracy": torch.as_tensor(out["prior_accuracy"]).float(),
             }
         self.bc_actor.train()
-        idx = torch.randint(0, self.transitions.shape[0], (cfg.bc_batch_size,))
+        n = self.transitions.shape[0]
+        idx = self.draw(lambda: torch.randint(0, n, (cfg.bc_batch_size,)))
         out = self.bc_loss(self.transitions[idx].to(cfg.device))
         opt = self.optimizers["bc"]
         opt.zero_grad(set_to_none=True)
@@ -752,10 +758,12 @@ def rollout_returns(
 
 
 def _clipped_step(optimizer: torch.optim.Optimizer, loss: torch.Tensor, model: torch.nn.Module):
-    """One step with gradient-norm clipping at 1 (the original code)."""
+    """One step with gradient-norm clipping at 1 (the original code), of the ranks' mean."""
+    from torchrl_goalplan.distributed import clip_grad_norm_
+
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
-    torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+    clip_grad_norm_(model.parameters(), 1.0)
     optimizer.step()
 
 

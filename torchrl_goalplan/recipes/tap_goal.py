@@ -524,6 +524,9 @@ class TAPGoalRecipe(Recipe):
         self.vqvae, self.prior = build_tap_models(obs_dim + goal_dim, act_dim, cfg)
         self.gcbc = GCActor(obs_dim, goal_dim, act_dim, num_cells=(cfg.bc_cells, cfg.bc_cells))
         self.gcbc.fit_normalization(data["observation"], data["achieved_goal"])
+        # networks before losses: a loss's .to() leaves the network's own buffers behind
+        for net in (self.vqvae, self.prior, self.gcbc):
+            net.to(cfg.device)
         self.vq_loss = TrajectoryVQVAELoss(self.vqvae, action_weight=cfg.action_weight)
         self.prior_loss = LatentPriorLoss(self.prior, self.vqvae)
         self.gcbc_loss = GCSLLoss(self.gcbc)  # goal "desired_goal", MSE on the action
@@ -570,7 +573,7 @@ class TAPGoalRecipe(Recipe):
         prior_start, bc_start, _ = cfg.phases
         if step < prior_start:
             self.vqvae.train()
-            out = self.vq_loss(self.chunk_batch(cfg.batch_size))
+            out = self.vq_loss(self.draw(lambda: self.chunk_batch(cfg.batch_size)))
             recon = sum(v for k, v in out.items() if k.startswith("loss_reconstruction"))
             _clipped_step(self.optimizers["vqvae"], recon + out["loss_commitment"], self.vqvae)
             return {
@@ -581,14 +584,15 @@ class TAPGoalRecipe(Recipe):
             }
         if step < bc_start:
             self.prior_loss.train()
-            out = self.prior_loss(self.chunk_batch(cfg.batch_size))
+            out = self.prior_loss(self.draw(lambda: self.chunk_batch(cfg.batch_size)))
             _clipped_step(self.optimizers["prior"], out["loss_prior"], self.prior)
             return {
                 "prior/loss": out["loss_prior"].detach(),
                 "prior/accuracy": torch.as_tensor(out["prior_accuracy"]).float(),
             }
         self.gcbc.train()
-        batch = self.sampler.sample_transitions(cfg.bc_batch_size).to(cfg.device)
+        batch = self.draw(lambda: self.sampler.sample_transitions(cfg.bc_batch_size))
+        batch = batch.to(cfg.device)
         loss = self.gcbc_loss(batch)["loss_actor"]
         opt = self.optimizers["gcbc"]
         opt.zero_grad(set_to_none=True)

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import time
 from collections.abc import Callable
@@ -39,6 +38,7 @@ from torchrl.data import Bounded
 
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_cem import ACT, ELITES, GOAL, HIDDEN, ITERS, OBS, Distance, H, N  # noqa: E402
+from bench_training import cpu_model  # noqa: E402
 
 from torchrl_goalplan.modules import (  # noqa: E402
     GCStateActor,
@@ -151,14 +151,7 @@ def best_seconds(fn: Callable[[], object], device: torch.device, repeats: int) -
 
 def machine() -> str:
     """One line naming the CPU, the GPU if any, torch and the thread count."""
-    cpu = platform.processor() or "cpu"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no CUDA device"
     return (
         f"{cpu} ({os.cpu_count()} cores, {torch.get_num_threads()} torch threads); {gpu}; "

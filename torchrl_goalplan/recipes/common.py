@@ -228,7 +228,9 @@ def evaluate_on_goals(
             (``from_pixels=True, image_size=64`` for image policies).
         parallel: step the envs in worker processes (:class:`~torchrl.envs.ParallelEnv`)
             instead of in this one (:class:`~torchrl.envs.SerialEnv`); the episodes are the
-            same, the policy still runs here, batched over the envs.
+            same, the policy still runs here, batched over the envs. A policy that keeps its
+            state in the TensorDict would lose it between steps there (``ParallelEnv`` returns
+            only the env's keys); the package's actors and planners keep theirs in the module.
 
     Returns:
         ``success`` (bool, per goal, at the last step), ``final_distance`` (per goal),

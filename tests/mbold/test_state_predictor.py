@@ -166,3 +166,27 @@ def test_difference_features():
         ResidualStatePredictor(4, 1, difference_indices=([0], [1, 2]))
     with pytest.raises(ValueError):
         ResidualStatePredictor(4, 1, difference_indices=([0], [4]))
+
+
+@pytest.mark.parametrize("diff", [False, True])
+def test_planning_rollout_without_grad_equals_the_stepwise_rollout(diff, device, on_device, tol):
+    # without gradients forward() folds the normalisation, the difference features and the
+    # output scale into the weights; the result must equal the step-by-step rollout
+    torch.manual_seed(0)
+    kwargs = {"difference_indices": ([0, 1], [2, 3])} if diff else {}
+    model = ResidualStatePredictor(5, 2, num_cells=(16, 12), **kwargs).to(device)
+    torch.nn.init.normal_(model.net[-1].weight, std=0.3)
+    obs = (torch.randn(200, 5) * 3 + 1).to(device)
+    model.fit_normalization(obs, obs + 0.1 * torch.randn_like(obs))
+    x, act = obs[:6].reshape(2, 3, 5), torch.rand(2, 3, 7, 2, device=device) * 2 - 1
+    stepwise = model(x, act)  # gradients on: the step-by-step path
+    assert stepwise.requires_grad
+    with torch.no_grad():
+        folded = model(x, act)
+    on_device(folded)
+    assert folded.shape == (2, 3, 7, 5) and not folded.requires_grad
+    torch.testing.assert_close(folded, stepwise.detach(), **tol)
+    state = x
+    for k in range(7):  # and each entry is the k-th step
+        state = model.step(state, act[..., k, :])
+        torch.testing.assert_close(folded[..., k, :], state.detach(), **tol)

@@ -172,15 +172,64 @@ class ResidualStatePredictor(nn.Module):
         Returns:
             ``(*B, h, D)`` predictions ``s_{t+1} .. s_{t+h}``; entry ``k`` follows
             ``actions[..., :k + 1, :]`` only.
+
+        With gradients off (planning), the rollout runs with the input standardisation, the
+        difference features and the output scale folded into the first and last layers'
+        weights (:meth:`_rollout_folded`): the same predictions up to float rounding at
+        1.04x the bare matmuls, against 1.23x step by step
+        (``benchmarks/bench_state_predictor.py``).
         """
         if actions.shape[:-2] != observation.shape[:-1]:
             raise ValueError(
                 f"batch shapes differ: observation {tuple(observation.shape)}, actions "
                 f"{tuple(actions.shape)} (expected (*B, D) and (*B, h, A))"
             )
+        if not torch.is_grad_enabled() and self._foldable():
+            return self._rollout_folded(observation, actions)
         state = observation
         preds = []
         for k in range(actions.shape[-2]):
             state = self.step(state, actions[..., k, :])
             preds.append(state)
         return torch.stack(preds, dim=-2)
+
+    def _foldable(self) -> bool:
+        layers = list(self.net)
+        return len(layers) >= 3 and all(type(m) is nn.Linear for m in (layers[0], layers[-1]))
+
+    def _rollout_folded(self, observation: Tensor, actions: Tensor) -> Tensor:
+        """The rollout of :meth:`forward` with its affine pieces folded into the weights.
+
+        Used when gradients are off (planning): the input standardisation and the difference
+        features are linear in the state, so they fold into the first layer's weights and bias
+        (``W [s; a] + c``), and the output scale folds into the last layer. Each step is then one
+        ``cat``, one ``addmm`` per layer, the activations and the residual sum, instead of ~14
+        kernels. Equal to the step-by-step rollout up to float rounding (tested to 1e-5).
+        """
+        layers = list(self.net)
+        first, last, middle = layers[0], layers[-1], layers[1:-1]
+        d, nd = self.observation_dim, self.diff_first.numel()
+        w = first.weight
+        w_obs = w[:, :d] / self.obs_scale
+        bias = first.bias - w_obs @ self.obs_loc
+        if nd:
+            w_diff = w[:, d : d + nd] / self.diff_scale
+            w_obs = w_obs.index_add(1, self.diff_first, w_diff).index_add(
+                1, self.diff_second, -w_diff
+            )
+            bias = bias - w_diff @ self.diff_loc
+        w_in_t = torch.cat([w_obs, w[:, d + nd :]], dim=1).t()
+        w_out_t = (last.weight * self.delta_scale[:, None]).t()
+        b_out = last.bias * self.delta_scale
+        h = actions.shape[-2]
+        batch = observation.shape[:-1]
+        state = observation.reshape(-1, d)
+        actions = actions.reshape(state.shape[0], h, self.action_dim)
+        preds = []
+        for k in range(h):
+            x = torch.addmm(bias, torch.cat([state, actions[:, k]], dim=-1), w_in_t)
+            for module in middle:
+                x = module(x)
+            state = state + torch.addmm(b_out, x, w_out_t)  # the sum stays in the state's dtype
+            preds.append(state)
+        return torch.stack(preds, dim=-2).view(*batch, h, d)

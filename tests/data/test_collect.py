@@ -239,3 +239,45 @@ def test_collect_with_worker_processes_writes_one_complete_dataset(tmp_path):
     assert (lr.num_episodes, lr.num_frames) == (5, 50)
     assert [int(lr[i]["episode_index"]) for i in (0, 9, 10, 49)] == [0, 0, 1, 4]
     torch.testing.assert_close(lr[23]["observation.state"], data["observation"][23])
+
+
+@pytest.mark.parametrize("name", ["AntMaze_UMaze-v5", "push-back-v3", "HandReach-v3"])
+def test_tasks_beyond_the_first_nine_collect_load_and_relabel(tmp_path, name):
+    """A task added to the table through its spec alone goes through the whole data path."""
+    from torchrl.data import LazyTensorStorage
+
+    from torchrl_goalplan.data import (
+        FutureGeometricGoals,
+        GoalRelabelReplayBuffer,
+        ThresholdSuccess,
+    )
+    from torchrl_goalplan.envs import get_task, success_fn
+
+    spec = get_task(name)
+    root = tmp_path / name
+    res = collect_dataset(
+        name,
+        "correlated_noise",
+        root=root,
+        num_episodes=2,
+        episode_steps=8,
+        seed=0,
+        keep_episodes=True,
+        progress=False,
+    )
+    data = load_lerobot_dataset(root)
+    _assert_equal_to(data, res.episodes)
+    assert data["observation"].shape == (16, spec.obs_dim)
+    assert torch.equal(data["achieved_goal"], data["observation"][:, list(spec.achieved_indices)])
+    rb = GoalRelabelReplayBuffer(
+        {FutureGeometricGoals(0.3): 1.0},
+        success_fn=ThresholdSuccess.for_task(name),
+        storage=LazyTensorStorage(len(data)),
+        batch_size=64,
+    )
+    rb.extend(data)
+    batch = rb.sample()
+    # relabelled goals are achieved goals of the same episode, at or after the step
+    assert (batch["desired_goal"] != data["desired_goal"][batch["index"]]).any()
+    expected = success_fn(name, batch["next", "achieved_goal"], batch["desired_goal"])
+    assert torch.equal(batch["next", "reward"], expected.float())

@@ -8,16 +8,18 @@ from torchrl.envs.utils import check_env_specs
 
 from torchrl_goalplan.envs import (
     TASKS,
+    TaskSpec,
     get_task,
     list_tasks,
     make_env,
     make_goal_env,
+    register_task,
     success_fn,
 )
 from torchrl_goalplan.envs.test_goals import _correlated_noise
 
 KEYS = ("observation", "achieved_goal", "desired_goal", "proprio")
-PIXEL_TASKS = ("FetchPush-v4", "PointMaze_UMaze-v3", "push-v3")
+PIXEL_TASKS = ("FetchPush-v4", "PointMaze_UMaze-v3", "push-v3", "AntMaze_UMaze-v5")
 
 
 def _check_keys(td, spec, pixels=False, size=64):
@@ -28,6 +30,11 @@ def _check_keys(td, spec, pixels=False, size=64):
     assert td["achieved_goal"].shape[-1] == spec.goal_dim
     assert td["desired_goal"].shape[-1] == spec.goal_dim
     assert td["proprio"].shape[-1] == spec.proprio_dim
+    # the achieved goal and proprio are the slices the task table declares
+    for prefix in ((), ("next",)):
+        obs = td[(*prefix, "observation")]
+        assert torch.equal(td[(*prefix, "achieved_goal")], obs[..., list(spec.achieved_indices)])
+        assert torch.equal(td[(*prefix, "proprio")], obs[..., list(spec.proprio_indices)])
     assert td["action"].shape[-1] == spec.action_dim
     assert td["next", "reward"].dtype == torch.float32
     assert td["next", "reward"].shape[-1] == 1
@@ -60,6 +67,83 @@ def test_task_table_consistent():
     assert get_task("PointMaze_Medium-v3").success_threshold == 0.45
     # proprio never holds the Fetch block position (obs[3:6])
     assert not set(get_task("FetchPush-v4").proprio_indices) & {3, 4, 5}
+    for name, spec in TASKS.items():
+        assert len(spec.achieved_indices) == spec.goal_dim, name
+        if spec.family == "metaworld" and spec.achieved_indices != (0, 1, 2):
+            assert not set(spec.proprio_indices) & set(spec.achieved_indices), name
+    # the goal tasks beyond the first nine
+    for name in ("PointMaze_Large-v3", "AntMaze_UMaze-v5", "HandReach-v3", "push-wall-v3"):
+        assert name in TASKS
+    assert get_task("AntMaze_UMaze-v5").obs_dim == 29  # xy + the ant's 27-d state
+    assert get_task("push-back-v3").resets == "native"
+    assert get_task("push-v3").resets == "mbold"
+
+
+def _spec(**overrides):
+    base = dict(
+        name="Toy-v0", family="fetch", env_id="FetchReach-v4", obs_dim=10, goal_dim=3,
+        action_dim=4, proprio_indices=tuple(range(10)), success_threshold=0.05,
+        max_episode_steps=50, achieved_goal="gripper position", achieved_indices=(0, 1, 2),
+    )  # fmt: skip
+    return TaskSpec(**{**base, **overrides})
+
+
+@pytest.mark.parametrize(
+    "overrides, match",
+    [
+        ({"family": "mujoco"}, "family must be one of"),
+        ({"achieved_indices": (0, 1)}, "2 achieved_indices for a 3-d goal"),
+        ({"achieved_indices": (8, 9, 10)}, "achieved_indices .* out of range"),
+        ({"proprio_indices": (0, 11)}, "proprio_indices .* out of range"),
+        ({"resets": "mbold"}, "resets='mbold' exists for"),
+        ({"test_goal_method": "random_rollout"}, "needs Meta-World"),
+        ({"success_threshold": 0.0}, "success_threshold must be > 0"),
+    ],
+)
+def test_task_spec_refuses_inconsistent_declarations(overrides, match):
+    with pytest.raises(ValueError, match=match):
+        _spec(**overrides)
+
+
+def test_register_task_adds_a_task_that_make_env_takes():
+    spec = _spec(name="FetchReachLong-v4", max_episode_steps=7)
+    register_task(spec)
+    try:
+        with pytest.raises(ValueError, match="already registered"):
+            register_task(spec)
+        with pytest.raises(ValueError, match="already registered"):
+            register_task(_spec(name="FetchReach-v4"))
+        env = make_env("FetchReachLong-v4", seed=0)
+        td = env.rollout(20, break_when_any_done=False)
+        # the spec's episode length, not FetchReach-v4's
+        assert td["next", "truncated"].squeeze(-1).nonzero().flatten().tolist() == [6, 13]
+        env.close()
+    finally:
+        del TASKS["FetchReachLong-v4"]
+
+
+def test_generic_tasks_refuse_what_they_cannot_do():
+    with pytest.raises(ValueError, match="family 'robotics'.*goal configuration"):
+        make_env("HandReach-v3", from_pixels=True)
+    with pytest.raises(ValueError, match="Meta-World's own resets"):
+        make_env("push-wall-v3", hand_low=(0.0, 0.6, 0.05))
+    env = make_goal_env(get_task("HandReach-v3"), seed=0)
+    env.reset()
+    with pytest.raises(NotImplementedError, match="no way to place"):
+        env.place_achieved_goal(env.desired_goal)
+    env.close()
+
+
+def test_native_metaworld_goal_is_the_task_target():
+    env = make_goal_env(get_task("push-back-v3"), seed=0)
+    goals = []
+    for _ in range(3):
+        obs, _ = env.reset()
+        np.testing.assert_allclose(obs["desired_goal"], env.env.unwrapped._target_pos, atol=1e-6)
+        goals.append(obs["desired_goal"])
+    # MT1 draws one of its 50 task variations per reset: the goals differ
+    assert np.abs(goals[0] - goals[1]).max() > 1e-3 or np.abs(goals[1] - goals[2]).max() > 1e-3
+    env.close()
 
 
 def test_unknown_env_raises():
@@ -117,7 +201,8 @@ def test_success_threshold_flips(name):
     zero = np.zeros(spec.action_dim, dtype=np.float32)
     if spec.family == "pointmaze":
         env.place_achieved_goal(env.achieved_goal())  # zero the ball velocity
-    for _ in range(3):
+    # the hand's zero action is a mid-range position target: let the fingers settle there
+    for _ in range(40 if spec.family == "robotics" else 3):
         obs, *_ = env.step(zero)
     eps = 5e-3 if name in ("reach-v3", "FetchReach-v4") else 1e-3
     direction = np.zeros(spec.goal_dim)
@@ -132,7 +217,9 @@ def test_success_threshold_flips(name):
         assert info["is_success"] == bool(expected)
 
 
-@pytest.mark.parametrize("name", ["push-v3", "FetchPush-v4"])
+@pytest.mark.parametrize(
+    "name", ["push-v3", "FetchPush-v4", "push-wall-v3", "AntMaze_UMaze-v5", "PointMaze_Large-v3"]
+)
 def test_placing_object_at_goal_succeeds(name):
     spec = get_task(name)
     env = make_goal_env(spec, seed=2)

@@ -8,11 +8,13 @@ import torch  # noqa: F401  (import before MuJoCo creates a GL context)
 import torchrl  # noqa: F401
 
 from torchrl_goalplan.envs.adapters import (
+    AntMazeGoalEnv,
     FetchGoalEnv,
     GoalEnvAdapter,
     MetaWorldGoalEnv,
     MetaWorldResetConfig,
     PointMazeGoalEnv,
+    RoboticsGoalEnv,
     default_metaworld_reset_config,
     make_goal_env,
 )
@@ -23,6 +25,7 @@ from torchrl_goalplan.envs.tasks import (
     get_task,
     goal_distance,
     list_tasks,
+    register_task,
     success_fn,
 )
 from torchrl_goalplan.envs.test_goals import (
@@ -36,6 +39,7 @@ __all__ = [
     "TaskSpec",
     "get_task",
     "list_tasks",
+    "register_task",
     "success_fn",
     "goal_distance",
     "make_env",
@@ -45,6 +49,8 @@ __all__ = [
     "MetaWorldGoalEnv",
     "FetchGoalEnv",
     "PointMazeGoalEnv",
+    "AntMazeGoalEnv",
+    "RoboticsGoalEnv",
     "MetaWorldResetConfig",
     "default_metaworld_reset_config",
     "generate_test_goals",

@@ -30,6 +30,8 @@ __all__ = [
     "MetaWorldGoalEnv",
     "FetchGoalEnv",
     "PointMazeGoalEnv",
+    "AntMazeGoalEnv",
+    "RoboticsGoalEnv",
     "MetaWorldResetConfig",
     "default_metaworld_reset_config",
     "make_goal_env",
@@ -66,8 +68,9 @@ def _lift_time_limits(env: gym.Env) -> None:
 class GoalEnvAdapter(gym.Wrapper):
     """Base class: goal-conditioned Dict observations, 0/1 reward, goal images, test goals.
 
-    Subclasses implement :meth:`_reset_sim`, :meth:`_raw_obs`, :meth:`_achieved` and
-    :meth:`place_achieved_goal` for their simulator.
+    Subclasses implement :meth:`_reset_sim`, :meth:`_raw_obs` and :meth:`place_achieved_goal`
+    for their simulator; the achieved goal is the spec's ``achieved_indices`` of the
+    observation.
 
     Args:
         env: the raw gymnasium env (created by :func:`make_goal_env`).
@@ -172,8 +175,9 @@ class GoalEnvAdapter(gym.Wrapper):
         """Flat observation, goal excluded (``spec.obs_dim`` entries)."""
         raise NotImplementedError
 
-    def _achieved(self, raw_obs: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
-        raise NotImplementedError
+    def _achieved(self, raw_obs: np.ndarray) -> np.ndarray:
+        """The achieved goal: the task table's ``achieved_indices`` of the observation."""
+        return raw_obs[list(self.spec_.achieved_indices)].copy()
 
     def place_achieved_goal(self, goal: np.ndarray) -> None:  # pragma: no cover - abstract
         """Put the simulator so that the achieved goal is (close to) ``goal``.
@@ -484,6 +488,17 @@ class MetaWorldGoalEnv(GoalEnvAdapter):
         cfg = self.reset_config
         u = self.env.unwrapped
         rng = self._rng
+        if self.spec_.resets == "native":
+            # Meta-World's own reset: MT1 draws one of its 50 task variations (object and goal
+            # positions) from the reset seed; the goal is the task's target.
+            self.env.reset(seed=seed)
+            self._goal = np.asarray(u._target_pos, dtype=np.float64).copy()
+            self._sync_goal_to_sim()
+            mujoco.mj_forward(u.model, u.data)
+            curr = u._get_curr_obs_combined_no_goal()
+            u._prev_obs = curr.copy()
+            self._last_obs = np.concatenate([curr, curr, self._goal])
+            return
         hand = rng.uniform(cfg.hand_low, cfg.hand_high)
         u.hand_init_pos = hand.copy()
         self.env.reset(seed=seed)
@@ -567,20 +582,15 @@ class MetaWorldGoalEnv(GoalEnvAdapter):
     def _raw_obs(self) -> np.ndarray:
         return np.asarray(self._last_obs[:36], dtype=np.float64)
 
-    def _achieved(self, raw_obs: np.ndarray) -> np.ndarray:
-        if self.spec_.name == "reach-v3":
-            return raw_obs[0:3].copy()
-        return raw_obs[4:7].copy()
-
     def place_achieved_goal(self, goal: np.ndarray) -> None:
-        """Move the hand (reach, via the mocap body), the puck (push) or the drawer."""
+        """Move the hand (via the mocap body), the object (free joint) or the drawer."""
         u = self.env.unwrapped
         goal = np.asarray(goal, dtype=np.float64)
         name = self.spec_.name
-        if name == "push-v3":
-            u._set_obj_xyz(goal.copy())
-        elif name == "drawer-open-v3":
+        if name == "drawer-open-v3":
             self._set_drawer(goal[1] - self._handle_closed()[1])
+        elif self.spec_.achieved_indices != (0, 1, 2):
+            u._set_obj_xyz(goal.copy())
         else:
             mocap_id = u.model.body_mocapid[u.data.body("mocap").id]
             ctrl = u.data.ctrl.copy()
@@ -614,7 +624,34 @@ class _RoboticsGoalEnv(GoalEnvAdapter):
         self._last = obs
 
     def _raw_obs(self) -> np.ndarray:
-        return np.asarray(self._last["observation"], dtype=np.float64)
+        obs = np.asarray(self._last["observation"], dtype=np.float64)
+        if self.spec_.prepend_achieved:
+            obs = np.concatenate([np.asarray(self._last["achieved_goal"], np.float64), obs])
+        return obs
+
+    def _sync_goal_to_sim(self) -> None:
+        u = self.env.unwrapped
+        u.goal = self._goal.copy()
+        if hasattr(u, "update_target_site_pos"):
+            u.update_target_site_pos()
+
+
+class RoboticsGoalEnv(_RoboticsGoalEnv):
+    """Any gymnasium-robotics ``GoalEnv`` declared in the task table (family ``"robotics"``).
+
+    The env's dict observation gives ``observation`` (the task's ``achieved_indices`` of it
+    are the achieved goal) and the goal lives in ``env.unwrapped.goal``; e.g. ``HandReach-v3``
+    (63-d observation, the 5 fingertip positions as a 15-d goal). Such an env has no generic
+    way to put the scene into a goal configuration, so no goal images: ``from_pixels`` is
+    refused by :func:`make_goal_env`.
+    """
+
+    def place_achieved_goal(self, goal: np.ndarray) -> None:
+        """Not available for a generic ``GoalEnv`` (no way to set the achieved goal)."""
+        raise NotImplementedError(
+            f"{self.spec_.name}: a generic gymnasium-robotics GoalEnv has no way to place its "
+            "achieved goal (needed for goal images); subclass RoboticsGoalEnv to add one"
+        )
 
 
 # ====================================================================== Fetch
@@ -630,11 +667,6 @@ class FetchGoalEnv(_RoboticsGoalEnv):
 
     def _sync_goal_to_sim(self) -> None:
         self.env.unwrapped.goal = self._goal.copy()
-
-    def _achieved(self, raw_obs: np.ndarray) -> np.ndarray:
-        if self.spec_.name == "FetchReach-v4":
-            return raw_obs[0:3].copy()
-        return raw_obs[3:6].copy()
 
     def place_achieved_goal(self, goal: np.ndarray) -> None:
         """Move the block to ``goal`` (object tasks) or drive the gripper there (reach)."""
@@ -664,14 +696,6 @@ class PointMazeGoalEnv(_RoboticsGoalEnv):
 
     _goal_sites = ("target",)
 
-    def _sync_goal_to_sim(self) -> None:
-        u = self.env.unwrapped
-        u.goal = self._goal.copy()
-        u.update_target_site_pos()
-
-    def _achieved(self, raw_obs: np.ndarray) -> np.ndarray:
-        return raw_obs[0:2].copy()
-
     def place_achieved_goal(self, goal: np.ndarray) -> None:
         """Put the ball at ``goal`` with zero velocity."""
         u = self.env.unwrapped
@@ -680,6 +704,28 @@ class PointMazeGoalEnv(_RoboticsGoalEnv):
         d.qvel[:] = 0.0
         mujoco.mj_forward(u.point_env.model, d)
         self._last = {"observation": np.concatenate([d.qpos, d.qvel]).ravel()}
+
+
+# ====================================================================== AntMaze
+class AntMazeGoalEnv(_RoboticsGoalEnv):
+    """Goal-conditioned AntMaze (``AntMaze_UMaze-v5``, ``AntMaze_Medium-v5``).
+
+    Observation: the torso's xy position followed by the ant's own 27-d state (torso height
+    and orientation, joint angles, velocities; contact forces off), 29-d as in OGBench; the
+    achieved goal is ``obs[0:2]`` and proprio is all of it. Created with
+    ``continuing_task=True, reset_target=False`` like PointMaze.
+    """
+
+    _goal_sites = ("target",)
+
+    def place_achieved_goal(self, goal: np.ndarray) -> None:
+        """Put the ant's torso at ``goal`` (same pose and height), at rest."""
+        u = self.env.unwrapped
+        d = u.ant_env.data
+        d.qpos[:2] = np.asarray(goal, dtype=np.float64)
+        d.qvel[:] = 0.0
+        mujoco.mj_forward(u.ant_env.model, d)
+        self._last = u._get_obs(u.ant_env._get_obs())
 
 
 # ====================================================================== construction
@@ -707,7 +753,8 @@ def make_goal_env(
         camera_name: Meta-World named camera (e.g. ``"corner3"``); default: the free camera
             :data:`METAWORLD_CAMERA` in front of the table. Ignored by other families.
         hide_goal_marker: hide the goal marker site in the images.
-        **task_kwargs: Meta-World: fields of :class:`MetaWorldResetConfig`; PointMaze / Fetch:
+        **task_kwargs: Meta-World (tasks with MBOLD resets): fields of
+            :class:`MetaWorldResetConfig`; gymnasium-robotics families:
             passed to ``gymnasium.make``.
 
     Returns:
@@ -731,9 +778,20 @@ def make_goal_env(
     render = (
         dict(render_mode="rgb_array", width=image_size, height=image_size) if from_pixels else {}
     )
+    if from_pixels and spec.family == "robotics":
+        raise ValueError(
+            f"{spec.name}: from_pixels needs goal images, and a generic gymnasium-robotics "
+            "GoalEnv (family 'robotics') has no way to render its goal configuration"
+        )
     if spec.family == "metaworld":
         import metaworld  # noqa: F401  (registers Meta-World/MT1)
 
+        if spec.resets == "native" and task_kwargs:
+            raise ValueError(
+                f"{spec.name} uses Meta-World's own resets; the reset parameters "
+                f"{sorted(task_kwargs)} apply to the tasks with MBOLD resets only "
+                "(reach-v3, push-v3, drawer-open-v3)"
+            )
         reset_config = MetaWorldResetConfig.from_kwargs(
             default_metaworld_reset_config(spec.name), task_kwargs
         )
@@ -758,14 +816,17 @@ def make_goal_env(
             flip_frames=from_pixels and camera_name is not None,
             **common,
         )
-    import gymnasium_robotics  # noqa: F401  (registers Fetch / PointMaze)
+    import gymnasium_robotics  # noqa: F401  (registers its envs)
 
     gym.register_envs(gymnasium_robotics)
-    if spec.family == "fetch":
-        if from_pixels:
-            render["default_camera_config"] = dict(FETCH_CAMERA)
-        env = gym.make(spec.env_id, disable_env_checker=True, **render, **task_kwargs)
-        return FetchGoalEnv(env, spec, **common)
-    kwargs = {"continuing_task": True, "reset_target": False, **task_kwargs}
+    kwargs = {**dict(spec.make_kwargs), **task_kwargs}
+    if spec.family == "fetch" and from_pixels:
+        render["default_camera_config"] = dict(FETCH_CAMERA)
     env = gym.make(spec.env_id, disable_env_checker=True, **render, **kwargs)
-    return PointMazeGoalEnv(env, spec, **common)
+    adapter = {
+        "fetch": FetchGoalEnv,
+        "pointmaze": PointMazeGoalEnv,
+        "antmaze": AntMazeGoalEnv,
+        "robotics": RoboticsGoalEnv,
+    }[spec.family]
+    return adapter(env, spec, **common)

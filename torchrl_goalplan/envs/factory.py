@@ -90,7 +90,8 @@ def make_env(
         hide_goal_marker: hide the simulator's goal marker in the images.
         **task_kwargs: Meta-World reset parameters (fields of
             :class:`~torchrl_goalplan.envs.MetaWorldResetConfig`, e.g. ``hand_low``,
-            ``obj_offset``); Fetch / PointMaze: keyword arguments of ``gymnasium.make``.
+            ``obj_offset``; tasks with MBOLD resets only); gymnasium-robotics tasks: keyword
+            arguments of ``gymnasium.make`` (over the task table's ``make_kwargs``).
 
     Returns:
         A TorchRL :class:`~torchrl.envs.EnvBase`.

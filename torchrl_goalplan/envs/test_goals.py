@@ -60,7 +60,8 @@ def generate_test_goals(
         seed: master seed; goal ``j``'s reset seed is derived from it.
         method: ``"random_rollout"`` (MBOLD: final achieved goal of a correlated-noise rollout
             from the start state), ``"env"`` (the env's own goal of the seeded reset) or
-            ``"auto"`` (``random_rollout`` for Meta-World reach/push, ``env`` otherwise).
+            ``"auto"`` (the task table's ``test_goal_method``: ``random_rollout`` for
+            Meta-World reach/push, ``env`` otherwise).
         horizon: rollout length of ``random_rollout`` (default: the task's episode length).
         min_goal_distance: ``random_rollout``: a rollout is kept only if its final achieved goal
             is farther than this from the start (m); others are redrawn with a new reset seed
@@ -87,11 +88,7 @@ def generate_test_goals(
     """
     spec = get_task(name)
     if method == "auto":
-        method = (
-            "random_rollout"
-            if spec.family == "metaworld" and spec.name != "drawer-open-v3"
-            else "env"
-        )
+        method = spec.test_goal_method
     if method not in ("random_rollout", "env"):
         raise ValueError(f"method must be 'auto', 'random_rollout' or 'env', got {method!r}")
     if method == "random_rollout" and spec.family != "metaworld":

@@ -15,6 +15,19 @@ from torchrl_goalplan.planners.common import (
     as_tensor_callable,
     correlated_noise_filter_matrix,
 )
+from torchrl_goalplan.planners.compose import (
+    GoalModelEnv,
+    GoalValueCost,
+    LearnedDistanceCost,
+    RewardSumCost,
+    RolloutModel,
+    SimulatorModel,
+    StepModel,
+    StepOfRolloutModel,
+    TrajectoryCostScore,
+    as_rollout_model,
+    as_step_model,
+)
 from torchrl_goalplan.planners.goplan import (
     AchievedGoalThresholdReward,
     EnsembleDynamics,
@@ -27,6 +40,17 @@ from torchrl_goalplan.planners.goplan import (
 from torchrl_goalplan.planners.latent_beam import DiscountedReturnScore, LatentBeamPlanner
 
 __all__ = [
+    "GoalModelEnv",
+    "GoalValueCost",
+    "LearnedDistanceCost",
+    "RewardSumCost",
+    "RolloutModel",
+    "SimulatorModel",
+    "StepModel",
+    "StepOfRolloutModel",
+    "TrajectoryCostScore",
+    "as_rollout_model",
+    "as_step_model",
     "AchievedGoalThresholdReward",
     "DiscountedReturnScore",
     "EnsembleDynamics",

@@ -39,6 +39,7 @@ from torchrl_goalplan.planners.common import (
     planner_autocast,
     project_action,
 )
+from torchrl_goalplan.planners.compose import as_rollout_model
 
 __all__ = ["MBOLD_INIT_STD", "CEMResult", "GoalConditionedCEMPlanner"]
 
@@ -157,7 +158,9 @@ class GoalConditionedCEMPlanner(MPCPlannerBase):
     Args:
         model: predictive model ``model(obs (M, *obs_shape), actions (M, h, A)) -> (M, h,
             *obs_shape)`` (:class:`~torchrl_goalplan.planners.PredictiveModel`), a plain callable,
-            ``nn.Module`` or TensorDict module with in-keys ``[obs, action]``.
+            ``nn.Module`` or TensorDict module with in-keys ``[obs, action]``; a one-step
+            ensemble (``DynamicsEnsemble``) is rolled out
+            (:func:`~torchrl_goalplan.planners.compose.as_rollout_model`).
         cost: ``cost(predicted (M, h, ...), goal (M, ...)) -> (M,)``, lower is better
             (:class:`~torchrl_goalplan.planners.PlanningCost`), e.g.
             :class:`~torchrl_goalplan.planners.LastStateMSECost`,
@@ -261,7 +264,7 @@ class GoalConditionedCEMPlanner(MPCPlannerBase):
             raise ValueError(f"autocast_dtype must be a floating torch.dtype, got {autocast_dtype}")
         spec = _action_spec_from(env, action_spec, action_key)
         action_dim = spec.shape[-1] if len(spec.shape) else 1
-        pieces = _PlanningPieces(as_tensor_callable(model), as_tensor_callable(cost))
+        pieces = _PlanningPieces(as_rollout_model(model), as_tensor_callable(cost))
         # MPCPlannerBase.__init__ requires a non batch-locked env and reads every observation
         # key; we only need the spec, so initialise the SafeModule part directly.
         SafeModule.__init__(

@@ -185,18 +185,33 @@ class LastStateMSECost(nn.Module):
             goal is about; ``None`` compares the whole prediction with the goal.
         reduction: ``"mean"`` (default) or ``"sum"`` over the non-batch dimensions.
 
+    Keyword Args:
+        goal_indices: the same as ``indices``, under the name every goal-slice argument of the
+            package uses (:class:`~torchrl_goalplan.planners.AchievedGoalThresholdReward`, the
+            task table's ``achieved_indices``).
+
     Examples:
-        >>> cost = LastStateMSECost(indices=[0, 1])
+        >>> cost = LastStateMSECost(goal_indices=[0, 1])
         >>> pred = torch.zeros(5, 13, 3)   # (M, h, D)
         >>> goal = torch.ones(5, 2)        # (M, goal_dim)
         >>> cost(pred, goal)
         tensor([1., 1., 1., 1., 1.])
     """
 
-    def __init__(self, indices: Sequence[int] | slice | None = None, reduction: str = "mean"):
+    def __init__(
+        self,
+        indices: Sequence[int] | slice | None = None,
+        reduction: str = "mean",
+        *,
+        goal_indices: Sequence[int] | slice | None = None,
+    ):
         super().__init__()
         if reduction not in ("mean", "sum"):
             raise ValueError(f"reduction must be 'mean' or 'sum', got {reduction!r}")
+        if goal_indices is not None:
+            if indices is not None:
+                raise ValueError("pass goal_indices= or indices= (its older name), not both")
+            indices = goal_indices
         self.indices = indices
         self.reduction = reduction
 

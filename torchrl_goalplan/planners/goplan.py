@@ -69,6 +69,7 @@ from torchrl_goalplan.planners.common import (
     check_finite,
     planner_autocast,
 )
+from torchrl_goalplan.planners.compose import as_step_model
 
 __all__ = [
     "ProposalPolicy",
@@ -217,33 +218,6 @@ class FunctionEnsemble(nn.Module):
         return preds.gather(0, idx.view(1, -1, 1).expand(1, *preds.shape[1:])).squeeze(0)
 
 
-class _EnsemblePredict(nn.Module):
-    """``ensemble.predict(s, a, ensemble.mode)`` on tensors, without a TensorDict per call.
-
-    Used for ensembles that expose ``predict(observation, action, mode)``, ``predict_all`` and
-    a ``mode`` attribute, such as the package's ``DynamicsEnsemble`` (``mode="grouped"``
-    evaluates each row with one member only).
-    """
-
-    def __init__(self, ensemble: TensorDictModuleBase) -> None:
-        super().__init__()
-        self.module = ensemble
-
-    def forward(self, observation: Tensor, action: Tensor) -> Tensor:
-        return self.module.predict(observation, action, self.module.mode)
-
-    def predict_all(self, observation: Tensor, action: Tensor) -> Tensor:
-        return self.module.predict_all(observation, action)
-
-
-def _as_dynamics_fn(dynamics: Callable | TensorDictModuleBase) -> Callable:
-    if isinstance(dynamics, TensorDictModuleBase) and all(
-        hasattr(dynamics, name) for name in ("predict", "predict_all", "mode")
-    ):
-        return _EnsemblePredict(dynamics)
-    return as_tensor_callable(dynamics)
-
-
 class _PolicyFromModule(nn.Module):
     def __init__(self, module: TensorDictModuleBase, obs_key, goal_key, action_key):
         super().__init__()
@@ -320,13 +294,20 @@ class GOPlanPlanner(TensorDictModuleBase):
         policy: proposal policy ``(observation (M, D), goal (M, G)) -> action (M, A)``
             (stochastic), or a TensorDict module on ``observation_key``/``goal_key`` ->
             ``action_key``. Used both for the candidates and inside the rollouts.
-        dynamics: ensemble ``(observation (M, D), action (M, A)) -> next_observation (M, D)``
-            with a random member per row (or a TensorDict module with in-keys
-            ``[observation, action]``).
+        model: the dynamics: ensemble ``(observation (M, D), action (M, A)) ->
+            next_observation (M, D)`` with a random member per row, or any model adapter of
+            :mod:`~torchrl_goalplan.planners.compose` (a multi-step model such as
+            ``ResidualStatePredictor`` is stepped, see
+            :func:`~torchrl_goalplan.planners.compose.as_step_model`).
         reward: goal reward ``(next_observation (M, D), goal (M, G)) -> (M,)`` in ``{0, 1}``
-            (or a TensorDict module with two in-keys).
+            (or a TensorDict module with two in-keys), summed over the rollout (the paper's).
 
     Keyword Args:
+        cost: instead of ``reward``, a planning cost ``cost(states (M, K + 1, D), goal (M, G))
+            -> (M,)`` on each rollout's predicted states ``s_{t+1} .. s_{t+K+1}`` (e.g. MBOLD's
+            learned distance of the last state); ``R(a^c)`` is then minus its mean over the
+            copies. Not in the paper: the cross-breeds of ``docs/planners.md``.
+        dynamics: the older name of ``model``.
         action_spec: the env's action spec; its bounds (shared by all envs) clip both the
             candidate actions and the output. ``None``: no clipping.
         num_candidates: ``C``, candidate first actions per env (paper: 20).
@@ -366,9 +347,11 @@ class GOPlanPlanner(TensorDictModuleBase):
     def __init__(
         self,
         policy: Callable | TensorDictModuleBase,
-        dynamics: Callable | TensorDictModuleBase,
-        reward: Callable | TensorDictModuleBase,
+        model: Callable | TensorDictModuleBase | None = None,
+        reward: Callable | TensorDictModuleBase | None = None,
         *,
+        cost: Callable | TensorDictModuleBase | None = None,
+        dynamics: Callable | TensorDictModuleBase | None = None,
         action_spec=None,
         num_candidates: int = 20,
         num_copies: int = 10,
@@ -390,9 +373,21 @@ class GOPlanPlanner(TensorDictModuleBase):
             raise ValueError(f"kappa must be >= 0, got {kappa}.")
         if not 0 < discount <= 1:
             raise ValueError(f"discount must be in (0, 1], got {discount}.")
+        if dynamics is not None:
+            if model is not None:
+                raise ValueError("pass the model as model= (dynamics= is its older name), not both")
+            model = dynamics
+        if model is None:
+            raise ValueError("GOPlanPlanner needs a model (the dynamics ensemble)")
+        if (reward is None) == (cost is None):
+            raise ValueError(
+                "GOPlanPlanner needs exactly one of reward= (summed over the rollout, the "
+                "paper's) and cost= (on the rollout's predicted states)"
+            )
         self.policy = as_policy_fn(policy, observation_key, goal_key, action_key)
-        self.dynamics = _as_dynamics_fn(dynamics)
-        self.reward = as_tensor_callable(reward)
+        self.dynamics = as_step_model(model)
+        self.reward = None if reward is None else as_tensor_callable(reward)
+        self.cost = None if cost is None else as_tensor_callable(cost)
         self.action_spec = action_spec
         bounds = _bounds_from_spec(action_spec) if action_spec is not None else None
         self.register_buffer("action_low", None if bounds is None else bounds[0])
@@ -446,10 +441,17 @@ class GOPlanPlanner(TensorDictModuleBase):
         goal_c = goal.repeat_interleave(c, dim=0)
         cand = self._clip(self.policy(obs_c, goal_c).to(dtype))  # (B*C, A)
         first = self.dynamics(obs_c, cand).to(dtype)  # (B*C, D): s_{t+1}^c
-        ret_first = self.reward(first, goal_c).reshape(b, c)  # r(s_{t+1}^c)
         # (B*C*H, .): copy j of candidate c of env b at row (b*C + c)*H + j
         s = first.repeat_interleave(h, dim=0)
         g = goal_c.repeat_interleave(h, dim=0)
+        if self.cost is not None:  # a cost on the K + 1 predicted states of every rollout
+            states = [s]
+            for _ in range(self.horizon):
+                s = self.dynamics(s, self._clip(self.policy(s, g).to(dtype))).to(dtype)
+                states.append(s)
+            cost = self.cost(torch.stack(states, dim=1), g).to(dtype)
+            return cand.reshape(b, c, -1), -cost.reshape(b, c, h).mean(-1)
+        ret_first = self.reward(first, goal_c).reshape(b, c)  # r(s_{t+1}^c)
         ret = torch.zeros(b * c * h, dtype=first.dtype, device=first.device)
         weight = 1.0
         for _ in range(self.horizon):

@@ -56,6 +56,7 @@ from torch import Tensor, nn
 from torchrl.data import TensorSpec
 
 from torchrl_goalplan.planners.common import check_finite, planner_autocast, project_action
+from torchrl_goalplan.planners.compose import TrajectoryCostScore
 
 __all__ = ["DiscountedReturnScore", "LatentBeamPlanner"]
 
@@ -160,6 +161,11 @@ class LatentBeamPlanner(TensorDictModuleBase):
         score_fn: ``score_fn(trajectory) -> (M,)``, higher is better, on decoded trajectories of
             batch size ``[M, T]`` (keys of ``vqvae.decode_indices``, plus ``"goal"`` in
             goal-conditioned mode); default :class:`DiscountedReturnScore` with ``discount``.
+        cost: instead of ``score_fn``, any planning cost ``cost(states (M, T, D), goal (M, G))
+            -> (M,)`` of :mod:`~torchrl_goalplan.planners.compose` (e.g. MBOLD's learned
+            distance of the last decoded state), scored as ``-cost``
+            (:class:`~torchrl_goalplan.planners.compose.TrajectoryCostScore`); needs
+            ``goal_key``.
         action_spec: optional spec to project the action onto (``spec.project``; a clamp for a
             :class:`~torchrl.data.Bounded` box, without ``project``'s host synchronisation).
         observation_key: the observation key.
@@ -206,6 +212,7 @@ class LatentBeamPlanner(TensorDictModuleBase):
         num_samples: int | None = None,
         replacement: bool = True,
         score_fn: ScoreFn | None = None,
+        cost: Callable[[Tensor, Tensor], Tensor] | None = None,
         action_spec: TensorSpec | None = None,
         observation_key: NestedKey = "observation",
         goal_key: NestedKey | None = None,
@@ -243,6 +250,12 @@ class LatentBeamPlanner(TensorDictModuleBase):
             beam_width * expansion * self.num_plan_codes if num_samples is None else num_samples
         )
         self.replacement = replacement
+        if cost is not None:
+            if score_fn is not None:
+                raise ValueError("pass score_fn= or cost=, not both")
+            if goal_key is None:
+                raise ValueError("cost= scores plans against a goal: pass goal_key= too")
+            score_fn = TrajectoryCostScore(cost)
         self.score_fn = DiscountedReturnScore(discount) if score_fn is None else score_fn
         self.action_spec = action_spec
         self._spec_cache: dict = {}  # the spec's bounds on the actions' device

@@ -209,7 +209,18 @@ class VAELatentDistance(nn.Module):
         self.vae = vae
 
     def forward(self, predicted: Tensor, goal: Tensor) -> Tensor:
-        """Latent l2 distance of the last predicted observation to the goal, ``(M,)``."""
+        """Latent l2 distance of the last predicted observation to the goal, ``(M,)``.
+
+        Raises:
+            ValueError: if the goal is not an observation of the predicted kind (e.g. an
+                achieved-goal vector given for a state observation).
+        """
+        if goal.shape[1:] != predicted.shape[2:]:
+            raise ValueError(
+                f"VAELatentDistance encodes the goal like an observation: it needs a goal "
+                f"observation of shape {tuple(predicted.shape[2:])} (e.g. a goal image), got a "
+                f"goal of shape {tuple(goal.shape[1:])}"
+            )
         mu_s, _ = self.vae.encode(predicted[:, -1])
         mu_g, _ = self.vae.encode(goal)
         return (mu_s - mu_g.to(mu_s.dtype)).norm(dim=-1)

@@ -123,7 +123,10 @@ def test_resume_continues_bit_for_bit(tmp_path, reach_root):
 @pytest.mark.parametrize(
     ("override", "match"),
     [
-        ({"task": "FetchReach-v4"}, "Meta-World"),
+        ({"task": "FetchReach-v4", "reset_hand_z": 0.1}, "FetchReach-v4 has none"),
+        ({"task": "push-wall-v3", "reset_obj_offset": 0.02}, "push-wall-v3 has none"),
+        ({"task": "PointMaze_UMaze-v3", "cem_init_std": (0.5, 0.5, 0.5)}, "cem_init_std"),
+        ({"task": "NoSuchTask-v0"}, "Known ids"),
         ({"methods": ("cem_distance", "teleport")}, "teleport"),
         ({"impl": "modules", "compile": True}, "compile needs impl"),
         ({"cem_horizon": 30}, "episode_steps"),
@@ -199,3 +202,31 @@ def test_object_task_test_goals_are_not_reached_by_doing_nothing(tmp_path):
     path = tmp_path / "push" / "test_goals_push-v3_n1_seed1234_active.pt"
     assert path.is_file()
     assert torch.equal(recipe.test_goals()["desired_goal"], goals["desired_goal"])  # loaded
+
+
+@pytest.mark.parametrize("task", ["PointMaze_UMaze-v3", "FetchReach-v4"])
+def test_the_state_recipe_runs_on_other_goal_tasks(tmp_path, task):
+    """Any state task of the table: achieved slice, CEM std and test goals come from its spec."""
+    from torchrl_goalplan.envs import get_task, make_env
+    from torchrl_goalplan.planners import MBOLD_INIT_STD
+
+    cfg = MBOLDConfig(
+        run_dir=str(tmp_path / "run"), task=task, num_episodes=6, episode_steps=20, steps=10,
+        num_goals=3, eval_envs=3, eval_steps=6, methods=("cem_distance", "actor"), **TINY,
+    )  # fmt: skip
+    recipe = MBOLDRecipe(cfg)
+    restore(recipe)
+    train(recipe, progress=False)
+    spec = get_task(task)
+    assert recipe.predictor.diff_first.numel() == 0  # frame-stack velocities: Meta-World only
+    rows = recipe.evaluate()
+    assert [r["method"] for r in rows] == ["cem_distance", "actor"]
+    assert all(r["episodes"] == 3 for r in rows)
+    goals = recipe.test_goals()
+    assert goals["desired_goal"].shape == (3, spec.goal_dim)
+    env = make_env(task)
+    planner = recipe.make_policy("cem_distance", env)
+    # MBOLD's std is for 4-d (Sawyer-like) actions; other action sizes get its xy value 0.6
+    expected = MBOLD_INIT_STD if spec.action_dim == 4 else (0.6,) * spec.action_dim
+    assert torch.allclose(planner.init_std, torch.tensor(expected))
+    env.close()

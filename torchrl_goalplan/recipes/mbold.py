@@ -76,21 +76,29 @@ __all__ = [
 METHODS = (
     "cem_distance", "cem_state_mse", "cem_temporal", "actor", "q_shooting", "gcbc", "random",
 )  # fmt: skip
-# where the achieved goal sits in the Meta-World state (hand xyz for reach, the object otherwise)
-ACHIEVED_SLICES = {"reach-v3": (0, 3), "push-v3": (4, 7), "drawer-open-v3": (4, 7)}
+#: task families the state recipe runs on (a generic "robotics" GoalEnv has no goal images and
+#: no known reset structure, but nothing here needs them: it is allowed too)
+FAMILIES = ("metaworld", "fetch", "pointmaze", "antmaze", "robotics")
 
 
 def achieved_slice(task: str) -> slice:
-    """Indices of the achieved goal inside the flat state of ``task``.
+    """Indices of the achieved goal inside the flat state of ``task`` (the task table's).
+
+    Raises:
+        ValueError: if the task's ``achieved_indices`` are not one contiguous run.
 
     Examples:
         >>> achieved_slice("push-v3")
         slice(4, 7, None)
+        >>> achieved_slice("AntMaze_UMaze-v5")
+        slice(0, 2, None)
     """
     from torchrl_goalplan.envs import get_task
 
-    lo, hi = ACHIEVED_SLICES.get(task, (0, get_task(task).goal_dim))
-    return slice(lo, hi)
+    idx = get_task(task).achieved_indices
+    if list(idx) != list(range(idx[0], idx[0] + len(idx))):
+        raise ValueError(f"{task}: achieved_indices {idx} are not contiguous")
+    return slice(idx[0], idx[0] + len(idx))
 
 
 class StandardizedInputs(nn.Module):
@@ -234,6 +242,12 @@ def make_cem_planner(predictor: nn.Module, cost: Any, env: Any, cfg: Any, **kwar
     for name, key in (("cem_beta", "beta"), ("cem_warm_start", "warm_start")):
         if hasattr(cfg, name):
             kwargs.setdefault(key, getattr(cfg, name))
+    from torchrl_goalplan.planners import MBOLD_INIT_STD
+
+    init_std = getattr(cfg, "cem_init_std", None)
+    if init_std is None:  # MBOLD's std is for the Sawyer's 4-d actions; 0.6 is its xy value
+        init_std = MBOLD_INIT_STD if env.action_spec.shape[-1] == len(MBOLD_INIT_STD) else (0.6,)
+    kwargs.setdefault("init_std", list(init_std) if len(init_std) > 1 else float(init_std[0]))
     return GoalConditionedCEMPlanner(
         predictor,
         cost,
@@ -376,6 +390,9 @@ def make_test_goals(
     )
     from torchrl_goalplan.recipes.common import evaluate_on_goals, fixed_test_goals
 
+    spec = get_task(task)
+    if spec.test_goal_method != "random_rollout":  # the env's own goals (Fetch, mazes, ...)
+        return fixed_test_goals(run_dir, task, num_goals, goal_seed)
     obj = achieved_slice(task).start != 0
     if not obj and horizon is None and not env_kwargs and noise_std is None:
         return fixed_test_goals(run_dir, task, num_goals, goal_seed)
@@ -446,10 +463,10 @@ def random_policy(action_spec: Any) -> Any:
 
 @dataclass
 class MBOLDConfig(TrainConfig):
-    """MBOLD on flat Meta-World states; defaults are MBOLD's where it has one."""
+    """MBOLD on flat states of any goal task; defaults are MBOLD's where it has one."""
 
     task: str = "reach-v3"
-    "Task id of torchrl_goalplan.envs.make_env (a Meta-World task)."
+    "Task id of torchrl_goalplan.envs.make_env (any state task; MBOLD's are Meta-World's)."
     dataset_root: str = ""
     "LeRobot dataset folder; collected there if missing ('' -> <run_dir>/dataset)."
     num_episodes: int = 2000
@@ -522,6 +539,8 @@ class MBOLDConfig(TrainConfig):
     "Planned actions = predictor horizon (MBOLD: 13)."
     cem_replan_every: int = 6
     "Actions executed per plan."
+    cem_init_std: tuple[float, ...] | None = None
+    "CEM's initial std per action dim (None: MBOLD's 0.6, 0.6, 0.3, 0.3 for 4-d actions, else 0.6)."
     cem_beta: float = 0.5
     "Correlated-noise coefficient of the CEM samples."
     cem_bf16: bool = False
@@ -551,7 +570,21 @@ class MBOLDConfig(TrainConfig):
             ConfigError: naming the field.
         """
         super().validate()
-        spec = self.check_task("metaworld")
+        spec = self.check_task(*FAMILIES)
+        if spec.resets != "mbold" and (
+            self.reset_hand_z is not None or self.reset_obj_offset is not None
+        ):
+            raise ConfigError(
+                f"reset_hand_z and reset_obj_offset change MBOLD's Meta-World resets; "
+                f"{self.task} has none"
+            )
+        if self.cem_init_std is not None and (
+            len(self.cem_init_std) not in (1, spec.action_dim) or min(self.cem_init_std) <= 0
+        ):
+            raise ConfigError(
+                f"cem_init_std needs 1 or {spec.action_dim} positive values, got "
+                f"{self.cem_init_std}"
+            )
         self.check_choices("methods", METHODS, allow_empty=True)
         if not 0.0 <= self.negative_fraction <= 1.0:
             raise ConfigError(f"negative_fraction must be in [0, 1], got {self.negative_fraction}")
@@ -704,7 +737,9 @@ class MBOLDRecipe(Recipe):
             obs_dim,
             act_dim,
             num_cells=cfg.predictor_cells,
-            difference_indices=(range(half), range(half, obs_dim)),
+            difference_indices=(
+                (range(half), range(half, obs_dim)) if spec.family == "metaworld" else None
+            ),
         )
         self.predictor.fit_normalization(data["observation"], data["next", "observation"])
         self.predictor = self.predictor.to(cfg.device)

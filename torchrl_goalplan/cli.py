@@ -9,6 +9,7 @@
     torchrl-goalplan eval outputs/gcbc_s1                     # re-evaluate a run's checkpoint
     torchrl-goalplan aggregate outputs/gcbc_s*                # pool runs' results over seeds
     torchrl-goalplan collect --env FetchReach-v4 ...          # the LeRobot collector
+    torchrl-goalplan crossbreed --mbold RUN --goplan RUN --tap RUN --out DIR  # recombined parts
     torchrun --nproc_per_node 2 -m torchrl_goalplan.cli train gcbc --preset quick  # 2 processes
 
 A run folder holds ``config.yaml`` (the recipe's name and every field), ``checkpoints/``, the
@@ -33,7 +34,7 @@ from torchrl_goalplan.training import atomic_write_text, mean_confidence_interva
 
 __all__ = ["main"]
 
-USAGE = """usage: torchrl-goalplan {recipes,train,eval,aggregate,collect} ...
+USAGE = """usage: torchrl-goalplan {recipes,train,eval,aggregate,collect,crossbreed} ...
 
   recipes                      list the recipes and their presets
   train RECIPE [--preset NAME] [--config FILE.yaml] [--key value ...]
@@ -42,6 +43,8 @@ USAGE = """usage: torchrl-goalplan {recipes,train,eval,aggregate,collect} ...
   eval RUN_DIR                 evaluate a run's newest checkpoint again
   aggregate RUN_DIR ...        pool the runs' results (mean and 95% interval over runs)
   collect ...                  collect a LeRobot dataset (see `collect --help`)
+  crossbreed ...               the papers' planners with each other's models and costs, on the
+                               same goals (see `crossbreed --help`)
 """
 
 
@@ -182,7 +185,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             from torchrl_goalplan.data.collect import main as collect_main
 
             return collect_main(rest)
-    except (ConfigError, RunDirError, FileNotFoundError, KeyError) as err:
+        if command == "crossbreed":
+            from torchrl_goalplan.recipes.crossbreed import run_command
+
+            print(run_command(rest))
+            return 0
+    except (ConfigError, RunDirError, FileNotFoundError, KeyError, ValueError) as err:
         print(f"torchrl-goalplan {command}: {err}", file=sys.stderr)
         return 2
     print(f"unknown command {command!r}\n\n{USAGE}", file=sys.stderr)

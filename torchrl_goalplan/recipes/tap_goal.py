@@ -621,17 +621,22 @@ class TAPGoalRecipe(Recipe):
         save_test_goals(goals, path, task=cfg.task)
         return goals
 
-    def make_planner(self, method: str) -> NormalizedPlanner:
+    def make_planner(self, method: str, score: Any = None) -> NormalizedPlanner:
         """The planner of ``TAP`` or ``TAP-distance``, as a policy on raw observations and goals.
 
         Args:
             method: ``TAP`` (TAP's return score) or ``TAP-distance``
                 (:class:`DecodedDistanceScore`).
+            score: another score of the standardised decoded trajectories (e.g.
+                :class:`~torchrl_goalplan.recipes.crossbreed.DecodedCostScore` of a learned
+                distance); overrides ``method``'s.
 
         Returns:
             The planner policy.
         """
-        if method == "TAP-distance":
+        if score is not None:
+            pass
+        elif method == "TAP-distance":
             score = DecodedDistanceScore(self.stats)
         else:
             score = return_score(self.cfg.discount, self.stats)

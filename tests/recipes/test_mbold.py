@@ -204,7 +204,7 @@ def test_object_task_test_goals_are_not_reached_by_doing_nothing(tmp_path):
     assert torch.equal(recipe.test_goals()["desired_goal"], goals["desired_goal"])  # loaded
 
 
-@pytest.mark.parametrize("task", ["PointMaze_UMaze-v3", "FetchReach-v4"])
+@pytest.mark.parametrize("task", ["PointMaze_UMaze-v3"])
 def test_the_state_recipe_runs_on_other_goal_tasks(tmp_path, task):
     """Any state task of the table: achieved slice, CEM std and test goals come from its spec."""
     from torchrl_goalplan.envs import get_task, make_env

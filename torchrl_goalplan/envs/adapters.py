@@ -685,29 +685,34 @@ class FetchGoalEnv(_RoboticsGoalEnv):
         self._last = u._get_obs()
 
 
-# ====================================================================== PointMaze
-class PointMazeGoalEnv(_RoboticsGoalEnv):
-    """Goal-conditioned PointMaze (``PointMaze_UMaze-v3``, ``PointMaze_Medium-v3``).
+# ====================================================================== mazes
+class _MazeGoalEnv(_RoboticsGoalEnv):
+    """The gymnasium-robotics mazes: a body (ball or ant) whose xy is the achieved goal."""
+
+    _goal_sites = ("target",)
+
+    def place_achieved_goal(self, goal: np.ndarray) -> None:
+        """Put the body's xy at ``goal`` (same pose otherwise), at rest."""
+        u = self.env.unwrapped
+        body = getattr(u, "point_env", None) or u.ant_env
+        d = body.data
+        d.qpos[:2] = np.asarray(goal, dtype=np.float64)
+        d.qvel[:] = 0.0
+        mujoco.mj_forward(body.model, d)
+        obs = body._get_obs()  # the point env returns (obs, info), the ant env obs
+        self._last = u._get_obs(obs[0] if isinstance(obs, tuple) else obs)
+
+
+class PointMazeGoalEnv(_MazeGoalEnv):
+    """Goal-conditioned PointMaze (``PointMaze_UMaze-v3``, ``_Medium-v3``, ``_Large-v3``).
 
     Observation and proprio: the ball's 4-d (x, y, vx, vy). The env is created with
     ``continuing_task=True, reset_target=False``: the goal stays fixed for the episode and the
     episode ends on time (or on success with ``terminate_on_success``).
     """
 
-    _goal_sites = ("target",)
 
-    def place_achieved_goal(self, goal: np.ndarray) -> None:
-        """Put the ball at ``goal`` with zero velocity."""
-        u = self.env.unwrapped
-        d = u.point_env.data
-        d.qpos[:2] = np.asarray(goal, dtype=np.float64)
-        d.qvel[:] = 0.0
-        mujoco.mj_forward(u.point_env.model, d)
-        self._last = {"observation": np.concatenate([d.qpos, d.qvel]).ravel()}
-
-
-# ====================================================================== AntMaze
-class AntMazeGoalEnv(_RoboticsGoalEnv):
+class AntMazeGoalEnv(_MazeGoalEnv):
     """Goal-conditioned AntMaze (``AntMaze_UMaze-v5``, ``AntMaze_Medium-v5``).
 
     Observation: the torso's xy position followed by the ant's own 27-d state (torso height
@@ -715,17 +720,6 @@ class AntMazeGoalEnv(_RoboticsGoalEnv):
     achieved goal is ``obs[0:2]`` and proprio is all of it. Created with
     ``continuing_task=True, reset_target=False`` like PointMaze.
     """
-
-    _goal_sites = ("target",)
-
-    def place_achieved_goal(self, goal: np.ndarray) -> None:
-        """Put the ant's torso at ``goal`` (same pose and height), at rest."""
-        u = self.env.unwrapped
-        d = u.ant_env.data
-        d.qpos[:2] = np.asarray(goal, dtype=np.float64)
-        d.qvel[:] = 0.0
-        mujoco.mj_forward(u.ant_env.model, d)
-        self._last = u._get_obs(u.ant_env._get_obs())
 
 
 # ====================================================================== construction

@@ -125,7 +125,7 @@ def test_maze_waypoint_is_a_named_behaviour_policy():
 @pytest.mark.parametrize(
     ("override", "match"),
     [
-        ({"task": "FetchReach-v4"}, "PointMaze"),
+        ({"task": "FetchReach-v4"}, "give dataset_root"),
         ({"plan_horizon": 16}, "multiples of latent_step"),
         ({"plan_horizon": 18}, "plan_horizon"),
         ({"episode_steps": 10}, "episode_steps"),
@@ -194,3 +194,30 @@ def test_evaluates_every_method_on_maze_test_goals(ref_run):
         geo.cell_index(goals["desired_goal"]), geo.cell_index(goals["start_achieved_goal"])
     ]
     assert ((cells >= 2) & (cells <= 4)).all(), cells
+
+
+def test_other_goal_tasks_train_on_a_given_dataset_with_the_envs_goals(tmp_path):
+    """FetchReach from in-memory random data: env goals, TAP-distance on the achieved slice."""
+    from torchrl_goalplan.envs import get_task
+
+    env = make_env("FetchReach-v4", seed=0, max_episode_steps=30)
+    with torch.no_grad():
+        episodes = [env.rollout(30) for _ in range(4)]
+    env.close()
+    for k, ep in enumerate(episodes):
+        ep["episode"] = torch.full((ep.shape[0],), k)
+    data = torch.cat(episodes)
+    cfg = TAPGoalConfig(run_dir=str(tmp_path / "run"), task="FetchReach-v4",
+                        dataset_root=str(tmp_path / "data"), **TINY)  # fmt: skip
+    cfg.validate()
+    run = TAPGoalRecipe(cfg)
+    run.build = lambda: run.setup(data.clone())
+    train(run, progress=False)
+    goals = run.test_goals()
+    assert goals["desired_goal"].shape == (2, 3)
+    assert (tmp_path / "run" / "test_goals_FetchReach-v4_n2_seed1000.pt").is_file()
+    score = run.make_planner("TAP-distance").planner.score_fn
+    assert score.goal_indices == list(get_task("FetchReach-v4").achieved_indices)
+    rows = run.evaluate()
+    assert [r["method"] for r in rows] == ["TAP", "TAP-distance", "GCBC"]
+    assert all(r["episodes"] == 2 for r in rows)

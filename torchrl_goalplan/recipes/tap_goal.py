@@ -31,9 +31,14 @@ The run is one schedule of training steps:
 Both transformers use AdamW (betas 0.9 / 0.95, weight decay on weight matrices only) and
 gradient-norm clipping at 1, as the original code.
 
-Evaluation (``methods``) on fixed test goals (saved in the run folder; for each seeded reset,
-the centre of a free cell ``goal_min_cells`` to ``goal_max_cells`` cells along the maze from the
-start cell, :func:`maze_test_goals`): ``TAP`` (latent beam search with ``goal_key``, TAP's
+Other goal tasks of the task table (e.g. ``FetchPush-v4``) run on a given ``dataset_root``
+(a scripted-expert dataset of ``torchrl-goalplan collect``); their test goals are the env's own
+(:func:`~torchrl_goalplan.recipes.common.fixed_test_goals`) and ``TAP-distance`` reads the
+task's achieved-goal entries of the decoded states.
+
+Evaluation (``methods``) on fixed test goals (saved in the run folder; PointMaze: for each seeded
+reset, the centre of a free cell ``goal_min_cells`` to ``goal_max_cells`` cells along the maze
+from the start cell, :func:`maze_test_goals`): ``TAP`` (latent beam search with ``goal_key``, TAP's
 return score on the decoded relabelled rewards and returns), ``GCBC``, and the optional variant
 ``TAP-distance`` (the score replaced by minus the decoded final position's distance to the goal,
 :class:`DecodedDistanceScore`; **not TAP's** score). Every goal runs once, all in one batch of
@@ -294,7 +299,8 @@ class DecodedDistanceScore(torch.nn.Module):
 
     Reads the planner's decoded trajectory, whose ``"observation"`` (goal removed) and
     ``"goal"`` are standardised; de-standardises both and takes the achieved goal as
-    ``observation[..., :goal_dim]`` (PointMaze: the ball's x, y).
+    ``observation[..., :goal_dim]`` (PointMaze: the ball's x, y), or the task's
+    ``achieved_indices`` when given (``goal_indices``).
 
     Args:
         stats: ``{obs, goal}_{mean, std}`` of the standardisation.
@@ -308,9 +314,12 @@ class DecodedDistanceScore(torch.nn.Module):
         tensor([-5.])
     """
 
-    def __init__(self, stats: dict[str, torch.Tensor]) -> None:
+    def __init__(
+        self, stats: dict[str, torch.Tensor], goal_indices: Sequence[int] | None = None
+    ) -> None:
         super().__init__()
         self.stats = stats
+        self.goal_indices = None if goal_indices is None else list(goal_indices)
 
     def forward(self, trajectory: TensorDictBase) -> torch.Tensor:
         """``(M,)`` scores of ``[M, T]`` decoded trajectories."""
@@ -319,7 +328,8 @@ class DecodedDistanceScore(torch.nn.Module):
         g = st["goal_mean"].numel()
         pos = obs * st["obs_std"] + st["obs_mean"]
         goal = trajectory["goal"][:, -1] * st["goal_std"] + st["goal_mean"]
-        return -(pos[..., :g] - goal).norm(dim=-1)
+        achieved = pos[..., :g] if self.goal_indices is None else pos[..., self.goal_indices]
+        return -(achieved - goal).norm(dim=-1)
 
 
 # ----------------------------------------------------------------------------------- config
@@ -328,7 +338,7 @@ class TAPGoalConfig(TAPModelConfig):
     """Goal-conditioned TAP and GCBC on PointMaze; TAP's AntMaze variant, sized for a CPU."""
 
     task: str = "PointMaze_Medium-v3"
-    "PointMaze task id of torchrl_goalplan.envs.make_env."
+    "Task id of torchrl_goalplan.envs.make_env (PointMaze: waypoint data and maze goals)."
     num_episodes: int = 100
     "Waypoint-controller episodes collected when the dataset does not exist."
     episode_steps: int = 500
@@ -417,7 +427,12 @@ class TAPGoalConfig(TAPModelConfig):
             ConfigError: naming the field.
         """
         super().validate()
-        self.check_task("pointmaze")
+        spec = self.check_task("pointmaze", "fetch", "antmaze", "metaworld", "robotics")
+        if spec.family != "pointmaze" and not self.dataset_root:
+            raise ConfigError(
+                f"{self.task}: the recipe collects waypoint-controller data on PointMaze only; "
+                "give dataset_root= (e.g. a scripted-expert dataset of `torchrl-goalplan collect`)"
+            )
         if self.episode_steps < self.horizon:
             raise ConfigError(f"episode_steps ({self.episode_steps}) < horizon ({self.horizon})")
         self.check_choices("methods", METHODS)
@@ -458,7 +473,7 @@ class TAPGoalRecipe(Recipe):
         from torchrl_goalplan.recipes.common import load_or_collect
 
         cfg = self.cfg
-        data = load_or_collect(
+        data = load_or_collect(  # other families need dataset_root (checked by the config)
             cfg.dataset_path,
             task=cfg.task,
             policy="maze_waypoint",
@@ -602,9 +617,13 @@ class TAPGoalRecipe(Recipe):
 
     def test_goals(self) -> TensorDict:
         """The run's test goals: loaded from the run folder, drawn and saved the first time."""
-        from torchrl_goalplan.envs import load_test_goals, save_test_goals
+        from torchrl_goalplan.envs import get_task, load_test_goals, save_test_goals
 
         cfg = self.cfg
+        if get_task(cfg.task).family != "pointmaze":  # the env's own goals
+            from torchrl_goalplan.recipes.common import fixed_test_goals
+
+            return fixed_test_goals(self.run_dir, cfg.task, cfg.num_goals, cfg.goal_seed)
         path = self.run_dir / (
             f"test_goals_{cfg.task}_n{cfg.num_goals}_seed{cfg.goal_seed}"
             f"_cells{cfg.goal_min_cells}-{cfg.goal_max_cells}.pt"
@@ -637,7 +656,9 @@ class TAPGoalRecipe(Recipe):
         if score is not None:
             pass
         elif method == "TAP-distance":
-            score = DecodedDistanceScore(self.stats)
+            from torchrl_goalplan.envs import get_task
+
+            score = DecodedDistanceScore(self.stats, get_task(self.cfg.task).achieved_indices)
         else:
             score = return_score(self.cfg.discount, self.stats)
         planner = tap_beam_planner(

@@ -30,7 +30,11 @@ import torch  # (import torch before MuJoCo creates a GL context)
 from torchrl_goalplan.recipes import RECIPES, get_recipe, load_run
 from torchrl_goalplan.recipes.config import ConfigError, parse_overrides
 from torchrl_goalplan.recipes.engine import Recipe, RunDirError, train
-from torchrl_goalplan.training import atomic_write_text, mean_confidence_interval
+from torchrl_goalplan.training import (
+    atomic_write_text,
+    mean_confidence_interval,
+    wilson_interval,
+)
 
 __all__ = ["main"]
 
@@ -104,14 +108,16 @@ def _eval(argv: list[str]) -> int:
 def aggregate(run_dirs: Sequence[str | Path]) -> str:
     """Pool ``results.json`` of several runs: per method, means and 95% intervals over runs.
 
-    The success rate (mean over runs, and pooled over all episodes) where the rows have one,
-    and the mean return per run (its mean over runs, the interval, and each run's value).
+    The success rate (mean over runs with its interval, and pooled over all episodes with the
+    Wilson 95% interval of the pooled count) where the rows have one, the goal reached at any
+    step pooled the same way where the rows count it (``torchrl-goalplan crossbreed``), and the
+    mean return per run (its mean over runs, the interval, and each run's value).
 
     Args:
         run_dirs: run folders (one per seed).
 
     Returns:
-        A markdown table (also the pooled success over all episodes).
+        A markdown table.
 
     Raises:
         FileNotFoundError: if a run has no results.json.
@@ -123,6 +129,7 @@ def aggregate(run_dirs: Sequence[str | Path]) -> str:
             raise FileNotFoundError(f"{path} is missing: evaluate that run first")
         for row in json.loads(path.read_text()):
             per_method.setdefault(row["method"], []).append(row)
+    with_reached = any("reached" in r for rows in per_method.values() for r in rows)
 
     def over_runs(values: list[float], scale: float, unit: str, digits: int) -> str:
         mean, lo, hi = mean_confidence_interval(values)
@@ -131,22 +138,33 @@ def aggregate(run_dirs: Sequence[str | Path]) -> str:
         )
         return f"{scale * mean:.{digits}f}{unit} | {interval}"
 
+    def pooled(rows: list[dict[str, Any]], key: str) -> str:
+        hits, n = sum(r[key] for r in rows), sum(r["episodes"] for r in rows)
+        lo, hi = wilson_interval(hits, n)
+        return f"{100 * hits / max(n, 1):.1f}% ({hits}/{n}) [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+    reached_head = " pooled reached, any step [Wilson 95%] |" if with_reached else ""
     lines = [
-        "| method | runs | mean success | 95% interval over runs | pooled success "
-        "| mean return | 95% interval over runs | per-run returns |",
-        "|---|---|---|---|---|---|---|---|",
+        "| method | runs | mean success | 95% interval over runs | pooled success [Wilson 95%] |"
+        f"{reached_head} mean return | 95% interval over runs | per-run returns |",
+        "|---|---|---|---|---|" + ("---|" if with_reached else "") + "---|---|---|",
     ]
     for method, rows in per_method.items():
         if "success_rate" in rows[0]:
-            succ, n = sum(r["successes"] for r in rows), sum(r["episodes"] for r in rows)
             success = over_runs([r["success_rate"] for r in rows], 100, "%", 1)
-            pooled = f"{100 * succ / max(n, 1):.1f}% ({succ}/{n})"
+            pooled_success = pooled(rows, "successes")
         else:  # reward tasks: returns only
-            success, pooled = "- | -", "-"
+            success, pooled_success = "- | -", "-"
+        reached = ""
+        if with_reached:
+            reached = (
+                f" {pooled(rows, 'reached')} |" if all("reached" in r for r in rows) else " - |"
+            )
         returns = [r["mean_return"] for r in rows if "mean_return" in r]
         ret = over_runs(returns, 1, "", 2) if returns else "- | -"
         per_run = ", ".join(f"{x:.2f}" for x in returns) or "-"
-        lines.append(f"| {method} | {len(rows)} | {success} | {pooled} | {ret} | {per_run} |")
+        head = f"| {method} | {len(rows)} | {success} | {pooled_success} |"
+        lines.append(f"{head}{reached} {ret} | {per_run} |")
     return "\n".join(lines)
 
 

@@ -241,7 +241,11 @@ def test_collect_with_worker_processes_writes_one_complete_dataset(tmp_path):
     torch.testing.assert_close(lr[23]["observation.state"], data["observation"][23])
 
 
-@pytest.mark.parametrize("name", ["AntMaze_UMaze-v5", "push-back-v3", "HandReach-v3"])
+@pytest.mark.parametrize(
+    "name",
+    ["PointMaze_Large-v3", "AntMaze_UMaze-v5", "reach-wall-v3", "push-wall-v3", "push-back-v3",
+     "HandReach-v3"],
+)  # fmt: skip
 def test_tasks_beyond_the_first_nine_collect_load_and_relabel(tmp_path, name):
     """A task added to the table through its spec alone goes through the whole data path."""
     from torchrl.data import LazyTensorStorage

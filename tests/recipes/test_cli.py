@@ -76,3 +76,33 @@ def test_gcbc_train_eval_aggregate_end_to_end(tmp_path, capsys):
     capsys.readouterr()
     assert main(["aggregate", str(run), str(run)]) == 0
     assert "| gcbc | 2 |" in capsys.readouterr().out
+
+
+def test_aggregate_pools_successes_and_any_step_hits_with_wilson_intervals(tmp_path):
+    """Cross-breed rows (with ``reached``) pool over runs; the interval is the pooled Wilson one."""
+    from torchrl_goalplan.cli import aggregate
+    from torchrl_goalplan.training import wilson_interval
+
+    def row(method, successes, reached, episodes=25, ret=1.0):
+        rate = successes / episodes
+        return {"method": method, "successes": successes, "reached": reached,
+                "episodes": episodes, "success_rate": rate, "mean_return": ret}  # fmt: skip
+
+    for k, (s, r) in enumerate([(5, 9), (7, 12), (6, 10)]):
+        run = tmp_path / f"x_s{k}"
+        run.mkdir()
+        rows = [row("MBOLD", s, r, ret=float(k)), row("GCBC", 1, 2)]
+        del rows[1]["reached"]  # a method without the any-step count
+        (run / "results.json").write_text(json.dumps(rows))
+    table = aggregate(sorted(tmp_path.iterdir())).splitlines()
+    assert "pooled reached, any step [Wilson 95%]" in table[0]
+    cells = [c.strip() for c in table[2].split("|")[1:-1]]
+    assert cells[:2] == ["MBOLD", "3"]
+    lo, hi = wilson_interval(18, 75)
+    assert cells[4] == f"24.0% (18/75) [{100 * lo:.1f}, {100 * hi:.1f}]"
+    lo, hi = wilson_interval(31, 75)
+    assert cells[5] == f"41.3% (31/75) [{100 * lo:.1f}, {100 * hi:.1f}]"
+    assert cells[6] == "1.00" and cells[-1] == "0.00, 1.00, 2.00"
+    gcbc = [c.strip() for c in table[3].split("|")[1:-1]]
+    assert gcbc[4].startswith("4.0% (3/75)") and gcbc[5] == "-"
+    assert len(gcbc) == len(cells) == len(table[1].split("|")) - 2

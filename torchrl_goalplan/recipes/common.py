@@ -175,6 +175,32 @@ def recipe_dataset(
     )
 
 
+def cached_test_goals(
+    path: str | Path, task: str, generate: Callable[[], TensorDict]
+) -> TensorDict:
+    """Test goals kept in one file: loaded from ``path``, generated and saved the first time.
+
+    Every recipe that draws its own kind of goals (env goals, maze goals) keeps them this way,
+    so a resumed run, ``torchrl-goalplan eval`` and the cross-breeds see the same goals.
+
+    Args:
+        path: the goals file.
+        task: task id (checked against the file's).
+        generate: draws the goals when the file does not exist yet.
+
+    Returns:
+        The goals.
+    """
+    from torchrl_goalplan.envs import load_test_goals, save_test_goals
+
+    path = Path(path)
+    if path.exists():
+        return load_test_goals(path, task=task)
+    goals = generate()
+    save_test_goals(goals, path, task=task)
+    return goals
+
+
 def fixed_test_goals(run_dir: str | Path, task: str, num_goals: int, seed: int) -> TensorDict:
     """The run's test goals: loaded from the run folder, generated and saved the first time.
 
@@ -187,14 +213,10 @@ def fixed_test_goals(run_dir: str | Path, task: str, num_goals: int, seed: int) 
     Returns:
         The goals (batch size ``[num_goals]``).
     """
-    from torchrl_goalplan.envs import generate_test_goals, load_test_goals, save_test_goals
+    from torchrl_goalplan.envs import generate_test_goals
 
     path = Path(run_dir) / f"test_goals_{task}_n{num_goals}_seed{seed}.pt"
-    if path.exists():
-        return load_test_goals(path, task=task)
-    goals = generate_test_goals(task, num_goals, seed=seed)
-    save_test_goals(goals, path, task=task)
-    return goals
+    return cached_test_goals(path, task, lambda: generate_test_goals(task, num_goals, seed=seed))
 
 
 def evaluate_on_goals(

@@ -245,8 +245,7 @@ def results_table(rows: Sequence[dict[str, Any]]) -> str:
 
 
 def _test_goals(out: Path, task: str, num_goals: int, seed: int, kind: str) -> TensorDictBase:
-    from torchrl_goalplan.envs import load_test_goals, save_test_goals
-    from torchrl_goalplan.recipes.common import fixed_test_goals
+    from torchrl_goalplan.recipes.common import cached_test_goals, fixed_test_goals
 
     if kind == "env":
         return fixed_test_goals(out, task, num_goals, seed)
@@ -255,11 +254,9 @@ def _test_goals(out: Path, task: str, num_goals: int, seed: int, kind: str) -> T
     from torchrl_goalplan.recipes.tap_goal import maze_test_goals
 
     path = out / f"test_goals_{task}_n{num_goals}_seed{seed}_maze2-4.pt"
-    if path.exists():
-        return load_test_goals(path, task=task)
-    goals = maze_test_goals(task, num_goals, seed=seed, min_cells=2, max_cells=4)
-    save_test_goals(goals, path, task=task)
-    return goals
+    return cached_test_goals(
+        path, task, lambda: maze_test_goals(task, num_goals, seed=seed, min_cells=2, max_cells=4)
+    )
 
 
 def run_command(argv: Sequence[str] | None = None) -> str:

@@ -617,28 +617,27 @@ class TAPGoalRecipe(Recipe):
 
     def test_goals(self) -> TensorDict:
         """The run's test goals: loaded from the run folder, drawn and saved the first time."""
-        from torchrl_goalplan.envs import get_task, load_test_goals, save_test_goals
+        from torchrl_goalplan.envs import get_task
+        from torchrl_goalplan.recipes.common import cached_test_goals, fixed_test_goals
 
         cfg = self.cfg
         if get_task(cfg.task).family != "pointmaze":  # the env's own goals
-            from torchrl_goalplan.recipes.common import fixed_test_goals
-
             return fixed_test_goals(self.run_dir, cfg.task, cfg.num_goals, cfg.goal_seed)
         path = self.run_dir / (
             f"test_goals_{cfg.task}_n{cfg.num_goals}_seed{cfg.goal_seed}"
             f"_cells{cfg.goal_min_cells}-{cfg.goal_max_cells}.pt"
         )
-        if path.exists():
-            return load_test_goals(path, task=cfg.task)
-        goals = maze_test_goals(
+        return cached_test_goals(
+            path,
             cfg.task,
-            cfg.num_goals,
-            seed=cfg.goal_seed,
-            min_cells=cfg.goal_min_cells,
-            max_cells=cfg.goal_max_cells,
+            lambda: maze_test_goals(
+                cfg.task,
+                cfg.num_goals,
+                seed=cfg.goal_seed,
+                min_cells=cfg.goal_min_cells,
+                max_cells=cfg.goal_max_cells,
+            ),
         )
-        save_test_goals(goals, path, task=cfg.task)
-        return goals
 
     def make_planner(self, method: str, score: Any = None) -> NormalizedPlanner:
         """The planner of ``TAP`` or ``TAP-distance``, as a policy on raw observations and goals.

@@ -1,109 +1,217 @@
-"""Cost of MBOLD's image pipeline at full size on this machine (for the full-scale estimate).
+"""Cost of MBOLD's image pipeline, before and after its shortcuts, side by side in one run.
 
-Times, with the networks the ``mbold-images`` recipe uses (the paper's conv critic and
-actor, :class:`~torchrl_goalplan.modules.image_predictor.ConvActionConditionedPredictor` with
-filters 32-64-128): one distance update (batch 32, CQL with 10 random actions), one predictor
-update (16 windows of 14 frames, Eq. 1) and one CEM decision (200 candidates x 3 iterations,
-h = 13, one env) in float32 and with ``autocast_dtype=torch.bfloat16``. Best of a few calls.
+Three costs, each timed for the plain computation ("before") and with the shortcut ("after"),
+interleaved call by call so that both see the same machine load (best of ``--repeats``):
 
-Run: ``.venv/bin/python benchmarks/bench_mbold_images.py``
+* **distance update** (batch ``--batch``, the paper's conv critic and actor, CQL with 10 random
+  actions, Adam): CQL's 11 actions re-encoding the image pair for each action
+  (``GCImageQValue.scores_action_candidates = False``) against one encoding per pair and critic;
+  then, both with one encoding, the twin critics in one ``vmap`` call (TorchRL's default)
+  against one after the other (``deactivate_vmap=True``);
+* **predictor update** (16 windows of ``h + 1`` frames, Eq. 1):
+  :class:`~torchrl_goalplan.modules.ConvActionConditionedPredictor` (fed back its own frames)
+  against :class:`~torchrl_goalplan.modules.ConvLatentActionPredictor` (rolled out in its
+  state, same layers);
+* **CEM decision** (``--candidates`` x 3 iterations, ``h`` = 13, ``--envs`` envs, scored by the
+  learned distance of the last predicted frame): the frame predictor, every frame decoded for
+  every candidate, against the latent predictor, each env's frame encoded once and only the
+  last frame decoded.
+
+Run: ``python benchmarks/bench_mbold_images.py [--image-size 64] [--filters 32 64 128]
+[--candidates 200] [--envs 1] [--threads 1] [--repeats 3]``.
 """
 
 from __future__ import annotations
 
+import argparse
+import platform
 import time
+from collections.abc import Callable
 
 import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded
 from torchrl.objectives import SoftUpdate
 
-from torchrl_goalplan.modules import GCImageActor, GCImageQValue, make_gc_actor, make_gc_qvalue
-from torchrl_goalplan.modules.image_predictor import ConvActionConditionedPredictor
+from torchrl_goalplan.modules import (
+    ConvActionConditionedPredictor,
+    ConvLatentActionPredictor,
+    GCConvEncoder,
+    GCImageActor,
+    GCImageQValue,
+    make_gc_actor,
+    make_gc_qvalue,
+)
 from torchrl_goalplan.objectives import GCDistanceLoss
 from torchrl_goalplan.objectives.prediction import MultiStepPredictionLoss
 from torchrl_goalplan.planners import CallableCost, GoalConditionedCEMPlanner
 
 
-def frames(*shape: int) -> torch.Tensor:
-    """Random uint8 64x64 RGB frames of batch shape ``shape``."""
-    return torch.randint(0, 256, (*shape, 64, 64, 3), dtype=torch.uint8)
+def frames(size: int, *shape: int) -> torch.Tensor:
+    """Random uint8 RGB frames of batch shape ``shape``."""
+    return torch.randint(0, 256, (*shape, size, size, 3), dtype=torch.uint8)
 
 
-def best(fn, repeats: int = 3) -> float:
-    """Best wall time of ``fn`` over ``repeats`` calls, after one warm-up call."""
-    fn()
-    out = float("inf")
+def side_by_side(before: Callable[[], None], after: Callable[[], None], repeats: int) -> tuple:
+    """Best wall times of ``before`` and ``after``, called alternately after one warm-up each."""
+    before()
+    after()
+    best = [float("inf"), float("inf")]
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        out = min(out, time.perf_counter() - t0)
-    return out
+        for i, fn in enumerate((before, after)):
+            t0 = time.perf_counter()
+            fn()
+            best[i] = min(best[i], time.perf_counter() - t0)
+    return tuple(best)
+
+
+def cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            info = f.read()
+    except OSError:
+        return platform.processor() or "unknown CPU"
+    fields = dict(line.split(":", 1) for line in info.splitlines() if ":" in line)
+    fields = {k.strip(): v.strip() for k, v in fields.items()}
+    return (
+        f"{fields.get('model name', '?')} (family {fields.get('cpu family', '?')}, "
+        f"model {fields.get('model', '?')})"
+    )
 
 
 def main() -> None:
-    torch.set_num_threads(1)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--filters", type=int, nargs="+", default=[32, 64, 128])
+    parser.add_argument("--batch", type=int, default=32)
+    parser.add_argument("--candidates", type=int, default=200)
+    parser.add_argument("--envs", type=int, default=1)
+    parser.add_argument("--horizon", type=int, default=13)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--skip", nargs="*", default=[], choices=["distance", "predictor", "cem"])
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
     torch.manual_seed(0)
-    b = 32
-    loss = GCDistanceLoss(make_gc_actor(GCImageActor(4)), make_gc_qvalue(GCImageQValue(4)))
+    size, b, h = args.image_size, args.batch, args.horizon
+    print(f"# {cpu_name()}, torch {torch.__version__}, {args.threads} thread(s)")
+    print(
+        f"# images {size}x{size}, predictor filters {tuple(args.filters)}, h = {h}, "
+        f"best of {args.repeats}"
+    )
+    print("| cost | before (s) | after (s) | speed-up |")
+    print("|---|---|---|---|")
+
+    def row(name: str, before: float, after: float) -> None:
+        print(f"| {name} | {before:.3f} | {after:.3f} | {before / after:.1f}x |", flush=True)
+
+    loss = GCDistanceLoss(
+        make_gc_actor(GCImageActor(4, encoder=GCConvEncoder(size))),
+        make_gc_qvalue(GCImageQValue(4, encoder=GCConvEncoder(size))),
+    )
     SoftUpdate(loss, eps=0.995)
     opt = torch.optim.Adam(loss.parameters(), 3e-4)
-    succ = torch.rand(b, 1) < 0.3
+    success = torch.rand(b, 1) < 0.3
     td = TensorDict(
         {
-            "pixels": frames(b),
-            "goal_pixels": frames(b),
+            "pixels": frames(size, b),
+            "goal_pixels": frames(size, b),
             "action": torch.rand(b, 4) * 2 - 1,
-            ("next", "pixels"): frames(b),
-            ("next", "goal_pixels"): frames(b),
-            ("next", "reward"): succ.float(),
-            ("next", "success"): succ,
-            ("next", "terminated"): succ,
-            ("next", "done"): succ,
+            ("next", "pixels"): frames(size, b),
+            ("next", "goal_pixels"): frames(size, b),
+            ("next", "reward"): success.float(),
+            ("next", "success"): success,
+            ("next", "terminated"): success,
+            ("next", "done"): success,
         },
         [b],
     )
+    critic = loss.qvalue_network.module
 
-    def distance_update():
+    def distance_update(cached: bool) -> None:
+        critic.scores_action_candidates = cached
         out = loss(td)
         total = out["loss_qvalue"] + out["loss_cql"] + out["loss_actor"] + out["loss_alpha"]
         opt.zero_grad()
         total.backward()
         opt.step()
 
-    predictor = ConvActionConditionedPredictor(4)
-    pred_loss = MultiStepPredictionLoss(predictor, horizon=13, error_scale=torch.tensor(255.0))
-    popt = torch.optim.Adam(predictor.parameters(), 1e-3)
+    if "distance" not in args.skip:
+        before, after = side_by_side(
+            lambda: distance_update(False), lambda: distance_update(True), args.repeats
+        )
+        row(f"distance update (batch {b}, CQL 10 actions)", before, after)
+        # the twin critics batched by vmap (TorchRL's default) or called one after the other
+        looped = GCDistanceLoss(
+            make_gc_actor(GCImageActor(4, encoder=GCConvEncoder(size))),
+            make_gc_qvalue(GCImageQValue(4, encoder=GCConvEncoder(size))),
+            deactivate_vmap=True,
+        )
+        looped_opt = torch.optim.Adam(looped.parameters(), 3e-4)
+
+        def looped_update() -> None:
+            out = looped(td)
+            total = out["loss_qvalue"] + out["loss_cql"] + out["loss_actor"] + out["loss_alpha"]
+            looped_opt.zero_grad()
+            total.backward()
+            looped_opt.step()
+
+        before, after = side_by_side(lambda: distance_update(True), looped_update, args.repeats)
+        row("distance update, one encoding: critics vmapped -> looped", before, after)
+    critic.scores_action_candidates = True
+
+    predictors = {
+        cls: cls(4, image_size=size, filters=args.filters)
+        for cls in (ConvActionConditionedPredictor, ConvLatentActionPredictor)
+    }
     windows = TensorDict(
-        observation=frames(16, 14), action=torch.rand(16, 14, 4), batch_size=[16, 14]
+        observation=frames(size, 16, h + 1), action=torch.rand(16, h + 1, 4), batch_size=[16, h + 1]
     )
 
-    def predictor_update():
-        out = pred_loss(windows)
-        popt.zero_grad()
-        out["loss_prediction"].backward()
-        popt.step()
+    def predictor_update(model: torch.nn.Module) -> Callable[[], None]:
+        pred_loss = MultiStepPredictionLoss(model, horizon=h, error_scale=torch.tensor(255.0))
+        popt = torch.optim.Adam(model.parameters(), 1e-3)
 
-    print(f"distance update (batch 32): {best(distance_update):.3f} s")
-    print(f"predictor update (16 x 14 frames): {best(predictor_update):.3f} s")
-    loss.eval()
-    predictor.eval()
+        def update() -> None:
+            out = pred_loss(windows)
+            popt.zero_grad()
+            out["loss_prediction"].backward()
+            popt.step()
 
-    def distance(frame, goal):
-        return loss.distance(TensorDict(pixels=frame, goal_pixels=goal, batch_size=frame.shape[:1]))
+        return update
 
-    obs, goal = frames(1), frames(1)
-    for name, dtype in (("float32", None), ("bfloat16", torch.bfloat16)):
-        planner = GoalConditionedCEMPlanner(
-            predictor, CallableCost(distance), Bounded(-1.0, 1.0, shape=(4,)), autocast_dtype=dtype
+    frame_model, latent_model = predictors.values()
+    if "predictor" not in args.skip:
+        before, after = side_by_side(
+            predictor_update(frame_model), predictor_update(latent_model), args.repeats
         )
+        row(f"predictor update (16 x {h + 1} frames)", before, after)
 
-        def decide(p=planner):
-            with torch.no_grad():
-                p.plan(obs, goal)
+    if "cem" not in args.skip:
+        loss.eval()
 
-        print(f"CEM decision (200 x 3, h 13, one env), {name}: {best(decide, 2):.2f} s")
+        def distance(frame: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+            pair = TensorDict(pixels=frame, goal_pixels=goal, batch_size=frame.shape[:1])
+            return loss.distance(pair)
+
+        obs, goal = frames(size, args.envs), frames(size, args.envs)
+        spec = Bounded(-1.0, 1.0, shape=(4,))
+        kw = dict(num_candidates=args.candidates, num_elites=10, horizon=h)
+        planners = [
+            GoalConditionedCEMPlanner(m.eval(), CallableCost(distance), spec, **kw)
+            for m in (frame_model, latent_model)
+        ]
+
+        def decide(planner: GoalConditionedCEMPlanner) -> Callable[[], None]:
+            def call() -> None:
+                with torch.no_grad():
+                    planner.plan(obs, goal)
+
+            return call
+
+        before, after = side_by_side(decide(planners[0]), decide(planners[1]), args.repeats)
+        row(f"CEM decision ({args.candidates} x 3, {args.envs} env(s))", before, after)
 
 
 if __name__ == "__main__":

@@ -14,15 +14,23 @@ from torchrl.objectives import SoftUpdate
 from torchrl_goalplan.data import ExactMatchSuccess, FutureGeometricGoals, GoalRelabelReplayBuffer
 from torchrl_goalplan.envs import make_env
 from torchrl_goalplan.modules import GCImageActor, GCImageQValue, make_gc_actor, make_gc_qvalue
-from torchrl_goalplan.modules.image_predictor import ConvActionConditionedPredictor
+from torchrl_goalplan.modules.image_predictor import (
+    ConvActionConditionedPredictor,
+    ConvLatentActionPredictor,
+)
 from torchrl_goalplan.objectives import GCDistanceLoss
 from torchrl_goalplan.objectives.prediction import MultiStepPredictionLoss
 from torchrl_goalplan.planners import CallableCost, GoalConditionedCEMPlanner
 
+PREDICTORS = pytest.mark.parametrize(
+    "predictor_cls", [ConvActionConditionedPredictor, ConvLatentActionPredictor]
+)
 
-def test_image_predictor_shapes_range_and_causality(device, on_device, tol):
+
+@PREDICTORS
+def test_image_predictor_shapes_range_and_causality(predictor_cls, device, on_device, tol):
     torch.manual_seed(0)
-    model = ConvActionConditionedPredictor(4, image_size=16, filters=(4, 8)).to(device)
+    model = predictor_cls(4, image_size=16, filters=(4, 8)).to(device)
     frames = torch.randint(0, 256, (3, 16, 16, 3), dtype=torch.uint8).to(device)
     actions = (torch.rand(3, 5, 4) * 2 - 1).to(device)
     pred = model(frames, actions)
@@ -42,14 +50,15 @@ def test_image_predictor_shapes_range_and_causality(device, on_device, tol):
     with pytest.raises(ValueError, match="actions"):
         model(frames, actions[..., :2])
     with pytest.raises(ValueError, match="divisible"):
-        ConvActionConditionedPredictor(4, image_size=18, filters=(4, 8))
+        predictor_cls(4, image_size=18, filters=(4, 8))
 
 
-def test_image_predictor_learns_with_the_multistep_loss(device, on_device):
+@PREDICTORS
+def test_image_predictor_learns_with_the_multistep_loss(predictor_cls, device, on_device):
     # Eq. 1 on image windows [B, h + 1]: a few Adam steps lower the loss on a fixed batch and
     # every parameter gets a gradient; the input tensordict is not modified.
     torch.manual_seed(0)
-    model = ConvActionConditionedPredictor(2, image_size=16, filters=(4, 8)).to(device)
+    model = predictor_cls(2, image_size=16, filters=(4, 8)).to(device)
     loss = MultiStepPredictionLoss(model, horizon=3, error_scale=torch.tensor(255.0)).to(device)
     on_device(loss.error_scale)  # a buffer: it moves with the loss
     # a static scene: the next frames equal the first one (learnable through the mask)

@@ -74,6 +74,7 @@ def make_cfg(tmp_path, name, root, **kw):
         ({"cem_replan_every": 14}, "cem_replan_every"),
         ({"predictor_lr": 0.0}, "predictor_lr"),
         ({"negative_fraction": 1.5}, "negative_fraction"),
+        ({"predictor": "savp"}, "predictor: unknown"),
     ],
 )
 def test_config_errors_name_the_field(override, match):
@@ -125,18 +126,27 @@ def test_resume_reproduces_the_uninterrupted_losses(tmp_path, pixel_root):
         assert read_scalar(split.run_dir, key) == read_scalar(ref.run_dir, key), key
 
 
-def test_every_policy_writes_bounded_actions(tmp_path, pixel_root):
+@pytest.mark.parametrize("predictor", ["frame", "latent"])
+def test_every_policy_writes_bounded_actions(tmp_path, pixel_root, predictor):
     """Each method's controller on a batch of 2 image observations (no env: its specs only)."""
     from types import SimpleNamespace
 
     from torchrl.data import Bounded, Composite
 
-    recipe = MBOLDImagesRecipe(make_cfg(tmp_path, "policies", pixel_root, steps=0))
+    from torchrl_goalplan.modules import ConvLatentActionPredictor
+
+    cfg = make_cfg(
+        tmp_path, "policies", pixel_root, steps=1, log_every=1, predictor=predictor, methods=METHODS
+    )
+    recipe = MBOLDImagesRecipe(cfg)
     train(recipe, progress=False)
+    assert isinstance(recipe.predictor, ConvLatentActionPredictor) == (predictor == "latent")
+    assert torch.isfinite(torch.tensor(read_scalar(cfg.run_dir, "loss_gcbc")[1]))
     spec = Bounded(-1.0, 1.0, shape=(2, 4))
     env = SimpleNamespace(action_spec=spec, full_action_spec=Composite(action=spec, shape=(2,)))
     obs = recipe.distance_rb.sample()[:2].select("pixels", "goal_pixels")  # relabelled goals
     dl, predictor = recipe.distance_loss.eval(), recipe.predictor.eval()
+    recipe.gcbc_loss.eval()
     for method in METHODS:
         policy = recipe.make_policy(method, env, dl, predictor)
         td = obs.clone().set("is_init", torch.ones(2, 1, dtype=torch.bool))

@@ -24,7 +24,10 @@ from torchrl_goalplan.modules.gc_networks import (
     make_gc_qvalue,
 )
 from torchrl_goalplan.modules.goal_value import GoalValue, GoalValueNet, Standardize
-from torchrl_goalplan.modules.image_predictor import ConvActionConditionedPredictor
+from torchrl_goalplan.modules.image_predictor import (
+    ConvActionConditionedPredictor,
+    ConvLatentActionPredictor,
+)
 from torchrl_goalplan.modules.latent_prior import LatentPrior
 from torchrl_goalplan.modules.state_predictor import ResidualStatePredictor
 from torchrl_goalplan.modules.trajectory_vqvae import (
@@ -43,6 +46,7 @@ __all__ = [
     "CGANGeneratorNet",
     "CausalSelfAttention",
     "ConvActionConditionedPredictor",
+    "ConvLatentActionPredictor",
     "ConvVAE",
     "DynamicsEnsemble",
     "EnsembleLinear",

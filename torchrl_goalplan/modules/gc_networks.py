@@ -228,7 +228,8 @@ class GCConvEncoder(nn.Module):
         """Encodes an (image, goal image) pair into ``(*B, output_dim)`` features."""
         x = torch.cat([pixels, goal_pixels], -1)  # (*B, H, W, 2C)
         x, batch = _flat(x, 3)
-        x = x.permute(0, 3, 1, 2).float().div(255.0)  # (N, 2C, H, W) in [0, 1]
+        dtype = self.net[0].weight.dtype  # float32, or float64 for a .double() network
+        x = x.permute(0, 3, 1, 2).to(dtype).div(255.0)  # (N, 2C, H, W) in [0, 1]
         return self.net(x).reshape(*batch, self.output_dim)
 
 
@@ -253,18 +254,38 @@ class GCImageQValue(nn.Module):
         action_layer: index of the linear layer whose input gets the action. Default ``1``.
         batch_norm: batch-norm after each intermediate ReLU. Default ``True``.
 
+    Several actions per image pair: an ``action`` of shape ``(*B, K, action_dim)`` (one more
+    dimension than the images' batch) gives ``(*B, K, 1)``, the Q-values of the ``K`` actions
+    for each pair. The encoder and the head's layers before ``action_layer`` run once per
+    pair, and only the layers from ``action_layer`` on run ``K`` times (the features are
+    broadcast over the actions). Because the action enters after the encoder, this is exact:
+    the values and gradients are those of ``K`` separate calls on the repeated images (batch
+    norm sees the same batch statistics, as each pair is repeated ``K`` times either way; only
+    the unbiased correction of the encoder's running variance uses ``n`` instead of ``K n``
+    samples). :class:`~torchrl_goalplan.objectives.GCDistanceLoss` scores CQL's ``1 + N``
+    actions this way (:attr:`scores_action_candidates`), which removes ``2 N`` of the ``2 N +
+    10`` encoder passes of a distance update (twin critics, their targets and the actor).
+
     Shapes:
-        ``pixels, goal_pixels (*B, 64, 64, 3)`` uint8, ``action (*B, action_dim)`` ``-> (*B, 1)``.
+        ``pixels, goal_pixels (*B, 64, 64, 3)`` uint8, ``action (*B, action_dim)`` ``-> (*B, 1)``
+        or ``action (*B, K, action_dim)`` ``-> (*B, K, 1)``.
 
     Examples:
         >>> import torch
-        >>> q = GCImageQValue(4, num_layers=2, width=8)
+        >>> q = GCImageQValue(4, num_layers=2, width=8).eval()
         >>> img = torch.zeros(2, 64, 64, 3, dtype=torch.uint8)
         >>> q(img, img, torch.zeros(2, 4)).shape
         torch.Size([2, 1])
+        >>> actions = torch.rand(2, 11, 4) * 2 - 1  # 11 actions per image pair, one encoding
+        >>> many = q(img, img, actions)
+        >>> one_by_one = torch.stack([q(img, img, actions[:, k]) for k in range(11)], 1)
+        >>> many.shape, torch.allclose(many, one_by_one, atol=1e-6)
+        (torch.Size([2, 11, 1]), True)
     """
 
     default_in_keys: tuple[NestedKey, NestedKey] = ("pixels", "goal_pixels")
+    #: ``forward`` accepts ``(*B, K, action_dim)`` actions and encodes each image pair once.
+    scores_action_candidates: bool = True
 
     def __init__(
         self,
@@ -298,14 +319,25 @@ class GCImageQValue(nn.Module):
     def forward(
         self, pixels: torch.Tensor, goal_pixels: torch.Tensor, action: torch.Tensor
     ) -> torch.Tensor:
-        """Returns ``Q(s, a, g)`` of shape ``(*B, 1)``."""
-        a, batch = _flat(action, 1)
-        x = self.encoder(pixels, goal_pixels).reshape(a.shape[0], -1)
-        for i, layer in enumerate(self.layers):
-            if i == self.action_layer:
-                x = torch.cat([x, a.to(x.dtype)], -1)
+        """Returns ``Q(s, a, g)``: ``(*B, 1)``, or ``(*B, K, 1)`` for ``(*B, K, A)`` actions."""
+        batch = pixels.shape[:-3]
+        extra = action.ndim - len(batch) - 1
+        if extra not in (0, 1) or action.shape[: len(batch)] != batch:
+            raise ValueError(
+                f"action must be (*B, action_dim) or (*B, K, action_dim) with B = "
+                f"{tuple(batch)} (the images' batch), got {tuple(action.shape)}"
+            )
+        x = self.encoder(pixels, goal_pixels).reshape(batch.numel(), -1)  # once per pair
+        for layer in self.layers[: self.action_layer]:
             x = layer(x)
-        return x.reshape(*batch, 1)
+        if extra:  # broadcast the pair's features over its K actions
+            k = action.shape[-2]
+            x = x.unsqueeze(1).expand(x.shape[0], k, x.shape[1]).reshape(-1, x.shape[1])
+        a = action.reshape(-1, action.shape[-1])
+        x = torch.cat([x, a.to(x.dtype)], -1)
+        for layer in self.layers[self.action_layer :]:
+            x = layer(x)
+        return x.reshape(*action.shape[:-1], 1)
 
 
 class GCImageActor(nn.Module):

@@ -14,6 +14,12 @@ compositing, without the flow kernels). It rolls out autoregressively on its own
 as the planner does. Deviations from SAVP: no variational latent (MBOLD uses the deterministic
 variant), no kernel-based transformations, GRU instead of LSTM cells, one recurrent cell (at the
 8x8 bottleneck) instead of one per scale.
+
+:class:`ConvLatentActionPredictor` is the lighter variant for planning at scale on a CPU: it
+encodes the first frame once, rolls the recurrent state forward from the actions alone, and
+decodes a frame from the state and the first frame's skip connections only where it is asked
+for one. The candidates of a planner share their first frame, so it encodes each env's frame
+once for all of them, and a cost that reads only the last frame gets only the last frame.
 """
 
 from __future__ import annotations
@@ -23,7 +29,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-__all__ = ["ConvActionConditionedPredictor"]
+__all__ = ["ConvActionConditionedPredictor", "ConvLatentActionPredictor"]
 
 
 class _ConvGRUCell(nn.Module):
@@ -193,3 +199,151 @@ class ConvActionConditionedPredictor(nn.Module):
             preds.append(frame)
         out = torch.stack(preds, 1).permute(0, 1, 3, 4, 2) * 255.0  # (n, h, H, W, C)
         return out.reshape(*batch, h, *out.shape[-3:])
+
+
+class ConvLatentActionPredictor(ConvActionConditionedPredictor):
+    """Frame predictor rolled out in its recurrent state: encode once, decode where needed.
+
+    The layers are :class:`ConvActionConditionedPredictor`'s (the same constructor and
+    parameter names), wired so that nothing but the conv GRU runs per step:
+
+    1. the first frame ``x_0`` is encoded once (``len(filters)`` stride-2 convs); its feature
+       maps are the skip connections of every decoded frame;
+    2. per step, the projected action is added to ``x_0``'s bottleneck map and the conv GRU
+       updates the state: ``m_{k+1} = GRU(e(x_0) + W a_k, m_k)``;
+    3. frame ``k`` is decoded from ``m_k`` and ``x_0``'s skips and composited with ``x_0``:
+       ``x_k = w * y + (1 - w) * x_0``.
+
+    So a rollout of ``h`` steps costs one encoding, ``h`` GRU steps at the bottleneck and one
+    decoding per returned frame, against ``h`` encodings, GRU steps and decodings for the
+    autoregressive :class:`ConvActionConditionedPredictor`. Two planning shortcuts follow:
+
+    * ``last_only=True`` decodes and returns only frame ``h`` (``(*B, 1, H, W, C)``), what a
+      cost on the last frame reads (MBOLD's Eq. 3);
+    * actions of shape ``(*B, N, h, A)``, one more dimension than the frames' batch, are
+      ``N`` candidate sequences from the same frame: the frame is encoded once for all ``N``.
+
+    Both give exactly what the plain call gives on the repeated frame. Deviation from MBOLD
+    (SAVP is autoregressive on its own predicted frames) and from
+    :class:`ConvActionConditionedPredictor`: the frames are not fed back, so the model keeps
+    the motion in its state and composites with the first frame rather than the previous one;
+    training (Eq. 1 on all ``h`` frames) decodes every frame.
+
+    Args:
+        action_dim: size of the action.
+
+    Keyword Args:
+        image_size: side of the square frames (divisible by ``2 ** len(filters)``). Default 64.
+        channels: image channels. Default 3.
+        filters: encoder widths (the decoder mirrors them). Default ``(32, 64, 128)``.
+
+    Shapes:
+        ``observation (*B, H, W, C)`` uint8 or float in ``[0, 255]``, ``actions (*B, h, A)``
+        ``-> (*B, h, H, W, C)`` (``(*B, 1, H, W, C)`` with ``last_only``); ``actions
+        (*B, N, h, A)`` ``-> (*B, N, h or 1, H, W, C)``.
+
+    Examples:
+        >>> import torch
+        >>> model = ConvLatentActionPredictor(4, image_size=16, filters=(4, 8))
+        >>> frame = torch.randint(0, 256, (2, 16, 16, 3), dtype=torch.uint8)
+        >>> actions = torch.rand(2, 5, 6, 4) * 2 - 1  # 5 candidate sequences of 6 steps per frame
+        >>> last = model(frame, actions, last_only=True)
+        >>> every = model(frame[:, None].expand(2, 5, 16, 16, 3), actions)
+        >>> last.shape, torch.allclose(last[:, :, 0], every[:, :, -1], atol=1e-5)
+        (torch.Size([2, 5, 1, 16, 16, 3]), True)
+    """
+
+    #: ``forward`` accepts ``(*B, N, h, A)`` candidate actions and encodes each frame once.
+    accepts_candidates: bool = True
+    #: ``forward(..., last_only=True)`` decodes only the last frame.
+    supports_last_only: bool = True
+
+    def encode(self, frame: Tensor) -> list[Tensor]:
+        """The frame and its encoder maps (full size first) of ``(N, C, H, W)`` frames in [0, 1]."""
+        feats = [frame]
+        for layer in self.enc:
+            feats.append(layer(feats[-1]))
+        return feats
+
+    def decode(self, state: Tensor, feats: Sequence[Tensor]) -> Tensor:
+        """Frames ``(M, C, H, W)`` in [0, 1] from states ``(M, c, s, s)`` and first-frame maps.
+
+        ``feats`` are :meth:`encode`'s maps of ``M`` frames, or of ``M / N`` frames when each is
+        shared by ``N`` consecutive states.
+        """
+        m, n = state.shape[0], feats[0].shape[0]
+        if m != n:  # each first frame is shared by m // n consecutive states
+
+            def rep(t: Tensor) -> Tensor:
+                return t.unsqueeze(1).expand(n, m // n, *t.shape[1:]).reshape(m, *t.shape[1:])
+
+        else:
+
+            def rep(t: Tensor) -> Tensor:
+                return t
+
+        x = state
+        for layer, skip in zip(self.dec, reversed(feats[:-1]), strict=True):
+            x = torch.cat([layer(x), rep(skip).to(x.dtype)], 1)
+        out = self.head(x)
+        generated = torch.sigmoid(out[:, : self.channels])
+        mask = torch.sigmoid(out[:, self.channels :])
+        return mask * generated + (1 - mask) * rep(feats[0]).to(generated.dtype)
+
+    def forward(self, observation: Tensor, actions: Tensor, *, last_only: bool = False) -> Tensor:
+        """Predicts ``h`` frames (or only the last one) from the first frame and the actions.
+
+        Args:
+            observation: ``(*B, H, W, C)`` first frame, uint8 or float in ``[0, 255]``.
+            actions: ``(*B, h, A)``, or ``(*B, N, h, A)`` for ``N`` candidate sequences each.
+
+        Keyword Args:
+            last_only: decode and return only frame ``h``.
+
+        Returns:
+            ``(*B[, N], h, H, W, C)`` float frames in ``[0, 255]`` (``h`` replaced by 1 with
+            ``last_only``); frame ``k`` depends on ``actions[..., :k + 1, :]`` only.
+        """
+        size = (self.image_size, self.image_size, self.channels)
+        if observation.ndim < 3 or tuple(observation.shape[-3:]) != size:
+            raise ValueError(
+                f"observation must be (*B, {self.image_size}, {self.image_size}, "
+                f"{self.channels}), got {tuple(observation.shape)}"
+            )
+        batch = observation.shape[:-3]
+        extra = actions.ndim - len(batch) - 2
+        if (
+            extra not in (0, 1)
+            or actions.shape[: len(batch)] != batch
+            or actions.shape[-1] != self.action_dim
+        ):
+            raise ValueError(
+                f"actions must be (*B, h, {self.action_dim}) or (*B, N, h, {self.action_dim}) "
+                f"with B = {tuple(batch)}, got {tuple(actions.shape)}"
+            )
+        b = batch.numel()
+        lead = actions.shape[:-2]  # (*B) or (*B, N)
+        m, h = lead.numel(), actions.shape[-2]
+        dtype = actions.dtype if actions.is_floating_point() else torch.get_default_dtype()
+        frame = observation.reshape(b, *size).permute(0, 3, 1, 2).to(dtype) / 255.0
+        feats = self.encode(frame)
+        bottleneck = feats[-1]
+        if m != b:
+            n = m // b
+            bottleneck = bottleneck.unsqueeze(1).expand(b, n, *bottleneck.shape[1:])
+            bottleneck = bottleneck.reshape(m, *bottleneck.shape[2:])
+        acts = self.action_proj(actions.reshape(m, h, self.action_dim).to(bottleneck.dtype))
+        state = self.initial_state(m, device=frame.device, dtype=bottleneck.dtype)
+        states = []
+        for k in range(h):
+            state = self.cell(bottleneck + acts[:, k, :, None, None], state)
+            if not last_only:
+                states.append(state)
+        if last_only:
+            decoded = self.decode(state, feats).unsqueeze(1)  # (m, 1, C, H, W)
+        else:  # one decoder call for all h frames
+            stacked = torch.stack(states, 1).reshape(m * h, *state.shape[1:])
+            decoded = self.decode(stacked, feats)
+            decoded = decoded.reshape(m, h, *decoded.shape[1:])
+        out = decoded.permute(0, 1, 3, 4, 2) * 255.0  # (m, h or 1, H, W, C)
+        return out.reshape(*lead, out.shape[1], *size)

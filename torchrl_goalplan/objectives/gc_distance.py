@@ -303,6 +303,12 @@ class GCDistanceLoss(TD3Loss):
         )
         self.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
 
+    @property
+    def _scores_action_candidates(self) -> bool:
+        """Whether the critic's network scores ``(*B, K, A)`` actions in one call."""
+        net = getattr(self.qvalue_network, "module", None)
+        return bool(getattr(net, "scores_action_candidates", False))
+
     # ------------------------------------------------------------------ keys
     def _set_in_keys(self) -> None:
         super()._set_in_keys()
@@ -368,7 +374,11 @@ class GCDistanceLoss(TD3Loss):
 
         Evaluates every critic once on the dataset action and ``num_random_actions`` uniform
         actions (one batched call of shape ``(n_Q, 1 + N, *B)``). Independent of the other
-        sub-losses.
+        sub-losses. When the critic's network declares ``scores_action_candidates`` (as
+        :class:`~torchrl_goalplan.modules.GCImageQValue` does), the ``1 + N`` actions are passed
+        together as one ``(*B, 1 + N, A)`` entry, so that each (image, goal) pair is encoded
+        once per critic instead of ``1 + N`` times; the values are the same (the action enters
+        after the encoder), and so are the random actions drawn.
 
         Args:
             tensordict: a batch with the critic's input keys (dataset action included).
@@ -391,15 +401,24 @@ class GCDistanceLoss(TD3Loss):
         )
         random_actions = low + (high - low) * uniform  # (N, *B, *A)
         actions = torch.cat([data_action.unsqueeze(0), random_actions], 0)  # (1 + N, *B, *A)
-        td_q = td_q.expand(n + 1, *batch).clone(False)
-        td_q.set(keys.action, actions)
-        qvalues = (
-            self._vmap_qvalue_network00(
-                td_q.expand(self.num_qvalue_nets, *td_q.batch_size), self.qvalue_network_params
-            )
-            .get(keys.state_action_value)
-            .squeeze(-1)
-        )  # (n_Q, 1 + N, *B)
+        if self._scores_action_candidates and len(event_shape) == 1:
+            td_q = td_q.clone(False)
+            td_q.set(keys.action, actions.movedim(0, len(batch)))  # (*B, 1 + N, A)
+            qvalues = self._vmap_qvalue_network00(
+                td_q.expand(self.num_qvalue_nets, *batch), self.qvalue_network_params
+            ).get(keys.state_action_value)  # (n_Q, *B, 1 + N, 1)
+            qvalues = qvalues.squeeze(-1).movedim(-1, 1)  # (n_Q, 1 + N, *B)
+        else:
+            td_q = td_q.expand(n + 1, *batch).clone(False)
+            td_q.set(keys.action, actions)
+            qvalues = (
+                self._vmap_qvalue_network00(
+                    td_q.expand(self.num_qvalue_nets, *td_q.batch_size),
+                    self.qvalue_network_params,
+                )
+                .get(keys.state_action_value)
+                .squeeze(-1)
+            )  # (n_Q, 1 + N, *B)
         data_value = qvalues[:, 0]  # (n_Q, *B)
         log_density = -torch.log(high - low).expand(event_shape).sum()
         random_value = torch.logsumexp(qvalues[:, 1:] - log_density, dim=1) - math.log(n)

@@ -364,6 +364,14 @@ class GoalConditionedCEMPlanner(MPCPlannerBase):
     ) -> CEMResult:
         # obs (B, *obs_shape), goal (B, *goal_shape), mean / std (B, h, A), eps (B, I, N, h, A)
         b, _, n, h, a = eps.shape
+        # a model that takes (B, N, h, A) candidates reads each env's observation once; one
+        # that decodes only the last state does so when the cost reads nothing else
+        candidates = bool(getattr(self.model, "accepts_candidates", False))
+        kwargs = {}
+        if getattr(self.model, "supports_last_only", False) and getattr(
+            self.cost, "reads_last_only", False
+        ):
+            kwargs["last_only"] = True
         obs_rep = obs.unsqueeze(1).expand(b, n, *obs.shape[1:]).reshape(b * n, *obs.shape[1:])
         goal_rep = goal.unsqueeze(1).expand(b, n, *goal.shape[1:]).reshape(b * n, *goal.shape[1:])
         filt = correlated_noise_filter_matrix(
@@ -378,7 +386,11 @@ class GoalConditionedCEMPlanner(MPCPlannerBase):
             noise = torch.matmul(filt, eps[:, i] * std.unsqueeze(1))  # (B, N, h, A)
             actions = torch.clamp(mean.unsqueeze(1) + noise, low, high)  # (B, N, h, A)
             with planner_autocast(eps.device, self.autocast_dtype):
-                pred = self.model(obs_rep, actions.reshape(b * n, h, a))  # (B*N, h, *obs_shape)
+                if candidates:
+                    pred = self.model(obs, actions, **kwargs)  # (B, N, h or 1, *obs_shape)
+                    pred = pred.reshape(b * n, *pred.shape[2:])
+                else:
+                    pred = self.model(obs_rep, actions.reshape(b * n, h, a), **kwargs)
                 cost = self.cost(pred, goal_rep)
             cost = cost.reshape(b, n).to(eps.dtype)  # (B, N)
             cost = torch.where(torch.isnan(cost), torch.full_like(cost, float("inf")), cost)

@@ -64,6 +64,18 @@ class PredictiveModel(Protocol):
     ``t``-th one being the prediction after executing ``actions[:, : t + 1]``. Rows are
     independent (``M = B * N``: environments times candidates).
 
+    Two optional shortcuts, declared by attributes that
+    :class:`~torchrl_goalplan.planners.GoalConditionedCEMPlanner` reads:
+
+    * ``accepts_candidates = True``: the model also takes ``observation (B, *obs_shape)`` with
+      ``actions (B, N, h, A)`` (``N`` candidate sequences per observation) and returns
+      ``(B, N, h, *obs_shape)``, so that it can encode each observation once;
+    * ``supports_last_only = True``: ``model(..., last_only=True)`` returns only the last
+      prediction, ``(M, 1, *obs_shape)``; the planner asks for it when its cost declares
+      ``reads_last_only = True`` (it reads ``predicted[:, -1]`` only).
+
+    :class:`~torchrl_goalplan.modules.ConvLatentActionPredictor` has both.
+
     Examples:
         >>> def point_mass(obs, actions):  # s_{t+1} = s_t + a_t, h steps at once
         ...     return obs.unsqueeze(1) + actions.cumsum(1)
@@ -198,6 +210,9 @@ class LastStateMSECost(nn.Module):
         tensor([1., 1., 1., 1., 1.])
     """
 
+    #: reads only ``predicted[:, -1]``: a model may decode only the last state for it.
+    reads_last_only: bool = True
+
     def __init__(
         self,
         indices: Sequence[int] | slice | None = None,
@@ -268,6 +283,11 @@ class CallableCost(nn.Module):
         self.last_only = last_only
         self.negate = negate
 
+    @property
+    def reads_last_only(self) -> bool:
+        """Whether only ``predicted[:, -1]`` is read (``last_only``)."""
+        return self.last_only
+
     def forward(self, predicted: Tensor, goal: Tensor) -> Tensor:
         """Computes the cost.
 
@@ -306,6 +326,9 @@ class QValueCost(nn.Module):
         >>> QValueCost(q, actor)(torch.zeros(3, 13, 2), torch.ones(3, 2))
         tensor([2., 2., 2.])
     """
+
+    #: reads only ``predicted[:, -1]``: a model may decode only the last state for it.
+    reads_last_only: bool = True
 
     def __init__(self, qvalue: Callable, actor: Callable, reduce: str | None = None):
         super().__init__()

@@ -374,6 +374,9 @@ class LearnedDistanceCost(nn.Module):
         tensor([1.7321, 1.7321])
     """
 
+    #: reads only ``predicted[:, -1]``: a model may decode only the last state for it.
+    reads_last_only: bool = True
+
     def __init__(
         self,
         loss: Any,
@@ -408,6 +411,9 @@ class GoalValueCost(nn.Module):
         ...     torch.zeros(2, 4, 2), torch.ones(2, 2))
         tensor([1.4142, 1.4142])
     """
+
+    #: reads only ``predicted[:, -1]``: a model may decode only the last state for it.
+    reads_last_only: bool = True
 
     def __init__(self, value: Callable[[Tensor, Tensor], Tensor]) -> None:
         super().__init__()

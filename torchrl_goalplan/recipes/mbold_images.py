@@ -28,10 +28,14 @@ goal is stored with it): ``cem_distance`` (CEM through the frame predictor, scor
 learned distance of the last predicted frame to the goal image, MBOLD's Eq. 3),
 ``cem_pixel_mse`` (the same CEM scored by the pixel MSE, Visual Foresight), ``actor`` (the conv
 actor alone), ``q_shooting`` (argmax of ``min_i Q_i`` over ``shooting_actions`` uniform actions
-per step, appendix C.3, with the conv critics) and ``random`` (chance level).
+per step, appendix C.3, with the conv critics), ``gcbc`` (goal-conditioned behaviour cloning
+from pixels: the paper's conv actor regressing the dataset action on future-uniform goal
+frames, trained beside the distance when evaluated) and ``random`` (chance level).
 
 Deviations from the paper (``docs/mbold.md`` has the measurements): the frame predictor is a
-deterministic conv encoder-decoder with a conv GRU and mask compositing, not SAVP; the conv
+deterministic conv encoder-decoder with a conv GRU and mask compositing, not SAVP (with
+``predictor="latent"``, :class:`~torchrl_goalplan.modules.ConvLatentActionPredictor`, rolled
+out in its recurrent state from the first frame rather than on its own frames); the conv
 encoder pads its convolutions (64 -> 32 -> 16 -> 8 -> 4) and the actor counts its output layer
 among its 10 (see :mod:`torchrl_goalplan.modules.gc_networks`); CEM warm-starts each replan
 from the shifted previous plan; the default budget (2,000 episodes, 20k steps) is below MBOLD's
@@ -77,7 +81,9 @@ from torchrl_goalplan.recipes.mbold import (
 
 __all__ = ["ImageQShootingPolicy", "MBOLDImagesConfig", "MBOLDImagesRecipe"]
 
-METHODS = ("cem_distance", "cem_pixel_mse", "actor", "q_shooting", "random")
+METHODS = ("cem_distance", "cem_pixel_mse", "actor", "q_shooting", "gcbc", "random")
+#: The frame predictors: ``ConvActionConditionedPredictor`` and ``ConvLatentActionPredictor``.
+PREDICTORS = ("frame", "latent")
 #: The image keys of the envs and of the dataset.
 PIXELS, GOAL_PIXELS = "pixels", "goal_pixels"
 
@@ -153,6 +159,8 @@ class MBOLDImagesConfig(TrainConfig):
     "p of the geometric future offset of positive goal frames (MBOLD: 0.3)."
     negative_fraction: float = 0.5
     "Fraction of proprio nearest-neighbour negative goals per batch (MBOLD: 0.5)."
+    predictor: str = "frame"
+    "Frame predictor: 'frame' (fed its own frames, SAVP-like) or 'latent' (decodes what is read)."
     predictor_filters: tuple[int, ...] = (32, 64, 128)
     "Encoder widths of the frame predictor (one stride-2 conv each)."
     predictor_batch_size: int = 16
@@ -168,7 +176,7 @@ class MBOLDImagesConfig(TrainConfig):
     eval_steps: int = 30
     "Steps per test episode (MBOLD: 30)."
     methods: tuple[str, ...] = ("cem_distance", "cem_pixel_mse", "actor")
-    "Evaluated methods: cem_distance, cem_pixel_mse, actor, q_shooting, random."
+    "Evaluated methods: cem_distance, cem_pixel_mse, actor, q_shooting, gcbc, random."
     cem_candidates: int = 200
     "CEM samples per iteration (MBOLD: 200)."
     cem_iterations: int = 3
@@ -221,6 +229,7 @@ class MBOLDImagesConfig(TrainConfig):
         super().validate()
         self.check_task("metaworld")
         self.check_choices("methods", METHODS, allow_empty=True)
+        self.check_choices("predictor", PREDICTORS)
         self.check_at_least(
             1,
             "num_episodes",
@@ -343,6 +352,19 @@ class MBOLDImagesRecipe(Recipe):
             batch_size=cfg.predictor_batch_size * window,
         )
         self.predictor_rb.extend(data.select(PIXELS, "action", "episode"))
+        self.pairs_rb = None
+        if "gcbc" in cfg.methods:  # GCBC's hindsight pairs: goal frames uniform in the future
+            from torchrl_goalplan.data import FutureUniformGoals
+
+            self.pairs_rb = GoalRelabelReplayBuffer(
+                {FutureUniformGoals(): 1.0},
+                goal_keys={"desired_goal": "achieved_goal", GOAL_PIXELS: PIXELS},
+                storage=LazyTensorStorage(n),
+                batch_size=cfg.distance_batch_size,
+            )
+            keys = (PIXELS, "achieved_goal")
+            next_keys = [("next", k) for k in keys]
+            self.pairs_rb.extend(data.select(*keys, *next_keys, "action", "episode"))
 
     def _build_models(self) -> None:
         from torchrl.objectives import SoftUpdate
@@ -355,7 +377,10 @@ class MBOLDImagesRecipe(Recipe):
             make_gc_actor,
             make_gc_qvalue,
         )
-        from torchrl_goalplan.modules.image_predictor import ConvActionConditionedPredictor
+        from torchrl_goalplan.modules.image_predictor import (
+            ConvActionConditionedPredictor,
+            ConvLatentActionPredictor,
+        )
         from torchrl_goalplan.objectives import GCDistanceLoss
         from torchrl_goalplan.objectives.prediction import MultiStepPredictionLoss
         from torchrl_goalplan.recipes.common import adam
@@ -384,7 +409,11 @@ class MBOLDImagesRecipe(Recipe):
             num_random_actions=cfg.cql_actions,
         ).to(cfg.device)
         self.updater = SoftUpdate(self.distance_loss, eps=cfg.polyak)
-        self.predictor = ConvActionConditionedPredictor(
+        predictor_cls = {
+            "frame": ConvActionConditionedPredictor,
+            "latent": ConvLatentActionPredictor,
+        }[cfg.predictor]
+        self.predictor = predictor_cls(
             act_dim, image_size=cfg.image_size, filters=cfg.predictor_filters
         ).to(cfg.device)
         self.prediction_loss = MultiStepPredictionLoss(
@@ -399,6 +428,21 @@ class MBOLDImagesRecipe(Recipe):
             "predictor": adam(self.predictor.parameters(), cfg.predictor_lr),
         }
         self.modules = {"distance_loss": dl, "predictor": self.predictor}
+        self.gcbc_loss = None
+        if self.pairs_rb is not None:
+            from torchrl_goalplan.objectives.gcsl import GCSLLoss
+
+            net = GCImageActor(
+                act_dim,
+                encoder=GCConvEncoder(cfg.image_size),
+                num_layers=cfg.actor_layers,
+                width=cfg.head_width,
+            ).to(cfg.device)
+            self.gcbc_loss = GCSLLoss(make_gc_actor(net), goal_key=GOAL_PIXELS).to(cfg.device)
+            params = self.gcbc_loss.actor_network_params.values(True, True)
+            self.optimizers["gcbc"] = adam(params, cfg.distance_lr)
+            self.modules["gcbc_loss"] = self.gcbc_loss
+            self.gcbc_loss.train()
         self.distance_loss.train()
         self.predictor.train()
 
@@ -416,6 +460,14 @@ class MBOLDImagesRecipe(Recipe):
         batch, windows = self.sample()
         metrics = self.update_distance(step, batch)
         metrics.update(self.update_predictor(windows))
+        if self.gcbc_loss is not None:
+            pairs = self.draw(self.pairs_rb.sample).to(self.cfg.device)
+            loss = self.gcbc_loss(pairs)["loss_actor"]
+            opt = self.optimizers["gcbc"]
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            metrics["loss_gcbc"] = loss.detach()
         metrics["success_fraction"] = batch.get(("next", "success")).float().mean()
         return metrics
 
@@ -465,7 +517,12 @@ class MBOLDImagesRecipe(Recipe):
         )  # fmt: skip
 
     def make_policy(
-        self, method: str, env: Any, distance_loss: nn.Module, predictor: nn.Module
+        self,
+        method: str,
+        env: Any,
+        distance_loss: nn.Module,
+        predictor: nn.Module,
+        gcbc_loss: nn.Module | None = None,
     ) -> Any:
         """The controller of one evaluated method, for the batched pixel ``env``.
 
@@ -474,15 +531,24 @@ class MBOLDImagesRecipe(Recipe):
             env: the batched evaluation env (its specs).
             distance_loss: the trained distance loss (eval mode).
             predictor: the trained frame predictor (eval mode).
+            gcbc_loss: the trained GCBC loss (eval mode); default the recipe's own.
 
         Returns:
             A TensorDict policy writing ``"action"``.
+
+        Raises:
+            ValueError: for ``gcbc`` when it was not trained (not in ``methods``).
         """
         from torchrl_goalplan.planners import CallableCost, LastStateMSECost
 
         cfg = self.cfg
         if method == "actor":
             return actor_policy(distance_loss)
+        if method == "gcbc":
+            gcbc_loss = self.gcbc_loss if gcbc_loss is None else gcbc_loss
+            if gcbc_loss is None:
+                raise ValueError("gcbc was not trained: it trains when 'gcbc' is in methods")
+            return actor_policy(gcbc_loss)
         if method == "random":
             return random_policy(env.action_spec)
         if method == "q_shooting":
@@ -516,8 +582,12 @@ class MBOLDImagesRecipe(Recipe):
         # the envs give CPU tensors: evaluate CPU copies, leaving the trained modules as they are
         dl = self.distance_loss if on_cpu else copy.deepcopy(self.distance_loss).cpu()
         predictor = self.predictor if on_cpu else copy.deepcopy(self.predictor).cpu()
-        dl.eval()
-        predictor.eval()
+        gcbc = self.gcbc_loss
+        if gcbc is not None and not on_cpu:
+            gcbc = copy.deepcopy(gcbc).cpu()
+        trained = [m for m in (dl, predictor, gcbc) if m is not None]
+        for module in trained:
+            module.eval()
         rows = []
         try:
             for method in cfg.methods:
@@ -525,7 +595,7 @@ class MBOLDImagesRecipe(Recipe):
                 result = evaluate_on_goals(
                     cfg.task,
                     goals,
-                    partial(self._policy_factory, method, dl, predictor),
+                    partial(self._policy_factory, method, dl, predictor, gcbc),
                     num_envs=cfg.eval_envs,
                     parallel=cfg.env_workers,
                     steps=cfg.eval_steps,
@@ -535,11 +605,17 @@ class MBOLDImagesRecipe(Recipe):
                 )
                 rows.append(success_row(method, result))
         finally:
-            self.distance_loss.train()
-            self.predictor.train()
+            for module in (self.distance_loss, self.predictor, self.gcbc_loss):
+                if module is not None:
+                    module.train()
         return rows
 
     def _policy_factory(
-        self, method: str, distance_loss: nn.Module, predictor: nn.Module, env: Any
+        self,
+        method: str,
+        distance_loss: nn.Module,
+        predictor: nn.Module,
+        gcbc_loss: nn.Module | None,
+        env: Any,
     ) -> Any:
-        return self.make_policy(method, env, distance_loss, predictor)
+        return self.make_policy(method, env, distance_loss, predictor, gcbc_loss)

@@ -35,6 +35,7 @@ TINY = dict(
     num_goals=2,
     eval_envs=2,
     eval_steps=3,
+    heatmap_grid=3,
 )
 
 
@@ -75,6 +76,7 @@ def make_cfg(tmp_path, name, root, **kw):
         ({"predictor_lr": 0.0}, "predictor_lr"),
         ({"negative_fraction": 1.5}, "negative_fraction"),
         ({"predictor": "savp"}, "predictor: unknown"),
+        ({"heatmap_half_width": 0.0}, "heatmap_half_width"),
     ],
 )
 def test_config_errors_name_the_field(override, match):
@@ -114,6 +116,14 @@ def test_tiny_run_trains_checkpoints_and_evaluates(tmp_path, pixel_root):
     assert all(r["episodes"] == 2 and 0.0 <= r["success_rate"] <= 1.0 for r in rows)
     assert recipe.distance_loss.training and recipe.predictor.training  # back to training mode
     assert "| cem_distance |" in recipe.results_table(rows)
+    # the image heatmap: 3 x 3 renders around test goal 0, scored against its goal image
+    saved = torch.load(tmp_path / "run" / "distance_heatmap.pt")
+    learned, true = saved["maps"].values()
+    assert learned.shape == true.shape == (3, 3) and torch.isfinite(learned).all()
+    assert float(true[1, 1]) == pytest.approx(0.0, abs=1e-4) and float(true.min()) == float(
+        true[1, 1]
+    )
+    assert (tmp_path / "run" / "distance_heatmap.png").is_file()
 
 
 def test_resume_reproduces_the_uninterrupted_losses(tmp_path, pixel_root):

@@ -193,6 +193,12 @@ class MBOLDImagesConfig(TrainConfig):
     "Run the predictor's and the cost's matmuls in bfloat16 during CEM."
     shooting_actions: int = 100
     "Uniform actions per step of q_shooting (MBOLD C.3: 100)."
+    heatmap: bool = True
+    "Write the learned image distance over hand / object positions around test goal 0."
+    heatmap_grid: int = 15
+    "Points per side of the heatmap's x-y grid (one render each)."
+    heatmap_half_width: float = 0.1
+    "Half width (m) of the heatmap's x-y grid."
 
     presets = {
         "quick": {  # the former train_images.py --tiny: every stage at toy size
@@ -246,7 +252,10 @@ class MBOLDImagesConfig(TrainConfig):
             "cem_iterations",
             "cem_horizon",
             "shooting_actions",
+            "heatmap_grid",
         )
+        if self.heatmap_half_width <= 0:
+            raise ConfigError(f"heatmap_half_width must be > 0, got {self.heatmap_half_width}")
         self.check_at_least(2, "q_layers")  # the action enters the head's second layer
         if not self.predictor_filters or min(self.predictor_filters) < 1:
             raise ConfigError(f"predictor_filters must be positive, got {self.predictor_filters}")
@@ -604,11 +613,72 @@ class MBOLDImagesRecipe(Recipe):
                     env_kwargs={"from_pixels": True, "image_size": cfg.image_size},
                 )
                 rows.append(success_row(method, result))
+            if cfg.heatmap:
+                self.distance_heatmap(goals, dl)
         finally:
             for module in (self.distance_loss, self.predictor, self.gcbc_loss):
                 if module is not None:
                     module.train()
         return rows
+
+    @torch.no_grad()
+    def distance_heatmap(
+        self, goals: TensorDict, distance_loss: nn.Module | None = None
+    ) -> dict[str, torch.Tensor]:
+        """MBOLD's figure 6 from pixels: the learned distance as the hand or object moves.
+
+        Test goal 0's scene is rendered with the hand (reach tasks: driven there through its
+        mocap body) or the object (object tasks: its free joint) at each point of a
+        ``heatmap_grid`` x ``heatmap_grid`` x-y grid at the goal's height; each render is scored
+        against goal 0's goal image. Panels: the learned image distance and the true Euclidean
+        distance to the goal (cm). Writes ``distance_heatmap.png`` and ``distance_heatmap.pt``
+        into the run folder.
+
+        Args:
+            goals: the test goals (with ``goal_qpos`` / ``goal_qvel``).
+            distance_loss: the distance to draw (eval mode, CPU); default the recipe's.
+
+        Returns:
+            The maps, name -> ``(grid, grid)`` (rows: y, columns: x).
+        """
+        from torchrl_goalplan.envs import get_task
+        from torchrl_goalplan.envs.adapters import make_goal_env
+        from torchrl_goalplan.recipes.mbold import achieved_slice, save_heatmaps
+
+        cfg = self.cfg
+        dl = self.distance_loss if distance_loss is None else distance_loss
+        spec = get_task(cfg.task)
+        env = make_goal_env(spec, from_pixels=True, image_size=cfg.image_size)
+        try:
+            options = {k: goals[k][0].numpy() for k in ("desired_goal", "goal_qpos", "goal_qvel")}
+            obs, _ = env.reset(seed=int(goals["reset_seed"][0]), options=options)
+            goal_image = torch.as_tensor(obs[GOAL_PIXELS])
+            goal = goals["desired_goal"][0].double()
+            w, n = cfg.heatmap_half_width, cfg.heatmap_grid
+            xs = torch.linspace(-w, w, n, dtype=torch.float64) + float(goal[0])
+            ys = torch.linspace(-w, w, n, dtype=torch.float64) + float(goal[1])
+            gx, gy = torch.meshgrid(xs, ys, indexing="xy")
+            pos = torch.stack([gx, gy, torch.full_like(gx, float(goal[2]))], -1).reshape(-1, 3)
+            start, renders = env.get_sim_state(), []
+            for p in pos:
+                env.set_sim_state(start)
+                env.place_achieved_goal(p.numpy())
+                renders.append(torch.as_tensor(env.render()))
+        finally:
+            env.close()
+        frames = torch.stack(renders)
+        pairs = TensorDict(
+            {PIXELS: frames, GOAL_PIXELS: goal_image.expand_as(frames)}, batch_size=[len(frames)]
+        )
+        learned = torch.cat([dl.distance(chunk) for chunk in pairs.split(256)])
+        panels = {
+            "learned image distance (CQL-TD3)": learned,
+            "true distance (cm)": 100.0 * (pos - goal).norm(dim=-1).float(),
+        }
+        maps = {k: v.reshape(n, n).cpu() for k, v in panels.items()}
+        what = "hand" if achieved_slice(cfg.task).start == 0 else "object"
+        save_heatmaps(maps, xs, ys, goal, what, self.run_dir / "distance_heatmap")
+        return maps
 
     def _policy_factory(
         self,

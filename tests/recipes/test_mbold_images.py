@@ -90,6 +90,14 @@ def test_presets_and_field_docs():
     quick = MBOLDImagesConfig.from_sources(preset="quick")
     assert (quick.num_episodes, quick.steps, quick.num_goals) == (10, 20, 2)
     assert quick.predictor_filters == (8, 16, 32)
+    cpu = MBOLDImagesConfig.from_sources(preset="cpu")
+    cpu.validate()
+    assert (cpu.image_size, cpu.predictor, cpu.num_goals, cpu.vmap_critics) == (
+        48,
+        "latent",
+        50,
+        False,
+    )
     paper = MBOLDImagesConfig.from_sources(preset="paper")
     assert (paper.num_episodes, paper.steps, paper.num_goals) == (10000, 200_000, 100)
     assert MBOLDImagesConfig.from_dict(yaml.safe_load(quick.to_yaml())) == quick  # run dirs

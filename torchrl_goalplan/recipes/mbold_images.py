@@ -153,6 +153,8 @@ class MBOLDImagesConfig(TrainConfig):
     "Uniform actions per state in the CQL penalty (MBOLD's code: 10)."
     polyak: float = 0.995
     "SoftUpdate eps of the target networks (MBOLD: 0.995)."
+    vmap_critics: bool = True
+    "Twin critics in one vmap call (TorchRL's default); False calls them in turn (faster on CPU)."
     policy_delay: int = 1
     "Actor update every N critic updates (MBOLD's code: 1)."
     geometric_p: float = 0.3
@@ -217,6 +219,23 @@ class MBOLDImagesConfig(TrainConfig):
             "cem_candidates": 20,
             "cem_elites": 4,
             "cem_iterations": 2,
+        },
+        # one seed of training and evaluation in about 90 min on 2 CPU cores; sized with
+        # benchmarks/bench_mbold_images.py (docs/mbold.md, "A reduced scale for a CPU")
+        "cpu": {
+            "num_episodes": 2000,
+            "steps": 3000,
+            "checkpoint_every": 500,
+            "log_every": 100,
+            "image_size": 48,
+            "predictor": "latent",
+            "predictor_filters": (16, 32, 64),
+            "predictor_batch_size": 8,
+            "vmap_critics": False,
+            "num_goals": 50,
+            "eval_envs": 10,
+            "cem_candidates": 100,
+            "methods": ("cem_distance", "cem_pixel_mse", "actor", "q_shooting", "gcbc"),
         },
         "paper": {
             "num_episodes": 10000,
@@ -416,6 +435,7 @@ class MBOLDImagesRecipe(Recipe):
             gamma=cfg.gamma,
             cql_tau=cfg.cql_tau,
             num_random_actions=cfg.cql_actions,
+            deactivate_vmap=not cfg.vmap_critics,
         ).to(cfg.device)
         self.updater = SoftUpdate(self.distance_loss, eps=cfg.polyak)
         predictor_cls = {

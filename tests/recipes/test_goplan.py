@@ -148,3 +148,20 @@ def test_cli_trains_and_evaluates(tmp_path, reach_root, capsys):
         assert r["episodes"] == 2 and 0 <= r["mean_return"] <= 20
         assert r["return_ci95_low"] <= r["mean_return"] <= r["return_ci95_high"]
     assert "| GOPlan2 |" in capsys.readouterr().out
+
+
+def test_collection_shows_its_progress_and_a_failure_gives_the_collector_error(tmp_path, capfd):
+    """load_or_collect runs the collector in a subprocess: its progress bar reaches stderr."""
+    root = tmp_path / "tiny"
+    data = load_or_collect(
+        root, task="FetchReach-v4", policy="correlated_noise", num_episodes=1, episode_steps=3,
+        seed=0,
+    )  # fmt: skip
+    assert data.shape[0] == 3  # one episode of 3 transitions
+    assert "collect FetchReach-v4" in capfd.readouterr().err
+    with pytest.raises(RuntimeError, match=r"collection failed \(.*teleport") as info:
+        load_or_collect(
+            tmp_path / "bad", task="FetchReach-v4", policy="teleport", num_episodes=1,
+            episode_steps=3, seed=0,
+        )  # fmt: skip
+    assert "teleport" in str(info.value).split("):", 1)[1]  # the collector's own message

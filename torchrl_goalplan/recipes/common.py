@@ -123,9 +123,14 @@ def load_or_collect(
             cmd += ["--policy-kwarg", f"{key}={json.dumps(value)}"]
         for key, value in (env_kwargs or {}).items():
             cmd += ["--env-kwarg", f"{key}={json.dumps(value)}"]
-        result = subprocess.run(cmd, capture_output=True, text=True)
-        if result.returncode:
-            raise RuntimeError(f"collection failed ({' '.join(cmd)}):\n{result.stderr[-2000:]}")
+        # the collector's progress bar (stderr) is passed through; its tail names a failure
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        tail = ""
+        for chunk in iter(lambda: proc.stderr.read(512), ""):
+            sys.stderr.write(chunk)
+            tail = (tail + chunk)[-2000:]
+        if proc.wait():
+            raise RuntimeError(f"collection failed ({' '.join(cmd)}):\n{tail}")
     sidecar = read_sidecar(root) or {}
     if sidecar.get("complete") is False:
         raise RuntimeError(f"{root} is an interrupted collection; remove it or pick another root")

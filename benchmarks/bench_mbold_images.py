@@ -24,9 +24,10 @@ Run: ``python benchmarks/bench_mbold_images.py [--image-size 64] [--filters 32 6
 from __future__ import annotations
 
 import argparse
-import platform
+import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict
@@ -45,6 +46,9 @@ from torchrl_goalplan.modules import (
 from torchrl_goalplan.objectives import GCDistanceLoss
 from torchrl_goalplan.objectives.prediction import MultiStepPredictionLoss
 from torchrl_goalplan.planners import CallableCost, GoalConditionedCEMPlanner
+
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_training import cpu_model  # noqa: E402
 
 
 def frames(size: int, *shape: int) -> torch.Tensor:
@@ -65,20 +69,6 @@ def side_by_side(before: Callable[[], None], after: Callable[[], None], repeats:
     return tuple(best)
 
 
-def cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            info = f.read()
-    except OSError:
-        return platform.processor() or "unknown CPU"
-    fields = dict(line.split(":", 1) for line in info.splitlines() if ":" in line)
-    fields = {k.strip(): v.strip() for k, v in fields.items()}
-    return (
-        f"{fields.get('model name', '?')} (family {fields.get('cpu family', '?')}, "
-        f"model {fields.get('model', '?')})"
-    )
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--image-size", type=int, default=64)
@@ -95,7 +85,7 @@ def main() -> None:
     torch.set_flush_denormal(True)
     torch.manual_seed(0)
     size, b, h = args.image_size, args.batch, args.horizon
-    print(f"# {cpu_name()}, torch {torch.__version__}, {args.threads} thread(s)")
+    print(f"# {cpu_model()}, torch {torch.__version__}, {args.threads} thread(s)")
     print(
         f"# images {size}x{size}, predictor filters {tuple(args.filters)}, h = {h}, "
         f"best of {args.repeats}"

@@ -1201,14 +1201,23 @@ def print_table(recipe: Recipe, seconds: dict[str, float]) -> None:
 
 
 def cpu_model() -> str:
-    """``model name`` of /proc/cpuinfo (or platform.processor())."""
+    """``model name`` of /proc/cpuinfo with its family and model numbers (or platform.processor()).
+
+    The numbers tell CPU generations apart where the name does not (``AMD EPYC`` on a Zen 1
+    and on a Zen 2 virtual machine).
+    """
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
     except OSError:
-        pass
-    return platform.processor() or "unknown"
+        return platform.processor() or "unknown"
+    fields: dict[str, str] = {}
+    for line in lines:
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    name = fields.get("model name", platform.processor() or "unknown")
+    if "cpu family" in fields:
+        name += f" (family {fields['cpu family']}, model {fields.get('model', '?')})"
+    return name
 
 
 def profile(recipe: Recipe, name: str, updates: int, top: int) -> None:

@@ -128,9 +128,13 @@ def test_tiny_run_trains_checkpoints_and_evaluates(tmp_path, pixel_root):
     saved = torch.load(tmp_path / "run" / "distance_heatmap.pt")
     learned, true = saved["maps"].values()
     assert learned.shape == true.shape == (3, 3) and torch.isfinite(learned).all()
-    assert float(true[1, 1]) == pytest.approx(0.0, abs=1e-4) and float(true.min()) == float(
-        true[1, 1]
+    # the true distance is measured from where the hand got to: within 1 cm of the grid's
+    # geometry (the mocap-driven arm stops a few mm short), smallest at the goal
+    dx, dy = torch.meshgrid(
+        saved["x"] - saved["goal"][0], saved["y"] - saved["goal"][1], indexing="xy"
     )
+    torch.testing.assert_close(true, 100.0 * torch.hypot(dx, dy).float(), rtol=0.0, atol=1.0)
+    assert float(true.min()) == float(true[1, 1])
     assert (tmp_path / "run" / "distance_heatmap.png").is_file()
 
 

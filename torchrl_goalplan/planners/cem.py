@@ -372,7 +372,8 @@ class GoalConditionedCEMPlanner(MPCPlannerBase):
             self.cost, "reads_last_only", False
         ):
             kwargs["last_only"] = True
-        obs_rep = obs.unsqueeze(1).expand(b, n, *obs.shape[1:]).reshape(b * n, *obs.shape[1:])
+        if not candidates:  # one copy of the observation per candidate
+            obs_rep = obs.unsqueeze(1).expand(b, n, *obs.shape[1:]).reshape(b * n, *obs.shape[1:])
         goal_rep = goal.unsqueeze(1).expand(b, n, *goal.shape[1:]).reshape(b * n, *goal.shape[1:])
         filt = correlated_noise_filter_matrix(
             h, self.sampler.beta, device=eps.device, dtype=eps.dtype

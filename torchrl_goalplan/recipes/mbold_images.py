@@ -651,7 +651,8 @@ class MBOLDImagesRecipe(Recipe):
         mocap body) or the object (object tasks: its free joint) at each point of a
         ``heatmap_grid`` x ``heatmap_grid`` x-y grid at the goal's height; each render is scored
         against goal 0's goal image. Panels: the learned image distance and the true Euclidean
-        distance to the goal (cm). Writes ``distance_heatmap.png`` and ``distance_heatmap.pt``
+        distance (cm) from the position the hand or object reached (the arm may stop short of a
+        grid point) to the goal. Writes ``distance_heatmap.png`` and ``distance_heatmap.pt``
         into the run folder.
 
         Args:
@@ -679,11 +680,12 @@ class MBOLDImagesRecipe(Recipe):
             ys = torch.linspace(-w, w, n, dtype=torch.float64) + float(goal[1])
             gx, gy = torch.meshgrid(xs, ys, indexing="xy")
             pos = torch.stack([gx, gy, torch.full_like(gx, float(goal[2]))], -1).reshape(-1, 3)
-            start, renders = env.get_sim_state(), []
+            start, renders, achieved = env.get_sim_state(), [], []
             for p in pos:
                 env.set_sim_state(start)
                 env.place_achieved_goal(p.numpy())
                 renders.append(torch.as_tensor(env.render()))
+                achieved.append(torch.as_tensor(env.achieved_goal()))  # where it got to
         finally:
             env.close()
         frames = torch.stack(renders)
@@ -693,7 +695,7 @@ class MBOLDImagesRecipe(Recipe):
         learned = torch.cat([dl.distance(chunk) for chunk in pairs.split(256)])
         panels = {
             "learned image distance (CQL-TD3)": learned,
-            "true distance (cm)": 100.0 * (pos - goal).norm(dim=-1).float(),
+            "true distance (cm)": 100.0 * (torch.stack(achieved) - goal).norm(dim=-1).float(),
         }
         maps = {k: v.reshape(n, n).cpu() for k, v in panels.items()}
         what = "hand" if achieved_slice(cfg.task).start == 0 else "object"

@@ -10,15 +10,27 @@ the test, so that comparisons with CPU references or hand computations hold at t
 of the ``tol`` fixture (``rtol = atol = 1e-4``, for the summation order of cuBLAS / cuDNN
 kernels). Exact comparisons stay exact for integer / index outputs and for comparisons of two
 results computed on the same device with the same kernels.
+
+Under pytest-xdist (the default ``-n 2`` of ``pyproject.toml``), each worker runs torch with
+``cpu_count // workers`` threads, so that the workers do not oversubscribe the cores.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Iterator
 
 import pytest
 import torch
 from tensordict import TensorDictBase
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """One share of the cores per xdist worker (nothing changes without xdist)."""
+    workers = os.environ.get("PYTEST_XDIST_WORKER_COUNT")
+    if workers:
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // int(workers)))
+
 
 CUDA = pytest.param(
     "cuda",

@@ -51,6 +51,7 @@ __all__ = [
     "lerobot_create_dataset",
     "lerobot_discard_pending_episode",
     "lerobot_stop_image_writer",
+    "ogbench_error",
     "prioritized_sampling_error",
     "versions",
 ]
@@ -73,6 +74,38 @@ def versions() -> dict[str, str]:
         ``{"torch": ..., "torchrl": ..., "tensordict": ..., "lerobot": ..., "numpy": ...}``.
     """
     return {d: _version(d) for d in ("torch", "torchrl", "tensordict", "lerobot", "numpy")}
+
+
+# --------------------------------------------------------------------------- ogbench
+
+
+def ogbench_error() -> str | None:
+    """Why OGBench's envs cannot be used here, or ``None`` when they can.
+
+    The Python 3.11 and 3.12 sets pin ``ogbench`` 1.2.2 with ``dm_control`` 1.0.28 (newer
+    dm_control releases need mujoco >= 3.4, which breaks metaworld's ``mujoco==3.3.0`` pin).
+    ``import ogbench`` imports its manipulation envs, which need dm_control, and dm_control
+    needs ``labmaze``, which has no Python 3.13 wheel: the 3.13 set leaves OGBench out.
+
+    Returns:
+        The reason, naming the failing import, or ``None``.
+
+    Examples:
+        >>> reason = ogbench_error()
+        >>> reason is None or "ogbench" in reason
+        True
+    """
+    try:
+        import ogbench.locomaze  # noqa: F401
+    except ImportError as err:
+        return (
+            f"the OGBench tasks need the `ogbench` package, which does not import here ({err}). "
+            "It is part of the Python 3.11 and 3.12 dependency sets (ogbench 1.2.2 with "
+            "dm_control 1.0.28, the newest dm_control that keeps metaworld's mujoco 3.3.0); "
+            "the Python 3.13 set leaves it out, because dm_control needs labmaze, which has no "
+            "Python 3.13 wheel (docs/ogbench.md)"
+        )
+    return None
 
 
 # --------------------------------------------------------------------------- torchrl

@@ -94,7 +94,12 @@ def test_collected_dataset_iterates_in_lerobot_dataloader(tmp_path):
         video_backend="pyav",
     )
     assert len(ds) == 18
-    loader = torch.utils.data.DataLoader(ds, batch_size=4, shuffle=False, num_workers=2)
+    # two worker processes, forked: torchrl sets the start method to "spawn" on import, and a
+    # spawned worker imports torch, lerobot and the package again (about 35 s each on 2 loaded
+    # cores, 2026-12-20), which tests nothing more about the dataset
+    loader = torch.utils.data.DataLoader(
+        ds, batch_size=4, shuffle=False, num_workers=2, multiprocessing_context="fork"
+    )
     batches = list(loader)
     assert sum(b["action"].shape[0] for b in batches) == 18
     actions = torch.cat([b["action"] for b in batches])

@@ -6,6 +6,7 @@ import torch
 from torchrl.envs import ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
 
+from torchrl_goalplan.compat import ogbench_error
 from torchrl_goalplan.envs import (
     TASKS,
     TaskSpec,
@@ -17,6 +18,18 @@ from torchrl_goalplan.envs import (
     success_fn,
 )
 from torchrl_goalplan.envs.test_goals import _correlated_noise
+
+OGBENCH_MISSING = ogbench_error()
+#: every task of the table; the OGBench ones are skipped where ogbench does not import (3.13)
+ALL_TASKS = [
+    pytest.param(
+        name,
+        marks=pytest.mark.skipif(
+            spec.family == "ogbench" and OGBENCH_MISSING is not None, reason=str(OGBENCH_MISSING)
+        ),
+    )
+    for name, spec in TASKS.items()
+]
 
 KEYS = ("observation", "achieved_goal", "desired_goal", "proprio")
 PIXEL_TASKS = ("FetchPush-v4", "PointMaze_UMaze-v3", "push-v3", "AntMaze_UMaze-v5")
@@ -153,7 +166,7 @@ def test_unknown_env_raises():
         make_env("push-v3", not_a_param=1.0)
 
 
-@pytest.mark.parametrize("name", list(TASKS))
+@pytest.mark.parametrize("name", ALL_TASKS)
 def test_state_env_specs_and_keys(name):
     env = make_env(name, seed=0)
     check_env_specs(env)
@@ -193,7 +206,7 @@ def test_goal_rendering_restores_state_exactly(name):
         np.testing.assert_allclose(oa[key], ob[key], rtol=0, atol=1e-6)
 
 
-@pytest.mark.parametrize("name", list(TASKS))
+@pytest.mark.parametrize("name", ALL_TASKS)
 def test_success_threshold_flips(name):
     spec = get_task(name)
     env = make_goal_env(spec, seed=1)
@@ -202,9 +215,12 @@ def test_success_threshold_flips(name):
     if spec.family == "pointmaze":
         env.place_achieved_goal(env.achieved_goal())  # zero the ball velocity
     # the hand's zero action is a mid-range position target: let the fingers settle there
-    for _ in range(40 if spec.family == "robotics" else 3):
+    # (OGBench's ant falls onto its legs after its reset's 5 random steps: let it land too)
+    for _ in range(40 if spec.family == "robotics" or name.startswith("antmaze-") else 3):
         obs, *_ = env.step(zero)
     eps = 5e-3 if name in ("reach-v3", "FetchReach-v4") else 1e-3
+    if name.startswith("antmaze-"):  # OGBench's ant slides ~2 mm per step under zero torques
+        eps = 2e-2
     direction = np.zeros(spec.goal_dim)
     direction[0] = 1.0
     for offset, expected in (

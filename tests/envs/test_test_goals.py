@@ -13,16 +13,17 @@ from torchrl_goalplan.envs import (
 
 @pytest.fixture(scope="module")
 def push_goals():
-    return generate_test_goals("push-v3", 4, seed=0)
+    return generate_test_goals("push-v3", 3, seed=0)
 
 
 def test_generation_is_deterministic(push_goals):
-    again = generate_test_goals("push-v3", 4, seed=0)
-    other = generate_test_goals("push-v3", 2, seed=1)
-    assert (push_goals == again).all()
-    assert not torch.equal(push_goals["desired_goal"][:2], other["desired_goal"])
+    # push goals need many random rollouts each (few move the puck): 2 + 1 goals, not 4 + 2
+    again = generate_test_goals("push-v3", 2, seed=0)
+    other = generate_test_goals("push-v3", 1, seed=1)
+    assert (push_goals[:2] == again).all()
+    assert not torch.equal(push_goals["desired_goal"][:1], other["desired_goal"])
     assert push_goals["reset_seed"].dtype == torch.int64
-    assert push_goals["desired_goal"].shape == (4, 3)
+    assert push_goals["desired_goal"].shape == (3, 3)
     # MBOLD-style push goals: the puck moved farther than the threshold in the rollout
     moved = (push_goals["desired_goal"] - push_goals["start_achieved_goal"]).norm(dim=-1)
     assert bool((moved > get_task("push-v3").success_threshold).all())
@@ -70,7 +71,7 @@ def test_load_missing_or_corrupt(tmp_path):
 
 def test_resets_use_test_goals_with_offset_and_stride(push_goals):
     env = make_env("push-v3", test_goals=push_goals, test_goal_offset=1, test_goal_stride=2)
-    for k, idx in enumerate([1, 3, 1]):  # wraps around after the last goal
+    for k, idx in enumerate([1, 0, 2]):  # 1, 3, 5 wrap around the 3 goals
         td = env.reset()
         torch.testing.assert_close(td["desired_goal"], push_goals["desired_goal"][idx])
         torch.testing.assert_close(

@@ -81,7 +81,7 @@ def test_schedule_runs_the_three_phases(tmp_path, reach_root):
     assert any(moved)
 
 
-def test_resume_mid_finetuning_is_bit_for_bit(tmp_path, reach_root):
+def test_resume_mid_finetuning_continues_the_same_run(tmp_path, reach_root):
     """Stop inside the second round (after its reanalysis): the buffer and RNGs come back."""
     ref = train(GOPlanRecipe(config(tmp_path, "ref", reach_root)), progress=False)
     split = config(tmp_path, "split", reach_root)
@@ -91,11 +91,22 @@ def test_resume_mid_finetuning_is_bit_for_bit(tmp_path, reach_root):
     assert len(resumed.reanalysis_buffer) == len(ref.reanalysis_buffer)
     for key in ("finetune/loss_generator", "finetune/loss_value", "pretrain/loss_dynamics"):
         assert read_scalar(split.run_dir, key) == read_scalar(ref.run_dir, key), key
-    # The logged losses above are equal to the last digit. The final weights were, too, in every
-    # run but one of the full suite (2026-12-17: `context_layer.weight` differed, cause not
-    # found; 0 of 6 isolated repeats reproduced it), hence a tolerance far below one Adam step.
-    for k, v in resumed.finetuned.state_dict().items():
-        torch.testing.assert_close(v, ref.finetuned.state_dict()[k], rtol=0, atol=1e-6, msg=k)
+    # The logged losses above are equal to the last digit, and so are the final weights in nearly
+    # every run. Twice in full-suite runs (2026-12-17 `context_layer.weight`, 2026-12-20 on the
+    # py313 set `context_layer.bias`) a few weights differed by more than 1e-6; never in
+    # isolation (0 of 6 repeats then, 0 of 6 with the allocator perturbed between runs now).
+    # Adam amplifies rounding-level noise in near-zero gradients (m / sqrt(v) is O(1) whatever
+    # the gradient's size), so such an element can move by up to a few learning rates. A wrong
+    # resume moves nearly every weight: measured, a resume with the RNG reseeded after restore
+    # changed 93% of the 784 weights by more than 1e-6 (max 0.078), another seed 96%. Hence: at
+    # most 5% of the weights may differ by more than 1e-6, none by more than 1e-3 (10 Adam steps
+    # at the finetuning lr 1e-4).
+    ref_sd = ref.finetuned.state_dict()
+    diffs = {k: (v - ref_sd[k]).abs().flatten() for k, v in resumed.finetuned.state_dict().items()}
+    diff = torch.cat(list(diffs.values()))
+    report = {k: (int((d > 1e-6).sum()), float(d.max())) for k, d in diffs.items() if d.max() > 0}
+    assert (diff > 1e-6).float().mean() <= 0.05, report
+    assert diff.max() <= 1e-3, report
 
 
 def test_fused_pretraining_matches_the_loss_modules(tmp_path, reach_root):

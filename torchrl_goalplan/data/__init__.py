@@ -33,7 +33,7 @@ from torchrl_goalplan.data.lerobot_io import (
     normalize_key_map,
     read_sidecar,
 )
-from torchrl_goalplan.data.maze_expert import MazeGeometry, MazeWaypointPolicy
+from torchrl_goalplan.data.maze_expert import MazeGeometry, MazeWaypointPolicy, OGBenchOraclePolicy
 from torchrl_goalplan.data.policies import (
     POLICY_NAMES,
     CorrelatedNoisePolicy,
@@ -56,6 +56,7 @@ __all__ = [
     "relabelled_returns_to_go",
     "MazeGeometry",
     "MazeWaypointPolicy",
+    "OGBenchOraclePolicy",
     "EpisodeBounds",
     "EpisodeGoals",
     "ExactMatchSuccess",

@@ -264,6 +264,8 @@ def collect_dataset(
         )
     env_kwargs = dict(env_kwargs or {})
     policy_kwargs = dict(policy_kwargs or {})
+    if policy == "ogbench_oracle":  # OGBench's navigate data: a new goal each time one is reached
+        env_kwargs.setdefault("dataset_type", "navigate")
     benv, env_name, owned, probe = _build_env(
         env,
         num_envs=num_envs,
@@ -285,7 +287,7 @@ def collect_dataset(
         if isinstance(policy, str):
             policy_name = policy
             policy_kwargs.setdefault("seed", seed)
-            if policy in ("scripted", "maze_waypoint"):  # task-specific experts
+            if policy in ("scripted", "maze_waypoint", "ogbench_oracle"):  # task experts
                 policy_kwargs.setdefault("task", env_name)
             policy_mod = make_policy(policy, benv, **policy_kwargs)
         else:

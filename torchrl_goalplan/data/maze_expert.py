@@ -28,7 +28,10 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-__all__ = ["MazeGeometry", "MazeWaypointPolicy"]
+__all__ = ["MazeGeometry", "MazeWaypointPolicy", "OGBenchOraclePolicy"]
+
+# OGBench's BFS oracle looks at the neighbours in this order and keeps the first best one
+_OGBENCH_NEIGHBOURS = ((-1, 0), (0, -1), (1, 0), (0, 1))
 
 
 class MazeGeometry:
@@ -38,10 +41,17 @@ class MazeGeometry:
     ``x = (col + 0.5) s - W s / 2``, ``y = H s / 2 - (row + 0.5) s`` for a map of ``H`` rows,
     ``W`` columns and cell size ``s`` (``maze_size_scaling``, 1 for PointMaze).
 
+    With ``layout="ogbench"`` the coordinates are OGBench's instead (Park et al. 2024,
+    ``ogbench.locomaze``): cell ``(i, j)`` has its centre at ``x = j s - offset_x``,
+    ``y = i s - offset_y`` (``s = 4``, offsets 4), and ``next_hop`` breaks ties between equally
+    short paths as OGBench's oracle does (the first of up, left, down, right).
+
     Args:
         maze_map: rows of the map; ``1`` is a wall, anything else (``0``, ``"g"``, ``"r"``,
             ``"c"``) a free cell.
-        cell_size: ``maze_size_scaling``.
+        cell_size: ``maze_size_scaling`` (OGBench: ``maze_unit``).
+        layout: ``"gymnasium_robotics"`` or ``"ogbench"``.
+        offset: OGBench's ``(offset_x, offset_y)`` (``layout="ogbench"`` only).
 
     Attributes:
         cells: ``(C, 2)`` int64 ``(row, col)`` of the free cells.
@@ -64,7 +74,18 @@ class MazeGeometry:
         (1, 1)
     """
 
-    def __init__(self, maze_map: Sequence[Sequence[int | str]], cell_size: float = 1.0):
+    def __init__(
+        self,
+        maze_map: Sequence[Sequence[int | str]],
+        cell_size: float = 1.0,
+        *,
+        layout: str = "gymnasium_robotics",
+        offset: tuple[float, float] = (4.0, 4.0),
+    ):
+        if layout not in ("gymnasium_robotics", "ogbench"):
+            raise ValueError(f"layout must be 'gymnasium_robotics' or 'ogbench', got {layout!r}")
+        self.layout = layout
+        self.offset = (float(offset[0]), float(offset[1]))
         rows = [list(r) for r in maze_map]
         if not rows or not rows[0] or any(len(r) != len(rows[0]) for r in rows):
             raise ValueError("maze_map must be a non-empty rectangular list of rows")
@@ -78,8 +99,12 @@ class MazeGeometry:
             raise ValueError("maze_map has no free cell")
         self.cells = torch.tensor(cells, dtype=torch.long)
         s = self.cell_size
-        x = (self.cells[:, 1].float() + 0.5) * s - self.width * s / 2
-        y = self.height * s / 2 - (self.cells[:, 0].float() + 0.5) * s
+        if layout == "ogbench":
+            x = self.cells[:, 1].float() * s - self.offset[0]
+            y = self.cells[:, 0].float() * s - self.offset[1]
+        else:
+            x = (self.cells[:, 1].float() + 0.5) * s - self.width * s / 2
+            y = self.height * s / 2 - (self.cells[:, 0].float() + 0.5) * s
         self.centers = torch.stack([x, y], dim=-1)
         index = {c: k for k, c in enumerate(cells)}
         # grid -> free-cell index (-1 for walls), for the position lookup
@@ -101,6 +126,15 @@ class MazeGeometry:
                         distance[t, nb] = distance[t, cur] + 1
                         next_hop[t, nb] = cur  # one step from nb towards t
                         queue.append((ci + di, cj + dj))
+        if layout == "ogbench":  # OGBench's tie-break: first best neighbour, in its order
+            for t in range(n):
+                for c, (ci, cj) in enumerate(cells):
+                    best = c
+                    for di, dj in _OGBENCH_NEIGHBOURS:
+                        nb = index.get((ci + di, cj + dj))
+                        if nb is not None and 0 <= distance[t, nb] < distance[t, best]:
+                            best = nb
+                    next_hop[t, c] = best
         self.next_hop = next_hop
         self.distance = distance
 
@@ -126,6 +160,32 @@ class MazeGeometry:
             raise TypeError(f"{type(env).__name__} has no gymnasium-robotics maze")
         return cls(maze.maze_map, maze.maze_size_scaling)
 
+    @classmethod
+    def from_ogbench_env(cls, env) -> MazeGeometry:
+        """Reads the map of an OGBench maze.
+
+        Any of :class:`~torchrl_goalplan.envs.OGBenchMazeGoalEnv`, the TorchRL env around it, or
+        OGBench's own env.
+
+        Args:
+            env: the env.
+
+        Returns:
+            The geometry, in OGBench's layout.
+
+        Raises:
+            TypeError: when no OGBench maze can be found.
+        """
+        gym_env = env
+        for attr in ("base_env", "_env"):
+            gym_env = getattr(gym_env, attr, gym_env)
+        u = getattr(gym_env, "unwrapped", None)
+        if getattr(u, "maze_map", None) is None or not hasattr(u, "_maze_unit"):
+            raise TypeError(f"{type(env).__name__} has no OGBench maze")
+        return cls(
+            u.maze_map.tolist(), u._maze_unit, layout="ogbench", offset=(u._offset_x, u._offset_y)
+        )
+
     def cell_index(self, xy: torch.Tensor) -> torch.Tensor:
         """Free-cell index of positions ``(..., 2)`` (inside a wall: the nearest free centre).
 
@@ -136,8 +196,14 @@ class MazeGeometry:
             ``(...)`` int64 indices into :attr:`cells`.
         """
         s = self.cell_size
-        col = torch.floor((xy[..., 0] + self.width * s / 2) / s).long().clamp(0, self.width - 1)
-        row = torch.floor((self.height * s / 2 - xy[..., 1]) / s).long().clamp(0, self.height - 1)
+        if self.layout == "ogbench":
+            col = torch.floor((xy[..., 0] + self.offset[0] + 0.5 * s) / s).long()
+            row = torch.floor((xy[..., 1] + self.offset[1] + 0.5 * s) / s).long()
+            col, row = col.clamp(0, self.width - 1), row.clamp(0, self.height - 1)
+        else:
+            col = torch.floor((xy[..., 0] + self.width * s / 2) / s).long()
+            row = torch.floor((self.height * s / 2 - xy[..., 1]) / s).long()
+            col, row = col.clamp(0, self.width - 1), row.clamp(0, self.height - 1)
         k = self._grid.to(xy.device)[row, col]
         nearest = torch.cdist(xy.reshape(-1, 2).float(), self.centers.to(xy.device)).argmin(-1)
         return torch.where(k >= 0, k, nearest.reshape(k.shape))
@@ -259,4 +325,91 @@ class MazeWaypointPolicy(TensorDictModuleBase):
             action = action + self.noise_std * torch.randn(action.shape, generator=self.generator)
         action = action.clamp(-1.0, 1.0).to(obs.dtype).to(obs.device)
         tensordict.set(self.action_key, action.reshape(*batch, -1))
+        return tensordict
+
+
+class OGBenchOraclePolicy(TensorDictModuleBase):
+    """OGBench's noisy BFS oracle for PointMaze ``navigate`` data (Park et al. 2024).
+
+    OGBench's recipe for ``pointmaze-*-navigate-v0``: the action is the unit vector from the
+    point to the centre of the next cell on a shortest cell path to the goal's cell (the goal
+    cell's own centre once there), plus Gaussian noise of std ``noise_std`` (0.5), clipped to
+    ``[-1, 1]``. The goal is the env's ``"desired_goal"``; the ``navigate`` env
+    (``make_env(..., dataset_type="navigate")``) replaces it with a new random goal whenever it
+    is reached. Vectorised over the batch: one next-hop lookup per env.
+
+    Args:
+        geometry: the maze in OGBench's layout (:meth:`MazeGeometry.from_ogbench_env`).
+
+    Keyword Args:
+        noise_std: std of the Gaussian action noise (OGBench's navigate datasets: 0.5).
+        seed: seed of the policy's generator (the noise).
+        observation_key: observation whose first two entries are the point's xy.
+        goal_key: the goal xy.
+        action_key: where the action is written.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> geo = MazeGeometry([[1, 1, 1, 1], [1, 0, 0, 1], [1, 1, 1, 1]], 4.0, layout="ogbench")
+        >>> policy = OGBenchOraclePolicy(geo, noise_std=0.0)
+        >>> td = TensorDict({"observation": torch.tensor([[0.0, 0.0]]),
+        ...                  "desired_goal": torch.tensor([[4.0, 0.0]])}, [1])
+        >>> policy(td)["action"].round(decimals=4).tolist()   # to the next cell's centre (4, 0)
+        [[1.0, 0.0]]
+    """
+
+    def __init__(
+        self,
+        geometry: MazeGeometry,
+        *,
+        noise_std: float = 0.5,
+        seed: int | None = 0,
+        observation_key: NestedKey = "observation",
+        goal_key: NestedKey = "desired_goal",
+        action_key: NestedKey = "action",
+    ) -> None:
+        super().__init__()
+        if geometry.layout != "ogbench":
+            raise ValueError("OGBenchOraclePolicy needs a geometry in OGBench's layout")
+        if noise_std < 0:
+            raise ValueError(f"noise_std must be >= 0, got {noise_std}")
+        self.geometry = geometry
+        self.noise_std = float(noise_std)
+        self.observation_key, self.goal_key, self.action_key = observation_key, goal_key, action_key
+        self.in_keys = [observation_key, goal_key]
+        self.out_keys = [action_key]
+        self.generator = torch.Generator()
+        if seed is None:
+            self.generator.seed()
+        else:
+            self.generator.manual_seed(int(seed))
+
+    def set_seed(self, seed: int) -> None:
+        """Reseeds the policy's generator."""
+        self.generator.manual_seed(int(seed))
+
+    def direction(self, xy: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """The noiseless oracle action: unit vector to the next cell centre, ``(..., 2)``.
+
+        Args:
+            xy: positions ``(..., 2)``.
+            goal: goal positions ``(..., 2)``.
+
+        Returns:
+            ``(..., 2)`` float32 directions.
+        """
+        geo = self.geometry
+        xy, goal = xy.float().cpu(), goal.float().cpu()
+        hop = geo.next_hop[geo.cell_index(goal), geo.cell_index(xy)]
+        d = geo.centers[hop] - xy
+        return d / (d.norm(dim=-1, keepdim=True) + 1e-6)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Writes one action per entry of ``tensordict`` (any batch size)."""
+        obs = tensordict.get(self.observation_key)
+        action = self.direction(obs[..., :2], tensordict.get(self.goal_key)[..., :2])
+        if self.noise_std > 0:
+            noise = torch.randn(action.shape, generator=self.generator)
+            action = action + self.noise_std * noise
+        tensordict.set(self.action_key, action.clamp(-1.0, 1.0).to(obs.dtype).to(obs.device))
         return tensordict

@@ -31,7 +31,13 @@ __all__ = [
 ]
 
 #: Names accepted by :func:`make_policy`.
-POLICY_NAMES: tuple[str, ...] = ("correlated_noise", "uniform", "scripted", "maze_waypoint")
+POLICY_NAMES: tuple[str, ...] = (
+    "correlated_noise",
+    "uniform",
+    "scripted",
+    "maze_waypoint",
+    "ogbench_oracle",
+)
 
 
 def _action_bounds(spec: TensorSpec, action_key: NestedKey) -> tuple[torch.Tensor, torch.Tensor]:
@@ -274,7 +280,10 @@ def make_policy(name: str, env: Any, **kwargs: Any) -> TensorDictModuleBase:
             lazily; needs ``task=<Fetch task name>``; ``std`` becomes its ``noise_std`` and
             ``seed`` seeds its generator) or ``"maze_waypoint"`` (the noisy PointMaze
             waypoint controller :class:`~torchrl_goalplan.data.maze_expert.MazeWaypointPolicy`
-            on the maze of ``task=<PointMaze task name>``; ``std`` becomes its ``noise_std``).
+            on the maze of ``task=<PointMaze task name>``; ``std`` becomes its ``noise_std``)
+            or ``"ogbench_oracle"`` (OGBench's noisy BFS oracle
+            :class:`~torchrl_goalplan.data.maze_expert.OGBenchOraclePolicy` for
+            ``task=<OGBench pointmaze task>``; ``std`` becomes its ``noise_std``, default 0.5).
         env: the TorchRL env (batched or not) the policy will act in; its action spec and
             ``action_key`` are used.
         **kwargs: forwarded to the policy's constructor (e.g. ``std``, ``beta``, ``seed``).
@@ -333,4 +342,25 @@ def make_policy(name: str, env: Any, **kwargs: Any) -> TensorDictModuleBase:
             kwargs["noise_std"] = float(std[0])
         kwargs.pop("beta", None)
         return MazeWaypointPolicy(geometry, **kwargs)
+    if name == "ogbench_oracle":
+        from torchrl_goalplan.data.maze_expert import MazeGeometry, OGBenchOraclePolicy
+        from torchrl_goalplan.envs import get_task, make_env
+
+        task = kwargs.pop("task", None)
+        if task is None or get_task(task).family != "ogbench" or "pointmaze" not in task:
+            raise ValueError(
+                "make_policy('ogbench_oracle', ...) needs task=<OGBench pointmaze task>, e.g. "
+                f"'pointmaze-medium-navigate-v0' (got {task!r}); OGBench's antmaze data comes "
+                "from a trained locomotion expert, which the oracle does not stand in for"
+            )
+        probe = make_env(task)
+        try:
+            geometry = MazeGeometry.from_ogbench_env(probe)
+        finally:
+            probe.close()
+        if "std" in kwargs:  # the CLI's --noise-std
+            std = torch.as_tensor(kwargs.pop("std"), dtype=torch.float32).flatten()
+            kwargs["noise_std"] = float(std[0])
+        kwargs.pop("beta", None)
+        return OGBenchOraclePolicy(geometry, **kwargs)
     raise ValueError(f"Unknown policy {name!r}; expected one of {POLICY_NAMES}.")

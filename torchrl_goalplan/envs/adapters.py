@@ -15,7 +15,8 @@ so the episode continues bit-for-bit as if nothing happened.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -32,6 +33,7 @@ __all__ = [
     "PointMazeGoalEnv",
     "AntMazeGoalEnv",
     "RoboticsGoalEnv",
+    "OGBenchMazeGoalEnv",
     "MetaWorldResetConfig",
     "default_metaworld_reset_config",
     "make_goal_env",
@@ -113,6 +115,7 @@ class GoalEnvAdapter(gym.Wrapper):
         self._test_offset = 0
         self._test_stride = 1
         self._num_resets = 0
+        self._reset_options: dict[str, Any] = {}
         box = {
             "observation": spec.obs_dim,
             "achieved_goal": spec.goal_dim,
@@ -250,6 +253,7 @@ class GoalEnvAdapter(gym.Wrapper):
             options["test_goal_index"] = idx
         self._num_resets += 1
         self._elapsed = 0
+        self._reset_options = options  # for adapters whose reset takes more than a seed
         self._reset_sim(seed)
         if "desired_goal" in options:
             self._goal = np.asarray(options["desired_goal"], dtype=np.float64).copy()
@@ -722,6 +726,143 @@ class AntMazeGoalEnv(_MazeGoalEnv):
     """
 
 
+# ====================================================================== OGBench
+@contextmanager
+def _global_numpy_seed(seed: int) -> Iterator[None]:
+    """Seed NumPy's global generator inside the block and restore the caller's state after.
+
+    OGBench's mazes draw their start / goal noise from ``np.random`` (the global generator);
+    seeding it here makes every reset reproducible without touching the user's stream.
+    """
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(state)
+
+
+def _import_ogbench() -> None:
+    """Import OGBench's maze envs (registers ``pointmaze-medium-v0`` etc.), or say why not."""
+    from torchrl_goalplan.compat import ogbench_error
+
+    reason = ogbench_error()
+    if reason is not None:
+        raise ModuleNotFoundError(reason)
+
+
+class OGBenchMazeGoalEnv(GoalEnvAdapter):
+    """An OGBench maze (Park et al. 2024, "OGBench: Benchmarking Offline Goal-Conditioned RL").
+
+    ``pointmaze-{medium,large}-navigate-v0`` and ``antmaze-medium-navigate-v0``: OGBench's own
+    env (``ogbench.locomaze``), with our keys. The observation is OGBench's: the point's xy
+    (2-d), or the ant's qpos and qvel (29-d, xy first); the achieved goal is the xy, the desired
+    goal OGBench's ``cur_goal_xy`` and success OGBench's rule, ``||xy - goal|| <= 1.0`` (point)
+    or ``0.5`` (ant). The episode does not end at the goal unless ``terminate_on_success``
+    (OGBench's evaluation ends it there, so "reached at any step" is its success).
+
+    Resets, reproducible from the reset seed (OGBench draws its noise from NumPy's global
+    generator; it is seeded from the adapter's generator inside each reset and restored after):
+
+    - evaluation (default): one of OGBench's 5 evaluation tasks, ``options["task_id"]`` in
+      ``1..5`` (test goals carry it) or a random one, with OGBench's noise of up to a quarter
+      cell on the start and the goal;
+    - ``dataset_type="navigate"`` (data collection, OGBench's ``navigate`` datasets): the start
+      in a random free cell, the goal in a random non-corridor ("vertex") cell, and a new such
+      goal as soon as the current one is reached. The step that reaches a goal reports reward
+      1 (for the goal it reached) and its next observation already carries the new goal, which
+      the next action pursues, as in OGBench's generator; on those steps only, the reward is not
+      the success test of the next observation's own goals (relabelling recomputes it anyway).
+
+    Args:
+        env: the OGBench env (``gymnasium.make("pointmaze-medium-v0", terminate_at_goal=False)``).
+        spec: the task's spec.
+        dataset_type: ``None`` (evaluation tasks) or ``"navigate"``.
+        **kwargs: :class:`GoalEnvAdapter` arguments.
+    """
+
+    def __init__(
+        self, env: gym.Env, spec: TaskSpec, *, dataset_type: str | None = None, **kwargs: Any
+    ) -> None:
+        if dataset_type not in (None, "navigate"):
+            raise ValueError(f"dataset_type must be None or 'navigate', got {dataset_type!r}")
+        super().__init__(env, spec, **kwargs)
+        self.dataset_type = dataset_type
+        u = env.unwrapped
+        self.maze_map = np.asarray(u.maze_map)
+        self.maze_unit = float(u._maze_unit)
+        self.maze_offset = (float(u._offset_x), float(u._offset_y))
+        self.num_tasks = int(u.num_tasks)
+        m = self.maze_map
+        self.all_cells = [(i, j) for i, j in zip(*np.nonzero(m == 0), strict=True)]
+        # OGBench's navigate goals: free cells that are not the middle of a straight corridor
+        self.vertex_cells = [
+            (i, j)
+            for i, j in self.all_cells
+            if not (m[i - 1, j] == 0 and m[i + 1, j] == 0 and m[i, j - 1] == 1 and m[i, j + 1] == 1)
+            and not (
+                m[i, j - 1] == 0 and m[i, j + 1] == 0 and m[i - 1, j] == 1 and m[i + 1, j] == 1
+            )
+        ]
+        self.task_id: int | None = None
+        self._last: np.ndarray | None = None
+
+    def _seed(self) -> int:
+        return int(self._rng.integers(2**31))
+
+    def _reset_sim(self, seed: int | None) -> None:
+        u = self.env.unwrapped
+        with _global_numpy_seed(self._seed()):
+            self.env.action_space.seed(self._seed())  # OGBench's 5 settling random steps
+            if self.dataset_type == "navigate":
+                init = self.all_cells[int(self._rng.integers(len(self.all_cells)))]
+                goal = self.vertex_cells[int(self._rng.integers(len(self.vertex_cells)))]
+                options = {"task_info": {"init_ij": init, "goal_ij": goal}}
+                self.task_id = None
+            else:
+                task_id = self._reset_options.get("task_id")
+                if task_id is None:
+                    task_id = int(self._rng.integers(1, self.num_tasks + 1))
+                if not 1 <= int(task_id) <= self.num_tasks:
+                    raise ValueError(f"task_id must be in 1..{self.num_tasks}, got {task_id}")
+                self.task_id = int(task_id)
+                options = {"task_id": self.task_id}
+            obs, _ = self.env.reset(seed=self._seed(), options=options)
+        self._last = np.asarray(obs, dtype=np.float64)
+        self._goal = np.asarray(u.cur_goal_xy, dtype=np.float64).copy()
+
+    def _inner_step(self, action: np.ndarray) -> None:
+        obs, *_ = self.env.step(action)
+        self._last = np.asarray(obs, dtype=np.float64)
+
+    def _raw_obs(self) -> np.ndarray:
+        return self._last
+
+    def _sync_goal_to_sim(self) -> None:
+        self.env.unwrapped.set_goal(goal_xy=tuple(float(v) for v in self._goal))
+
+    def step(
+        self, action: np.ndarray
+    ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        """Step; in ``navigate`` mode a reached goal is replaced for the next step."""
+        obs, reward, terminated, truncated, info = super().step(action)
+        if self.dataset_type == "navigate" and info["is_success"]:
+            goal = self.vertex_cells[int(self._rng.integers(len(self.vertex_cells)))]
+            with _global_numpy_seed(self._seed()):
+                self.env.unwrapped.set_goal(goal_ij=goal)  # OGBench adds its goal noise
+            self._goal = np.asarray(self.env.unwrapped.cur_goal_xy, dtype=np.float64).copy()
+            obs["desired_goal"] = self._goal.astype(np.float32)  # the next action's goal
+        return obs, reward, terminated, truncated, info
+
+    def place_achieved_goal(self, goal: np.ndarray) -> None:
+        """Put the point / the ant's torso at the xy ``goal``, at rest."""
+        u = self.env.unwrapped
+        qpos = u.data.qpos.copy()
+        qpos[:2] = np.asarray(goal, dtype=np.float64)
+        u.set_state(qpos, np.zeros_like(u.data.qvel))
+        self._last = np.asarray(u.get_ob(), dtype=np.float64)
+
+
 # ====================================================================== construction
 def make_goal_env(
     spec: TaskSpec,
@@ -777,6 +918,21 @@ def make_goal_env(
             f"{spec.name}: from_pixels needs goal images, and a generic gymnasium-robotics "
             "GoalEnv (family 'robotics') has no way to render its goal configuration"
         )
+    if spec.family == "ogbench":
+        if from_pixels:
+            raise ValueError(
+                f"{spec.name}: the OGBench tasks are state-based here (OGBench's pixel tasks "
+                "are its visual-* datasets, not wired in)"
+            )
+        _import_ogbench()
+        dataset_type = task_kwargs.pop("dataset_type", None)
+        env = gym.make(
+            spec.env_id,
+            terminate_at_goal=False,
+            disable_env_checker=True,
+            **{**dict(spec.make_kwargs), **task_kwargs},
+        )
+        return OGBenchMazeGoalEnv(env, spec, dataset_type=dataset_type, **common)
     if spec.family == "metaworld":
         import metaworld  # noqa: F401  (registers Meta-World/MT1)
 

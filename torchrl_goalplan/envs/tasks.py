@@ -22,8 +22,8 @@ __all__ = [
     "goal_distance",
 ]
 
-Family = Literal["metaworld", "fetch", "pointmaze", "antmaze", "robotics"]
-_FAMILIES = ("metaworld", "fetch", "pointmaze", "antmaze", "robotics")
+Family = Literal["metaworld", "fetch", "pointmaze", "antmaze", "robotics", "ogbench"]
+_FAMILIES = ("metaworld", "fetch", "pointmaze", "antmaze", "robotics", "ogbench")
 
 # Fetch observation layout (gymnasium-robotics ``fetch_env._get_obs``) for tasks with an object:
 # grip_pos 0:3, object_pos 3:6, object_rel_pos 6:9, gripper_state 9:11, object_rot 11:14,
@@ -47,7 +47,9 @@ class TaskSpec:
             ``"pointmaze"``, ``"antmaze"`` (gymnasium-robotics mazes), or ``"robotics"``: any
             other gymnasium-robotics ``GoalEnv`` (dict observation with ``observation`` /
             ``achieved_goal`` / ``desired_goal`` and the goal in ``env.unwrapped.goal``, e.g.
-            ``HandReach-v3``).
+            ``HandReach-v3``), or ``"ogbench"``: an OGBench (Park et al. 2024) maze, named
+            by its dataset (``pointmaze-medium-navigate-v0``), with OGBench's 5 evaluation
+            tasks as test goals and its success rule.
         env_id: the id of the underlying simulator environment (gymnasium id or Meta-World
             task name).
         obs_dim: size of the ``"observation"`` entry (goal excluded).
@@ -69,7 +71,8 @@ class TaskSpec:
             :class:`~torchrl_goalplan.envs.MetaWorldResetConfig` (``reach-v3``, ``push-v3``,
             ``drawer-open-v3`` only); ``"native"``: the simulator's own reset and goal.
         test_goal_method: default ``method`` of
-            :func:`~torchrl_goalplan.envs.generate_test_goals`.
+            :func:`~torchrl_goalplan.envs.generate_test_goals` (``"tasks"``: the env's own
+            fixed evaluation tasks, OGBench only).
         make_kwargs: default keyword arguments of ``gymnasium.make`` (gymnasium-robotics
             families), as ``(name, value)`` pairs; ``make_env``'s keyword arguments override
             them.
@@ -89,7 +92,7 @@ class TaskSpec:
     achieved_indices: tuple[int, ...] = ()
     prepend_achieved: bool = False
     resets: Literal["mbold", "native"] = "native"
-    test_goal_method: Literal["random_rollout", "env"] = "env"
+    test_goal_method: Literal["random_rollout", "env", "tasks"] = "env"
     make_kwargs: tuple[tuple[str, Any], ...] = field(default=())
 
     def __post_init__(self) -> None:
@@ -112,6 +115,11 @@ class TaskSpec:
             )
         if self.test_goal_method == "random_rollout" and self.family != "metaworld":
             raise ValueError(f"{self.name}: test_goal_method='random_rollout' needs Meta-World")
+        if (self.test_goal_method == "tasks") != (self.family == "ogbench"):
+            raise ValueError(
+                f"{self.name}: test_goal_method='tasks' is OGBench's protocol and OGBench tasks "
+                "use it"
+            )
         if not self.success_threshold > 0 or self.max_episode_steps < 1:
             raise ValueError(
                 f"{self.name}: success_threshold must be > 0 and max_episode_steps >= 1, got "
@@ -182,6 +190,26 @@ def _antmaze(name: str, steps: int) -> TaskSpec:
         achieved_indices=(0, 1),
         prepend_achieved=True,
         make_kwargs=(*_MAZE_KWARGS, ("include_cfrc_ext_in_observation", False)),
+    )
+
+
+def _ogbench(name: str, env_id: str, *, ant: bool) -> TaskSpec:
+    return TaskSpec(
+        name=name,
+        family="ogbench",
+        env_id=env_id,
+        obs_dim=29 if ant else 2,
+        goal_dim=2,
+        action_dim=8 if ant else 2,
+        proprio_indices=tuple(range(29)) if ant else (0, 1),
+        # OGBench's MazeEnv: success iff ||xy - goal_xy|| <= 1.0 (point) / 0.5 (ant)
+        success_threshold=0.5 if ant else 1.0,
+        max_episode_steps=1000,
+        achieved_goal="torso xy, obs[0:2]" if ant else "point xy (the whole observation)",
+        reference="OGBench (Park et al. 2024) 1.2.2: its env, its 5 evaluation tasks "
+        "(noisy start and goal), success radius 1.0 (point) / 0.5 (ant), 1000-step episodes",
+        achieved_indices=(0, 1),
+        test_goal_method="tasks",
     )
 
 
@@ -258,6 +286,9 @@ TASKS: dict[str, TaskSpec] = {
         _native_metaworld("reach-wall-v3", 0.05, "hand position, obs[0:3]", hand=True),
         _native_metaworld("push-wall-v3", 0.07, "puck position, obs[4:7]"),
         _native_metaworld("push-back-v3", 0.07, "block position, obs[4:7]"),
+        _ogbench("pointmaze-medium-navigate-v0", "pointmaze-medium-v0", ant=False),
+        _ogbench("pointmaze-large-navigate-v0", "pointmaze-large-v0", ant=False),
+        _ogbench("antmaze-medium-navigate-v0", "antmaze-medium-v0", ant=True),
     )
 }
 

@@ -6,7 +6,8 @@ Functional Distances"): each test goal is the final achieved state of a held-out
 is reachable within the data's horizon; only rollouts whose final achieved goal lies farther than
 ``min_goal_distance`` (default: the task's success threshold) from the start are kept, so that no
 test goal is already reached at reset (for push: the puck must have moved). Fetch and PointMaze
-use the env's own seeded goal sampling.
+use the env's own seeded goal sampling. OGBench tasks use OGBench's protocol: its 5 fixed
+evaluation tasks, goal ``j`` being task ``j % 5 + 1`` with its own noisy start and goal.
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ def generate_test_goals(
     num_goals: int,
     *,
     seed: int,
-    method: Literal["auto", "random_rollout", "env"] = "auto",
+    method: Literal["auto", "random_rollout", "env", "tasks"] = "auto",
     horizon: int | None = None,
     min_goal_distance: float | None = None,
     noise_std: tuple[float, ...] | None = None,
@@ -60,8 +61,11 @@ def generate_test_goals(
         seed: master seed; goal ``j``'s reset seed is derived from it.
         method: ``"random_rollout"`` (MBOLD: final achieved goal of a correlated-noise rollout
             from the start state), ``"env"`` (the env's own goal of the seeded reset) or
-            ``"auto"`` (the task table's ``test_goal_method``: ``random_rollout`` for
-            Meta-World reach/push, ``env`` otherwise).
+            ``"tasks"`` (OGBench: goal ``j`` is evaluation task ``j % 5 + 1``, with the
+            start and goal noise of its seeded reset; 250 goals give OGBench's 5 x 50
+            episodes) or ``"auto"`` (the task table's ``test_goal_method``:
+            ``random_rollout`` for Meta-World reach/push, ``tasks`` for OGBench, ``env``
+            otherwise).
         horizon: rollout length of ``random_rollout`` (default: the task's episode length).
         min_goal_distance: ``random_rollout``: a rollout is kept only if its final achieved goal
             is farther than this from the start (m); others are redrawn with a new reset seed
@@ -76,7 +80,8 @@ def generate_test_goals(
         TensorDict with batch size ``[num_goals]``: ``reset_seed`` (int64), ``desired_goal``
         (float32, ``(goal_dim,)``), ``start_achieved_goal`` (float32); with
         ``random_rollout`` also ``goal_qpos`` / ``goal_qvel`` (float64), the simulator state of
-        the goal, used to render the goal image exactly.
+        the goal, used to render the goal image exactly; with ``tasks`` also ``task_id``
+        (int64, ``1..5``).
 
     Raises:
         ValueError: unknown task or method, or no rollout moved the achieved goal enough.
@@ -89,10 +94,14 @@ def generate_test_goals(
     spec = get_task(name)
     if method == "auto":
         method = spec.test_goal_method
-    if method not in ("random_rollout", "env"):
-        raise ValueError(f"method must be 'auto', 'random_rollout' or 'env', got {method!r}")
+    if method not in ("random_rollout", "env", "tasks"):
+        raise ValueError(
+            f"method must be 'auto', 'random_rollout', 'env' or 'tasks', got {method!r}"
+        )
     if method == "random_rollout" and spec.family != "metaworld":
         raise ValueError("method='random_rollout' is implemented for Meta-World tasks only")
+    if method == "tasks" and spec.family != "ogbench":
+        raise ValueError("method='tasks' (fixed evaluation tasks) exists for OGBench tasks only")
     env = make_goal_env(spec, **task_kwargs)
     horizon = int(horizon or spec.max_episode_steps)
     if min_goal_distance is None:
@@ -109,14 +118,17 @@ def generate_test_goals(
     if method == "random_rollout":
         rows["goal_qpos"] = []
         rows["goal_qvel"] = []
+    if method == "tasks":
+        rows["task_id"] = []
     cursor = 0
-    for _ in range(num_goals):
+    for j in range(num_goals):
         for _attempt in range(_MAX_TRIES):
             reset_seed = int(seeds[cursor])
             cursor += 1
-            obs, _ = env.reset(seed=reset_seed)
+            options = {"task_id": j % env.num_tasks + 1} if method == "tasks" else None
+            obs, _ = env.reset(seed=reset_seed, options=options)
             start = obs["achieved_goal"].astype(np.float64)
-            if method == "env":
+            if method in ("env", "tasks"):
                 goal = obs["desired_goal"]
                 break
             actions = _correlated_noise(np.random.default_rng(reset_seed), horizon, std, noise_beta)
@@ -137,6 +149,8 @@ def generate_test_goals(
         if method == "random_rollout":
             rows["goal_qpos"].append(env.data.qpos.copy())
             rows["goal_qvel"].append(env.data.qvel.copy())
+        if method == "tasks":
+            rows["task_id"].append(np.int64(options["task_id"]))
     env.close()
     return TensorDict(
         {k: torch.as_tensor(np.stack(v)) for k, v in rows.items()}, batch_size=[num_goals]

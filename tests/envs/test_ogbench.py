@@ -1,0 +1,171 @@
+"""OGBench's mazes through make_env: keys and specs, OGBench's evaluation goals and success rule,
+the noisy BFS oracle, and the regenerated navigate dataset's statistics."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_goalplan.compat import ogbench_error
+from torchrl_goalplan.data import (
+    MazeGeometry,
+    OGBenchOraclePolicy,
+    collect_dataset,
+    load_lerobot_dataset,
+    make_policy,
+)
+from torchrl_goalplan.envs import generate_test_goals, get_task, make_env, make_goal_env
+
+MISSING = ogbench_error()
+needs_ogbench = pytest.mark.skipif(MISSING is not None, reason=str(MISSING))
+MAZES = (
+    "pointmaze-medium-navigate-v0",
+    "pointmaze-large-navigate-v0",
+    "antmaze-medium-navigate-v0",
+)
+
+
+@pytest.mark.skipif(MISSING is None, reason="ogbench imports here")
+def test_a_missing_ogbench_is_named_with_the_reason():
+    with pytest.raises(ModuleNotFoundError, match="ogbench.*labmaze"):
+        make_env("pointmaze-medium-navigate-v0")
+
+
+@needs_ogbench
+@pytest.mark.parametrize("name", MAZES)
+def test_keys_specs_and_ogbench_observation(name):
+    spec = get_task(name)
+    env = make_env(name, seed=0)
+    check_env_specs(env)
+    td = env.rollout(5)
+    raw = env.base_env._env.env.unwrapped  # OGBench's MazeEnv under our adapter
+    assert (
+        td["observation"].shape == (5, spec.obs_dim) and td["action"].shape[-1] == spec.action_dim
+    )
+    # our observation is OGBench's own: the point's qpos, or the ant's qpos + qvel
+    ob = np.concatenate([raw.data.qpos, raw.data.qvel]) if "ant" in name else raw.data.qpos
+    np.testing.assert_allclose(td["next", "observation"][-1].numpy(), ob, atol=1e-6)
+    np.testing.assert_allclose(td["desired_goal"][0].numpy(), raw.cur_goal_xy, atol=1e-5)
+    assert torch.equal(td["achieved_goal"], td["observation"][:, :2])
+    env.close()
+
+
+@needs_ogbench
+@pytest.mark.parametrize("name", ("pointmaze-medium-navigate-v0", "antmaze-medium-navigate-v0"))
+def test_evaluation_goals_are_ogbench_task_goals(name):
+    goals = generate_test_goals(name, 10, seed=3)
+    assert goals["task_id"].tolist() == [1, 2, 3, 4, 5] * 2
+    env = make_goal_env(get_task(name))
+    tasks = env.env.unwrapped.task_infos
+    assert len(tasks) == 5
+    for k in range(10):
+        task = tasks[int(goals["task_id"][k]) - 1]
+        # OGBench's noise: uniform within a quarter cell (1.0) per axis, on the goal and start
+        # (the start also gets the point env's own +-0.1 reset noise, under OGBench's set_xy)
+        assert np.abs(goals["desired_goal"][k].numpy() - task["goal_xy"]).max() <= 1.0
+        assert np.abs(goals["start_achieved_goal"][k].numpy() - task["init_xy"]).max() <= 1.0
+    # same task, different seeds: different noise; same seed: the same goals
+    assert not torch.equal(goals["desired_goal"][0], goals["desired_goal"][5])
+    again = generate_test_goals(name, 10, seed=3)
+    assert all(torch.equal(goals[k], again[k]) for k in goals.keys())
+    # an env fed the goals resets to them, and NumPy's global generator is left alone
+    state = np.random.get_state()[1].copy()
+    tenv = make_env(name, test_goals=goals)
+    for k in range(3):
+        td = tenv.reset()
+        torch.testing.assert_close(td["desired_goal"], goals["desired_goal"][k])
+        torch.testing.assert_close(td["achieved_goal"], goals["start_achieved_goal"][k])
+    assert np.array_equal(np.random.get_state()[1], state)
+    tenv.close()
+    env.close()
+
+
+@needs_ogbench
+@pytest.mark.parametrize("name", ("pointmaze-large-navigate-v0", "antmaze-medium-navigate-v0"))
+def test_success_is_ogbench_rule(name):
+    """Success iff ||xy - goal|| <= 1.0 (point) / 0.5 (ant), and OGBench's env agrees."""
+    spec = get_task(name)
+    env = make_goal_env(spec, seed=0)
+    env.reset(options={"task_id": 2})
+    goal = env.desired_goal
+    raw = env.env.unwrapped
+    for offset, expected in (
+        (spec.success_threshold - 1e-3, True),
+        (spec.success_threshold + 1e-3, False),
+    ):
+        env.place_achieved_goal(goal + np.array([offset, 0.0]))
+        assert env._make_obs()[1] is expected
+        assert raw.compute_success() is expected  # OGBench's own test, on the same state
+    assert spec.success_threshold == raw._goal_tol
+    env.close()
+
+
+@needs_ogbench
+def test_oracle_follows_ogbench_bfs_subgoals():
+    """The vectorised oracle's direction is OGBench's get_oracle_subgoal direction."""
+    env = make_goal_env(get_task("pointmaze-large-navigate-v0"))
+    raw = env.env.unwrapped
+    geo = MazeGeometry.from_ogbench_env(env)
+    policy = OGBenchOraclePolicy(geo, noise_std=0.0)
+    rng = np.random.default_rng(0)
+    cells = geo.centers.numpy()
+    xy = cells[rng.integers(len(cells), size=200)] + rng.uniform(-1.9, 1.9, size=(200, 2))
+    goal = cells[rng.integers(len(cells), size=200)] + rng.uniform(-1.0, 1.0, size=(200, 2))
+    ours = policy.direction(torch.as_tensor(xy), torch.as_tensor(goal)).numpy()
+    for k in range(200):
+        sub, _ = raw.get_oracle_subgoal(xy[k], goal[k])
+        d = sub - xy[k]
+        np.testing.assert_allclose(ours[k], d / (np.linalg.norm(d) + 1e-6), atol=1e-5)
+    with pytest.raises(ValueError, match="pointmaze"):
+        make_policy("ogbench_oracle", None, task="antmaze-medium-navigate-v0")
+    env.close()
+
+
+@needs_ogbench
+def test_navigate_dataset_follows_the_recipe(tmp_path):
+    """2 episodes of 1001 steps: lengths, goal changes on arrival, and action noise std 0.5."""
+    root = tmp_path / "pm"
+    res = collect_dataset(
+        "pointmaze-medium-navigate-v0",
+        "ogbench_oracle",
+        root=root,
+        num_episodes=2,
+        episode_steps=1001,
+        seed=0,
+        policy_kwargs={"std": [0.5]},
+        progress=False,
+    )
+    assert res.num_episodes == 2 and res.num_frames == 2002
+    data = load_lerobot_dataset(root)
+    assert data["episode"].bincount().tolist() == [1001, 1001]
+    # navigate: a reached goal is replaced, so goals change within an episode, right after a
+    # success, and only there
+    same_ep = data["episode"][1:] == data["episode"][:-1]
+    changed = (data["desired_goal"][1:] != data["desired_goal"][:-1]).any(-1) & same_ep
+    success = data["next", "success"].squeeze(-1)[:-1]
+    assert changed.sum() >= 2 and torch.equal(changed, success & same_ep)
+    # the actions are clip(oracle + N(0, 0.5^2)): the fraction of clipped entries and the mean
+    # action match their expectation given the oracle's direction for std 0.5, not 0.35 / 0.65
+    geo = MazeGeometry.from_ogbench_env(make_goal_env(get_task("pointmaze-medium-navigate-v0")))
+    oracle = (
+        OGBenchOraclePolicy(geo, noise_std=0.0)
+        .direction(data["observation"], data["desired_goal"])
+        .double()
+    )
+    action = data["action"].double()
+    clipped = (action.abs() >= 1.0 - 1e-6).double().mean().item()
+    normal = torch.distributions.Normal(0.0, 1.0)
+
+    def expected_clip_fraction(std):
+        return (normal.cdf((-1 - oracle) / std) + 1 - normal.cdf((1 - oracle) / std)).mean().item()
+
+    se = math.sqrt(clipped * (1 - clipped) / action.numel())
+    assert abs(clipped - expected_clip_fraction(0.5)) < 3 * se + 0.005
+    assert abs(clipped - expected_clip_fraction(0.35)) > 3 * se
+    assert abs(clipped - expected_clip_fraction(0.65)) > 3 * se
+    gen = torch.Generator().manual_seed(0)
+    draws = oracle + 0.5 * torch.randn((64, *oracle.shape), generator=gen, dtype=torch.float64)
+    expected_mean = draws.clamp(-1, 1).mean(0)
+    assert (action - expected_mean).mean(0).abs().max() < 0.02

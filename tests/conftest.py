@@ -12,7 +12,9 @@ kernels). Exact comparisons stay exact for integer / index outputs and for compa
 results computed on the same device with the same kernels.
 
 Under pytest-xdist (the default ``-n 2`` of ``pyproject.toml``), each worker runs torch with
-``cpu_count // workers`` threads, so that the workers do not oversubscribe the cores.
+``cpu_count // workers`` threads, so that the workers do not oversubscribe the cores, and the
+slowest test files are collected first: with ``--dist loadfile`` each file runs on one worker,
+in collection order, so a slow file collected last would run alone at the end.
 """
 
 from __future__ import annotations
@@ -23,6 +25,38 @@ from collections.abc import Callable, Iterator
 import pytest
 import torch
 from tensordict import TensorDictBase
+
+#: the slowest test files, slowest first (one-worker timings of 2026-12-20, 70-230 s each); the
+#: other files keep their order after them. A stale entry only costs time, never a test.
+SLOW_FILES = (
+    "tests/recipes/test_mbold.py",
+    "tests/recipes/test_distributed.py",
+    "tests/data/test_collect.py",
+    "tests/recipes/test_goplan.py",
+    "tests/envs/test_make_env.py",
+    "tests/examples/test_examples.py",
+    "tests/recipes/test_engine.py",
+    "tests/recipes/test_crossbreed.py",
+    "tests/envs/test_test_goals.py",
+    "tests/recipes/test_cli.py",
+    "tests/recipes/test_tap.py",
+    "tests/envs/test_ogbench.py",
+)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Slowest files first, each file's tests in their own order (module fixtures unchanged)."""
+    rank = {name: k for k, name in enumerate(SLOW_FILES)}
+    root = config.rootpath
+
+    def key(item: pytest.Item) -> int:
+        try:
+            rel = item.path.relative_to(root).as_posix()
+        except ValueError:
+            return len(rank)
+        return rank.get(rel, len(rank))
+
+    items.sort(key=key)  # stable: the order within a file and among the others is kept
 
 
 def pytest_configure(config: pytest.Config) -> None:

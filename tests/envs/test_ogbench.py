@@ -169,3 +169,32 @@ def test_navigate_dataset_follows_the_recipe(tmp_path):
     draws = oracle + 0.5 * torch.randn((64, *oracle.shape), generator=gen, dtype=torch.float64)
     expected_mean = draws.clamp(-1, 1).mean(0)
     assert (action - expected_mean).mean(0).abs().max() < 0.02
+
+
+@needs_ogbench
+def test_gcbc_recipe_follows_ogbench_protocol(tmp_path):
+    """Test goals cycle OGBench's 5 tasks; success is "reached at any step", as OGBench counts."""
+    from torchrl_goalplan.recipes import GCBCConfig, GCBCRecipe, train
+    from torchrl_goalplan.recipes.common import evaluate_on_goals, fixed_test_goals
+
+    root = tmp_path / "data"
+    collect_dataset(
+        "pointmaze-medium-navigate-v0", "ogbench_oracle", root=root, num_episodes=2,
+        episode_steps=60, seed=0, progress=False,
+    )  # fmt: skip
+    cfg = GCBCConfig.from_sources(
+        preset="ogbench",
+        overrides=dict(
+            run_dir=str(tmp_path / "run"), dataset_root=str(root), steps=3, cells=(16,),
+            batch_size=32, num_goals=10, eval_envs=5, episode_steps=40, log_every=1,
+        ),
+    )  # fmt: skip
+    recipe = train(GCBCRecipe(cfg), progress=False)
+    goals = fixed_test_goals(recipe.run_dir, cfg.task, cfg.num_goals, cfg.goal_seed)
+    assert goals["task_id"].tolist() == [1, 2, 3, 4, 5] * 2
+    (row,) = recipe.evaluate()
+    result = evaluate_on_goals(
+        cfg.task, goals, recipe.actor.cpu(), num_envs=5, steps=40, seed=cfg.seed
+    )
+    assert row["episodes"] == 10 and row["successes"] == int(result["reached"].sum())
+    assert bool((result["reached"] | ~result["success"]).all())  # held at the end => reached

@@ -260,8 +260,9 @@ def evaluate_on_goals(
             only the env's keys); the package's actors and planners keep theirs in the module.
 
     Returns:
-        ``success`` (bool, per goal, at the last step), ``final_distance`` (per goal),
-        ``return`` (sum of rewards, per goal) and ``seconds``.
+        ``success`` (bool, per goal, at the last step), ``reached`` (bool, per goal, at any
+        step: OGBench's success, whose evaluation ends an episode at the goal),
+        ``final_distance`` (per goal), ``return`` (sum of rewards, per goal) and ``seconds``.
     """
     from torchrl.envs import ParallelEnv, SerialEnv
 
@@ -288,7 +289,7 @@ def evaluate_on_goals(
     spec = get_task(task)
     if policy_needs_env:
         policy = policy(env)
-    success, distance, returns = [], [], []
+    success, reached, distance, returns = [], [], [], []
     t0 = time.perf_counter()
     try:
         with torch.no_grad():
@@ -300,11 +301,13 @@ def evaluate_on_goals(
                 final = (td["next", "achieved_goal"][:, -1] - expected).norm(dim=-1)
                 distance.append(final)
                 success.append(final <= spec.success_threshold)
+                reached.append(td["next", "success"].any(1).squeeze(-1))
                 returns.append(td["next", "reward"].sum((1, 2)))
     finally:
         env.close()
     return {
         "success": torch.cat(success),
+        "reached": torch.cat(reached),
         "final_distance": torch.cat(distance),
         "return": torch.cat(returns),
         "seconds": time.perf_counter() - t0,

@@ -68,6 +68,23 @@ class GCBCConfig(TrainConfig):
 
     presets = {
         "quick": {"steps": 2000, "num_episodes": 100, "num_goals": 20, "log_every": 100},
+        # OGBench's GCBC (impls/agents/gcbc.py): 512 x 3 MLP, Adam 3e-4, batch 1024, goals
+        # uniform over the rest of the trajectory; its protocol: 5 tasks x 50 episodes of 1000
+        # steps (docs/ogbench.md). Updates: OGBench runs 1M; this preset 20k (CPU budget).
+        "ogbench": {
+            "task": "pointmaze-medium-navigate-v0",
+            "policy": "ogbench_oracle",
+            "num_episodes": 1000,
+            "episode_steps": 1000,
+            "cells": (512, 512, 512),
+            "batch_size": 1024,
+            "lr": 3e-4,
+            "steps": 20000,
+            "num_goals": 250,
+            "eval_envs": 50,
+            "log_every": 500,
+            "checkpoint_every": 2000,
+        },
     }
 
     def validate(self) -> None:
@@ -141,4 +158,8 @@ class GCBCRecipe(Recipe):
             seed=cfg.seed, parallel=cfg.env_workers,
         )  # fmt: skip
         self.actor.to(cfg.device)
+        from torchrl_goalplan.envs import get_task
+
+        if get_task(cfg.task).test_goal_method == "tasks":  # OGBench: success at any step
+            result = {**result, "success": result["reached"]}
         return [success_row("gcbc", result)]

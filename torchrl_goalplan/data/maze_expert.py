@@ -28,7 +28,10 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
+from torchrl_goalplan.data.policies import _make_generator
+
 __all__ = ["MazeGeometry", "MazeWaypointPolicy", "OGBenchOraclePolicy"]
+
 
 # OGBench's BFS oracle looks at the neighbours in this order and keeps the first best one
 _OGBENCH_NEIGHBOURS = ((-1, 0), (0, -1), (1, 0), (0, 1))
@@ -276,11 +279,7 @@ class MazeWaypointPolicy(TensorDictModuleBase):
         )
         self.in_keys = [observation_key] + ([init_key] if init_key is not None else [])
         self.out_keys = [action_key]
-        self.generator = torch.Generator()
-        if seed is None:
-            self.generator.seed()
-        else:
-            self.generator.manual_seed(int(seed))
+        self.generator = _make_generator(seed)
         self.target: torch.Tensor | None = None  # (B,) target cell per env
         self.targets_reached = 0  # counter, for diagnostics
 
@@ -378,11 +377,7 @@ class OGBenchOraclePolicy(TensorDictModuleBase):
         self.observation_key, self.goal_key, self.action_key = observation_key, goal_key, action_key
         self.in_keys = [observation_key, goal_key]
         self.out_keys = [action_key]
-        self.generator = torch.Generator()
-        if seed is None:
-            self.generator.seed()
-        else:
-            self.generator.manual_seed(int(seed))
+        self.generator = _make_generator(seed)
 
     def set_seed(self, seed: int) -> None:
         """Reseeds the policy's generator."""

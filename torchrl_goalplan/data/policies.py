@@ -325,29 +325,20 @@ def make_policy(name: str, env: Any, **kwargs: Any) -> TensorDictModuleBase:
         if seed is not None:
             kwargs["generator"] = _make_generator(seed)
         return FetchScriptedExpert(task, **kwargs)
-    if name == "maze_waypoint":
-        from torchrl_goalplan.data.maze_expert import MazeGeometry, MazeWaypointPolicy
-        from torchrl_goalplan.envs import make_env
-
-        task = kwargs.pop("task", None)
-        if task is None:
-            raise ValueError("make_policy('maze_waypoint', ...) needs task=<PointMaze task name>.")
-        probe = make_env(task)
-        try:
-            geometry = MazeGeometry.from_env(probe)
-        finally:
-            probe.close()
-        if "std" in kwargs:  # the CLI's --noise-std
-            std = torch.as_tensor(kwargs.pop("std"), dtype=torch.float32).flatten()
-            kwargs["noise_std"] = float(std[0])
-        kwargs.pop("beta", None)
-        return MazeWaypointPolicy(geometry, **kwargs)
-    if name == "ogbench_oracle":
-        from torchrl_goalplan.data.maze_expert import MazeGeometry, OGBenchOraclePolicy
+    if name in ("maze_waypoint", "ogbench_oracle"):
+        from torchrl_goalplan.data.maze_expert import (
+            MazeGeometry,
+            MazeWaypointPolicy,
+            OGBenchOraclePolicy,
+        )
         from torchrl_goalplan.envs import get_task, make_env
 
         task = kwargs.pop("task", None)
-        if task is None or get_task(task).family != "ogbench" or "pointmaze" not in task:
+        if name == "maze_waypoint" and task is None:
+            raise ValueError("make_policy('maze_waypoint', ...) needs task=<PointMaze task name>.")
+        if name == "ogbench_oracle" and (
+            task is None or get_task(task).family != "ogbench" or "pointmaze" not in task
+        ):
             raise ValueError(
                 "make_policy('ogbench_oracle', ...) needs task=<OGBench pointmaze task>, e.g. "
                 f"'pointmaze-medium-navigate-v0' (got {task!r}); OGBench's antmaze data comes "
@@ -355,12 +346,16 @@ def make_policy(name: str, env: Any, **kwargs: Any) -> TensorDictModuleBase:
             )
         probe = make_env(task)
         try:
-            geometry = MazeGeometry.from_ogbench_env(probe)
+            if name == "maze_waypoint":
+                geometry = MazeGeometry.from_env(probe)
+            else:
+                geometry = MazeGeometry.from_ogbench_env(probe)
         finally:
             probe.close()
         if "std" in kwargs:  # the CLI's --noise-std
             std = torch.as_tensor(kwargs.pop("std"), dtype=torch.float32).flatten()
             kwargs["noise_std"] = float(std[0])
         kwargs.pop("beta", None)
-        return OGBenchOraclePolicy(geometry, **kwargs)
+        cls = MazeWaypointPolicy if name == "maze_waypoint" else OGBenchOraclePolicy
+        return cls(geometry, **kwargs)
     raise ValueError(f"Unknown policy {name!r}; expected one of {POLICY_NAMES}.")

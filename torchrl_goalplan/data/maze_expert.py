@@ -202,11 +202,10 @@ class MazeGeometry:
         if self.layout == "ogbench":
             col = torch.floor((xy[..., 0] + self.offset[0] + 0.5 * s) / s).long()
             row = torch.floor((xy[..., 1] + self.offset[1] + 0.5 * s) / s).long()
-            col, row = col.clamp(0, self.width - 1), row.clamp(0, self.height - 1)
         else:
             col = torch.floor((xy[..., 0] + self.width * s / 2) / s).long()
             row = torch.floor((self.height * s / 2 - xy[..., 1]) / s).long()
-            col, row = col.clamp(0, self.width - 1), row.clamp(0, self.height - 1)
+        col, row = col.clamp(0, self.width - 1), row.clamp(0, self.height - 1)
         k = self._grid.to(xy.device)[row, col]
         nearest = torch.cdist(xy.reshape(-1, 2).float(), self.centers.to(xy.device)).argmin(-1)
         return torch.where(k >= 0, k, nearest.reshape(k.shape))

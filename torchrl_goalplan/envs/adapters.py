@@ -790,8 +790,6 @@ class OGBenchMazeGoalEnv(GoalEnvAdapter):
         self.dataset_type = dataset_type
         u = env.unwrapped
         self.maze_map = np.asarray(u.maze_map)
-        self.maze_unit = float(u._maze_unit)
-        self.maze_offset = (float(u._offset_x), float(u._offset_y))
         self.num_tasks = int(u.num_tasks)
         m = self.maze_map
         self.all_cells = [(i, j) for i, j in zip(*np.nonzero(m == 0), strict=True)]

@@ -198,3 +198,55 @@ def test_gcbc_recipe_follows_ogbench_protocol(tmp_path):
     )
     assert row["episodes"] == 10 and row["successes"] == int(result["reached"].sum())
     assert bool((result["reached"] | ~result["success"]).all())  # held at the end => reached
+
+
+# ------------------------------------------------------------------------------ cube-single
+CUBE = "cube-single-play-v0"
+
+
+@needs_ogbench
+def test_cube_keys_specs_goals_and_success_rule():
+    """OGBench's cube-single: its 28-d observation, its 5 task targets as test goals, its
+    0.04 m success rule (0.4 in the observation's x10 coordinates), reproducible resets."""
+    spec = get_task(CUBE)
+    goals = generate_test_goals(CUBE, 5, seed=0)
+    assert goals["task_id"].tolist() == [1, 2, 3, 4, 5]
+    env = make_env(CUBE, test_goals=goals, seed=0)
+    check_env_specs(env)
+    raw = env.base_env._env.env.unwrapped  # OGBench's CubeEnv under our adapter
+    for task, goal in zip(raw.task_infos, goals["desired_goal"], strict=True):
+        # the target of each task, in OGBench's observation coordinates
+        expected = (task["goal_xyzs"][0] - np.array([0.425, 0.0, 0.0])) * 10.0
+        np.testing.assert_allclose(goal.numpy(), expected, atol=1e-5)
+    td = env.rollout(4, break_when_any_done=False)
+    assert td["observation"].shape == (4, spec.obs_dim) and td["action"].shape == (4, 5)
+    assert torch.equal(td["achieved_goal"], td["observation"][:, 19:22])
+    assert torch.equal(td["proprio"], td["observation"][:, :19])
+    np.testing.assert_allclose(
+        td["next", "observation"][-1].numpy(), raw.compute_observation(), atol=1e-6
+    )
+    # the same seed and actions: the same trajectory
+    actions = td["action"]
+    again = make_env(CUBE, test_goals=goals, seed=0)
+    again.reset()  # check_env_specs used up the first reset of `env`
+    td2 = again.rollout(4, policy=_replay(actions), break_when_any_done=False)
+    assert torch.equal(td2["observation"], td["observation"])
+
+    adapter = make_goal_env(spec, seed=1)
+    adapter.reset(options={"task_id": 4})
+    u = adapter.env.unwrapped
+    target = adapter.desired_goal / 10.0 + np.array([0.425, 0.0, 0.0])
+    for offset, inside in ((0.0, True), (0.035, True), (0.045, False)):
+        adapter.place_achieved_goal(adapter.desired_goal + np.array([offset * 10.0, 0.0, 0.0]))
+        obs, success = adapter._make_obs()
+        assert success is inside and bool(u._compute_successes()[0]) is inside, offset
+        np.testing.assert_allclose(u.data.joint("object_joint_0").qpos[0], target[0] + offset)
+    env.close()
+    again.close()
+
+
+def _replay(actions):
+    from tensordict.nn import TensorDictModule
+
+    steps = iter(actions)
+    return TensorDictModule(lambda obs: next(steps), in_keys=["observation"], out_keys=["action"])

@@ -18,6 +18,7 @@ from __future__ import annotations
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, fields
+from functools import lru_cache
 from typing import Any
 
 import gymnasium as gym
@@ -456,6 +457,42 @@ def default_metaworld_reset_config(name: str) -> MetaWorldResetConfig:
     return MetaWorldResetConfig()
 
 
+@lru_cache(maxsize=64)
+def _metaworld_tasks(env_name: str, seed: int) -> tuple[Any, ...]:
+    """Meta-World's MT1 task variations of ``env_name`` for ``seed`` (computed once per process).
+
+    ``MT1(env_name, seed)`` builds an env and resets it 50 times to draw its 50 variations (3.5
+    to 7.5 s on the 2-vCPU machines here, against about 1 s for the env itself); the result
+    depends on ``(env_name, seed)`` only (MT1 seeds NumPy's global generator for the draws and
+    restores it after), so every later env of the same task and seed reuses it.
+    """
+    import metaworld
+
+    return tuple(metaworld.MT1(env_name, seed=seed).train_tasks)
+
+
+def _make_metaworld(env_name: str, seed: int, **render: Any) -> gym.Env:
+    """``gymnasium.make("Meta-World/MT1", env_name=..., seed=...)`` with the task list cached.
+
+    Builds the same wrapper stack as Meta-World's ``make_mt_envs`` (its ``_init_each_env``:
+    time limit, success termination, episode statistics, random task selection, checkpoints),
+    given the cached variations of :func:`_metaworld_tasks`; falls back to ``gymnasium.make``
+    where that Meta-World helper is missing (another Meta-World version).
+    """
+    import metaworld
+
+    init_each_env = getattr(metaworld, "_init_each_env", None)
+    if init_each_env is None:  # pragma: no cover - metaworld 3.0.0 has it
+        return gym.make(
+            "Meta-World/MT1", env_name=env_name, seed=seed, disable_env_checker=True, **render
+        )
+    env_cls = metaworld.env_dict.ALL_V3_ENVIRONMENTS[env_name]
+    tasks = list(_metaworld_tasks(env_name, seed))
+    return gym.wrappers.OrderEnforcing(
+        init_each_env(env_cls=env_cls, tasks=tasks, seed=seed, num_tasks=1, **render)
+    )
+
+
 class MetaWorldGoalEnv(GoalEnvAdapter):
     """Goal-conditioned Meta-World (Sawyer) task with MBOLD-style randomised resets.
 
@@ -861,6 +898,82 @@ class OGBenchMazeGoalEnv(GoalEnvAdapter):
         self._last = np.asarray(u.get_ob(), dtype=np.float64)
 
 
+class OGBenchCubeGoalEnv(GoalEnvAdapter):
+    """OGBench's ``cube-single`` manipulation task (Park et al. 2024, ``ogbench.manipspace``).
+
+    ``cube-single-play-v0``: OGBench's own UR5e + Robotiq env (``CubeEnv``, ``env_type=
+    "single"``), with our keys. The observation is OGBench's 28-d one (19 arm / gripper entries,
+    which are ``proprio``, then the cube's position, quaternion and yaw); positions in it are
+    OGBench's ``(xyz - (0.425, 0, 0)) * 10``. The achieved goal is the cube's position in those
+    coordinates (``obs[19:22]``), the desired goal the task's target position in the same
+    coordinates, and success OGBench's rule, the cube within 0.04 m of the target (0.4 here).
+
+    Resets are OGBench's evaluation tasks: ``options["task_id"]`` in ``1..5`` (test goals carry
+    it) or a random one, the cube's start jittered by OGBench (up to 1 cm, a random yaw) from
+    the reset seed. OGBench's ``play`` dataset comes from its scripted oracles in
+    ``data_collection`` mode; that mode (random cube and target placements) is not wired in.
+
+    Args:
+        env: the OGBench env (``gymnasium.make("cube-single-v0", terminate_at_goal=False)``).
+        spec: the task's spec.
+        **kwargs: :class:`GoalEnvAdapter` arguments.
+    """
+
+    #: OGBench's ``compute_observation``: positions are ``(xyz - center) * scale``
+    _CENTER = np.array([0.425, 0.0, 0.0])
+    _SCALE = 10.0
+
+    def __init__(self, env: gym.Env, spec: TaskSpec, **kwargs: Any) -> None:
+        env.reset(seed=0, options={"task_id": 1})  # OGBench builds its MuJoCo model on reset
+        super().__init__(env, spec, **kwargs)
+        u = env.unwrapped
+        self.num_tasks = int(u.num_tasks)
+        self._target_mocap = int(u._cube_target_mocap_ids[0])
+        self.task_id: int | None = None
+        self._last: np.ndarray | None = None
+
+    def _to_obs_coords(self, xyz: np.ndarray) -> np.ndarray:
+        return (np.asarray(xyz, dtype=np.float64) - self._CENTER) * self._SCALE
+
+    def _reset_sim(self, seed: int | None) -> None:
+        task_id = self._reset_options.get("task_id")
+        if task_id is None:
+            task_id = int(self._rng.integers(1, self.num_tasks + 1))
+        if not 1 <= int(task_id) <= self.num_tasks:
+            raise ValueError(f"task_id must be in 1..{self.num_tasks}, got {task_id}")
+        self.task_id = int(task_id)
+        # OGBench settles its goal scene with two random actions of a fresh action space;
+        # seeding the global generator keeps those draws, and so the whole reset, reproducible
+        with _global_numpy_seed(int(self._rng.integers(2**31))):
+            obs, _ = self.env.reset(
+                seed=int(self._rng.integers(2**31)), options={"task_id": self.task_id}
+            )
+        self._last = np.asarray(obs, dtype=np.float64)
+        target = self.env.unwrapped.data.mocap_pos[self._target_mocap]
+        self._goal = self._to_obs_coords(target).copy()
+
+    def _inner_step(self, action: np.ndarray) -> None:
+        obs, *_ = self.env.step(action)
+        self._last = np.asarray(obs, dtype=np.float64)
+
+    def _raw_obs(self) -> np.ndarray:
+        return self._last
+
+    def _sync_goal_to_sim(self) -> None:
+        xyz = np.asarray(self._goal, dtype=np.float64) / self._SCALE + self._CENTER
+        self.env.unwrapped.data.mocap_pos[self._target_mocap] = xyz  # OGBench's own success
+
+    def place_achieved_goal(self, goal: np.ndarray) -> None:
+        """Put the cube at ``goal`` (observation coordinates), upright and at rest."""
+        u = self.env.unwrapped
+        joint = u.data.joint("object_joint_0")
+        joint.qpos[:3] = np.asarray(goal, dtype=np.float64) / self._SCALE + self._CENTER
+        joint.qpos[3:] = (1.0, 0.0, 0.0, 0.0)
+        joint.qvel[:] = 0.0
+        mujoco.mj_forward(u.model, u.data)
+        self._last = np.asarray(u.compute_observation(), dtype=np.float64)
+
+
 # ====================================================================== construction
 def make_goal_env(
     spec: TaskSpec,
@@ -930,6 +1043,13 @@ def make_goal_env(
             disable_env_checker=True,
             **{**dict(spec.make_kwargs), **task_kwargs},
         )
+        if spec.env_id.startswith("cube-"):
+            if dataset_type is not None:
+                raise ValueError(
+                    f"{spec.name}: dataset_type applies to the mazes; OGBench's cube data "
+                    "collection mode is not wired in"
+                )
+            return OGBenchCubeGoalEnv(env, spec, **common)
         return OGBenchMazeGoalEnv(env, spec, dataset_type=dataset_type, **common)
     if spec.family == "metaworld":
         import metaworld  # noqa: F401  (registers Meta-World/MT1)
@@ -945,13 +1065,7 @@ def make_goal_env(
         )
         if from_pixels and camera_name is not None:
             render["camera_name"] = camera_name
-        env = gym.make(
-            "Meta-World/MT1",
-            env_name=spec.env_id,
-            seed=0 if seed is None else int(seed),
-            disable_env_checker=True,
-            **render,
-        )
+        env = _make_metaworld(spec.env_id, 0 if seed is None else int(seed), **render)
         env.unwrapped.model.vis.quality.shadowsize = 0  # ~4x faster frames, see notes
         if from_pixels and camera_name is None:
             renderer = env.unwrapped.mujoco_renderer

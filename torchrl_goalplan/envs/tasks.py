@@ -47,9 +47,10 @@ class TaskSpec:
             ``"pointmaze"``, ``"antmaze"`` (gymnasium-robotics mazes), or ``"robotics"``: any
             other gymnasium-robotics ``GoalEnv`` (dict observation with ``observation`` /
             ``achieved_goal`` / ``desired_goal`` and the goal in ``env.unwrapped.goal``, e.g.
-            ``HandReach-v3``), or ``"ogbench"``: an OGBench (Park et al. 2024) maze, named
-            by its dataset (``pointmaze-medium-navigate-v0``), with OGBench's 5 evaluation
-            tasks as test goals and its success rule.
+            ``HandReach-v3``), or ``"ogbench"``: an OGBench (Park et al. 2024) maze or cube
+            task, named by its dataset (``pointmaze-medium-navigate-v0``,
+            ``cube-single-play-v0``), with OGBench's 5 evaluation tasks as test goals and its
+            success rule.
         env_id: the id of the underlying simulator environment (gymnasium id or Meta-World
             task name).
         obs_dim: size of the ``"observation"`` entry (goal excluded).
@@ -213,6 +214,30 @@ def _ogbench(name: str, env_id: str, *, ant: bool) -> TaskSpec:
     )
 
 
+def _ogbench_cube(name: str, env_id: str) -> TaskSpec:
+    # OGBench's 28-d cube-single observation: arm joint pos / vel (6 + 6), effector xyz, cos /
+    # sin of its yaw, gripper opening and contact (19 proprio entries), then the cube's xyz, quat
+    # and yaw cos / sin, positions as (xyz - (0.425, 0, 0)) * 10
+    return TaskSpec(
+        name=name,
+        family="ogbench",
+        env_id=env_id,
+        obs_dim=28,
+        goal_dim=3,
+        action_dim=5,
+        proprio_indices=tuple(range(19)),
+        # OGBench's CubeEnv: success iff ||cube xyz - target xyz|| <= 0.04 m; 0.4 in the
+        # observation's scaled coordinates (x 10)
+        success_threshold=0.4,
+        max_episode_steps=200,
+        achieved_goal="cube xyz, obs[19:22] ((xyz - (0.425, 0, 0)) x 10, OGBench's scaling)",
+        reference="OGBench (Park et al. 2024) 1.2.2: its env, its 5 evaluation tasks, success "
+        "radius 0.04 m on the cube's position, 200-step episodes",
+        achieved_indices=(19, 20, 21),
+        test_goal_method="tasks",
+    )
+
+
 def _metaworld(
     name: str,
     threshold: float,
@@ -289,6 +314,7 @@ TASKS: dict[str, TaskSpec] = {
         _ogbench("pointmaze-medium-navigate-v0", "pointmaze-medium-v0", ant=False),
         _ogbench("pointmaze-large-navigate-v0", "pointmaze-large-v0", ant=False),
         _ogbench("antmaze-medium-navigate-v0", "antmaze-medium-v0", ant=True),
+        _ogbench_cube("cube-single-play-v0", "cube-single-v0"),
     )
 }
 

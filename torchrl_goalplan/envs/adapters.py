@@ -788,7 +788,32 @@ def _import_ogbench() -> None:
         raise ModuleNotFoundError(reason)
 
 
-class OGBenchMazeGoalEnv(GoalEnvAdapter):
+class _OGBenchGoalEnv(GoalEnvAdapter):
+    """What OGBench's envs share here: OGBench's observation kept as is, its evaluation tasks."""
+
+    num_tasks: int
+    task_id: int | None
+    _last: np.ndarray | None
+
+    def _choose_task(self) -> int:
+        """The reset's evaluation task: ``options["task_id"]`` (checked) or a random one."""
+        task_id = self._reset_options.get("task_id")
+        if task_id is None:
+            task_id = int(self._rng.integers(1, self.num_tasks + 1))
+        if not 1 <= int(task_id) <= self.num_tasks:
+            raise ValueError(f"task_id must be in 1..{self.num_tasks}, got {task_id}")
+        self.task_id = int(task_id)
+        return self.task_id
+
+    def _inner_step(self, action: np.ndarray) -> None:
+        obs, *_ = self.env.step(action)
+        self._last = np.asarray(obs, dtype=np.float64)
+
+    def _raw_obs(self) -> np.ndarray:
+        return self._last
+
+
+class OGBenchMazeGoalEnv(_OGBenchGoalEnv):
     """An OGBench maze (Park et al. 2024, "OGBench: Benchmarking Offline Goal-Conditioned RL").
 
     ``pointmaze-{medium,large}-navigate-v0`` and ``antmaze-medium-navigate-v0``: OGBench's own
@@ -855,23 +880,10 @@ class OGBenchMazeGoalEnv(GoalEnvAdapter):
                 options = {"task_info": {"init_ij": init, "goal_ij": goal}}
                 self.task_id = None
             else:
-                task_id = self._reset_options.get("task_id")
-                if task_id is None:
-                    task_id = int(self._rng.integers(1, self.num_tasks + 1))
-                if not 1 <= int(task_id) <= self.num_tasks:
-                    raise ValueError(f"task_id must be in 1..{self.num_tasks}, got {task_id}")
-                self.task_id = int(task_id)
-                options = {"task_id": self.task_id}
+                options = {"task_id": self._choose_task()}
             obs, _ = self.env.reset(seed=self._seed(), options=options)
         self._last = np.asarray(obs, dtype=np.float64)
         self._goal = np.asarray(u.cur_goal_xy, dtype=np.float64).copy()
-
-    def _inner_step(self, action: np.ndarray) -> None:
-        obs, *_ = self.env.step(action)
-        self._last = np.asarray(obs, dtype=np.float64)
-
-    def _raw_obs(self) -> np.ndarray:
-        return self._last
 
     def _sync_goal_to_sim(self) -> None:
         self.env.unwrapped.set_goal(goal_xy=tuple(float(v) for v in self._goal))
@@ -898,7 +910,7 @@ class OGBenchMazeGoalEnv(GoalEnvAdapter):
         self._last = np.asarray(u.get_ob(), dtype=np.float64)
 
 
-class OGBenchCubeGoalEnv(GoalEnvAdapter):
+class OGBenchCubeGoalEnv(_OGBenchGoalEnv):
     """OGBench's ``cube-single`` manipulation task (Park et al. 2024, ``ogbench.manipspace``).
 
     ``cube-single-play-v0``: OGBench's own UR5e + Robotiq env (``CubeEnv``, ``env_type=
@@ -936,28 +948,16 @@ class OGBenchCubeGoalEnv(GoalEnvAdapter):
         return (np.asarray(xyz, dtype=np.float64) - self._CENTER) * self._SCALE
 
     def _reset_sim(self, seed: int | None) -> None:
-        task_id = self._reset_options.get("task_id")
-        if task_id is None:
-            task_id = int(self._rng.integers(1, self.num_tasks + 1))
-        if not 1 <= int(task_id) <= self.num_tasks:
-            raise ValueError(f"task_id must be in 1..{self.num_tasks}, got {task_id}")
-        self.task_id = int(task_id)
+        task_id = self._choose_task()
         # OGBench settles its goal scene with two random actions of a fresh action space;
         # seeding the global generator keeps those draws, and so the whole reset, reproducible
         with _global_numpy_seed(int(self._rng.integers(2**31))):
             obs, _ = self.env.reset(
-                seed=int(self._rng.integers(2**31)), options={"task_id": self.task_id}
+                seed=int(self._rng.integers(2**31)), options={"task_id": task_id}
             )
         self._last = np.asarray(obs, dtype=np.float64)
         target = self.env.unwrapped.data.mocap_pos[self._target_mocap]
         self._goal = self._to_obs_coords(target).copy()
-
-    def _inner_step(self, action: np.ndarray) -> None:
-        obs, *_ = self.env.step(action)
-        self._last = np.asarray(obs, dtype=np.float64)
-
-    def _raw_obs(self) -> np.ndarray:
-        return self._last
 
     def _sync_goal_to_sim(self) -> None:
         xyz = np.asarray(self._goal, dtype=np.float64) / self._SCALE + self._CENTER

@@ -408,3 +408,31 @@ def test_closing_a_pixel_env_leaves_the_others_rendering():
     frames = live.rollout(3)["pixels"]
     assert bool(frames.flatten(1).any(-1).all())
     live.close()
+
+
+def test_metaworld_env_with_cached_task_variations_equals_gymnasium_make():
+    """make_goal_env builds Meta-World's MT1 env from task variations cached per (task, seed):
+    the same env as gymnasium.make's, step for step, across resets that pick new variations."""
+    import gymnasium as gym
+    import metaworld  # noqa: F401  (registers Meta-World/MT1)
+
+    from torchrl_goalplan.envs.adapters import _make_metaworld, _metaworld_tasks
+
+    ref = gym.make("Meta-World/MT1", env_name="push-wall-v3", seed=5, disable_env_checker=True)
+    hits = _metaworld_tasks.cache_info().hits
+    envs = [_make_metaworld("push-wall-v3", 5), _make_metaworld("push-wall-v3", 5)]
+    assert _metaworld_tasks.cache_info().hits >= hits + 1  # the second env reused the first's
+    runs = []
+    for env in (ref, *envs):
+        rng = np.random.default_rng(0)
+        obs, _ = env.reset(seed=3)
+        trajectory = [obs]
+        for _ in range(3):  # each reset draws one of the 50 variations
+            for _ in range(5):
+                trajectory.append(env.step(rng.uniform(-1, 1, 4))[0])
+            trajectory.append(env.reset()[0])
+        runs.append(np.stack(trajectory))
+        env.close()
+    assert not np.array_equal(runs[0][0], runs[0][6])  # the variations differ
+    np.testing.assert_array_equal(runs[1], runs[0])
+    np.testing.assert_array_equal(runs[2], runs[0])

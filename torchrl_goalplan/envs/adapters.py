@@ -461,8 +461,8 @@ def default_metaworld_reset_config(name: str) -> MetaWorldResetConfig:
 def _metaworld_tasks(env_name: str, seed: int) -> tuple[Any, ...]:
     """Meta-World's MT1 task variations of ``env_name`` for ``seed`` (computed once per process).
 
-    ``MT1(env_name, seed)`` builds an env and resets it 50 times to draw its 50 variations (3.5
-    to 7.5 s on the 2-vCPU machines here, against about 1 s for the env itself); the result
+    ``MT1(env_name, seed)`` builds an env and resets it 50 times to draw its 50 variations (7.6
+    s on a loaded 2-vCPU Zen 1, against 1.0-1.5 s for the env itself); the result
     depends on ``(env_name, seed)`` only (MT1 seeds NumPy's global generator for the draws and
     restores it after), so every later env of the same task and seed reuses it.
     """

@@ -949,12 +949,10 @@ class OGBenchCubeGoalEnv(_OGBenchGoalEnv):
 
     def _reset_sim(self, seed: int | None) -> None:
         task_id = self._choose_task()
-        # OGBench settles its goal scene with two random actions of a fresh action space;
-        # seeding the global generator keeps those draws, and so the whole reset, reproducible
-        with _global_numpy_seed(int(self._rng.integers(2**31))):
-            obs, _ = self.env.reset(
-                seed=int(self._rng.integers(2**31)), options={"task_id": task_id}
-            )
+        # OGBench's start jitter comes from the env's own generator, seeded here. (It settles
+        # its goal scene with two actions of a fresh, unseeded action space, but restores the
+        # state afterwards; they only shape its goal observation, which is not used.)
+        obs, _ = self.env.reset(seed=int(self._rng.integers(2**31)), options={"task_id": task_id})
         self._last = np.asarray(obs, dtype=np.float64)
         target = self.env.unwrapped.data.mocap_pos[self._target_mocap]
         self._goal = self._to_obs_coords(target).copy()

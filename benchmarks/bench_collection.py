@@ -5,12 +5,15 @@ Usage::
     MUJOCO_GL=egl HF_HUB_OFFLINE=1 python benchmarks/bench_collection.py
     MUJOCO_GL=egl HF_HUB_OFFLINE=1 python benchmarks/bench_collection.py --envs FetchReach-v4 \
         --num-envs 1 4 --steps 300 --episodes 8
+    MUJOCO_GL=egl HF_HUB_OFFLINE=1 python benchmarks/bench_collection.py \
+        --envs pointmaze-medium-navigate-v0 --policy ogbench_oracle --no-pixels \
+        --num-envs 1 8 32 --steps 8000 --episodes 32 --episode-steps 1001
 
-For each task x observation type (states, 64x64 pixels) x env batching (1 env, SerialEnv,
-ParallelEnv) it prints:
+For each task x observation type (states, 64x64 pixels) x env batching (1 env; ``SerialEnv``
+of single envs; one vector env, ``make_env(..., num_envs=N)``; ``ParallelEnv``) it prints:
 
-* ``step/s``: env steps per second of ``policy -> env.step_and_maybe_reset`` (correlated-noise
-  policy), after a warm-up, env construction excluded;
+* ``step/s``: env steps per second of ``policy -> env.step_and_maybe_reset`` (``--policy``,
+  correlated noise by default), after a warm-up, env construction excluded;
 * ``collect/s``: env steps per second of :func:`torchrl_goalplan.data.collect_dataset`, which
   adds building the episodes and writing them with LeRobot (PNG frames for pixels, or AV1
   video with ``--video``); its loop is timed (``CollectionResult.seconds``): ParallelEnv worker
@@ -33,26 +36,43 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
-def _make(name, pixels, num_envs, parallel, episode_steps):
+def _env_kwargs(policy):
+    return {"dataset_type": "navigate"} if policy == "ogbench_oracle" else {}
+
+
+def _policy_kwargs(name, policy):
+    if policy == "ogbench_oracle":
+        return {"task": name, "seed": 0}
+    return {"std": 0.6, "seed": 0}
+
+
+def _make(name, pixels, num_envs, batching, episode_steps, policy):
     from torchrl.envs import ParallelEnv, SerialEnv
 
     from torchrl_goalplan.envs import make_env
 
     factory = functools.partial(
-        make_env, name, from_pixels=pixels, image_size=64, max_episode_steps=episode_steps
+        make_env,
+        name,
+        from_pixels=pixels,
+        image_size=64,
+        max_episode_steps=episode_steps,
+        **_env_kwargs(policy),
     )
     if num_envs == 1:
         return factory(seed=0)
-    cls = ParallelEnv if parallel else SerialEnv
+    if batching == "vector":
+        return factory(seed=0, num_envs=num_envs)
+    cls = ParallelEnv if batching == "parallel" else SerialEnv
     return cls(num_envs, [functools.partial(factory, seed=i) for i in range(num_envs)])
 
 
-def bench_steps(name, pixels, num_envs, parallel, steps, episode_steps):
+def bench_steps(name, pixels, num_envs, batching, steps, episode_steps, policy_name):
     from torchrl_goalplan.data import make_policy
 
-    env = _make(name, pixels, num_envs, parallel, episode_steps)
+    env = _make(name, pixels, num_envs, batching, episode_steps, policy_name)
     try:
-        policy = make_policy("correlated_noise", env, std=0.6, seed=0)
+        policy = make_policy(policy_name, env, **_policy_kwargs(name, policy_name))
         td = env.reset()
         for _ in range(5):  # warm-up (GL context, worker start)
             td = policy(td)
@@ -69,20 +89,32 @@ def bench_steps(name, pixels, num_envs, parallel, steps, episode_steps):
     return n_iter * num_envs / dt
 
 
-def bench_collect(name, pixels, num_envs, parallel, episodes, episode_steps, image_mode):
+def bench_collect(name, pixels, num_envs, batching, episodes, episode_steps, image_mode, policy):
     from torchrl_goalplan.data import collect_dataset
+    from torchrl_goalplan.envs import make_env
 
+    env = name
+    if batching == "serial":  # a factory: the collector's SerialEnv (a name gets a vector env)
+        env = functools.partial(
+            make_env,
+            name,
+            from_pixels=pixels,
+            image_size=64,
+            max_episode_steps=episode_steps,
+            **_env_kwargs(policy),
+        )
     with tempfile.TemporaryDirectory() as tmp:
         res = collect_dataset(
-            name,
-            "correlated_noise",
+            env,
+            policy,
             root=f"{tmp}/ds",
             num_episodes=episodes,
             episode_steps=episode_steps,
             num_envs=num_envs,
-            parallel=parallel,
+            parallel=batching == "parallel",
             from_pixels=pixels,
             image_mode=image_mode,
+            policy_kwargs={"task": name} if policy == "ogbench_oracle" else None,
             progress=False,
         )
     return res.env_steps / res.seconds, res.num_frames
@@ -97,6 +129,7 @@ def main() -> None:
     p.add_argument("--episode-steps", type=int, default=30)
     p.add_argument("--no-pixels", action="store_true")
     p.add_argument("--no-parallel", action="store_true")
+    p.add_argument("--policy", default="correlated_noise", help="behaviour policy name")
     p.add_argument("--video", action="store_true", help="also time image_mode='video'")
     args = p.parse_args()
 
@@ -105,7 +138,7 @@ def main() -> None:
         f"{platform.processor() or platform.machine()}; episodes of {args.episode_steps} steps"
     )
     header = (
-        f"{'env':<16} {'obs':<10} {'batching':<14} {'step/s':>9} {'collect/s':>10} {'frames':>7}"
+        f"{'env':<28} {'obs':<10} {'batching':<14} {'step/s':>9} {'collect/s':>10} {'frames':>7}"
     )
     print(header)
     print("-" * len(header))
@@ -116,16 +149,21 @@ def main() -> None:
             if pixels and args.video:
                 modes.append(("video", "pixels64/v"))
             for n in args.num_envs:
-                kinds = [False] if n == 1 else ([False] if args.no_parallel else [False, True])
-                for parallel in kinds:
-                    batching = "1 env" if n == 1 else f"{'Parallel' if parallel else 'Serial'}x{n}"
-                    sps = bench_steps(name, pixels, n, parallel, args.steps, args.episode_steps)
+                kinds = ["single"] if n == 1 else ["serial", "vector"]
+                if n > 1 and not args.no_parallel:
+                    kinds.append("parallel")
+                for kind in kinds:
+                    batching = "1 env" if n == 1 else f"{kind.capitalize()}x{n}"
+                    sps = bench_steps(
+                        name, pixels, n, kind, args.steps, args.episode_steps, args.policy
+                    )
                     for image_mode, label in modes:
                         cps, frames = bench_collect(
-                            name, pixels, n, parallel, args.episodes, args.episode_steps, image_mode
-                        )
+                            name, pixels, n, kind, args.episodes, args.episode_steps, image_mode,
+                            args.policy,
+                        )  # fmt: skip
                         print(
-                            f"{name:<16} {label:<10} {batching:<14} {sps:>9.0f} {cps:>10.0f} "
+                            f"{name:<28} {label:<10} {batching:<14} {sps:>9.0f} {cps:>10.0f} "
                             f"{frames:>7}",
                             flush=True,
                         )

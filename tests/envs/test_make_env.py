@@ -347,6 +347,71 @@ def test_parallel_env_batch_keys_and_test_goal_slices():
     env.close()
 
 
+def _rollout_with(env, actions):
+    """Step ``env`` with the given ``[T, B, A]`` actions, resetting finished sub-envs."""
+    out, td = [], env.reset()
+    for action in actions:
+        td["action"] = action
+        transition, td = env.step_and_maybe_reset(td)
+        out.append(transition.clone())
+    return torch.stack(out, dim=1)
+
+
+@pytest.mark.parametrize(
+    "name, kwargs",
+    [
+        ("PointMaze_UMaze-v3", {"max_episode_steps": 6, "terminate_on_success": True}),
+        pytest.param(
+            "pointmaze-medium-navigate-v0",
+            {"max_episode_steps": 6, "dataset_type": "navigate"},
+            marks=pytest.mark.skipif(OGBENCH_MISSING is not None, reason=str(OGBENCH_MISSING)),
+        ),
+    ],
+)
+def test_batched_make_env_equals_a_serial_env_of_single_envs(name, kwargs):
+    """``make_env(num_envs=N)`` (one vector env) gives the SerialEnv's episodes, bit for bit.
+
+    Across partial resets (episodes of 6 steps, some ended early by success), with test goals
+    sliced per sub-env as in the SerialEnv convention (offset ``i``, stride ``N``).
+    """
+    from torchrl_goalplan.envs import generate_test_goals
+
+    n = 3
+    goals = generate_test_goals("PointMaze_UMaze-v3", 12, seed=0) if "UMaze" in name else None
+    batched = make_env(name, seed=7, num_envs=n, test_goals=goals, **kwargs)
+    assert batched.batch_size == torch.Size([n])
+    serial = SerialEnv(
+        n,
+        [
+            functools.partial(
+                make_env, name, seed=7 + i, test_goals=goals, test_goal_offset=i,
+                test_goal_stride=n, **kwargs,
+            )
+            for i in range(n)
+        ],
+    )  # fmt: skip
+    actions = torch.rand(20, n, 2, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    got, want = _rollout_with(batched, actions), _rollout_with(serial, actions)
+    assert set(got.keys(True, True)) == set(want.keys(True, True))
+    for key in want.keys(True, True):
+        assert torch.equal(got[key], want[key]), key
+    _check_keys(got, get_task(name))
+    assert int(got["next", "done"].sum()) >= n * 3  # several resets of every sub-env
+    if goals is not None:  # each sub-env's first episode is its first test goal
+        torch.testing.assert_close(got["desired_goal"][:, 0], goals["desired_goal"][:n])
+    check_env_specs(batched)
+    batched.close()
+    serial.close()
+
+
+def test_batched_make_env_refuses_a_bad_num_envs():
+    with pytest.raises(ValueError, match="num_envs must be None or an int >= 1, got 0"):
+        make_env("PointMaze_UMaze-v3", num_envs=0)
+    one = make_env("PointMaze_UMaze-v3", seed=0, num_envs=1)  # an int: batched, even of one
+    assert one.batch_size == torch.Size([1])
+    assert one.rollout(2)["next", "success"].shape == (1, 2, 1)
+
+
 def test_serial_pixel_envs_render_their_own_scene():
     """Several pixel envs in one process: each frame comes from its own scene (GL context)."""
     env = SerialEnv(

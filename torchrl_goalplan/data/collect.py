@@ -85,6 +85,8 @@ def _infer_fps(env: EnvBase) -> int | None:
     gym_env = vars(env).get("_env")
     if gym_env is None:
         return None
+    if isinstance(getattr(gym_env, "envs", None), (list, tuple)):  # a gymnasium vector env
+        gym_env = gym_env.envs[0]
     unwrapped = getattr(gym_env, "unwrapped", gym_env)
     dt = getattr(unwrapped, "dt", None)
     if isinstance(dt, (int, float)) and dt > 0:
@@ -98,13 +100,14 @@ def _env_factory(
 ) -> Callable[[int | None], EnvBase]:
     from torchrl_goalplan.envs import make_env  # lazy: keeps this module importable alone
 
-    def factory(seed: int | None) -> EnvBase:
+    def factory(seed: int | None, num_envs: int | None = None) -> EnvBase:
         return make_env(
             name,
             from_pixels=from_pixels,
             image_size=image_size,
             seed=seed,
             max_episode_steps=episode_steps,
+            num_envs=num_envs,
             **env_kwargs,
         )
 
@@ -155,6 +158,8 @@ def _build_env(
         seeds = [None if seed is None else seed + i for i in range(num_envs)]
         if num_envs == 1:
             out = factory(seeds[0])
+        elif isinstance(env, str) and not parallel:  # one vector env: no per-sub-env TensorDicts
+            out = factory(seed, num_envs=num_envs)
         else:
             cls = ParallelEnv if parallel else SerialEnv
             out = cls(num_envs, [functools.partial(factory, s) for s in seeds])
@@ -213,8 +218,11 @@ def collect_dataset(
         num_episodes: episodes to save.
         episode_steps: episode length (``max_episode_steps`` of ``make_env``; for other envs a
             :class:`~torchrl.envs.StepCounter` truncates). ``None``: the env's default.
-        num_envs: envs stepped together (a :class:`~torchrl.envs.SerialEnv`, or a
-            :class:`~torchrl.envs.ParallelEnv` with ``parallel=True``).
+        num_envs: envs stepped together: for a task name, one batched env of
+            :func:`~torchrl_goalplan.envs.make_env` (``num_envs=...``, a gymnasium vector env:
+            the same episodes as a :class:`~torchrl.envs.SerialEnv`, several times faster);
+            for a factory a :class:`~torchrl.envs.SerialEnv`; a
+            :class:`~torchrl.envs.ParallelEnv` with ``parallel=True``.
         parallel: use worker processes.
         repo_id: LeRobot repo id (metadata only).
         seed: env ``i`` is seeded with ``seed + i``; the policy with ``seed``.

@@ -254,8 +254,9 @@ def evaluate_on_goals(
         env_kwargs: more keyword arguments of :func:`~torchrl_goalplan.envs.make_env`
             (``from_pixels=True, image_size=64`` for image policies).
         parallel: step the envs in worker processes (:class:`~torchrl.envs.ParallelEnv`)
-            instead of in this one (:class:`~torchrl.envs.SerialEnv`); the episodes are the
-            same, the policy still runs here, batched over the envs. A policy that keeps its
+            instead of in this one (one batched :func:`~torchrl_goalplan.envs.make_env`, a
+            vector env with the episodes of a :class:`~torchrl.envs.SerialEnv`); the episodes
+            are the same, the policy still runs here, batched over the envs. A policy that keeps its
             state in the TensorDict would lose it between steps there (``ParallelEnv`` returns
             only the env's keys); the package's actors and planners keep theirs in the module.
 
@@ -264,28 +265,38 @@ def evaluate_on_goals(
         step: OGBench's success, whose evaluation ends an episode at the goal),
         ``final_distance`` (per goal), ``return`` (sum of rewards, per goal) and ``seconds``.
     """
-    from torchrl.envs import ParallelEnv, SerialEnv
+    from torchrl.envs import ParallelEnv
 
     from torchrl_goalplan.envs import get_task, make_env
 
     n = goals.shape[0]
     m = max(d for d in range(1, min(num_envs, n) + 1) if n % d == 0)
-    env = (ParallelEnv if parallel and m > 1 else SerialEnv)(
-        m,
-        [  # partials, not lambdas: ParallelEnv pickles them without building an env here
-            functools.partial(
-                make_env,
-                task,
-                seed=seed + i,
-                max_episode_steps=steps,
-                test_goals=goals,
-                test_goal_offset=i,
-                test_goal_stride=m,
-                **(env_kwargs or {}),
-            )
-            for i in range(m)
-        ],
-    )
+    if parallel and m > 1:
+        env = ParallelEnv(
+            m,
+            [  # partials, not lambdas: ParallelEnv pickles them without building an env here
+                functools.partial(
+                    make_env,
+                    task,
+                    seed=seed + i,
+                    max_episode_steps=steps,
+                    test_goals=goals,
+                    test_goal_offset=i,
+                    test_goal_stride=m,
+                    **(env_kwargs or {}),
+                )
+                for i in range(m)
+            ],
+        )
+    else:  # one vector env: the same episodes as a SerialEnv of those envs (tested), faster
+        env = make_env(
+            task,
+            seed=seed,
+            num_envs=m,
+            max_episode_steps=steps,
+            test_goals=goals,
+            **(env_kwargs or {}),
+        )
     spec = get_task(task)
     if policy_needs_env:
         policy = policy(env)
@@ -297,7 +308,10 @@ def evaluate_on_goals(
                 td = env.rollout(steps, policy, break_when_any_done=False)
                 expected = goals["desired_goal"][k * m : (k + 1) * m]
                 if not torch.allclose(td["desired_goal"][:, 0], expected):
-                    raise RuntimeError("the envs did not run the test goals in order")
+                    raise RuntimeError(
+                        f"the envs did not run the test goals in order: batch {k} started at "
+                        f"{td['desired_goal'][:, 0].tolist()}, expected {expected.tolist()}"
+                    )
                 final = (td["next", "achieved_goal"][:, -1] - expected).norm(dim=-1)
                 distance.append(final)
                 success.append(final <= spec.success_threshold)

@@ -197,7 +197,55 @@ def test_gcbc_recipe_follows_ogbench_protocol(tmp_path):
         cfg.task, goals, recipe.actor.cpu(), num_envs=5, steps=40, seed=cfg.seed
     )
     assert row["episodes"] == 10 and row["successes"] == int(result["reached"].sum())
-    assert bool((result["reached"] | ~result["success"]).all())  # held at the end => reached
+    assert row["reached"] == row["successes"]
+    # OGBench's success is "reached at any step", not "held at the last step"
+    assert torch.equal(result["success"], result["reached"])
+    held = result["final_distance"] <= get_task(cfg.task).success_threshold
+    assert bool((result["reached"] | ~held).all())
+
+
+@needs_ogbench
+def test_mbold_and_tap_recipes_run_on_ogbench_tasks_and_goals(tmp_path):
+    """The MBOLD and TAP recipes train on a regenerated navigate dataset and evaluate on
+    OGBench's evaluation tasks (cycling 1..5), counting OGBench's success (reached at any step).
+    """
+    from torchrl_goalplan.recipes import (
+        MBOLDConfig,
+        MBOLDRecipe,
+        TAPGoalConfig,
+        TAPGoalRecipe,
+        train,
+    )
+
+    task, root = "pointmaze-medium-navigate-v0", tmp_path / "data"
+    collect_dataset(task, "ogbench_oracle", root=root, num_episodes=4, episode_steps=60,
+                    num_envs=4, seed=0, progress=False)  # fmt: skip
+    mbold = MBOLDConfig.from_sources(
+        overrides=dict(
+            task=task, dataset_root=str(root), run_dir=str(tmp_path / "mbold"), steps=2,
+            log_every=1, checkpoint_every=2, distance_cells=(16,), predictor_cells=(16,),
+            distance_batch_size=8, predictor_batch_size=4, num_goals=5, eval_envs=5,
+            eval_steps=20, cem_candidates=8, cem_elites=2, cem_horizon=4, cem_replan_every=4,
+            methods=("cem_distance", "actor"),
+        ),
+    )  # fmt: skip
+    recipe = train(MBOLDRecipe(mbold), progress=False)
+    assert recipe.test_goals()["task_id"].tolist() == [1, 2, 3, 4, 5]
+    rows = recipe.evaluate()
+    assert [r["method"] for r in rows] == ["cem_distance", "actor"]
+    assert all(r["episodes"] == 5 and r["successes"] == r["reached"] for r in rows)
+    tap = TAPGoalConfig.from_sources(
+        overrides=dict(
+            task=task, dataset_root=str(root), run_dir=str(tmp_path / "tap"), vqvae_steps=2,
+            prior_steps=2, bc_steps=2, log_every=1, checkpoint_every=2, batch_size=8,
+            bc_batch_size=8, num_codes=8, code_dim=8, embed_dim=8, num_goals=5,
+            eval_max_steps=20, beam_width=2, stats_chunks=50, episode_steps=60,
+        ),
+    )  # fmt: skip
+    recipe = train(TAPGoalRecipe(tap), progress=False)
+    assert recipe.test_goals()["task_id"].tolist() == [1, 2, 3, 4, 5]
+    rows = recipe.evaluate()
+    assert [r["method"] for r in rows] == ["TAP", "GCBC"] and all(r["episodes"] == 5 for r in rows)
 
 
 # ------------------------------------------------------------------------------ cube-single

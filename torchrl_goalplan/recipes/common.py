@@ -261,8 +261,9 @@ def evaluate_on_goals(
             only the env's keys); the package's actors and planners keep theirs in the module.
 
     Returns:
-        ``success`` (bool, per goal, at the last step), ``reached`` (bool, per goal, at any
-        step: OGBench's success, whose evaluation ends an episode at the goal),
+        ``success`` (bool, per goal, at the last step; for OGBench's tasks, whose test goals
+        are its evaluation tasks, OGBench's success: ``reached``, since its evaluation ends an
+        episode at the goal), ``reached`` (bool, per goal, at any step),
         ``final_distance`` (per goal), ``return`` (sum of rewards, per goal) and ``seconds``.
     """
     from torchrl.envs import ParallelEnv
@@ -319,9 +320,11 @@ def evaluate_on_goals(
                 returns.append(td["next", "reward"].sum((1, 2)))
     finally:
         env.close()
+    reached_any = torch.cat(reached)
     return {
-        "success": torch.cat(success),
-        "reached": torch.cat(reached),
+        # OGBench's evaluation ends an episode at the goal: its success is "reached"
+        "success": reached_any if spec.test_goal_method == "tasks" else torch.cat(success),
+        "reached": reached_any,
         "final_distance": torch.cat(distance),
         "return": torch.cat(returns),
         "seconds": time.perf_counter() - t0,
@@ -342,6 +345,7 @@ def success_row(method: str, result: Mapping[str, Any], **extra: Any) -> dict[st
     succ = int(result["success"].sum())
     n = int(result["success"].numel())
     lo, hi = wilson_interval(succ, n)
+    reached = result.get("reached")
     returns = result["return"].double()
     ret_mean, ret_lo, ret_hi = mean_confidence_interval(returns.tolist())
     return {
@@ -357,6 +361,7 @@ def success_row(method: str, result: Mapping[str, Any], **extra: Any) -> dict[st
         "return_ci95_low": ret_lo,
         "return_ci95_high": ret_hi,
         "eval_seconds": float(result["seconds"]),
+        **({} if reached is None else {"reached": int(reached.sum())}),
         **extra,
     }
 

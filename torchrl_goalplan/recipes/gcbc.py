@@ -158,8 +158,4 @@ class GCBCRecipe(Recipe):
             seed=cfg.seed, parallel=cfg.env_workers,
         )  # fmt: skip
         self.actor.to(cfg.device)
-        from torchrl_goalplan.envs import get_task
-
-        if get_task(cfg.task).test_goal_method == "tasks":  # OGBench: success at any step
-            result = {**result, "success": result["reached"]}
-        return [success_row("gcbc", result)]
+        return [success_row("gcbc", result)]  # OGBench's tasks: success = reached at any step

@@ -78,7 +78,7 @@ METHODS = (
 )  # fmt: skip
 #: task families the state recipe runs on (a generic "robotics" GoalEnv has no goal images and
 #: no known reset structure, but nothing here needs them: it is allowed too)
-FAMILIES = ("metaworld", "fetch", "pointmaze", "antmaze", "robotics")
+FAMILIES = ("metaworld", "fetch", "pointmaze", "antmaze", "robotics", "ogbench")
 
 
 def achieved_slice(task: str) -> slice:

@@ -427,7 +427,7 @@ class TAPGoalConfig(TAPModelConfig):
             ConfigError: naming the field.
         """
         super().validate()
-        spec = self.check_task("pointmaze", "fetch", "antmaze", "metaworld", "robotics")
+        spec = self.check_task("pointmaze", "fetch", "antmaze", "metaworld", "robotics", "ogbench")
         if spec.family != "pointmaze" and not self.dataset_root:
             raise ConfigError(
                 f"{self.task}: the recipe collects waypoint-controller data on PointMaze only; "
@@ -681,11 +681,18 @@ class TAPGoalRecipe(Recipe):
 
     def results_table(self, rows: Sequence[dict[str, Any]]) -> str:
         """Rows of :meth:`evaluate` as a markdown table, under a line naming the setting."""
+        from torchrl_goalplan.envs import get_task
+
         cfg = self.cfg
+        where = (  # PointMaze goals are drawn by cell distance; other tasks use their own
+            f"{cfg.goal_min_cells}-{cfg.goal_max_cells} cells away"
+            if get_task(cfg.task).family == "pointmaze"
+            else f"({get_task(cfg.task).test_goal_method})"
+        )
         lines = [
-            f"{cfg.task}: {cfg.num_goals} test goals {cfg.goal_min_cells}-{cfg.goal_max_cells} "
-            f"cells away, at most {cfg.eval_max_steps} steps; discount {cfg.discount}, beam "
-            f"{cfg.beam_width} x {cfg.expansion}, plan horizon {cfg.plan_horizon}",
+            f"{cfg.task}: {cfg.num_goals} test goals {where}, at most {cfg.eval_max_steps} "
+            f"steps; discount {cfg.discount}, beam {cfg.beam_width} x {cfg.expansion}, plan "
+            f"horizon {cfg.plan_horizon}",
             "",
             "| method | goals | success rate | Wilson 95% CI | mean steps to success "
             "| decisions/s |",

@@ -12,6 +12,10 @@ interleaved call by call so that both see the same machine load (best of ``--rep
   :class:`~torchrl_goalplan.modules.ConvActionConditionedPredictor` (fed back its own frames)
   against :class:`~torchrl_goalplan.modules.ConvLatentActionPredictor` (rolled out in its
   state, same layers);
+* **conv layout** (the critic's encoder, forward and backward on 4 x ``--batch`` image pairs,
+  CQL's four passes of one update): the NCHW-contiguous input against the channels-last one
+  that the networks build (``permute`` of the HWC images, no copy), which oneDNN's CPU
+  convolutions prefer;
 * **CEM decision** (``--candidates`` x 3 iterations, ``h`` = 13, ``--envs`` envs, scored by the
   learned distance of the last predicted frame): the frame predictor, every frame decoded for
   every candidate, against the latent predictor, each env's frame encoded once and only the
@@ -79,7 +83,9 @@ def main() -> None:
     parser.add_argument("--horizon", type=int, default=13)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--skip", nargs="*", default=[], choices=["distance", "predictor", "cem"])
+    parser.add_argument(
+        "--skip", nargs="*", default=[], choices=["distance", "layout", "predictor", "cem"]
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
@@ -150,6 +156,21 @@ def main() -> None:
         before, after = side_by_side(lambda: distance_update(True), looped_update, args.repeats)
         row("distance update, one encoding: critics vmapped -> looped", before, after)
     critic.scores_action_candidates = True
+
+    if "layout" not in args.skip:
+        encoder = critic.encoder
+        pair = torch.cat([frames(size, 4 * b), frames(size, 4 * b)], -1)
+        channels_last = pair.permute(0, 3, 1, 2).float().div(255.0)  # what the encoder does
+        nchw = channels_last.contiguous()
+
+        def encode(x: torch.Tensor) -> Callable[[], None]:
+            def call() -> None:
+                encoder.net(x).sum().backward()
+
+            return call
+
+        before, after = side_by_side(encode(nchw), encode(channels_last), args.repeats)
+        row(f"conv encoder fwd + bwd ({4 * b} pairs): NCHW -> channels-last", before, after)
 
     predictors = {
         cls: cls(4, image_size=size, filters=args.filters)

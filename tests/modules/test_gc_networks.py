@@ -46,6 +46,29 @@ def test_encoder_layout_and_shapes():
     assert code(images(2), images(2)).shape == (2, 1600) and code.output_dim == 1600
 
 
+def test_convolutions_get_channels_last_inputs():
+    """The HWC images reach the encoders' convolutions channels-last, without a copy to NCHW
+    (oneDNN's CPU convolutions are 1.3x faster that way, ``benchmarks/bench_mbold_images.py``).
+    """
+    from torchrl_goalplan.modules import ConvLatentActionPredictor
+
+    layouts = []
+
+    def record(module, args):
+        layouts.append(args[0].is_contiguous(memory_format=torch.channels_last))
+
+    enc = GCConvEncoder()
+    predictor = ConvLatentActionPredictor(4, image_size=64, filters=(8, 16, 32))
+    convs = [m for m in enc.modules() if isinstance(m, nn.Conv2d)]
+    convs += [layer[0] for layer in predictor.enc]  # the predictor's frame encoder
+    hooks = [m.register_forward_pre_hook(record) for m in convs]
+    enc(images(3), images(3, seed=1))
+    predictor(images(2), torch.zeros(2, 3, 4))
+    for h in hooks:
+        h.remove()
+    assert len(layouts) == 4 + 3 and all(layouts)
+
+
 def test_encoder_scales_uint8_to_unit_interval():
     enc = GCConvEncoder().eval()
     white = torch.full((1, 64, 64, 3), 255, dtype=torch.uint8)

@@ -199,25 +199,13 @@ def evaluate_reach(
     Raises:
         RuntimeError: if the envs did not run the goals in order.
     """
-    from torchrl.envs import SerialEnv
     from torchrl.envs.utils import step_mdp
 
     from torchrl_goalplan.envs import make_env
 
     n = goals.shape[0]
-    env = SerialEnv(
-        n,
-        [
-            lambda i=i: make_env(
-                task,
-                test_goals=goals,
-                test_goal_offset=i,
-                test_goal_stride=n,
-                max_episode_steps=max_steps,
-            )
-            for i in range(n)
-        ],
-    )
+    # one vector env of n sub-envs, sub-env i on goal i (a SerialEnv's episodes, faster)
+    env = make_env(task, num_envs=n, test_goals=goals, max_episode_steps=max_steps)
     success = torch.zeros(n, dtype=torch.bool)
     first = torch.full((n,), -1, dtype=torch.long)
     decisions, t_policy = 0, 0.0

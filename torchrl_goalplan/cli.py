@@ -13,8 +13,10 @@
     torchrun --nproc_per_node 2 -m torchrl_goalplan.cli train gcbc --preset quick  # 2 processes
 
 A run folder holds ``config.yaml`` (the recipe's name and every field), ``checkpoints/``, the
-logger's files and, after evaluation, ``results.json`` and ``results.md``. Re-running ``train``
-with the same run folder resumes from the newest checkpoint.
+logger's files and, after evaluation, ``results.json`` and ``results.md`` (the newest), with a
+copy per evaluated step (``results_step000020000.json``). Re-running ``train`` with the same
+run folder resumes from the newest checkpoint; with a larger ``--steps`` it trains on from
+there and evaluates again, keeping the earlier step's results.
 """
 
 from __future__ import annotations
@@ -53,10 +55,17 @@ USAGE = """usage: torchrl-goalplan {recipes,train,eval,aggregate,collect,crossbr
 
 
 def _write_results(recipe: Recipe, rows: list[dict[str, Any]]) -> str:
+    """``results.json`` / ``results.md`` (the newest evaluation), and a copy named by the step.
+
+    The copies keep every evaluated step: a run continued to more ``--steps`` (or evaluated
+    again) rewrites ``results.json`` but not ``results_step000020000.json``.
+    """
     run_dir = recipe.run_dir
     table = recipe.results_table(rows)
-    atomic_write_text(json.dumps(rows, indent=2) + "\n", run_dir / "results.json")
-    atomic_write_text(table + "\n", run_dir / "results.md")
+    text = json.dumps(rows, indent=2) + "\n"
+    for stem in ("results", f"results_step{recipe.step:09d}"):
+        atomic_write_text(text, run_dir / f"{stem}.json")
+        atomic_write_text(table + "\n", run_dir / f"{stem}.md")
     return table
 
 

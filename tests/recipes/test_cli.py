@@ -76,6 +76,16 @@ def test_gcbc_train_eval_aggregate_end_to_end(tmp_path, capsys):
     capsys.readouterr()
     assert main(["aggregate", str(run), str(run)]) == 0
     assert "| gcbc | 2 |" in capsys.readouterr().out
+    # continued to more steps: trains on from 40, evaluates again, keeps step 40's results
+    more = list(argv)
+    more[more.index("--steps") + 1] = "60"
+    assert main(more) == 0
+    capsys.readouterr()
+    assert sorted(p.name for p in (run / "checkpoints").iterdir())[-1] == "step_000000060.pt"
+    kept = json.loads((run / "results_step000000040.json").read_text())
+    assert kept[0]["successes"] == rows[0]["successes"]
+    newest = json.loads((run / "results_step000000060.json").read_text())
+    assert json.loads((run / "results.json").read_text()) == newest
 
 
 def test_aggregate_pools_successes_and_any_step_hits_with_wilson_intervals(tmp_path):

@@ -107,10 +107,11 @@ def make_env(
             ``test_goal_offset + i * test_goal_stride`` with stride ``num_envs *
             test_goal_stride``: the episodes are those of a :class:`~torchrl.envs.SerialEnv`
             of ``make_env(name, seed=seed + i, test_goal_offset=i, test_goal_stride=num_envs)``
-            (tested), without its per-sub-env TensorDict work (5-8x more steps per second on
-            the OGBench mazes, ``docs/ogbench.md``). Gymnasium's auto-reset is off
-            (``AutoresetMode.DISABLED``): TorchRL resets the finished sub-envs, e.g. in
-            :meth:`~torchrl.envs.EnvBase.step_and_maybe_reset`.
+            (tested), without its per-sub-env TensorDict work (on the OGBench point maze,
+            2.6x the SerialEnv's steps per second with 8 sub-envs and 6x with 32, measured side
+            by side in ``benchmarks/bench_collection.py``, ``docs/ogbench.md``). Gymnasium's
+            auto-reset is off (``AutoresetMode.DISABLED``): TorchRL resets the finished
+            sub-envs, e.g. in :meth:`~torchrl.envs.EnvBase.step_and_maybe_reset`.
         **task_kwargs: Meta-World reset parameters (fields of
             :class:`~torchrl_goalplan.envs.MetaWorldResetConfig`, e.g. ``hand_low``,
             ``obj_offset``; tasks with MBOLD resets only); gymnasium-robotics tasks: keyword

@@ -672,10 +672,11 @@ class TAPGoalRecipe(Recipe):
         from torchrl_goalplan.envs import get_task
 
         cfg = self.cfg
+        spec = get_task(cfg.task)
         where = (  # PointMaze goals are drawn by cell distance; other tasks use their own
             f"{cfg.goal_min_cells}-{cfg.goal_max_cells} cells away"
-            if get_task(cfg.task).family == "pointmaze"
-            else f"({get_task(cfg.task).test_goal_method})"
+            if spec.family == "pointmaze"
+            else f"({spec.test_goal_method})"
         )
         lines = [
             f"{cfg.task}: {cfg.num_goals} test goals {where}, at most {cfg.eval_max_steps} "

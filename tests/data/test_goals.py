@@ -203,6 +203,24 @@ def test_faiss_and_exact_neighbours_agree():
     torch.testing.assert_close(d_exact, dense.topk(2, largest=False).values, rtol=1e-4, atol=1e-4)
 
 
+def test_faiss_neighbours_of_long_smooth_episodes_match_exact():
+    """1,500-step random walks: a row's nearest rows are its own episode's, so the FAISS search
+    must widen its window (from 33 rows, doubling) until other episodes appear; the result is
+    the exact one."""
+    g = torch.Generator().manual_seed(0)
+    steps = torch.randn(6, 1500, 2, generator=g) * 0.01
+    keys = (steps.cumsum(1) + torch.randn(6, 1, 2, generator=g) * 0.1).reshape(-1, 2)
+    episode = torch.arange(6).repeat_interleave(1500)
+    i_exact, d_exact = cross_episode_neighbors(keys, episode, 1, backend="torch")
+    i_faiss, d_faiss = cross_episode_neighbors(
+        keys, episode, 1, backend="faiss", faiss_nlist=20, faiss_nprobe=20
+    )
+    assert (episode[i_faiss] != episode[:, None]).all()
+    # squared distances lose digits near 0 (||x||^2 + ||y||^2 - 2 x.y): an absolute tolerance
+    torch.testing.assert_close(d_faiss, d_exact, rtol=0.0, atol=1e-3)
+    assert (i_faiss == i_exact).float().mean() > 0.99
+
+
 def test_neighbours_bad_input():
     keys = torch.randn(10, 2)
     with pytest.raises(ValueError, match="at least\\s+two episodes"):

@@ -311,3 +311,24 @@ def test_imagine_runs_only_unfinished_samples():
     assert img["outcome"].tolist() == [0, 0, 0] and img["length"].tolist() == [1, 3, 2]
     assert img["observation"].shape == (3, 4, 1)
     assert flat(img["observation"][2]) == [0.0, -1.0, -2.0, -2.0]  # finished rows stay put
+
+
+def test_intra_max_offset_caps_the_hindsight_offset():
+    """Long trajectories: intra offsets stay within intra_max_offset (and still reach k = cap),
+    inter imagination within inter_horizon; a cap below 1 is refused."""
+    trajs = random_world()  # 6 trajectories of 10 steps
+    rea = GOPlanReanalysis(
+        greedy_policy(0.5),
+        ENSEMBLE,
+        AchievedGoalThresholdReward(None, 0.05),
+        intra_max_offset=3,
+        inter_horizon=2,
+    )
+    g = torch.Generator().manual_seed(3)
+    tr, t, k = rea.sample_intra(trajs, 400, generator=g)
+    assert bool((k >= 1).all() and (k <= 3).all() and (t + k <= 10).all())
+    assert set(k.tolist()) == {1, 2, 3}
+    out, _ = rea.inter(trajs, *rea.sample_inter(trajs, 50, generator=g))
+    assert int(out["step"].max()) <= 1  # at most 2 imagined transitions per segment
+    with pytest.raises(ValueError, match="intra_max_offset"):
+        GOPlanReanalysis(greedy_policy(), ENSEMBLE, REWARD, intra_max_offset=0)

@@ -386,6 +386,21 @@ def test_qvalue_to_distance_reference_formula_and_loss_method():
         qvalue_to_distance(q, 0.9, (1.0, 10.0))
 
 
+@pytest.mark.parametrize(("gamma", "scheme"), [(0.99, (0.0, 1.0)), (0.8, (1.0, 10.0))])
+def test_qvalue_to_distance_ranks_as_minus_q_below_the_never_reached_value(gamma, scheme):
+    """CQL drives Q below r_step / (1 - gamma): those Q-values keep their order (the code's
+    CEM cost is -Q) instead of tying at one clamped distance; the map is continuous there."""
+    floor = scheme[0] / (1 - gamma)
+    q = floor + torch.linspace(-30.0, 1.0, 2001, dtype=torch.float64) * (scheme[1] - floor) / 10
+    d = qvalue_to_distance(q, gamma, scheme)
+    assert torch.isfinite(d).all()
+    assert (d[1:] < d[:-1]).all()  # strictly decreasing in Q: the ranking of -Q
+    # both sides of ratio 1e-12, where the continuation starts, meet (within 0.05 steps)
+    ratio = torch.tensor([0.9999e-12, 1.0001e-12], dtype=torch.float64)
+    edge = qvalue_to_distance(floor + ratio * (scheme[1] - floor), gamma, scheme)
+    assert float((edge[0] - edge[1]).abs()) < 0.05
+
+
 def test_distance_uses_min_of_twin_critics():
     loss = make_loss()
     data = make_data(8)

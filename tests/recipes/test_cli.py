@@ -98,6 +98,14 @@ def test_gcbc_train_eval_aggregate_end_to_end(tmp_path, capsys):
     assert "no checkpoint of step 20; kept steps: [40, 60]" in capsys.readouterr().err
     assert main(["eval", str(run), "--step"]) == 2
     assert "usage: torchrl-goalplan eval RUN_DIR [--step N]" in capsys.readouterr().err
+    # a config naming a dataset that is not there (a relative path read from another folder):
+    # an error, never a new collection in its place
+    config = run / "config.yaml"
+    missing = tmp_path / "moved" / "dataset"
+    config.write_text(config.read_text().replace("dataset_root: ''", f"dataset_root: {missing}"))
+    assert main(["eval", str(run)]) == 2
+    assert f"trained on the dataset {missing}, which is not there" in capsys.readouterr().err
+    assert not missing.exists()
 
 
 def test_aggregate_pools_successes_and_any_step_hits_with_wilson_intervals(tmp_path):

@@ -176,3 +176,28 @@ def test_collection_shows_its_progress_and_a_failure_gives_the_collector_error(t
             episode_steps=3, seed=0,
         )  # fmt: skip
     assert "teleport" in str(info.value).split("):", 1)[1]  # the collector's own message
+
+
+def test_reanalysis_horizon_and_grouped_rollouts_reach_the_reanalysis(tmp_path, reach_root):
+    """reanalysis_horizon caps the imagined steps (intra offsets and inter horizon), and
+    rollout_members="grouped" is the ensemble's mode in the planner's rollouts."""
+    cfg = config(tmp_path, "capped", reach_root, reanalysis_horizon=3, rollout_members="grouped")
+    recipe = GOPlanRecipe(cfg)
+    restore(recipe)
+    assert recipe.dynamics.mode == "grouped"
+    for step in range(cfg.phases[1] + 1):  # up to the first round's reanalysis
+        recipe.update(step)
+    rea = recipe._reanalysis
+    assert rea.inter_horizon == 3 and rea.intra_max_offset == 3
+    stored = recipe.reanalysis_buffer[: len(recipe.reanalysis_buffer)]
+    assert len(stored) > 0 and int(stored["step"].max()) <= 2  # segments of <= 3 transitions
+    assert config(tmp_path, "full", reach_root).reanalysis_horizon == 0  # the paper's: T
+    with pytest.raises(ConfigError, match="reanalysis_horizon"):
+        replace(GOPlanConfig(), reanalysis_horizon=-1).validate()
+
+
+def test_ogbench_preset():
+    cfg = GOPlanConfig.from_sources(preset="ogbench", overrides=["--dataset-root", "d"])
+    assert cfg.task == "pointmaze-medium-navigate-v0" and cfg.episode_steps == 1000
+    assert cfg.gamma == 0.99 and cfg.wgcsl_beta == 100.0 and "GOPlan2" not in cfg.methods
+    assert cfg.steps == 4000 + 4000 + 2 * 500

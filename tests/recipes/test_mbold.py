@@ -134,6 +134,8 @@ def test_resume_continues_bit_for_bit(tmp_path, reach_root):
         ({"noise_std": (0.1, 0.2)}, "noise_std"),
         ({"random_goal_fraction": 0.6}, "random_goal_fraction"),
         ({"reset_obj_offset": 0.0}, "reset_obj_offset"),
+        ({"gamma": 0.99}, "reward_scheme"),  # (1, 10) rewards need gamma < 0.9
+        ({"reward_scheme": (1.0, 1.0)}, "r_goal > r_step"),
     ],
 )
 def test_config_errors_name_the_field(override, match):
@@ -230,3 +232,12 @@ def test_the_state_recipe_runs_on_other_goal_tasks(tmp_path, task):
     expected = MBOLD_INIT_STD if spec.action_dim == 4 else (0.6,) * spec.action_dim
     assert torch.allclose(planner.init_std, torch.tensor(expected))
     env.close()
+
+
+def test_reward_scheme_reaches_the_distance_loss(tmp_path, reach_root):
+    """The paper's (0, 1) rewards with gamma 0.99 (the ogbench preset's) build the loss."""
+    recipe = make(tmp_path, "paper_rewards", reach_root, reward_scheme=(0.0, 1.0), gamma=0.99)
+    assert tuple(recipe.distance_loss.reward_scheme) == (0.0, 1.0)
+    assert float(recipe.distance_loss.value_estimator.gamma) == pytest.approx(0.99)
+    cfg = MBOLDConfig.from_sources(preset="ogbench")
+    assert cfg.reward_scheme == (0.0, 1.0) and cfg.gamma == 0.99 and cfg.eval_steps == 1000

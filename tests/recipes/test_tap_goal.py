@@ -221,3 +221,79 @@ def test_other_goal_tasks_train_on_a_given_dataset_with_the_envs_goals(tmp_path)
     rows = run.evaluate()
     assert [r["method"] for r in rows] == ["TAP", "TAP-distance", "GCBC"]
     assert all(r["episodes"] == 2 for r in rows)
+
+
+class _CountingPlanner:
+    """A stand-in beam planner: plan ``j`` of row ``i`` is the actions ``100 j + 10 i + s``."""
+
+    def __init__(self, horizon=6):
+        self.calls = 0
+        self.horizon = horizon
+
+    def plan(self, obs, goal):
+        from tensordict import TensorDict
+
+        n = obs.shape[0]
+        steps = torch.arange(self.horizon, dtype=torch.float32)
+        act = 100.0 * self.calls + 10.0 * torch.arange(n)[:, None] + steps  # (n, horizon)
+        self.calls += 1
+        act = act[..., None].expand(n, self.horizon, 2)
+        traj = TensorDict({"action": act}, batch_size=[n, self.horizon])
+        return TensorDict({"action": act[:, 0], "trajectory": traj}, batch_size=[n])
+
+
+def test_open_loop_planner_executes_replan_every_actions_of_each_plan():
+    from tensordict import TensorDict
+
+    from torchrl_goalplan.recipes.tap import NormalizedPlanner
+
+    zeros = {f"{k}_mean": torch.zeros(2) for k in ("obs", "goal", "act")}
+    zeros.update({f"{k}_std": torch.ones(2) for k in ("obs", "goal", "act")})
+    td = TensorDict({"observation": torch.zeros(3, 2), "g": torch.zeros(3, 2)}, [3])
+    inner = _CountingPlanner()
+    policy = NormalizedPlanner(inner, zeros, -1e4, 1e4, goal_key="g", replan_every=3)
+    got = [policy(td.clone())["action"][:, 0].tolist() for _ in range(7)]
+    assert inner.calls == 3  # plans at calls 0, 3 and 6
+    assert got[:4] == [[0, 10, 20], [1, 11, 21], [2, 12, 22], [100, 110, 120]]
+    assert got[6] == [200, 210, 220]
+    with pytest.raises(ValueError, match="batch changed"):
+        policy(td[:2].clone())  # call 7: inside the third plan
+    policy.reset()
+    assert policy(td[:2].clone())["action"][:, 0].tolist() == [300, 310]
+    # a reset env (InitTracker's is_init) replans within a plan
+    td2 = td[:2].clone().set("is_init", torch.tensor([[False], [True]]))
+    assert policy(td2)["action"][:, 0].tolist() == [400, 410] and inner.calls == 5
+    # ... and that plan runs its replan_every actions from there
+    later = [policy(td[:2].clone())["action"][0, 0].item() for _ in range(3)]
+    assert later == [401, 402, 500]
+    # replan_every=1 (TAP's) plans at every call
+    every = NormalizedPlanner(_CountingPlanner(), zeros, -1e4, 1e4, goal_key="g")
+    assert [every(td.clone())["action"][0, 0].item() for _ in range(3)] == [0, 100, 200]
+    with pytest.raises(ValueError, match="replan_every"):
+        NormalizedPlanner(inner, zeros, -1.0, 1.0, replan_every=0)
+
+
+def test_replan_every_in_the_recipe_and_its_evaluation(ref_run):
+    """An open-loop TAP planner runs the maze evaluation (every env, in order, each step)."""
+    from torchrl_goalplan.recipes.tap_goal import evaluate_reach
+
+    ref_run.cfg = replace(ref_run.cfg, replan_every=3)
+    try:
+        policy = ref_run.make_planner("TAP")
+        assert policy.replan_every == 3
+        result = evaluate_reach(policy, TASK, ref_run.test_goals(), 8)
+        assert result["success"].shape == (2,)
+        assert policy._calls == 8 or bool(result["success"].all())  # it stops once all reach
+    finally:
+        ref_run.cfg = replace(ref_run.cfg, replan_every=1)
+    with pytest.raises(ConfigError, match="replan_every"):
+        replace(TAPGoalConfig(), replan_every=16).validate()
+
+
+def test_presets_may_need_fields_of_later_sources():
+    """The ogbench preset names an OGBench task, which needs dataset_root: the merged sources
+    are validated once, so the command line can give it."""
+    with pytest.raises(ConfigError, match="dataset_root"):
+        TAPGoalConfig.from_sources(preset="ogbench")
+    cfg = TAPGoalConfig.from_sources(preset="ogbench", overrides=["--dataset-root", "d"])
+    assert cfg.dataset_root == "d" and cfg.replan_every == 5 and cfg.eval_max_steps == 1000

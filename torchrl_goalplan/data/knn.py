@@ -155,22 +155,29 @@ def _faiss(
     out_idx = np.full((n, k), -1, dtype=np.int64)
     out_dist = np.full((n, k), np.inf, dtype=np.float32)
     todo = np.arange(n)
-    # Same-episode rows are the nearest ones in smooth data: start with a window that skips a
-    # typical episode and double it for the rows that still lack k valid neighbours.
-    window = k + int(np.bincount(np.unique(ep, return_inverse=True)[1]).mean()) + 1
+    # Same-episode rows are the nearest ones in smooth data. Start with a window that skips a
+    # short episode (or 32 rows of a long one: a window of a whole 1,000-step episode per query
+    # is 12 GB for 1M rows) and double it for the rows that still lack k valid neighbours.
+    window = k + min(int(np.bincount(np.unique(ep, return_inverse=True)[1]).mean()), 32) + 1
     while todo.size:
         w = min(window, n)
-        d, i = index.search(x[todo], w)
-        valid = (i >= 0) & (ep[np.clip(i, 0, None)] != ep[todo][:, None])
         last_try = w >= n and index.nprobe >= nlist
-        take = (valid.sum(1) >= k) | last_try
-        vd, vi, vv = d[take], i[take], valid[take]
-        # valid hits first; each row is already sorted by distance, so a stable sort keeps order
-        order = np.argsort(~vv, axis=1, kind="stable")[:, :k]
-        sel_valid = np.take_along_axis(vv, order, 1)
-        out_idx[todo[take]] = np.where(sel_valid, np.take_along_axis(vi, order, 1), -1)
-        out_dist[todo[take]] = np.sqrt(np.maximum(np.take_along_axis(vd, order, 1), 0.0))
-        todo = todo[~take]
+        missing = []
+        # queries in chunks of at most 2**24 results, so memory stays bounded as w grows
+        chunk = max(1, (1 << 24) // w)
+        for c0 in range(0, todo.size, chunk):
+            rows = todo[c0 : c0 + chunk]
+            d, i = index.search(x[rows], w)
+            valid = (i >= 0) & (ep[np.clip(i, 0, None)] != ep[rows][:, None])
+            take = (valid.sum(1) >= k) | last_try
+            vd, vi, vv = d[take], i[take], valid[take]
+            # valid hits first; each row is already sorted by distance: a stable sort keeps it
+            order = np.argsort(~vv, axis=1, kind="stable")[:, :k]
+            sel_valid = np.take_along_axis(vv, order, 1)
+            out_idx[rows[take]] = np.where(sel_valid, np.take_along_axis(vi, order, 1), -1)
+            out_dist[rows[take]] = np.sqrt(np.maximum(np.take_along_axis(vd, order, 1), 0.0))
+            missing.append(rows[~take])
+        todo = np.concatenate(missing)
         if w >= n:
             index.nprobe = nlist  # exhaustive search for the rows still lacking neighbours
         window *= 2

@@ -59,9 +59,13 @@ def qvalue_to_distance(
     ``log(q) / log(gamma) + 1``; for the original code's ``(1, 10)`` rewards and ``gamma = 0.8``
     it is ``log((q - 5) / 5) / log(0.8) + 1``. ``d`` counts the transition taken with ``a``.
 
-    Q-values at or below the "never reached" value :math:`r_{step}/(1-\gamma)` are clamped to the
-    smallest positive ratio (a large finite distance); values above the one-step value map to
-    distances below 1 (no clamping there).
+    Ratios below ``1e-12`` (Q-values at or below the "never reached" value
+    :math:`r_{step}/(1-\gamma)`, which CQL's downward push produces: with gamma 0.99 it moved
+    99% of a maze's Q-values below 0) continue linearly past the distance ``D`` of ratio
+    ``1e-12``: ``D * (1 + 1e-12 - ratio)``. The map stays finite and strictly decreasing in Q,
+    so a planner ranking by this distance ranks as by ``-Q``, the original code's CEM cost; a
+    clamp there would tie every such state (and did: CEM then planned on a flat cost). Values
+    above the one-step value map to distances below 1 (no clamping there).
 
     Args:
         qvalue: Q-values, any shape.
@@ -89,8 +93,11 @@ def qvalue_to_distance(
     r_step, r_goal = reward_scheme
     floor = r_step / (1.0 - gamma)
     ratio = (qvalue - floor) / (r_goal - floor)
-    ratio = ratio.clamp_min(torch.finfo(qvalue.dtype).tiny)
-    return torch.log(ratio) / torch.log(gamma) + 1.0
+    eps = 1e-12
+    log_gamma = torch.log(gamma)
+    near = torch.log(ratio.clamp_min(eps)) / log_gamma + 1.0
+    far_start = math.log(eps) / log_gamma + 1.0  # D, the distance of ratio eps
+    return torch.where(ratio >= eps, near, far_start * (1.0 + eps - ratio))
 
 
 class GCDistanceLoss(TD3Loss):

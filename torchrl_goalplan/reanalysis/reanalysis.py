@@ -177,6 +177,10 @@ class GOPlanReanalysis:
             member, Algorithm 1).
         inter_horizon: imagined steps of inter-trajectory reanalysis; default ``T`` (the
             trajectories' number of transitions; the code: episode length - 1).
+        intra_max_offset: largest hindsight offset ``k`` of intra-trajectory reanalysis (so at
+            most ``k - 1`` imagined steps); default ``T`` (uniform over the rest of the
+            trajectory, the paper's). Long trajectories (OGBench's 1000 steps) need a cap:
+            imagination runs one planner call per step.
         buffer: the reanalysis buffer; default :func:`make_reanalysis_buffer`.
         terminate_on_success: write ``("next", "terminated") = success``.
         max_resample: rounds of redrawing samples whose start already achieves the goal; the
@@ -214,6 +218,7 @@ class GOPlanReanalysis:
         uncertainty_threshold: float = 0.1,
         transition: str = "mean",
         inter_horizon: int | None = None,
+        intra_max_offset: int | None = None,
         buffer: TensorDictReplayBuffer | None = None,
         terminate_on_success: bool = False,
         max_resample: int = 10,
@@ -249,6 +254,9 @@ class GOPlanReanalysis:
         self.uncertainty_threshold = float(uncertainty_threshold)
         self.transition = transition
         self.inter_horizon = inter_horizon
+        if intra_max_offset is not None and intra_max_offset < 1:
+            raise ValueError(f"intra_max_offset must be >= 1, got {intra_max_offset}.")
+        self.intra_max_offset = intra_max_offset
         self.buffer = buffer if buffer is not None else make_reanalysis_buffer()
         self.terminate_on_success = terminate_on_success
         self.max_resample = int(max_resample)
@@ -496,7 +504,8 @@ class GOPlanReanalysis:
         def draw_samples(size):  # on the host, whatever the generator's device
             tr = draw(torch.randint, n, (size,), generator=generator, device="cpu")
             t = (draw(torch.rand, size, generator=generator, device="cpu") * (s - 1)).long()
-            k = 1 + (draw(torch.rand, size, generator=generator, device="cpu") * (s - 1 - t)).long()
+            room = (s - 1 - t).clamp(max=self.intra_max_offset or s)
+            k = 1 + (draw(torch.rand, size, generator=generator, device="cpu") * room).long()
             return tr, t, k
 
         def bad(tr, t, k):

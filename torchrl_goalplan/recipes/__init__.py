@@ -63,7 +63,8 @@ def load_run(run_dir: str | Path, step: int | None = None) -> Recipe:
         The restored recipe (``recipe.step`` is the checkpoint's step).
 
     Raises:
-        RunDirError: if the folder has no ``config.yaml`` or no checkpoint (of ``step``).
+        RunDirError: if the folder has no ``config.yaml`` or no checkpoint (of ``step``), or
+            its ``dataset_root`` is not there (nothing is collected in its place).
         ConfigError: if the config names an unknown recipe or holds a bad value.
 
     Examples:
@@ -82,6 +83,13 @@ def load_run(run_dir: str | Path, step: int | None = None) -> Recipe:
     saved = yaml.safe_load(path.read_text()) or {}
     recipe_cls = get_recipe(saved.pop("recipe", ""))
     cfg = recipe_cls.config_cls.from_dict({**saved, "run_dir": str(run_dir)}, source=str(path))
+    root = getattr(cfg, "dataset_root", "")
+    if root and not Path(root).exists():  # never collect a new dataset in its place
+        raise RunDirError(
+            f"{run_dir} was trained on the dataset {root}, which is not there (a relative path "
+            f"is read from the current folder, {Path.cwd()}): run from the folder of the "
+            "training, or fix dataset_root in its config.yaml"
+        )
     recipe = recipe_cls(cfg)
     if restore(recipe, step) == 0:
         raise RunDirError(f"{run_dir} has no checkpoint")

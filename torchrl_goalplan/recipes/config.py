@@ -353,17 +353,28 @@ class RecipeConfig:
         return cls()._replace(values, source=source)
 
     def _replace(self, values: Mapping[str, Any], *, source: str) -> RecipeConfig:
-        types_ = self.field_types()
-        current = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return self._build({**self._values(), **self._convert_all(values, source)}, source)
+
+    def _values(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def _convert_all(cls, values: Mapping[str, Any], source: str) -> dict[str, Any]:
+        types_ = cls.field_types()
+        out = {}
         for raw_key, value in values.items():
             key = str(raw_key).replace("-", "_")
             if key not in types_:
                 close = difflib.get_close_matches(key, list(types_), n=3)
                 hint = f" (did you mean {close}?)" if close else ""
-                raise ConfigError(f"{source}: {type(self).__name__} has no field {key!r}{hint}")
-            current[key] = _convert(value, types_[key], f"{source}: {key}")
+                raise ConfigError(f"{source}: {cls.__name__} has no field {key!r}{hint}")
+            out[key] = _convert(value, types_[key], f"{source}: {key}")
+        return out
+
+    @classmethod
+    def _build(cls, values: dict[str, Any], source: str) -> RecipeConfig:
         try:
-            return type(self)(**current)
+            return cls(**values)
         except ConfigError:
             raise
         except (TypeError, ValueError) as err:
@@ -390,19 +401,25 @@ class RecipeConfig:
         Raises:
             ConfigError: on an unknown preset, an unreadable YAML file or a bad value.
         """
-        cfg = cls()
+        # each source's values are converted (errors name the source), then the merged
+        # values are validated once: a preset may need a field that a later source gives
+        values = cls()._values()
+        sources = ["defaults"]
         if preset is not None:
             if preset not in cls.presets:
                 raise ConfigError(
                     f"unknown preset {preset!r} for {cls.__name__}; known: {sorted(cls.presets)}"
                 )
-            cfg = cfg._replace(cls.presets[preset], source=f"preset {preset!r}")
+            sources.append(f"preset {preset!r}")
+            values.update(cls._convert_all(cls.presets[preset], sources[-1]))
         if yaml_path is not None:
-            cfg = cfg._replace(_read_yaml(yaml_path), source=str(yaml_path))
+            sources.append(str(yaml_path))
+            values.update(cls._convert_all(_read_yaml(yaml_path), sources[-1]))
         if overrides:
-            values = parse_overrides(overrides) if not isinstance(overrides, Mapping) else overrides
-            cfg = cfg._replace(values, source="command line")
-        return cfg
+            raw = parse_overrides(overrides) if not isinstance(overrides, Mapping) else overrides
+            sources.append("command line")
+            values.update(cls._convert_all(raw, sources[-1]))
+        return cls._build(values, " + ".join(sources))
 
     # ------------------------------------------------------------------ output
     def to_dict(self) -> dict[str, Any]:

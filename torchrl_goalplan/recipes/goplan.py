@@ -117,6 +117,8 @@ class GOPlanConfig(TrainConfig):
     "Hidden width of each dynamics member, 2 layers (GOPlan: 256)."
     dyn_members: int = 5
     "Dynamics ensemble size (GOPlan: 5)."
+    rollout_members: Literal["sample", "grouped"] = "sample"
+    "Member per rollout row: sample (the code: all computed, one kept) or grouped (1/N cost)."
     noise_dim: int = 64
     "CGAN noise z dimension (GOPlan: 64)."
     bc_cells: int = 256
@@ -167,6 +169,8 @@ class GOPlanConfig(TrainConfig):
     "Who acts in the reanalysis: the planner (paper) or the policy alone (cheaper)."
     reanalysis_capacity: int = 2_000_000
     "Reanalysis buffer size (paper: 2M)."
+    reanalysis_horizon: int = 0
+    "Most imagined steps per reanalysis, intra offsets and inter horizon (0: episode length)."
     uncertainty_threshold: float = 0.1
     "Imagination is truncated above this ensemble disagreement (Eq. 4)."
     num_candidates: int = 20
@@ -202,6 +206,35 @@ class GOPlanConfig(TrainConfig):
             "num_goals": 25,
             "methods": ("GCSL", "GOPlan2"),
         },
+        # OGBench's navigate tasks (docs/ogbench.md): its datasets (collected beforehand) and
+        # protocol (its 5 tasks, 1000-step episodes, success = reached at any step), 10
+        # episodes per task instead of 50. Changed from GOPlan's 50-step Fetch tasks: gamma
+        # 0.99 (OGBench's value methods), reanalysis capped at 50 imagined steps (GOPlan's
+        # episode length; one planner call per step) with the quick preset's planner (10 x 5
+        # rollouts of 10 steps, one member per row at 1/5 of the cost), a CPU-sized schedule;
+        # GOPlan2 (the planner at test time, every step of 1000 x 50 episodes) is left out.
+        "ogbench": {
+            "task": "pointmaze-medium-navigate-v0",
+            "episode_steps": 1000,
+            "gamma": 0.99,
+            "wgcsl_beta": 100.0,  # 1 / (1 - gamma), as wgcsl_beta's doc
+            "pretrain_steps": 4000,
+            "bc_steps": 4000,
+            "finetune_rounds": 2,
+            "finetune_steps": 500,
+            "num_intra": 100,
+            "num_inter": 100,
+            "reanalysis_horizon": 50,
+            "rollout_members": "grouped",
+            "num_candidates": 10,
+            "num_copies": 5,
+            "horizon": 10,
+            "num_goals": 50,
+            "eval_envs": 50,
+            "log_every": 500,
+            "checkpoint_every": 1000,
+            "methods": ("GCSL", "WGCSL", "prior", "GOPlan"),
+        },
         "paper": {
             "num_episodes": 2000,
             "pretrain_steps": 500_000,
@@ -234,7 +267,9 @@ class GOPlanConfig(TrainConfig):
         self.check_at_least(
             1, "num_episodes", "episode_steps", "batch_size", "num_goals", "eval_envs"
         )
-        self.check_at_least(0, "pretrain_steps", "bc_steps", "finetune_rounds")
+        self.check_at_least(
+            0, "pretrain_steps", "bc_steps", "finetune_rounds", "reanalysis_horizon"
+        )
         if self.finetune_rounds and self.finetune_steps < 1:
             raise ConfigError(f"finetune_steps must be >= 1, got {self.finetune_steps}")
         if not 0.0 <= self.finetune_data_fraction < 1.0:
@@ -345,7 +380,11 @@ class GOPlanRecipe(Recipe):
         self.discriminator = CGANDiscriminator(obs_dim, goal_dim, act_dim, num_cells=gan)
         self.value = GoalValue(obs_dim, goal_dim, num_cells=(cfg.value_cells,) * 2)
         self.dynamics = DynamicsEnsemble(
-            obs_dim, act_dim, num_members=cfg.dyn_members, num_cells=(cfg.dyn_cells,) * 2
+            obs_dim,
+            act_dim,
+            num_members=cfg.dyn_members,
+            num_cells=(cfg.dyn_cells,) * 2,
+            mode=cfg.rollout_members,
         )
         self.gcsl_actor = GCActor(obs_dim, goal_dim, act_dim, num_cells=(cfg.bc_cells,) * 2)
         self.wgcsl_actor = GCActor(obs_dim, goal_dim, act_dim, num_cells=(cfg.bc_cells,) * 2)
@@ -535,6 +574,8 @@ class GOPlanRecipe(Recipe):
                 self.reward_fn,
                 uncertainty_fn=self.dynamics.disagreement,  # Eq. 4 on standardised states
                 uncertainty_threshold=cfg.uncertainty_threshold,
+                inter_horizon=cfg.reanalysis_horizon or None,
+                intra_max_offset=cfg.reanalysis_horizon or None,
                 buffer=self.reanalysis_buffer,
             )
         self.finetuned.eval()  # evaluation statistics while planning

@@ -535,7 +535,9 @@ class MBOLDConfig(TrainConfig):
     gamma: float = 0.8
     "Discount (MBOLD: 0.8)."
     cql_tau: float = 3.0
-    "Lagrangian CQL slack (MBOLD: 3.0)."
+    "Lagrangian CQL slack (MBOLD: 3.0, tuned with the (1, 10) rewards)."
+    reward_scheme: tuple[float, float] = (1.0, 10.0)
+    "(r_step, r_goal) of the distance's MDP: (1, 10) MBOLD's code, (0, 1) the paper's."
     polyak: float = 0.995
     "SoftUpdate eps of the target networks (MBOLD: 0.995)."
     policy_delay: int = 1
@@ -604,6 +606,30 @@ class MBOLDConfig(TrainConfig):
     presets = {
         "quick": {"num_episodes": 200, "steps": 3000, "checkpoint_every": 1000, "num_goals": 20},
         "paper": {"num_episodes": 10000, "steps": 100_000, "checkpoint_every": 5000},
+        # OGBench's navigate tasks (docs/ogbench.md): its datasets (collected beforehand) and
+        # protocol (its 5 tasks, 1000-step episodes, success = reached at any step), 10
+        # episodes per task instead of 50 (CEM's cost). Changed from MBOLD's 30-step tasks so
+        # the distance spans a maze: gamma 0.99 (OGBench's value methods), the paper's (0, 1)
+        # rewards with CQL's slack scaled to their Q range (3.0 x 1 / 5), future goals at
+        # p = 1 - gamma (mean offset 100 steps, not 3); batch 256 (updates are overhead-bound).
+        "ogbench": {
+            "task": "pointmaze-medium-navigate-v0",
+            "episode_steps": 1000,
+            "eval_steps": 1000,
+            "gamma": 0.99,
+            "reward_scheme": (0.0, 1.0),
+            "cql_tau": 0.6,
+            "geometric_p": 0.01,
+            "distance_batch_size": 256,
+            "steps": 10_000,
+            "log_every": 500,
+            "checkpoint_every": 5000,
+            "keep_checkpoints": 20,
+            "num_goals": 50,
+            "eval_envs": 50,
+            "methods": ("cem_distance", "actor"),
+            "heatmap": False,
+        },
     }
 
     def validate(self) -> None:
@@ -629,6 +655,12 @@ class MBOLDConfig(TrainConfig):
                 f"{self.cem_init_std}"
             )
         self.check_choices("methods", METHODS, allow_empty=True)
+        r_step, r_goal = self.reward_scheme
+        if not 0.0 < self.gamma < 1.0 or not r_goal > r_step / (1.0 - self.gamma):
+            raise ConfigError(
+                f"reward_scheme={tuple(self.reward_scheme)} with gamma={self.gamma}: reaching "
+                "the goal sooner must pay, i.e. 0 < gamma < 1 and r_goal > r_step / (1 - gamma)"
+            )
         if not 0.0 <= self.negative_fraction <= 1.0:
             raise ConfigError(f"negative_fraction must be in [0, 1], got {self.negative_fraction}")
         if not 0.0 <= self.random_goal_fraction <= self.negative_fraction:
@@ -772,7 +804,11 @@ class MBOLDRecipe(Recipe):
         # networks before losses: a loss's .to() leaves the network's own buffers behind
         nets = [net.to(cfg.device) for net in nets]
         self.distance_loss = GCDistanceLoss(
-            make_gc_actor(nets[0]), make_gc_qvalue(nets[1]), gamma=cfg.gamma, cql_tau=cfg.cql_tau
+            make_gc_actor(nets[0]),
+            make_gc_qvalue(nets[1]),
+            gamma=cfg.gamma,
+            cql_tau=cfg.cql_tau,
+            reward_scheme=tuple(cfg.reward_scheme),
         ).to(cfg.device)
         self.updater = SoftUpdate(self.distance_loss, eps=cfg.polyak)
         half = obs_dim // 2  # Meta-World: [frame t, frame t-1]: velocity features

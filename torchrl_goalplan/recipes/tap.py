@@ -155,6 +155,13 @@ class NormalizedPlanner(TensorDictModuleBase):
         low: lower action bound.
         high: upper action bound.
         goal_key: the goal's key (``None``: a reward task, no goal).
+        replan_every: actions executed per plan. ``1`` (default, TAP's) plans at every call;
+            ``k > 1`` plans at every ``k``-th call and executes the plan's next actions in
+            between (open loop, for long episodes where a beam search per step is too dear).
+            The envs must then come in the same order at every call (one synchronous batch,
+            as :func:`~torchrl_goalplan.recipes.tap_goal.evaluate_reach` steps them); an
+            ``"is_init"`` entry that is true anywhere (a reset) or :meth:`reset` starts new
+            plans.
     """
 
     def __init__(
@@ -164,25 +171,60 @@ class NormalizedPlanner(TensorDictModuleBase):
         low: torch.Tensor | float,
         high: torch.Tensor | float,
         goal_key: str | None = None,
+        replan_every: int = 1,
     ) -> None:
         super().__init__()
+        if replan_every < 1:
+            raise ValueError(f"replan_every must be >= 1, got {replan_every}")
         self.planner = planner
         self.stats = stats
         self.low, self.high = low, high
         self.goal_key = goal_key
+        self.replan_every = int(replan_every)
         self.in_keys = ["observation"] + ([goal_key] if goal_key is not None else [])
         self.out_keys = ["action"]
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the current plans (the next call plans again)."""
+        self._plan: torch.Tensor | None = None
+        self._age = 0  # actions of the current plan executed
+        self._calls = 0  # calls since the reset
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Plans for every env of ``tensordict``."""
+        """Plans for every env of ``tensordict`` (or executes the current plans' next actions).
+
+        Raises:
+            ValueError: with ``replan_every > 1``, if the batch changed size within a plan.
+        """
         obs = tensordict["observation"]
-        st = {k: v.to(obs.device) for k, v in self.stats.items()}
-        obs = (obs - st["obs_mean"]) / st["obs_std"]
-        goal = None
-        if self.goal_key is not None:
-            goal = (tensordict[self.goal_key] - st["goal_mean"]) / st["goal_std"]
-        act = self.planner.plan(obs, goal)["action"] * st["act_std"] + st["act_mean"]
-        tensordict.set("action", act.clamp(self.low, self.high))
+        replan = self._plan is None or self._age >= self.replan_every
+        if not replan:  # a reset env (TorchRL's InitTracker) replans at once
+            fresh = tensordict.get("is_init", None)
+            replan = fresh is not None and bool(fresh.any())
+        if not replan and self._plan.shape[:-2] != obs.shape[:-1]:
+            raise ValueError(
+                f"replan_every={self.replan_every}: the batch changed from "
+                f"{tuple(self._plan.shape[:-2])} to {tuple(obs.shape[:-1])} within a plan"
+            )
+        if replan:
+            st = {key: v.to(obs.device) for key, v in self.stats.items()}
+            obs = (obs - st["obs_mean"]) / st["obs_std"]
+            goal = None
+            if self.goal_key is not None:
+                goal = (tensordict[self.goal_key] - st["goal_mean"]) / st["goal_std"]
+            out = self.planner.plan(obs, goal)
+            actions = out["action"].unsqueeze(-2)  # the first action as the planner projects it
+            if self.replan_every > 1:  # then the plan's next ones
+                rest = out["trajectory", "action"][..., 1 : self.replan_every, :]
+                actions = torch.cat([actions, rest], -2)
+            actions = actions * st["act_std"] + st["act_mean"]
+            self._plan = actions.clamp(self.low, self.high)
+            self._age = 0
+        step = min(self._age, self._plan.shape[-2] - 1)  # a plan shorter than replan_every
+        self._age += 1
+        self._calls += 1
+        tensordict.set("action", self._plan[..., step, :])
         return tensordict
 
 

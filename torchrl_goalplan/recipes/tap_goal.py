@@ -183,7 +183,9 @@ def evaluate_reach(
     """Run every test goal once, in one batch of envs; success = reached at any step.
 
     Envs that have reached their goal stop asking the policy for actions (they get zero actions
-    until the batch ends), and the batch stops when every env has succeeded.
+    until the batch ends), and the batch stops when every env has succeeded. A policy with
+    ``replan_every > 1`` (an open-loop :class:`~torchrl_goalplan.recipes.tap.NormalizedPlanner`)
+    sees every env at every step, in order, and is reset first.
 
     Args:
         policy: a TensorDict policy (reads the env's keys, writes ``"action"``).
@@ -208,6 +210,9 @@ def evaluate_reach(
     env = make_env(task, num_envs=n, test_goals=goals, max_episode_steps=max_steps)
     success = torch.zeros(n, dtype=torch.bool)
     first = torch.full((n,), -1, dtype=torch.long)
+    open_loop = getattr(policy, "replan_every", 1) > 1
+    if open_loop:
+        policy.reset()
     decisions, t_policy = 0, 0.0
     t0 = time.perf_counter()
     try:
@@ -219,10 +224,12 @@ def evaluate_reach(
                 active = ~success
                 action = torch.zeros(n, *env.action_spec.shape[1:])
                 t1 = time.perf_counter()
-                sub = policy(td[active].clone().to(device))
+                # an open-loop planner keeps one plan per env: it needs every env, in order
+                rows = slice(None) if open_loop else active
+                sub = policy(td[rows].clone().to(device))
                 t_policy += time.perf_counter() - t1
                 decisions += int(active.sum())
-                action[active] = sub["action"].to(action.device, action.dtype)
+                action[active] = sub["action"].to(action.device, action.dtype)[active[rows]]
                 td["action"] = action
                 td = env.step(td)
                 hit = td["next", "success"].reshape(n).bool() & ~success
@@ -375,6 +382,8 @@ class TAPGoalConfig(TAPModelConfig):
     "A test goal's cell is at most this many cells along the maze from the start cell."
     eval_max_steps: int = 200
     "Steps per test episode (success: the goal reached at any step)."
+    replan_every: int = 1
+    "Actions executed per plan, open loop (TAP: 1, a beam search every step)."
 
     presets = {
         "quick": {
@@ -396,6 +405,32 @@ class TAPGoalConfig(TAPModelConfig):
             "num_goals": 20,
             "eval_max_steps": 150,
             "checkpoint_every": 200,
+        },
+        # OGBench's navigate tasks (docs/ogbench.md): its datasets (collected beforehand) and
+        # protocol (its 5 tasks, 1000-step episodes, success = reached at any step), 10
+        # episodes per task instead of 50. Sized for a CPU: a smaller model (64-d, 128 codes)
+        # and beam (16 x 4), and a plan executed for 5 of its 15 steps (TAP replans every
+        # step: 1000 beam searches per episode are out of a CPU's reach).
+        "ogbench": {
+            "task": "pointmaze-medium-navigate-v0",
+            "episode_steps": 1000,
+            "num_codes": 128,
+            "code_dim": 64,
+            "embed_dim": 64,
+            "num_heads": 2,
+            "batch_size": 128,
+            "vqvae_steps": 2000,
+            "prior_steps": 2000,
+            "bc_steps": 0,
+            "beam_width": 16,
+            "expansion": 4,
+            "replan_every": 5,
+            "methods": ("TAP",),
+            "num_goals": 50,
+            "eval_max_steps": 1000,
+            "log_every": 100,
+            "checkpoint_every": 1000,
+            "keep_checkpoints": 20,
         },
     }
 
@@ -442,7 +477,14 @@ class TAPGoalConfig(TAPModelConfig):
             raise ConfigError(f"geometric_p must be in (0, 1], got {self.geometric_p}")
         if self.expert_noise < 0:
             raise ConfigError(f"expert_noise must be >= 0, got {self.expert_noise}")
-        self.check_at_least(1, "num_episodes", "num_goals", "eval_max_steps", "stats_chunks")
+        self.check_at_least(
+            1, "num_episodes", "num_goals", "eval_max_steps", "stats_chunks", "replan_every"
+        )
+        if self.replan_every > self.plan_horizon:
+            raise ConfigError(
+                f"replan_every ({self.replan_every}) > plan_horizon ({self.plan_horizon}): a plan "
+                "has plan_horizon actions"
+            )
 
 
 # ----------------------------------------------------------------------------------- recipe
@@ -651,7 +693,14 @@ class TAPGoalRecipe(Recipe):
         planner = tap_beam_planner(
             "TAP", self.vqvae, self.prior, self.cfg, score, goal_key="desired_goal"
         )
-        return NormalizedPlanner(planner, self.stats, -1.0, 1.0, goal_key="desired_goal")
+        return NormalizedPlanner(
+            planner,
+            self.stats,
+            -1.0,
+            1.0,
+            goal_key="desired_goal",
+            replan_every=self.cfg.replan_every,
+        )
 
     def evaluate(self) -> list[dict[str, Any]]:
         """Success of every method on the run's fixed test goals (one row per method)."""

@@ -612,6 +612,10 @@ class MBOLDConfig(TrainConfig):
         # the distance spans a maze: gamma 0.99 (OGBench's value methods), the paper's (0, 1)
         # rewards with CQL's slack scaled to their Q range (3.0 x 1 / 5), future goals at
         # p = 1 - gamma (mean offset 100 steps, not 3); batch 256 (updates are overhead-bound).
+        # Measured (docs/ogbench.md): that slack cannot be met (the CQL gap of a Q that is flat
+        # in the action is log of the action box's volume, log 4 = 1.39 for 2-d actions), so
+        # CQL's alpha grows to ~1e3 and Q sinks below 0 on the data; Q still ranks states by
+        # distance (the planners rank by it). Kept as the table in the docs ran it.
         "ogbench": {
             "task": "pointmaze-medium-navigate-v0",
             "episode_steps": 1000,

@@ -659,12 +659,12 @@ class MBOLDConfig(TrainConfig):
                 f"{self.cem_init_std}"
             )
         self.check_choices("methods", METHODS, allow_empty=True)
-        r_step, r_goal = self.reward_scheme
-        if not 0.0 < self.gamma < 1.0 or not r_goal > r_step / (1.0 - self.gamma):
-            raise ConfigError(
-                f"reward_scheme={tuple(self.reward_scheme)} with gamma={self.gamma}: reaching "
-                "the goal sooner must pay, i.e. 0 < gamma < 1 and r_goal > r_step / (1 - gamma)"
-            )
+        from torchrl_goalplan.objectives.gc_distance import _check_reward_scheme
+
+        try:  # the loss's own check, as a ConfigError before anything is built
+            _check_reward_scheme(self.gamma, tuple(self.reward_scheme))
+        except ValueError as err:
+            raise ConfigError(str(err)) from err
         if not 0.0 <= self.negative_fraction <= 1.0:
             raise ConfigError(f"negative_fraction must be in [0, 1], got {self.negative_fraction}")
         if not 0.0 <= self.random_goal_fraction <= self.negative_fraction:

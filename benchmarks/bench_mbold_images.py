@@ -16,6 +16,8 @@ interleaved call by call so that both see the same machine load (best of ``--rep
   CQL's four passes of one update): the NCHW-contiguous input against the channels-last one
   that the networks build (``permute`` of the HWC images, no copy), which oneDNN's CPU
   convolutions prefer;
+* **torch.compile** of the same encoder, forward and backward, and of the latent predictor's
+  update (each compilation is timed apart, in its first call);
 * **CEM decision** (``--candidates`` x 3 iterations, ``h`` = 13, ``--envs`` envs, scored by the
   learned distance of the last predicted frame): the frame predictor, every frame decoded for
   every candidate, against the latent predictor, each env's frame encoded once and only the
@@ -28,6 +30,7 @@ Run: ``python benchmarks/bench_mbold_images.py [--image-size 64] [--filters 32 6
 from __future__ import annotations
 
 import argparse
+import copy
 import sys
 import time
 from collections.abc import Callable
@@ -84,7 +87,10 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument(
-        "--skip", nargs="*", default=[], choices=["distance", "layout", "predictor", "cem"]
+        "--skip",
+        nargs="*",
+        default=[],
+        choices=["distance", "layout", "compile", "predictor", "cem"],
     )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -172,6 +178,24 @@ def main() -> None:
         before, after = side_by_side(encode(nchw), encode(channels_last), args.repeats)
         row(f"conv encoder fwd + bwd ({4 * b} pairs): NCHW -> channels-last", before, after)
 
+    if "compile" not in args.skip:  # torch.compile of the critic's encoder (its warm-up compiles)
+        encoder = critic.encoder
+        pair = torch.cat([frames(size, 4 * b), frames(size, 4 * b)], -1)
+        x = pair.permute(0, 3, 1, 2).float().div(255.0)
+        compiled = torch.compile(encoder.net)
+
+        def encode_with(net: Callable[[torch.Tensor], torch.Tensor]) -> Callable[[], None]:
+            def call() -> None:
+                net(x).sum().backward()
+
+            return call
+
+        t0 = time.perf_counter()
+        encode_with(compiled)()
+        print(f"# torch.compile of the encoder: first call {time.perf_counter() - t0:.1f} s")
+        before, after = side_by_side(encode_with(encoder.net), encode_with(compiled), args.repeats)
+        row(f"conv encoder fwd + bwd ({4 * b} pairs): eager -> torch.compile", before, after)
+
     predictors = {
         cls: cls(4, image_size=size, filters=args.filters)
         for cls in (ConvActionConditionedPredictor, ConvLatentActionPredictor)
@@ -198,6 +222,16 @@ def main() -> None:
             predictor_update(frame_model), predictor_update(latent_model), args.repeats
         )
         row(f"predictor update (16 x {h + 1} frames)", before, after)
+    if "compile" not in args.skip:  # the latent predictor's update, eager and compiled
+        eager = ConvLatentActionPredictor(4, image_size=size, filters=args.filters)
+        twin = copy.deepcopy(eager)
+        compiled_update = predictor_update(torch.compile(twin))
+        t0 = time.perf_counter()
+        compiled_update()
+        first = time.perf_counter() - t0
+        print(f"# torch.compile of the latent predictor: first update {first:.1f} s")
+        before, after = side_by_side(predictor_update(eager), compiled_update, args.repeats)
+        row(f"latent predictor update (16 x {h + 1} frames): eager -> torch.compile", before, after)
 
     if "cem" not in args.skip:
         loss.eval()

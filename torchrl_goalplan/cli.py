@@ -14,14 +14,16 @@
 
 A run folder holds ``config.yaml`` (the recipe's name and every field), ``checkpoints/``, the
 logger's files and, after evaluation, ``results.json`` and ``results.md`` (the newest), with a
-copy per evaluated step (``results_step000020000.json``). Re-running ``train`` with the same
-run folder resumes from the newest checkpoint; with a larger ``--steps`` it trains on from
-there and evaluates again, keeping the earlier step's results.
+copy per evaluated step (``results_step000020000.json``; a step evaluated again with another
+outcome keeps the former copy as ``results_step000020000.prev1.json``). Re-running ``train``
+with the same run folder resumes from the newest checkpoint; with a larger ``--steps`` it
+trains on from there and evaluates again, keeping the earlier step's results.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -57,18 +59,61 @@ USAGE = """usage: torchrl-goalplan {recipes,train,eval,aggregate,collect,crossbr
 def _write_results(recipe: Recipe, rows: list[dict[str, Any]], newest: bool = True) -> str:
     """``results.json`` / ``results.md`` (the newest evaluation), and a copy named by the step.
 
-    The copies keep every evaluated step: a run continued to more ``--steps`` (or evaluated
-    again) rewrites ``results.json`` but not ``results_step000020000.json``. An older kept
-    checkpoint (``eval --step``) writes only its step's copy (``newest=False``).
+    The copies keep every evaluated step: a run continued to more ``--steps`` rewrites
+    ``results.json`` but not ``results_step000020000.json``. An older kept checkpoint
+    (``eval --step``) writes only its step's copy (``newest=False``). A step evaluated again
+    with a different outcome (other code, another machine) keeps the former copy too, renamed
+    ``results_step000020000.prev1.json`` (``prev2``, ... for later ones) with its ``.md``.
     """
     run_dir = recipe.run_dir
     table = recipe.results_table(rows)
     text = json.dumps(rows, indent=2) + "\n"
+    step_stem = f"results_step{recipe.step:09d}"
+    _keep_former(run_dir, step_stem, rows)
     stems = ["results"] if newest else []
-    for stem in (*stems, f"results_step{recipe.step:09d}"):
+    for stem in (*stems, step_stem):
         atomic_write_text(text, run_dir / f"{stem}.json")
         atomic_write_text(table + "\n", run_dir / f"{stem}.md")
     return table
+
+
+def _keep_former(run_dir: Path, stem: str, rows: list[dict[str, Any]]) -> None:
+    """Renames ``stem.json`` / ``.md`` to the first free ``stem.prevK`` if its outcome differs.
+
+    Timings (keys ending in ``seconds``) are not part of the outcome; other numbers compare to
+    a relative ``1e-6``. A former file that is not valid JSON is kept as well.
+    """
+    former = run_dir / f"{stem}.json"
+    if not former.is_file():
+        return
+    try:
+        if _same_outcome(json.loads(former.read_text()), rows):
+            return
+    except json.JSONDecodeError:
+        pass
+    k = 1
+    while (run_dir / f"{stem}.prev{k}.json").exists():
+        k += 1
+    for suffix in (".md", ".json"):  # the .json last: its presence marks a kept pair
+        path = run_dir / f"{stem}{suffix}"
+        if path.is_file():
+            path.rename(run_dir / f"{stem}.prev{k}{suffix}")
+
+
+def _same_outcome(a: Any, b: Any) -> bool:
+    """``a == b`` for results rows, but for timings and float round-off."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        keys = {k for k in a.keys() | b.keys() if not str(k).endswith("seconds")}
+        return all(k in a and k in b and _same_outcome(a[k], b[k]) for k in keys)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_same_outcome(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, float) or isinstance(b, float):
+        return (
+            isinstance(a, int | float)
+            and isinstance(b, int | float)
+            and (math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-12))
+        )
+    return a == b
 
 
 def _train(argv: list[str]) -> int:

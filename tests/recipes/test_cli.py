@@ -93,6 +93,20 @@ def test_gcbc_train_eval_aggregate_end_to_end(tmp_path, capsys):
     assert again_40[0]["successes"] == rows[0]["successes"]
     assert again_40[0]["mean_final_distance"] == pytest.approx(rows[0]["mean_final_distance"])
     assert json.loads((run / "results.json").read_text()) == newest
+    # the same step evaluated again with another outcome: the former copy is kept, renamed
+    former = '[{"method": "gcbc", "successes": -1}]\n'
+    (run / "results_step000000040.json").write_text(former)
+    (run / "results_step000000040.md").write_text("former table\n")
+    assert main(["eval", str(run), "--step", "40"]) == 0
+    assert (run / "results_step000000040.prev1.json").read_text() == former
+    assert (run / "results_step000000040.prev1.md").read_text() == "former table\n"
+    evaluated = json.loads((run / "results_step000000040.json").read_text())
+    assert evaluated[0]["successes"] == again_40[0]["successes"]
+    assert main(["eval", str(run), "--step", "40"]) == 0  # the same outcome: nothing renamed
+    assert not (run / "results_step000000040.prev2.json").exists()
+    (run / "results_step000000040.json").write_text("{not json")  # unreadable: kept as well
+    assert main(["eval", str(run), "--step", "40"]) == 0
+    assert (run / "results_step000000040.prev2.json").read_text() == "{not json"
     capsys.readouterr()
     assert main(["eval", str(run), "--step", "20"]) == 2  # pruned (keep_checkpoints=2)
     assert "no checkpoint of step 20; kept steps: [40, 60]" in capsys.readouterr().err

@@ -100,6 +100,7 @@ def test_presets_and_field_docs():
         50,
         False,
     )
+    assert (cpu.num_episodes, cpu.steps, cpu.predictor_composite) == (500, 3000, "residual")
     paper = MBOLDImagesConfig.from_sources(preset="paper")
     assert (paper.num_episodes, paper.steps, paper.num_goals) == (10000, 200_000, 100)
     assert MBOLDImagesConfig.from_dict(yaml.safe_load(quick.to_yaml())) == quick  # run dirs

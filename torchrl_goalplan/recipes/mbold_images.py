@@ -232,7 +232,9 @@ class MBOLDImagesConfig(TrainConfig):
         # one seed of training and evaluation in about 90 min on 2 CPU cores; sized with
         # benchmarks/bench_mbold_images.py (docs/mbold.md, "A reduced scale for a CPU")
         "cpu": {
-            "num_episodes": 2000,
+            # 500 rendered episodes collect in about 8 min (2,000 took 49 min, more than half
+            # of the budget); the results table in docs/mbold.md ran on 500 per seed
+            "num_episodes": 500,
             "steps": 3000,
             "checkpoint_every": 500,
             "log_every": 100,

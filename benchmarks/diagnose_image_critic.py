@@ -168,12 +168,18 @@ def heatmap_summary(path: Path) -> str:
     )  # rows: y, columns: x, as the maps
     learned = learned.reshape(-1)
     near, far = learned[true_cm < 3.0], learned[true_cm > 8.0]
+    mse = maps.get("pixel MSE to the goal image")  # heatmaps written since 2026-12-21
+    mse_text = (
+        ""
+        if mse is None
+        else (f"; pixel MSE: rho {float(spearman(mse.reshape(-1).double(), true_cm)):.3f}")
+    )
     return (
         f"heatmap ({path}): rho with the true distance {float(spearman(learned, true_cm)):.3f}, "
         f"with |x - x_goal| {float(spearman(learned, dx.reshape(-1).double())):.3f}, "
         f"with |y - y_goal| {float(spearman(learned, dy.reshape(-1).double())):.3f}; "
         f"median learned distance {float(near.median()):.2f} within 3 cm ({len(near)} points), "
-        f"{float(far.median()):.2f} beyond 8 cm ({len(far)} points)"
+        f"{float(far.median()):.2f} beyond 8 cm ({len(far)} points)" + mse_text
     )
 
 

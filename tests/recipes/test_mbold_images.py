@@ -131,8 +131,10 @@ def test_tiny_run_trains_checkpoints_and_evaluates(tmp_path, pixel_root):
     assert "| cem_distance |" in recipe.results_table(rows)
     # the image heatmap: 3 x 3 renders around test goal 0, scored against its goal image
     saved = torch.load(tmp_path / "run" / "distance_heatmap.pt")
-    learned, true = saved["maps"].values()
-    assert learned.shape == true.shape == (3, 3) and torch.isfinite(learned).all()
+    learned, mse, true = saved["maps"].values()
+    assert learned.shape == mse.shape == true.shape == (3, 3) and torch.isfinite(learned).all()
+    assert list(saved["maps"])[1] == "pixel MSE to the goal image"
+    assert (mse >= 0).all() and (mse > 0).any()  # the renders differ from the goal image
     # the true distance is measured from where the hand got to: within 1 cm of the grid's
     # geometry (the mocap-driven arm stops a few mm short), smallest at the goal
     dx, dy = torch.meshgrid(

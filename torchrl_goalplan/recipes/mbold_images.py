@@ -695,10 +695,10 @@ class MBOLDImagesRecipe(Recipe):
         Test goal 0's scene is rendered with the hand (reach tasks: driven there through its
         mocap body) or the object (object tasks: its free joint) at each point of a
         ``heatmap_grid`` x ``heatmap_grid`` x-y grid at the goal's height; each render is scored
-        against goal 0's goal image. Panels: the learned image distance and the true Euclidean
-        distance (cm) from the position the hand or object reached (the arm may stop short of a
-        grid point) to the goal. Writes ``distance_heatmap.png`` and ``distance_heatmap.pt``
-        into the run folder.
+        against goal 0's goal image. Panels: the learned image distance, the pixel MSE to the
+        goal image (grey levels squared) and the true Euclidean distance (cm) from the position
+        the hand or object reached (the arm may stop short of a grid point) to the goal.
+        Writes ``distance_heatmap.png`` and ``distance_heatmap.pt`` into the run folder.
 
         Args:
             goals: the test goals (with ``goal_qpos`` / ``goal_qvel``).
@@ -738,8 +738,10 @@ class MBOLDImagesRecipe(Recipe):
             {PIXELS: frames, GOAL_PIXELS: goal_image.expand_as(frames)}, batch_size=[len(frames)]
         )
         learned = torch.cat([dl.distance(chunk) for chunk in pairs.split(256)])
+        mse = (frames.float() - goal_image.float()).square().mean((-3, -2, -1))
         panels = {
             "learned image distance (CQL-TD3)": learned,
+            "pixel MSE to the goal image": mse,  # Visual Foresight's cost, as MBOLD's figure 6
             "true distance (cm)": 100.0 * (torch.stack(achieved) - goal).norm(dim=-1).float(),
         }
         maps = {k: v.reshape(n, n).cpu() for k, v in panels.items()}

@@ -89,9 +89,11 @@ def critic_values(loss, pixels, goal_pixels, actions) -> torch.Tensor:
 
 
 @torch.no_grad()
-def diagnose(run_dir: str, num_pairs: int, num_actions: int, seed: int, batch: int) -> str:
-    """The table of the module docstring for the run in ``run_dir``."""
-    recipe = load_run(run_dir)
+def diagnose(
+    run_dir: str, num_pairs: int, num_actions: int, seed: int, batch: int, step: int | None = None
+) -> str:
+    """The table of the module docstring for the run in ``run_dir`` (its kept ``step``)."""
+    recipe = load_run(run_dir, step)
     loss = recipe.distance_loss.eval()
     data = recipe.distance_rb.storage[: len(recipe.distance_rb.storage)]
     reach = recipe.cfg.task.startswith("reach")
@@ -192,11 +194,12 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=128, help="pairs per critic call")
     parser.add_argument("--seed", type=int, default=0, help="seed of the pairs and actions")
     parser.add_argument("--num-threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument("--step", type=int, default=None, help="a kept checkpoint's step")
     args = parser.parse_args()
     torch.set_num_threads(args.num_threads)
     for run_dir in args.run_dirs:
         start = time.perf_counter()
-        print(diagnose(run_dir, args.pairs, args.actions, args.seed, args.batch))
+        print(diagnose(run_dir, args.pairs, args.actions, args.seed, args.batch, args.step))
         print(f"({time.perf_counter() - start:.1f} s)\n")
 
 

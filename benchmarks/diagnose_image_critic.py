@@ -20,12 +20,12 @@ both rankings on image pairs of the run's own dataset, by the true distance betw
   ``Q(s, a, g)`` and the action's progress towards the goal (``a[:3]`` projected on the
   hand-to-goal direction), mean over the pairs; 1 for a critic that ranks actions as the true
   one-step progress does, 0 for one that ignores them;
+* ``cos actor`` / ``cos argmax`` (reach only): cosine between the hand-to-goal direction and
+  ``a[:3]`` of the actor's action / of the best of the uniform actions;
 * the run's heatmap (``distance_heatmap.pt``, test goal 0's scene with the hand or object
   moved over a grid): Spearman correlation of the learned distance with the true distance and
   with the x and y offsets from the goal apart, and the median learned distance near (< 3 cm)
-  and far (> 8 cm) from the goal;
-* ``cos actor`` / ``cos argmax`` (reach only): cosine between the hand-to-goal direction and
-  ``a[:3]`` of the actor's action / of the best of the uniform actions.
+  and far (> 8 cm) from the goal, and the pixel MSE's correlation with the true distance.
 
 The goal frames are half later frames of the same episode (1 to 20 steps on), half frames
 from anywhere in the dataset (mostly other episodes), so the bins from a few millimetres to
@@ -78,17 +78,6 @@ def sample_pairs(
 
 
 @torch.no_grad()
-def critic_values(loss, pixels, goal_pixels, actions) -> torch.Tensor:
-    """``min_i Q_i(s, a_k, g)`` for ``actions (B, K, A)``: ``(B, K)``, each pair encoded once."""
-    net = loss.qvalue_network
-    values = []
-    for i in range(loss.num_qvalue_nets):
-        with loss.qvalue_network_params[i].to_module(net):
-            values.append(net.module(pixels, goal_pixels, actions).squeeze(-1))
-    return torch.stack(values).min(0).values
-
-
-@torch.no_grad()
 def diagnose(
     run_dir: str, num_pairs: int, num_actions: int, seed: int, batch: int, step: int | None = None
 ) -> str:
@@ -114,7 +103,7 @@ def diagnose(
         )
         dist.append(loss.distance(td))
         value.append(loss.state_value(td))
-        qs.append(critic_values(loss, td["pixels"], td["goal_pixels"], actions[sl]))
+        qs.append(loss.action_value(td.clone(False).set("action", actions[sl])))  # (b, K)
         with loss.actor_network_params.to_module(loss.actor_network):
             actor_action.append(loss.actor_network(td.clone())["action"])
     dist, value = torch.cat(dist).double(), torch.cat(value).double()

@@ -709,6 +709,7 @@ class MBOLDImagesRecipe(Recipe):
         """
         from torchrl_goalplan.envs import get_task
         from torchrl_goalplan.envs.adapters import make_goal_env
+        from torchrl_goalplan.planners import LastStateMSECost
         from torchrl_goalplan.recipes.mbold import achieved_slice, save_heatmaps
 
         cfg = self.cfg
@@ -738,10 +739,10 @@ class MBOLDImagesRecipe(Recipe):
             {PIXELS: frames, GOAL_PIXELS: goal_image.expand_as(frames)}, batch_size=[len(frames)]
         )
         learned = torch.cat([dl.distance(chunk) for chunk in pairs.split(256)])
-        mse = (frames.float() - goal_image.float()).square().mean((-3, -2, -1))
+        mse = LastStateMSECost()(frames.unsqueeze(1), goal_image.expand_as(frames))  # CEM's
         panels = {
             "learned image distance (CQL-TD3)": learned,
-            "pixel MSE to the goal image": mse,  # Visual Foresight's cost, as MBOLD's figure 6
+            "pixel MSE to the goal image": mse,  # Visual Foresight's cost (MBOLD's figure 6)
             "true distance (cm)": 100.0 * (torch.stack(achieved) - goal).norm(dim=-1).float(),
         }
         maps = {k: v.reshape(n, n).cpu() for k, v in panels.items()}

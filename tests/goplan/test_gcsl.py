@@ -337,3 +337,26 @@ def test_cvae_keeps_two_action_modes_where_a_gaussian_averages_them():
     assert (cvae > 0.4).float().mean() > 0.2 and (cvae < -0.4).float().mean() > 0.2
     assert results["gauss"].abs().max() < 0.2  # the Gaussian's mean is between the modes
     assert (results["wcvae"] > 0.4).float().mean() > 0.8  # weights pick the good mode
+
+
+def test_eval_reaches_the_functional_actor():
+    # the actor runs under loss.actor_network_params (convert_to_functional keeps it outside
+    # _modules): loss.eval() must set its mode, here the unsquashed actor's eval-mode clamp
+    torch.manual_seed(0)
+    actor = GCActor(OBS, GOAL, ACT, num_cells=(16,), squash=False)
+    loss = GCSLLoss(actor)
+    with torch.no_grad():
+        for p in loss.actor_network_params.values(True, True):
+            p.mul_(20.0)  # raw means far outside [-1, 1]
+    data = make_batch()
+
+    def act():
+        with loss.actor_network_params.to_module(loss.actor_network):
+            return loss.actor_network(data.clone())["action"]
+
+    assert act().abs().max() > 1.0
+    loss.eval()
+    assert not loss.actor_network.training
+    assert act().abs().max() <= 1.0
+    loss.train()
+    assert loss.actor_network.training and act().abs().max() > 1.0

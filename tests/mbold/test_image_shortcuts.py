@@ -115,6 +115,40 @@ def test_image_qvalue_scores_candidate_actions_like_repeated_images_in_training_
         q(pixels, goals, torch.zeros(2, 4))
 
 
+def test_image_q_shooting_encodes_each_env_once_and_picks_the_repeated_images_argmax():
+    from torchrl_goalplan.recipes.mbold_images import ImageQShootingPolicy
+
+    torch.manual_seed(0)
+    b, n = 3, 7
+    loss = image_loss(2).double()
+    with torch.no_grad():
+        loss.state_value(transitions(8))  # running statistics off their init (train mode)
+    loss.eval()
+    net = loss.qvalue_network.module
+    rows = count_rows(net.encoder)
+    policy = ImageQShootingPolicy(loss, Bounded(-1, 1, shape=(b, 4), dtype=torch.float64), n)
+    obs = transitions(b).select("pixels", "goal_pixels")
+    chosen = {}
+    for cached in (False, True):
+        net.scores_action_candidates = cached
+        rows.clear()
+        torch.manual_seed(1)  # the same uniform candidates on both paths
+        with torch.no_grad():
+            chosen[cached] = policy(obs.clone())["action"]
+        chosen[cached, "rows"] = sum(rows)
+    torch.testing.assert_close(chosen[True], chosen[False], rtol=0, atol=0)
+    assert chosen[True].shape == (b, 4) and chosen[True].abs().max() <= 1
+    assert chosen[False, "rows"] == b * n and chosen[True, "rows"] == b  # one encoding per env
+    # the choice is the argmax of the critics' min over the same candidates, scored one by one
+    torch.manual_seed(1)
+    cand = -1.0 + 2.0 * torch.rand(b, n, 4).double()  # as the policy draws them
+    pairs = obs[:, None].expand(b, n).clone(False)
+    pairs["action"] = cand
+    with torch.no_grad():
+        values = torch.stack([loss.action_value(pairs[:, j]) for j in range(n)], 1)
+    torch.testing.assert_close(chosen[True], cand[torch.arange(b), values.argmax(1)])
+
+
 def test_latent_predictor_last_only_and_candidates_equal_the_full_rollout():
     torch.manual_seed(0)
     model = ConvLatentActionPredictor(4, image_size=SIZE, filters=(4, 8))

@@ -479,6 +479,59 @@ def test_image_networks_in_the_loss(device, on_device):
         assert distance.shape == (n,)
 
 
+def _image_batch(n, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    img = lambda: torch.randint(0, 256, (n, 64, 64, 3), dtype=torch.uint8, generator=g)  # noqa: E731
+    return TensorDict(
+        {"pixels": img(), "goal_pixels": img(), "action": torch.rand(n, 4, generator=g) * 2 - 1},
+        [n],
+    )
+
+
+def _running_stats(loss):
+    params = (loss.qvalue_network_params, loss.actor_network_params)
+    return [
+        (key, value.clone())
+        for p in params
+        for key, value in p.items(True, True)
+        if isinstance(key, tuple) and key[-1] in ("running_mean", "running_var")
+    ]
+
+
+def test_eval_reaches_the_functional_batchnorm_networks():
+    # convert_to_functional keeps the networks outside _modules: eval() must still reach them,
+    # or BatchNorm normalises with the batch's statistics and overwrites the trained ones
+    torch.manual_seed(0)
+    actor = make_gc_actor(GCImageActor(4, num_layers=2, width=8))
+    qvalue = make_gc_qvalue(GCImageQValue(4, num_layers=2, width=8))
+    loss = GCDistanceLoss(actor, qvalue, num_random_actions=3)
+    data = _image_batch(6)
+    with torch.no_grad():
+        loss.state_value(data)  # a train-mode call moves the running statistics off their init
+    stats = _running_stats(loss)
+    assert stats, "the image networks have BatchNorm running statistics"
+    assert loss.eval() is loss
+    assert not loss.qvalue_network.training and not loss.actor_network.training
+    assert not any(m.training for m in loss.qvalue_network.modules())
+    with torch.no_grad():
+        value, action_value = loss.state_value(data), loss.action_value(data)
+        one_by_one = torch.cat([loss.state_value(data[i : i + 1]) for i in range(6)])
+        first_half = loss.action_value(data[:3])
+    # batch-independent values: each pair scores the same alone or among others
+    torch.testing.assert_close(value, one_by_one)
+    torch.testing.assert_close(action_value[:3], first_half)
+    for (key, before), (_, after) in zip(stats, _running_stats(loss), strict=True):
+        torch.testing.assert_close(after, before, rtol=0, atol=0, msg=f"{key} changed in eval")
+    loss.train()
+    assert loss.qvalue_network.training and loss.actor_network.training
+    with torch.no_grad():
+        loss.state_value(data)
+    changed = [
+        not torch.equal(b, a) for (_, b), (_, a) in zip(stats, _running_stats(loss), strict=True)
+    ]
+    assert any(changed), "train mode updates the running statistics again"
+
+
 # ---------------------------------------------------------------- end to end
 def test_learned_distance_is_monotone_on_a_line():
     """A 1-d line of 6 cells, goal at cell 0, a step right or left by the sign of the action.

@@ -32,6 +32,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.objectives.common import LossModule
 
+from torchrl_goalplan.objectives._functional import FunctionalModeMixin
 from torchrl_goalplan.objectives.goal_value import one_step_goal_advantage
 
 __all__ = ["AdvantageWeightedCGANLoss", "exponential_advantage_weight"]
@@ -60,7 +61,7 @@ def exponential_advantage_weight(
     return torch.exp(beta * advantage + offset).clamp(0.0, max_weight)
 
 
-class AdvantageWeightedCGANLoss(LossModule):
+class AdvantageWeightedCGANLoss(FunctionalModeMixin, LossModule):
     """GOPlan's advantage-weighted CGAN loss: ``loss_generator`` and ``loss_discriminator``.
 
     Each term sends gradients only to its own network: the fake actions of

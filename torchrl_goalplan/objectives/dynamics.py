@@ -27,11 +27,12 @@ from torchrl.objectives.common import LossModule
 
 from torchrl_goalplan._sampling import draw
 from torchrl_goalplan.modules.dynamics_ensemble import DynamicsEnsemble
+from torchrl_goalplan.objectives._functional import FunctionalModeMixin
 
 __all__ = ["DynamicsEnsembleLoss"]
 
 
-class DynamicsEnsembleLoss(LossModule):
+class DynamicsEnsembleLoss(FunctionalModeMixin, LossModule):
     """MSE on the normalised residual ``s' - s`` for every member of a dynamics ensemble.
 
     Args:

@@ -23,6 +23,8 @@ from torchrl.data.tensor_specs import TensorSpec
 from torchrl.objectives import TD3Loss
 from torchrl.objectives.utils import ValueEstimators
 
+from torchrl_goalplan.objectives._functional import FunctionalModeMixin
+
 __all__ = ["GCDistanceLoss", "qvalue_to_distance"]
 
 
@@ -100,7 +102,7 @@ def qvalue_to_distance(
     return torch.where(ratio >= eps, near, far_start * (1.0 + eps - ratio))
 
 
-class GCDistanceLoss(TD3Loss):
+class GCDistanceLoss(FunctionalModeMixin, TD3Loss):
     r"""MBOLD's distance loss: goal-conditioned TD3 plus a Lagrangian CQL penalty.
 
     Tian et al., ICLR 2021 (arXiv 2012.15373), section 4 and appendix A.1. A subclass of TorchRL's

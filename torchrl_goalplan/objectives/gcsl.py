@@ -42,13 +42,14 @@ from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.objectives.common import LossModule
 
+from torchrl_goalplan.objectives._functional import FunctionalModeMixin
 from torchrl_goalplan.objectives.awcgan import exponential_advantage_weight
 from torchrl_goalplan.objectives.goal_value import one_step_goal_advantage
 
 __all__ = ["GCSLLoss", "WGCSLLoss"]
 
 
-class GCSLLoss(LossModule):
+class GCSLLoss(FunctionalModeMixin, LossModule):
     """Weighted goal-conditioned behaviour cloning: BC, GCBC/GCSL and WGCSL in one loss.
 
     ``loss_actor = mean(w * l)`` with ``l = ||pi(s, g) - a||^2`` (``likelihood="mse"``, for a

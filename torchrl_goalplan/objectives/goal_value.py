@@ -26,6 +26,8 @@ from torch import Tensor
 from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import _reduce, distance_loss
 
+from torchrl_goalplan.objectives._functional import FunctionalModeMixin
+
 __all__ = ["GoalValueLoss", "one_step_goal_advantage"]
 
 
@@ -86,7 +88,7 @@ def one_step_goal_advantage(
         return reward + not_done * gamma * next_value - value
 
 
-class GoalValueLoss(LossModule):
+class GoalValueLoss(FunctionalModeMixin, LossModule):
     """TD(0) loss of a goal-conditioned state value with a target network (GOPlan Eq. 6).
 
     The value network (e.g. :class:`~torchrl_goalplan.modules.goal_value.GoalValue`) is called on

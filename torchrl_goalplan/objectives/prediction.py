@@ -24,10 +24,12 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.objectives.common import LossModule
 
+from torchrl_goalplan.objectives._functional import FunctionalModeMixin
+
 __all__ = ["MultiStepPredictionLoss"]
 
 
-class MultiStepPredictionLoss(LossModule):
+class MultiStepPredictionLoss(FunctionalModeMixin, LossModule):
     """MBOLD's multi-step l2 prediction loss (Eq. 1) on ``[B, h + 1]`` trajectory windows.
 
     From a window ``(s_0, a_0), ..., (s_h, a_h)`` the model is called once as

@@ -192,7 +192,9 @@ class PairMLP(nn.Module):
 class QShootingPolicy:
     """MBOLD's "Q-function only" random shooting (appendix C.3).
 
-    At every step: ``argmax_a min_i Q_i(s, a, g)`` over ``num_actions`` uniform actions.
+    At every step: ``argmax_a min_i Q_i(s, a, g)`` over ``num_actions`` uniform actions. A
+    critic that scores several actions per input (``scores_action_candidates``, the image
+    critic) gets the ``(B, N, A)`` actions in one call on the ``B`` inputs, each encoded once.
 
     Args:
         loss: the trained :class:`~torchrl_goalplan.objectives.GCDistanceLoss`.
@@ -213,11 +215,15 @@ class QShootingPolicy:
     def __call__(self, td: TensorDictBase) -> TensorDictBase:
         """Writes ``"action"`` for every env of ``td`` (batch ``[B]``)."""
         b, n = td.shape[0], self.num_actions
-        cand = td.select(*self.keys).unsqueeze(1).expand(b, n).clone(False)
         u = torch.rand(b, n, self.low.numel(), device=self.low.device)
-        cand["action"] = self.low + (self.high - self.low) * u  # (B, N, A)
-        best = self.loss.action_value(cand).argmax(1)
-        td["action"] = cand["action"][torch.arange(b), best]
+        actions = self.low + (self.high - self.low) * u  # (B, N, A)
+        if getattr(self.loss, "_scores_action_candidates", False):  # each pair encoded once
+            cand = td.select(*self.keys).clone(False)
+        else:
+            cand = td.select(*self.keys).unsqueeze(1).expand(b, n).clone(False)
+        cand["action"] = actions
+        best = self.loss.action_value(cand).argmax(1)  # (B, N) values either way
+        td["action"] = actions[torch.arange(b, device=best.device), best]
         return td
 
 

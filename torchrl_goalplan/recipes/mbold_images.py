@@ -93,7 +93,8 @@ class ImageQShootingPolicy(QShootingPolicy):
     """:class:`~torchrl_goalplan.recipes.mbold.QShootingPolicy` on image observations.
 
     At every step: ``argmax_a min_i Q_i(pixels, a, goal_pixels)`` over ``num_actions`` uniform
-    actions, one batched critic call of ``B x num_actions`` image pairs.
+    actions, one batched critic call: the image critic encodes each of the ``B`` image pairs
+    once and scores its ``num_actions`` actions on the cached features.
 
     Args:
         loss: the trained :class:`~torchrl_goalplan.objectives.GCDistanceLoss` with image

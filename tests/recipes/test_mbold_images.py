@@ -197,3 +197,32 @@ def test_every_policy_writes_bounded_actions(tmp_path, pixel_root, predictor):
         with torch.no_grad():
             action = policy(td)["action"]
         assert action.shape == (2, 4) and spec.is_in(action), method
+
+
+def test_planning_diagnosis_replays_the_candidates_from_where_it_placed_the_hand(
+    tmp_path, pixel_root
+):
+    import importlib.util
+
+    path = Path(__file__).parents[2] / "benchmarks" / "diagnose_image_planning.py"
+    spec = importlib.util.spec_from_file_location("diagnose_image_planning", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    kw = dict(steps=2, log_every=2, checkpoint_every=2, methods=("actor",))
+    cfg = make_cfg(tmp_path, "run", pixel_root, **kw)
+    train(MBOLDImagesRecipe(cfg), progress=False)
+    result = bench.measure(cfg.run_dir, num_goals=2, num_candidates=6, near_cm=3.0)
+    assert result["step"] == 2 and set(result["costs"]) == set(bench.COSTS)
+    # the hand starts 3 cm from each goal (the mocap-driven arm stops a few mm short)
+    torch.testing.assert_close(
+        torch.tensor(result["start_cm"]), torch.full((2,), 3.0), atol=1.0, rtol=0
+    )
+    floor = torch.tensor(result["floor_cm"])
+    for name, m in result["costs"].items():
+        rho, elites = torch.tensor(m["rho"]), torch.tensor(m["elites_cm"])
+        assert rho.shape == (2,) and (rho.abs() <= 1 + 1e-9).all(), name
+        assert (elites >= floor - 1e-9).all(), name  # no subset beats the best by the truth
+        assert (torch.tensor(m["top1_cm"]) >= 0).all(), name
+    again = bench.measure(cfg.run_dir, num_goals=2, num_candidates=6, near_cm=3.0)
+    assert again["mean_cm"] == result["mean_cm"]  # the replays are deterministic
+    assert "| pixel MSE, true frame |" in bench.table(result)

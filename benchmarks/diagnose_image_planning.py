@@ -7,9 +7,10 @@ an ``mbold-images`` run (:func:`~torchrl_goalplan.recipes.load_run`), and for ea
 1. (with ``--near CM``) moves the hand or object to ``CM`` cm from the goal, in a random
    horizontal direction at the goal's height (:meth:`place_achieved_goal`), so that the ranking
    is measured where the episode's success is decided;
-2. draws ``--candidates`` action sequences from CEM's first-iteration distribution (zero mean,
-   the run's ``cem_init_std`` or MBOLD's per-dimension std, correlated noise with the run's
-   ``cem_beta``, clamped to the action bounds), ``cem_horizon`` steps each;
+2. draws ``--candidates`` action sequences (default: the run's ``cem_candidates``) from CEM's
+   first-iteration distribution (zero mean, the run's ``cem_init_std`` or MBOLD's
+   per-dimension std, correlated noise with the run's ``cem_beta``, clamped to the action
+   bounds), ``cem_horizon`` steps each;
 3. predicts each one's last frame with the run's predictor (eval mode);
 4. replays each one in the simulator from the same state, and records the true last frame
    and the true distance from where the hand (reach) or object got to, to the goal;
@@ -33,7 +34,7 @@ from the cost's.
 
 Run from the folder the run was trained from::
 
-    python benchmarks/diagnose_image_planning.py outputs/mbi/reach-v3_cpu2_s1 --goals 20
+    python benchmarks/diagnose_image_planning.py outputs/mbi/reach-v3_cpu2_s1 --goals 20 --near 4
 """
 
 from __future__ import annotations
@@ -95,7 +96,7 @@ COSTS = (
 def measure(
     run_dir: str,
     num_goals: int,
-    num_candidates: int,
+    num_candidates: int | None = None,
     seed: int = 0,
     step: int | None = None,
     near_cm: float = 0.0,
@@ -109,6 +110,7 @@ def measure(
     """
     recipe = load_run(run_dir, step)
     cfg = recipe.cfg
+    num_candidates = num_candidates or cfg.cem_candidates
     loss = recipe.distance_loss.eval()
     batch_stats = copy.deepcopy(recipe.distance_loss).train()  # normalises over the candidates
     predictor = recipe.predictor.eval()
@@ -228,7 +230,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run_dirs", nargs="+", help="mbold-images run folders")
     parser.add_argument("--goals", type=int, default=20, help="test goals (the run's first)")
-    parser.add_argument("--candidates", type=int, default=200, help="action sequences per goal")
+    parser.add_argument(
+        "--candidates", type=int, default=None, help="per goal (default: the run's cem_candidates)"
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the candidates")
     parser.add_argument("--num-threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--step", type=int, default=None, help="a kept checkpoint's step")

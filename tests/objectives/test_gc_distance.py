@@ -518,8 +518,10 @@ def test_eval_reaches_the_functional_batchnorm_networks():
         one_by_one = torch.cat([loss.state_value(data[i : i + 1]) for i in range(6)])
         first_half = loss.action_value(data[:3])
     # batch-independent values: each pair scores the same alone or among others
-    torch.testing.assert_close(value, one_by_one)
-    torch.testing.assert_close(action_value[:3], first_half)
+    # (a batch-size-dependent convolution algorithm may round differently: loose tolerances,
+    # far below what batch statistics change)
+    torch.testing.assert_close(value, one_by_one, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(action_value[:3], first_half, rtol=1e-4, atol=1e-4)
     for (key, before), (_, after) in zip(stats, _running_stats(loss), strict=True):
         torch.testing.assert_close(after, before, rtol=0, atol=0, msg=f"{key} changed in eval")
     loss.train()

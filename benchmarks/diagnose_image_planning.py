@@ -32,6 +32,12 @@ goal image on the predicted and on the true frames.
 Comparing the predicted-frame rows with the true-frame rows separates the predictor's part
 from the cost's.
 
+With ``--cem``, it also runs the run's whole CEM optimisation (all ``cem_iterations``, the
+same noise for every cost) from each start, in batches of ``eval_envs`` goals as the
+evaluation does, with the learned distance in eval mode, with batch statistics, and with the
+pixel MSE, and replays each plan's ``cem_horizon`` actions in the simulator: the true distance
+after the plan and the fraction of plans that end within the task's success threshold.
+
 Run from the folder the run was trained from::
 
     python benchmarks/diagnose_image_planning.py outputs/mbi/reach-v3_cpu2_s1 --goals 20 --near 4
@@ -46,10 +52,16 @@ import time
 import numpy as np
 import torch
 from tensordict import TensorDict
+from torchrl.data import Bounded
 
 from torchrl_goalplan.envs import get_task
 from torchrl_goalplan.envs.adapters import make_goal_env
-from torchrl_goalplan.planners import MBOLD_INIT_STD, LastStateMSECost
+from torchrl_goalplan.planners import (
+    MBOLD_INIT_STD,
+    CallableCost,
+    GoalConditionedCEMPlanner,
+    LastStateMSECost,
+)
 from torchrl_goalplan.planners.common import correlated_noise_filter_matrix
 from torchrl_goalplan.recipes import load_run
 from torchrl_goalplan.recipes.mbold import achieved_slice
@@ -68,6 +80,61 @@ def spearman(x: torch.Tensor, y: torch.Tensor) -> float:
 def pairs(frames: torch.Tensor, goal_images: torch.Tensor) -> TensorDict:
     """The critic's input: ``(N, H, W, C)`` frames with their goal images."""
     return TensorDict({PIXELS: frames, GOAL_PIXELS: goal_images}, [frames.shape[0]])
+
+
+def replay(env, start: tuple, actions: np.ndarray, goal: np.ndarray) -> tuple[torch.Tensor, float]:
+    """Steps ``actions`` from the saved ``start``: the last frame and the true distance (cm)."""
+    state, path_length = start
+    env.set_sim_state(state)
+    env.env.unwrapped.curr_path_length = path_length  # Meta-World refuses steps past its limit
+    for a in actions:
+        obs, *_ = env.step(a)
+    return torch.as_tensor(obs[PIXELS]), 100.0 * float(np.linalg.norm(env.achieved_goal() - goal))
+
+
+def plan_with_cem(recipe, loss, batch_stats, env, starts: list, seed: int) -> dict:
+    """The run's CEM from each start with three costs; each plan replayed (true cm)."""
+    cfg = recipe.cfg
+    action_dim = env.action_space.shape[-1]
+    init_std = getattr(cfg, "cem_init_std", None)
+    if init_std is None:
+        init_std = MBOLD_INIT_STD if action_dim == len(MBOLD_INIT_STD) else (0.6,)
+
+    def distance_of(module):
+        return lambda frame, goal: module.distance(pairs(frame, goal))
+
+    costs = {
+        "CEM + learned distance, eval mode": CallableCost(distance_of(loss)),
+        "CEM + learned distance, batch statistics (the former evaluation)": CallableCost(
+            distance_of(batch_stats)
+        ),
+        "CEM + pixel MSE": LastStateMSECost(),
+    }
+    out = {name: {"plan_cm": []} for name in costs}
+    for name, cost in costs.items():
+        planner = GoalConditionedCEMPlanner(
+            recipe.predictor,
+            cost,
+            Bounded(-1.0, 1.0, shape=(action_dim,)),
+            num_candidates=cfg.cem_candidates,
+            num_iterations=cfg.cem_iterations,
+            num_elites=cfg.cem_elites,
+            horizon=cfg.cem_horizon,
+            replan_every=cfg.cem_replan_every,
+            beta=cfg.cem_beta,
+            init_std=list(init_std),
+            observation_key=PIXELS,
+            goal_key=GOAL_PIXELS,
+        )
+        gen = torch.Generator().manual_seed(seed + 1)  # the same noise for every cost
+        for lo in range(0, len(starts), cfg.eval_envs):
+            chunk = starts[lo : lo + cfg.eval_envs]
+            frames = torch.stack([c[0] for c in chunk])
+            goal_images = torch.stack([c[1] for c in chunk])
+            plan = planner.plan(frames, goal_images, generator=gen).actions  # (B, h, A)
+            for (_, _, start, goal), seq in zip(chunk, plan.numpy(), strict=True):
+                out[name]["plan_cm"].append(replay(env, start, seq, goal)[1])
+    return out
 
 
 def candidate_actions(cfg, num: int, action_dim: int, generator: torch.Generator) -> torch.Tensor:
@@ -100,13 +167,15 @@ def measure(
     seed: int = 0,
     step: int | None = None,
     near_cm: float = 0.0,
+    cem: bool = False,
 ) -> dict:
     """Per goal: each cost's rank correlation, top-1 and elite true distances (cm).
 
     Returns:
         ``{"run", "step", "task", "what", "near_cm", "num_candidates", "horizon", "elites",
-        "start_cm", "mean_cm", "floor_cm", "costs": {name: {"rho", "top1_cm", "elites_cm"}}}``,
-        lists with one entry per goal.
+        "start_cm", "mean_cm", "floor_cm", "costs": {name: {"rho", "top1_cm", "elites_cm"}},
+        "cem": {name: {"plan_cm"}}}``, lists with one entry per goal (``"cem"`` empty unless
+        ``cem``).
     """
     recipe = load_run(run_dir, step)
     cfg = recipe.cfg
@@ -123,7 +192,7 @@ def measure(
     k = cfg.cem_elites
     names = COSTS
     out = {n: {"rho": [], "top1_cm": [], "elites_cm": []} for n in names}
-    start_cm, mean_all, floor, kept = [], [], [], []
+    start_cm, mean_all, floor, kept, starts = [], [], [], [], []
     try:
         for g in range(num_goals):
             keys = ("desired_goal", "goal_qpos", "goal_qvel")
@@ -144,15 +213,9 @@ def measure(
             else:
                 reps = frame[None].expand(num_candidates, *frame.shape)
                 pred = predictor(reps, actions)[:, -1]
-            true_frames, true_cm = [], []
-            for seq in actions.numpy():
-                env.set_sim_state(start)
-                sim.curr_path_length = path_length  # Meta-World refuses steps past its limit
-                for a in seq:
-                    obs, *_ = env.step(a)
-                true_frames.append(torch.as_tensor(obs[PIXELS]))
-                true_cm.append(100.0 * float(np.linalg.norm(env.achieved_goal() - goal)))
-            true_frames, true_cm = torch.stack(true_frames), torch.tensor(true_cm)
+            replays = [replay(env, (start, path_length), seq, goal) for seq in actions.numpy()]
+            true_frames = torch.stack([r[0] for r in replays])
+            true_cm = torch.tensor([r[1] for r in replays])
             goals_rep = goal_image.expand(num_candidates, *goal_image.shape)
 
             costs = dict(
@@ -170,8 +233,10 @@ def measure(
                 )
             )
             kept.append((costs, pairs(pred, goals_rep), true_cm))
+            starts.append((frame, goal_image, (start, path_length), goal))
             mean_all.append(float(true_cm.mean()))
             floor.append(float(true_cm.sort().values[:k].mean()))
+        plans = plan_with_cem(recipe, loss, batch_stats, env, starts, seed) if cem else {}
     finally:
         env.close()
     several = names[2]
@@ -200,6 +265,8 @@ def measure(
         "mean_cm": mean_all,
         "floor_cm": floor,
         "costs": out,
+        "cem": plans,
+        "threshold_cm": 100.0 * get_task(cfg.task).success_threshold,
     }
 
 
@@ -222,6 +289,13 @@ def table(result: dict) -> str:
             f"| {name} | {np.mean(m['rho']):.3f} (+- {np.std(m['rho']):.3f}) | "
             f"{np.mean(m['top1_cm']):.2f} | {np.mean(m['elites_cm']):.2f} |"
         )
+    if r["cem"]:
+        t = r["threshold_cm"]
+        lines += ["", f"| whole CEM plan | true distance after it, cm | plans within {t:g} cm |"]
+        lines.append("|---|---|---|")
+        for name, m in r["cem"].items():
+            cm = np.asarray(m["plan_cm"])
+            lines.append(f"| {name} | {cm.mean():.2f} | {int((cm < t).sum())}/{len(cm)} |")
     return "\n".join(lines)
 
 
@@ -239,11 +313,14 @@ def main() -> None:
     parser.add_argument(
         "--near", type=float, default=0.0, help="start CM cm from the goal (0: the reset state)"
     )
+    parser.add_argument("--cem", action="store_true", help="also run and replay whole CEM plans")
     args = parser.parse_args()
     torch.set_num_threads(args.num_threads)
     for run_dir in args.run_dirs:
         start = time.perf_counter()
-        result = measure(run_dir, args.goals, args.candidates, args.seed, args.step, args.near)
+        result = measure(
+            run_dir, args.goals, args.candidates, args.seed, args.step, args.near, args.cem
+        )
         print(table(result))
         print(f"({time.perf_counter() - start:.1f} s)\n")
 

@@ -223,6 +223,13 @@ def test_planning_diagnosis_replays_the_candidates_from_where_it_placed_the_hand
         assert rho.shape == (2,) and (rho.abs() <= 1 + 1e-9).all(), name
         assert (elites >= floor - 1e-9).all(), name  # no subset beats the best by the truth
         assert (torch.tensor(m["top1_cm"]) >= 0).all(), name
-    again = bench.measure(cfg.run_dir, num_goals=2, num_candidates=6, near_cm=3.0)
+    again = bench.measure(cfg.run_dir, num_goals=2, num_candidates=6, near_cm=3.0, cem=True)
     assert again["mean_cm"] == result["mean_cm"]  # the replays are deterministic
-    assert "| pixel MSE, true frame |" in bench.table(result)
+    assert "| pixel MSE, true frame |" in bench.table(result) and not result["cem"]
+    # whole CEM plans (the run's planner, batches of eval_envs goals), each replayed
+    assert len(again["cem"]) == 3 and again["threshold_cm"] == 5.0
+    for name, m in again["cem"].items():
+        assert len(m["plan_cm"]) == 2 and all(0 <= cm < 50 for cm in m["plan_cm"]), name
+    third = bench.measure(cfg.run_dir, num_goals=2, num_candidates=6, near_cm=3.0, cem=True)
+    assert third["cem"] == again["cem"]  # the same noise, the same plans, the same replays
+    assert "| whole CEM plan |" in bench.table(again)

@@ -7,8 +7,9 @@ an ``mbold-images`` run (:func:`~torchrl_goalplan.recipes.load_run`), and for ea
 1. (with ``--near CM``) moves the hand or object to ``CM`` cm from the goal, in a random
    horizontal direction at the goal's height (:meth:`place_achieved_goal`), so that the ranking
    is measured where the episode's success is decided;
-2. draws ``--candidates`` action sequences (default: the run's ``cem_candidates``) from CEM's
-   first-iteration distribution (zero mean, the run's ``cem_init_std`` or MBOLD's
+2. draws ``--candidates`` action sequences (default: the run's ``cem_candidates``) from the
+   first-iteration distribution of the evaluation's own planner
+   (:meth:`MBOLDImagesRecipe.make_policy`: zero mean, the run's ``cem_init_std`` or MBOLD's
    per-dimension std, correlated noise with the run's ``cem_beta``, clamped to the action
    bounds), ``cem_horizon`` steps each;
 3. predicts each one's last frame with the run's predictor (eval mode);
@@ -48,6 +49,7 @@ from __future__ import annotations
 import argparse
 import copy
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -56,12 +58,7 @@ from torchrl.data import Bounded
 
 from torchrl_goalplan.envs import get_task
 from torchrl_goalplan.envs.adapters import make_goal_env
-from torchrl_goalplan.planners import (
-    MBOLD_INIT_STD,
-    CallableCost,
-    GoalConditionedCEMPlanner,
-    LastStateMSECost,
-)
+from torchrl_goalplan.planners import LastStateMSECost
 from torchrl_goalplan.planners.common import correlated_noise_filter_matrix
 from torchrl_goalplan.recipes import load_run
 from torchrl_goalplan.recipes.mbold import achieved_slice
@@ -92,43 +89,29 @@ def replay(env, start: tuple, actions: np.ndarray, goal: np.ndarray) -> tuple[to
     return torch.as_tensor(obs[PIXELS]), 100.0 * float(np.linalg.norm(env.achieved_goal() - goal))
 
 
-def plan_with_cem(recipe, loss, batch_stats, env, starts: list, seed: int) -> dict:
-    """The run's CEM from each start with three costs; each plan replayed (true cm)."""
-    cfg = recipe.cfg
-    action_dim = env.action_space.shape[-1]
-    init_std = getattr(cfg, "cem_init_std", None)
-    if init_std is None:
-        init_std = MBOLD_INIT_STD if action_dim == len(MBOLD_INIT_STD) else (0.6,)
-
-    def distance_of(module):
-        return lambda frame, goal: module.distance(pairs(frame, goal))
-
-    costs = {
-        "CEM + learned distance, eval mode": CallableCost(distance_of(loss)),
-        "CEM + learned distance, batch statistics (the former evaluation)": CallableCost(
-            distance_of(batch_stats)
+def planners(recipe, loss, batch_stats, action_dim: int) -> dict:
+    """The evaluation's own CEM planners (:meth:`MBOLDImagesRecipe.make_policy`), per cost."""
+    spec = Bounded(-1.0, 1.0, shape=(action_dim,))
+    specs = SimpleNamespace(action_spec=spec, full_action_spec=spec)  # all a planner reads
+    predictor = recipe.predictor
+    return {
+        "CEM + learned distance, eval mode": recipe.make_policy(
+            "cem_distance", specs, loss, predictor
         ),
-        "CEM + pixel MSE": LastStateMSECost(),
+        "CEM + learned distance, batch statistics (the former evaluation)": recipe.make_policy(
+            "cem_distance", specs, batch_stats, predictor
+        ),
+        "CEM + pixel MSE": recipe.make_policy("cem_pixel_mse", specs, loss, predictor),
     }
-    out = {name: {"plan_cm": []} for name in costs}
-    for name, cost in costs.items():
-        planner = GoalConditionedCEMPlanner(
-            recipe.predictor,
-            cost,
-            Bounded(-1.0, 1.0, shape=(action_dim,)),
-            num_candidates=cfg.cem_candidates,
-            num_iterations=cfg.cem_iterations,
-            num_elites=cfg.cem_elites,
-            horizon=cfg.cem_horizon,
-            replan_every=cfg.cem_replan_every,
-            beta=cfg.cem_beta,
-            init_std=list(init_std),
-            observation_key=PIXELS,
-            goal_key=GOAL_PIXELS,
-        )
+
+
+def plan_with_cem(cems: dict, batch: int, env, starts: list, seed: int) -> dict:
+    """Each planner of ``cems`` from each start, ``batch`` starts at a time; plans replayed."""
+    out = {name: {"plan_cm": []} for name in cems}
+    for name, planner in cems.items():
         gen = torch.Generator().manual_seed(seed + 1)  # the same noise for every cost
-        for lo in range(0, len(starts), cfg.eval_envs):
-            chunk = starts[lo : lo + cfg.eval_envs]
+        for lo in range(0, len(starts), batch):
+            chunk = starts[lo : lo + batch]
             frames = torch.stack([c[0] for c in chunk])
             goal_images = torch.stack([c[1] for c in chunk])
             plan = planner.plan(frames, goal_images, generator=gen).actions  # (B, h, A)
@@ -137,16 +120,13 @@ def plan_with_cem(recipe, loss, batch_stats, env, starts: list, seed: int) -> di
     return out
 
 
-def candidate_actions(cfg, num: int, action_dim: int, generator: torch.Generator) -> torch.Tensor:
-    """``(num, horizon, A)`` action sequences from CEM's first-iteration distribution."""
-    h = cfg.cem_horizon
-    init_std = getattr(cfg, "cem_init_std", None)
-    if init_std is None:
-        init_std = MBOLD_INIT_STD if action_dim == len(MBOLD_INIT_STD) else (0.6,)
-    std = torch.as_tensor(init_std, dtype=torch.float32).expand(action_dim)
-    filt = correlated_noise_filter_matrix(h, cfg.cem_beta, dtype=torch.float32)
-    eps = torch.randn(num, h, action_dim, generator=generator)
-    return torch.matmul(filt, eps * std).clamp(-1.0, 1.0)
+def candidate_actions(planner, num: int, generator: torch.Generator) -> torch.Tensor:
+    """``(num, horizon, A)`` action sequences from ``planner``'s first-iteration distribution."""
+    h, a = planner.horizon, planner.action_dim
+    filt = correlated_noise_filter_matrix(h, planner.sampler.beta, dtype=torch.float32)
+    eps = torch.randn(num, h, a, generator=generator)
+    noise = torch.matmul(filt, eps * planner.init_std.float())
+    return torch.maximum(torch.minimum(planner.init_mean + noise, planner.high), planner.low)
 
 
 COSTS = (
@@ -190,6 +170,8 @@ def measure(
     mse = LastStateMSECost()
     gen = torch.Generator().manual_seed(seed)
     k = cfg.cem_elites
+    cems = planners(recipe, loss, batch_stats, env.action_space.shape[-1])
+    first_planner = cems["CEM + pixel MSE"]  # every planner samples the same distribution
     names = COSTS
     out = {n: {"rho": [], "top1_cm": [], "elites_cm": []} for n in names}
     start_cm, mean_all, floor, kept, starts = [], [], [], [], []
@@ -207,7 +189,7 @@ def measure(
                 frame = torch.as_tensor(env.render())
             start_cm.append(100.0 * float(np.linalg.norm(env.achieved_goal() - goal)))
             start, path_length = env.get_sim_state(), sim.curr_path_length
-            actions = candidate_actions(cfg, num_candidates, env.action_space.shape[-1], gen)
+            actions = candidate_actions(first_planner, num_candidates, gen)
             if getattr(predictor, "accepts_candidates", False):
                 pred = predictor(frame[None], actions[None], last_only=True)[0, :, -1]
             else:
@@ -236,7 +218,7 @@ def measure(
             starts.append((frame, goal_image, (start, path_length), goal))
             mean_all.append(float(true_cm.mean()))
             floor.append(float(true_cm.sort().values[:k].mean()))
-        plans = plan_with_cem(recipe, loss, batch_stats, env, starts, seed) if cem else {}
+        plans = plan_with_cem(cems, cfg.eval_envs, env, starts, seed) if cem else {}
     finally:
         env.close()
     several = names[2]

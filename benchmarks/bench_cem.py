@@ -47,7 +47,7 @@ from torchrl.modules import CEMPlanner
 from torchrl_goalplan.modules import GCStateActor, GCStateQValue, make_gc_actor, make_gc_qvalue
 from torchrl_goalplan.modules.state_predictor import ResidualStatePredictor
 from torchrl_goalplan.objectives import GCDistanceLoss
-from torchrl_goalplan.planners import CallableCost, GoalConditionedCEMPlanner
+from torchrl_goalplan.planners import MBOLD_INIT_STD, CallableCost, GoalConditionedCEMPlanner
 from torchrl_goalplan.planners.common import cpu_has_native_bfloat16
 
 OBS, GOAL, ACT, HIDDEN = 36, 3, 4, 256
@@ -157,7 +157,10 @@ def main():
     loss = GCDistanceLoss(actor, qvalue).eval()
     cost = CallableCost(Distance(loss))
     spec = Bounded(-1.0, 1.0, shape=(ACT,))
-    common = dict(num_candidates=N, num_iterations=ITERS, num_elites=ELITES, horizon=H)
+    common = dict(
+        num_candidates=N, num_iterations=ITERS, num_elites=ELITES, horizon=H,
+        init_std=MBOLD_INIT_STD,
+    )  # fmt: skip
     bf16 = cpu_has_native_bfloat16() or args.bf16
     variants = {"ours": GoalConditionedCEMPlanner(model, cost, spec, replan_every=1, **common)}
     if bf16:

@@ -52,7 +52,7 @@ from torchrl_goalplan.modules import (
 )
 from torchrl_goalplan.objectives import GCDistanceLoss
 from torchrl_goalplan.objectives.prediction import MultiStepPredictionLoss
-from torchrl_goalplan.planners import CallableCost, GoalConditionedCEMPlanner
+from torchrl_goalplan.planners import MBOLD_INIT_STD, CallableCost, GoalConditionedCEMPlanner
 
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_training import cpu_model  # noqa: E402
@@ -242,7 +242,7 @@ def main() -> None:
 
         obs, goal = frames(size, args.envs), frames(size, args.envs)
         spec = Bounded(-1.0, 1.0, shape=(4,))
-        kw = dict(num_candidates=args.candidates, num_elites=10, horizon=h)
+        kw = dict(num_candidates=args.candidates, num_elites=10, horizon=h, init_std=MBOLD_INIT_STD)
         planners = [
             GoalConditionedCEMPlanner(m.eval(), CallableCost(distance), spec, **kw)
             for m in (frame_model, latent_model)

@@ -53,6 +53,7 @@ from torchrl_goalplan.modules.state_predictor import ResidualStatePredictor  # n
 from torchrl_goalplan.modules.trajectory_vqvae import TrajectoryVQVAE  # noqa: E402
 from torchrl_goalplan.objectives import GCDistanceLoss  # noqa: E402
 from torchrl_goalplan.planners import (  # noqa: E402
+    MBOLD_INIT_STD,
     CallableCost,
     GoalConditionedCEMPlanner,
     LatentBeamPlanner,
@@ -83,6 +84,7 @@ def cem_planner(device: torch.device, autocast: torch.dtype | None) -> Callable:
         num_elites=ELITES,
         horizon=H,
         replan_every=1,
+        init_std=MBOLD_INIT_STD,
         autocast_dtype=autocast,
     )
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -33,8 +34,10 @@ import torch  # (import torch before MuJoCo creates a GL context)
 
 from torchrl_goalplan.recipes import RECIPES, get_recipe, load_run
 from torchrl_goalplan.recipes.config import ConfigError, parse_overrides
-from torchrl_goalplan.recipes.engine import Recipe, RunDirError, train
+from torchrl_goalplan.recipes.engine import NonFiniteLossError, Recipe, RunDirError, train
+from torchrl_goalplan.runs import Preempted, RunInUseError, RunLock
 from torchrl_goalplan.training import (
+    CheckpointError,
     atomic_write_text,
     mean_confidence_interval,
     wilson_interval,
@@ -42,7 +45,7 @@ from torchrl_goalplan.training import (
 
 __all__ = ["main"]
 
-USAGE = """usage: torchrl-goalplan {recipes,train,eval,aggregate,collect,crossbreed} ...
+USAGE = """usage: torchrl-goalplan {recipes,train,eval,aggregate,collect,reward-data,crossbreed} ...
 
   recipes                      list the recipes and their presets
   train RECIPE [--preset NAME] [--config FILE.yaml] [--key value ...]
@@ -51,6 +54,7 @@ USAGE = """usage: torchrl-goalplan {recipes,train,eval,aggregate,collect,crossbr
   eval RUN_DIR [--step N]      evaluate a run's newest checkpoint again (or its kept step N)
   aggregate RUN_DIR ...        pool the runs' results (mean and 95% interval over runs)
   collect ...                  collect a LeRobot dataset (see `collect --help`)
+  reward-data ...              SAC replay + random episodes of a reward task (TAP's data)
   crossbreed ...               the papers' planners with each other's models and costs, on the
                                same goals (see `crossbreed --help`)
 """
@@ -132,8 +136,14 @@ def _train(argv: list[str]) -> int:
     config = values.pop("config", [None])[0]
     stop_after = values.pop("stop_after", [None])[0]
     cfg = recipe_cls.config_cls.from_sources(preset=preset, yaml_path=config, overrides=values)
+    recipe = recipe_cls(cfg)
+    # train() locks the run folder itself; the command holds the lock over the evaluation too
+    # (under torchrun rank 0 alone: the lock names one process)
+    lock = RunLock(recipe.run_dir) if int(os.environ.get("RANK", "0")) == 0 else None
     try:
-        recipe = train(recipe_cls(cfg), stop_after=None if stop_after is None else int(stop_after))
+        if lock is not None:
+            lock.acquire()
+        recipe = train(recipe, stop_after=None if stop_after is None else int(stop_after))
         if not recipe.world.is_main:  # under torchrun rank 0 alone evaluates and writes results
             return 0
         if recipe.step >= recipe.cfg.steps > 0:
@@ -143,6 +153,8 @@ def _train(argv: list[str]) -> int:
         else:
             print(f"stopped at step {recipe.step} of {recipe.cfg.steps}; run again to resume")
     finally:
+        if lock is not None:
+            lock.release()
         if torch.distributed.is_available() and torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()
     return 0
@@ -156,12 +168,15 @@ def _eval(argv: list[str]) -> int:
     if len(argv) != 1 or argv[0].startswith("-"):
         print(usage, file=sys.stderr)
         return 2
-    recipe = load_run(argv[0], step)
-    rows = recipe.evaluate()
-    if not rows:
-        print(f"recipe {recipe.name} has nothing to evaluate")
-        return 0
-    print(_write_results(recipe, rows, newest=step is None))
+    if not (Path(argv[0]) / "config.yaml").is_file():
+        load_run(argv[0], step)  # raises the reader's error, before any lock file is made
+    with RunLock(argv[0]):  # evaluation writes results: one writer at a time
+        recipe = load_run(argv[0], step)
+        rows = recipe.evaluate()
+        if not rows:
+            print(f"recipe {recipe.name} has nothing to evaluate")
+            return 0
+        print(_write_results(recipe, rows, newest=step is None))
     return 0
 
 
@@ -263,12 +278,29 @@ def main(argv: Sequence[str] | None = None) -> int:
             from torchrl_goalplan.data.collect import main as collect_main
 
             return collect_main(rest)
+        if command == "reward-data":
+            from torchrl_goalplan.data.reward_tasks import main as reward_data_main
+
+            return reward_data_main(rest)
         if command == "crossbreed":
             from torchrl_goalplan.recipes.crossbreed import run_command
 
             print(run_command(rest))
             return 0
-    except (ConfigError, RunDirError, FileNotFoundError, KeyError, ValueError) as err:
+    except Preempted as err:
+        print(f"torchrl-goalplan {command}: {err}", file=sys.stderr)
+        return err.exit_code
+    except (CheckpointError, NonFiniteLossError) as err:
+        print(f"torchrl-goalplan {command}: {err}", file=sys.stderr)
+        return 1
+    except (
+        ConfigError,
+        RunDirError,
+        RunInUseError,
+        FileNotFoundError,
+        KeyError,
+        ValueError,
+    ) as err:
         print(f"torchrl-goalplan {command}: {err}", file=sys.stderr)
         return 2
     print(f"unknown command {command!r}\n\n{USAGE}", file=sys.stderr)

@@ -35,9 +35,12 @@ import numpy as np
 import torch
 
 __all__ = [
+    "CheckpointError",
     "atomic_save",
     "atomic_write_text",
+    "checkpoints",
     "latest_checkpoint",
+    "load_checkpoint",
     "mean_confidence_interval",
     "progress_bar",
     "rng_state",
@@ -138,11 +141,39 @@ def set_rng_state(state: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def atomic_save(obj: Any, path: str | Path) -> Path:
-    """``torch.save`` through a temporary file in the same folder and a rename.
+class CheckpointError(RuntimeError):
+    """A checkpoint could not be written, or a file on disk is not a readable checkpoint."""
 
-    A crash while writing never leaves a half-written file at ``path``, and the
-    previous file at ``path`` survives until the new one is complete.
+
+def _fsync_dir(folder: Path) -> None:
+    """Make a rename inside ``folder`` durable (a no-op where folders cannot be opened)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _cause(err: BaseException) -> str:
+    """``err`` in a few words: the OS's reason and errno name for an ``OSError``."""
+    if isinstance(err, OSError) and err.errno is not None:
+        import errno
+
+        return f"{err.strerror or err} ({errno.errorcode.get(err.errno, err.errno)})"
+    return f"{type(err).__name__}: {err}"
+
+
+def atomic_save(obj: Any, path: str | Path) -> Path:
+    """``torch.save`` through a temporary file in the same folder, an fsync and a rename.
+
+    A crash or a failed write (disk full, no permission) never leaves a half-written file at
+    ``path``, and the previous file at ``path`` survives until the new one is complete. The
+    temporary file is removed when the write fails.
 
     Args:
         obj: anything ``torch.save`` accepts.
@@ -150,12 +181,23 @@ def atomic_save(obj: Any, path: str | Path) -> Path:
 
     Returns:
         the destination path.
+
+    Raises:
+        CheckpointError: naming ``path`` and the cause, if the file could not be written.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except Exception as err:
+        tmp.unlink(missing_ok=True)
+        raise CheckpointError(f"could not write {path}: {_cause(err)}") from err
+    _fsync_dir(path.parent)
     return path
 
 
@@ -171,20 +213,50 @@ def atomic_write_text(text: str, path: str | Path) -> Path:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     return path
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> Any:
+    """``torch.load`` of a checkpoint, with one error type for every way a file can be broken.
+
+    Args:
+        path: the file.
+        map_location: where tensors are loaded.
+
+    Returns:
+        What was saved.
+
+    Raises:
+        CheckpointError: naming the file and the cause, if it is truncated, corrupt or unreadable.
+    """
+    try:
+        return torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as err:  # torch raises RuntimeError, EOFError, UnpicklingError, ...
+        raise CheckpointError(f"{path} is not a readable checkpoint ({_cause(err)})") from err
 
 
 def latest_checkpoint(ckpt_dir: str | Path) -> Path | None:
     """The ``step_*.pt`` file with the highest step in ``ckpt_dir``, or ``None``."""
-    found = sorted(Path(ckpt_dir).glob("step_*.pt"))
+    found = checkpoints(ckpt_dir)
     return found[-1] if found else None
+
+
+def checkpoints(ckpt_dir: str | Path) -> list[Path]:
+    """The ``step_*.pt`` files of ``ckpt_dir``, oldest first (names sort by step)."""
+    return sorted(Path(ckpt_dir).glob("step_*.pt"))
 
 
 def save_checkpoint(ckpt_dir: str | Path, step: int, payload: dict, keep: int = 2) -> Path:
     """Writes ``step_<step>.pt`` atomically, then prunes all but the newest ``keep``.
+
+    Nothing is pruned when the write fails, so the previous checkpoints stay loadable.
 
     Args:
         ckpt_dir: checkpoint folder (created if missing).
@@ -194,12 +266,16 @@ def save_checkpoint(ckpt_dir: str | Path, step: int, payload: dict, keep: int = 
 
     Returns:
         the path written.
+
+    Raises:
+        ValueError: if ``keep`` < 1.
+        CheckpointError: naming the path and the cause, if the write failed.
     """
     if keep < 1:
         raise ValueError(f"keep must be >= 1, got {keep}")
     ckpt_dir = Path(ckpt_dir)
     path = atomic_save(payload, ckpt_dir / f"step_{step:09d}.pt")
-    for old in sorted(ckpt_dir.glob("step_*.pt"))[:-keep]:
+    for old in checkpoints(ckpt_dir)[:-keep]:
         old.unlink()
     return path
 

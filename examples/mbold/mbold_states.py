@@ -33,7 +33,7 @@ from torchrl_goalplan.modules import GCStateActor, GCStateQValue, make_gc_actor,
 from torchrl_goalplan.modules.state_predictor import ResidualStatePredictor
 from torchrl_goalplan.objectives import GCDistanceLoss
 from torchrl_goalplan.objectives.prediction import MultiStepPredictionLoss
-from torchrl_goalplan.planners import CallableCost, GoalConditionedCEMPlanner
+from torchrl_goalplan.planners import MBOLD_INIT_STD, CallableCost, GoalConditionedCEMPlanner
 from torchrl_goalplan.recipes.mbold import StandardizedInputs, achieved_slice
 from torchrl_goalplan.training import progress_bar  # tqdm, throttled when not a terminal
 
@@ -165,6 +165,7 @@ planner = GoalConditionedCEMPlanner(
     horizon=HORIZON,
     replan_every=6,
     beta=0.5,
+    init_std=MBOLD_INIT_STD,
 )
 successes = []
 with torch.no_grad():

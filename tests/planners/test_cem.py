@@ -526,3 +526,32 @@ def test_torch_compile_core_runs():
     r1 = planner.plan(torch.zeros(2, 2), torch.ones(2, 2), noise=eps)
     r2 = eager.plan(torch.zeros(2, 2), torch.ones(2, 2), noise=eps)
     torch.testing.assert_close(r1.actions, r2.actions)
+
+
+@pytest.mark.parametrize("dim", [2, 4, 7])
+def test_the_default_init_std_fits_any_action_spec(dim):
+    spec = Bounded(-torch.ones(dim), torch.ones(dim) * 3.0, shape=(dim,))
+    planner = GoalConditionedCEMPlanner(point_mass, LastStateMSECost(), spec)
+    assert torch.equal(planner.init_std, torch.full((dim,), 1.0))  # a quarter of the range
+    free = GoalConditionedCEMPlanner(point_mass, LastStateMSECost(), Unbounded(shape=(dim,)))
+    assert torch.equal(free.init_std, torch.ones(dim))
+    mbold = GoalConditionedCEMPlanner(point_mass, LastStateMSECost(), spec, init_std=0.2)
+    assert torch.equal(mbold.init_std, torch.full((dim,), 0.2))
+
+
+def test_the_default_init_std_builds_on_a_maze_env():
+    from torchrl_goalplan.envs import make_env
+    from torchrl_goalplan.planners import SimulatorModel
+
+    env = make_env("PointMaze_Large-v3")
+    try:
+        planner = GoalConditionedCEMPlanner(
+            SimulatorModel("PointMaze_Large-v3"), LastStateMSECost(), env=env
+        )
+        assert torch.equal(planner.init_std, torch.full((2,), 0.5))
+        with pytest.raises(ValueError, match="init_std has 4 entries but the action spec has 2"):
+            GoalConditionedCEMPlanner(
+                point_mass, LastStateMSECost(), env=env, init_std=MBOLD_INIT_STD
+            )
+    finally:
+        env.close()

@@ -39,7 +39,7 @@ TINY = dict(
 def hopper_root(tmp_path_factory):
     """A tiny Hopper-v5 dataset: the replay of a 400-step SAC run plus 2 random episodes."""
     root = tmp_path_factory.mktemp("tap") / "dataset"
-    cmd = [sys.executable, "-m", "torchrl_goalplan.data.reward_tasks", "--env", "Hopper-v5",
+    cmd = [sys.executable, "-m", "torchrl_goalplan.cli", "reward-data", "--env", "Hopper-v5",
            "--root", str(root), "--sac-steps", "400", "--init-random-steps", "200",
            "--random-episodes", "2", "--seed", "0"]  # fmt: skip
     subprocess.run(cmd, check=True, capture_output=True)

@@ -40,6 +40,8 @@ class ToyConfig(TrainConfig):
     "Adam learning rate."
     batch_size: int = 32
     "Relabelled transitions per update."
+    nan_at: int = -1
+    "Make this step's loss NaN (the non-finite tests); -1: never."
 
     presets = {"quick": {"steps": 30}}
 
@@ -65,16 +67,30 @@ class ToyRecipe(Recipe):
 
     def update(self, step):
         out = self.loss(self.buffer.sample())
+        loss = out["loss_actor"]
+        if step == self.cfg.nan_at:
+            loss = loss * float("nan")
         self.optimizers["actor"].zero_grad()
-        out["loss_actor"].backward()
+        loss.backward()
         self.optimizers["actor"].step()
-        return {"loss_actor": out["loss_actor"].detach(), "step_parity": torch.tensor(step % 2.0)}
+        return {"loss_actor": loss.detach(), "step_parity": torch.tensor(step % 2.0)}
 
 
-if __name__ == "__main__":  # used by the kill -9 test: train a run dir given on the command line
+if __name__ == "__main__":  # the kill / signal tests: RUN_DIR STEPS [LOG_EVERY CHECKPOINT_EVERY]
     import sys
 
     from torchrl_goalplan.recipes import train
+    from torchrl_goalplan.runs import Preempted
 
-    cfg = ToyConfig(run_dir=sys.argv[1], steps=int(sys.argv[2]), log_every=1, checkpoint_every=10)
-    train(ToyRecipe(cfg), progress=False)
+    log_every, ckpt_every = (int(a) for a in (sys.argv[3:5] if len(sys.argv) > 4 else (1, 10)))
+    cfg = ToyConfig(
+        run_dir=sys.argv[1],
+        steps=int(sys.argv[2]),
+        log_every=log_every,
+        checkpoint_every=ckpt_every,
+    )
+    try:
+        train(ToyRecipe(cfg), progress=False)
+    except Preempted as err:
+        print(err, file=sys.stderr)
+        sys.exit(err.exit_code)

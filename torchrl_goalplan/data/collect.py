@@ -1,7 +1,7 @@
 """Collect an offline dataset: run a behaviour policy in TorchRL envs, write LeRobot v3.0.
 
-Library entry point :func:`collect_dataset`; command line ``torchrl-goalplan-collect`` (or
-``python -m torchrl_goalplan.data.collect``), see :func:`main`.
+Library entry point :func:`collect_dataset`; command line ``torchrl-goalplan collect`` (or
+``torchrl-goalplan-collect``, ``python -m torchrl_goalplan.cli collect``), see :func:`main`.
 """
 
 from __future__ import annotations
@@ -524,5 +524,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # the package imports this module: runpy would warn and run it twice
+    raise SystemExit(
+        "run `torchrl-goalplan collect ...` (or `python -m torchrl_goalplan.cli collect ...`)"
+    )

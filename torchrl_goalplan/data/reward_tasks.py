@@ -11,7 +11,7 @@ the SAC settings, the episode counts and the average returns.
 
 Command line (run it in its own process: see the thread-pool note in ``docs/tap.md``)::
 
-    MUJOCO_GL=egl python -m torchrl_goalplan.data.reward_tasks --env Hopper-v5 \
+    MUJOCO_GL=egl torchrl-goalplan reward-data --env Hopper-v5 \
         --sac-steps 30000 --random-episodes 50 --root outputs/hopper_mixed
 """
 
@@ -417,5 +417,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    raise SystemExit(main())
+if __name__ == "__main__":  # the package imports this module: runpy would warn and run it twice
+    raise SystemExit(
+        "use `torchrl-goalplan reward-data ...` (`python -m torchrl_goalplan.cli reward-data`)"
+    )

@@ -117,9 +117,8 @@ def _per_dim(value: float | Sequence[float] | Tensor, action_dim: int, name: str
     if t.numel() == 1:
         return t.expand(action_dim).clone()
     if t.numel() != action_dim:
-        hint = " (the default is MBOLD's std for 4-d Sawyer actions)" if name == "init_std" else ""
         raise ValueError(
-            f"{name} has {t.numel()} entries{hint} but the action spec has {action_dim} "
+            f"{name} has {t.numel()} entries but the action spec has {action_dim} "
             f"dimensions: pass {name}= a float or {action_dim} values."
         )
     return t.clone()
@@ -179,8 +178,11 @@ class GoalConditionedCEMPlanner(MPCPlannerBase):
         horizon: ``h`` planned actions (MBOLD: 13).
         replan_every: ``k`` actions executed per plan (MBOLD: 6); ``1 <= k <= h``.
         beta: correlated-noise coefficient (MBOLD: 0.5; 1.0 = independent noise).
-        init_std: initial std per action dimension (MBOLD: ``[0.6, 0.6, 0.3, 0.3]``, the door
-            task ``[0.3, 0.3, 0.3, 0.15]``); a float broadcasts.
+        init_std: initial std per action dimension; a float broadcasts. Default ``None``: a
+            quarter of each dimension's range (0.5 for actions in ``[-1, 1]``), 1.0 where the
+            action spec is unbounded, which fits any action spec. MBOLD's values belong to
+            its recipe: :data:`MBOLD_INIT_STD` ``[0.6, 0.6, 0.3, 0.3]`` for the Sawyer's 4-d
+            actions (the door task ``[0.3, 0.3, 0.3, 0.15]``).
         init_mean: initial mean per action dimension (default 0).
         min_std: lower bound on the refitted std (default 0: MBOLD does not clamp).
         warm_start: start each optimisation from the shifted previous mean (default ``True``).
@@ -231,7 +233,7 @@ class GoalConditionedCEMPlanner(MPCPlannerBase):
         horizon: int = 13,
         replan_every: int = 6,
         beta: float = 0.5,
-        init_std: float | Sequence[float] | Tensor = MBOLD_INIT_STD,
+        init_std: float | Sequence[float] | Tensor | None = None,
         init_mean: float | Sequence[float] | Tensor = 0.0,
         min_std: float = 0.0,
         warm_start: bool = True,
@@ -294,6 +296,9 @@ class GoalConditionedCEMPlanner(MPCPlannerBase):
         low, high = _flat_bounds(spec, action_dim)
         self.register_buffer("low", low, persistent=False)
         self.register_buffer("high", high, persistent=False)
+        if init_std is None:  # a quarter of the range: 2 std inside the box from its centre
+            span = high - low
+            init_std = torch.where(span.isfinite(), span / 4, torch.ones_like(span))
         self.register_buffer(
             "init_std", _per_dim(init_std, action_dim, "init_std"), persistent=False
         )

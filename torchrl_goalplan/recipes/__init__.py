@@ -91,7 +91,7 @@ def load_run(run_dir: str | Path, step: int | None = None) -> Recipe:
             "training, or fix dataset_root in its config.yaml"
         )
     recipe = recipe_cls(cfg)
-    if restore(recipe, step) == 0:
+    if restore(recipe, step, write=False) == 0:
         raise RunDirError(f"{run_dir} has no checkpoint")
     return recipe
 

@@ -110,7 +110,7 @@ def load_or_collect(
     root = Path(root)
     if not root.exists():
         cmd = [
-            sys.executable, "-m", "torchrl_goalplan.data.collect", "--env", task,
+            sys.executable, "-m", "torchrl_goalplan.cli", "collect", "--env", task,
             "--episodes", str(num_episodes), "--episode-steps", str(episode_steps),
             "--policy", policy, "--num-envs", str(num_envs), "--root", str(root),
             "--seed", str(seed),

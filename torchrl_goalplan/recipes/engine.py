@@ -50,8 +50,11 @@ from __future__ import annotations
 
 import contextlib
 import importlib.util
+import math
 import os
+import signal
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -67,11 +70,23 @@ from torchrl_goalplan.distributed import (
     average_buffers,
     broadcast_modules,
     init_process_group,
+    launched_by_torchrun,
 )
 from torchrl_goalplan.recipes.config import ConfigError, RecipeConfig
+from torchrl_goalplan.runs import (
+    LOCK_NAME,
+    Preempted,
+    RunInUseError,
+    RunLock,
+    StopRequest,
+    watch_parent,
+)
 from torchrl_goalplan.training import (
+    CheckpointError,
     atomic_write_text,
+    checkpoints,
     latest_checkpoint,
+    load_checkpoint,
     progress_bar,
     rng_state,
     save_checkpoint,
@@ -81,6 +96,7 @@ from torchrl_goalplan.training import (
 
 __all__ = [
     "CHECKPOINT_FORMAT",
+    "NonFiniteLossError",
     "Recipe",
     "RunDirError",
     "TrainConfig",
@@ -97,6 +113,10 @@ CHECKPOINT_FORMAT = "torchrl_goalplan.recipes checkpoint v1"
 
 class RunDirError(RuntimeError):
     """The run folder belongs to something else (another recipe, or files that are not a run)."""
+
+
+class NonFiniteLossError(RuntimeError):
+    """An update's metric was NaN or infinite; training stopped before the next checkpoint."""
 
 
 @dataclass
@@ -127,14 +147,17 @@ class TrainConfig(RecipeConfig):
     "Run each update under bfloat16 autocast (for CUDA; slow on CPUs without native bf16)."
     deterministic: bool = False
     "Deterministic kernels (torch.use_deterministic_algorithms): slower; ops without one raise."
+    nonfinite: Literal["raise", "skip"] = "raise"
+    "A NaN/inf metric: raise (stop, naming the step) or skip optimiser steps with such gradients."
 
     def validate(self) -> None:
-        """Check the schedule fields.
+        """Check the schedule fields and that the device exists on this machine.
 
         Raises:
             ConfigError: naming the field.
         """
         super().validate()
+        check_device(self.device)
         self.check_at_least(1, "log_every", "checkpoint_every", "keep_checkpoints", "num_threads")
         if self.steps < 0:
             raise ConfigError(f"steps must be >= 0, got {self.steps}")
@@ -143,6 +166,44 @@ class TrainConfig(RecipeConfig):
                 f"checkpoint_every ({self.checkpoint_every}) must be a multiple of log_every "
                 f"({self.log_every}): a resumed run must log the same windows"
             )
+
+
+def check_device(device: str) -> None:
+    """Refuse a ``device`` this machine does not have, naming the option.
+
+    Args:
+        device: a torch device string (``"cpu"``, ``"cuda"``, ``"cuda:1"``, ``"mps"``).
+
+    Raises:
+        ConfigError: for a malformed device, or CUDA / MPS where torch has none.
+
+    Example:
+        >>> check_device("cpu")
+        >>> try:
+        ...     check_device("gpu")
+        ... except ConfigError as err:
+        ...     print(err)
+        device 'gpu' is not a torch device (e.g. cpu, cuda, cuda:1, mps)
+    """
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as err:
+        raise ConfigError(
+            f"device {device!r} is not a torch device (e.g. cpu, cuda, cuda:1, mps)"
+        ) from err
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            built = f"built with CUDA {torch.version.cuda}" if torch.version.cuda else "CPU-only"
+            raise ConfigError(
+                f"--device {device}: torch.cuda.is_available() is False on this machine "
+                f"(torch {torch.__version__}, {built}); use --device cpu"
+            )
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ConfigError(
+                f"--device {device}: this machine has {torch.cuda.device_count()} CUDA device(s)"
+            )
+    elif dev.type == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError(f"--device {device}: torch.backends.mps.is_available() is False")
 
 
 class Recipe:
@@ -171,6 +232,7 @@ class Recipe:
         self.step = 0
         self.world = ProcessInfo()
         self.sharder = BatchSharder(self.world)
+        self._engine_state: dict[str, Any] = {}  # the loop's own state from a checkpoint
 
     @property
     def run_dir(self) -> Path:
@@ -265,11 +327,15 @@ def make_logger(kind: str, run_dir: str | Path, exp_name: str = "logs") -> Any:
     return loggers.WandbLogger(exp_name=exp_name, offline=True, save_dir=str(run_dir))
 
 
-def _prepare_run_dir(recipe: Recipe, run_dir: Path) -> Path | None:
-    """Check the run folder is ours; write config.yaml; return the checkpoint to resume."""
+def _prepare_run_dir(recipe: Recipe, run_dir: Path, write: bool = True) -> None:
+    """Check the run folder is ours and (``write``) write its config.yaml."""
     config_path = run_dir / "config.yaml"
-    ckpt = latest_checkpoint(run_dir / "checkpoints")
-    if ckpt is None and run_dir.exists() and any(run_dir.iterdir()) and not config_path.exists():
+    if (
+        not checkpoints(run_dir / "checkpoints")
+        and run_dir.exists()
+        and any(p.name != LOCK_NAME for p in run_dir.iterdir())
+        and not config_path.exists()
+    ):
         raise RunDirError(f"{run_dir} holds files but no run of a recipe; choose another run_dir")
     if config_path.exists():
         import yaml
@@ -279,19 +345,54 @@ def _prepare_run_dir(recipe: Recipe, run_dir: Path) -> Path | None:
             raise RunDirError(
                 f"{run_dir} is a run of recipe {saved.get('recipe')!r}, not {recipe.name!r}"
             )
-    run_dir.mkdir(parents=True, exist_ok=True)
-    text = f"recipe: {recipe.name}\n" + recipe.cfg.to_yaml()
-    atomic_write_text(text, config_path)
-    return ckpt
+    if write:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        text = f"recipe: {recipe.name}\n" + recipe.cfg.to_yaml()
+        atomic_write_text(text, config_path)
+
+
+def _read_checkpoint(path: Path) -> dict[str, Any]:
+    """A checkpoint's payload; CheckpointError if unreadable, RunDirError if not ours."""
+    state = load_checkpoint(path)
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise RunDirError(f"{path} is not a checkpoint of torchrl_goalplan.recipes")
+    return state
+
+
+def _newest_readable(run_dir: Path, write: bool) -> tuple[Path | None, dict[str, Any] | None]:
+    """The newest checkpoint that loads, and its payload; broken newer ones are set aside.
+
+    A truncated or corrupt file is skipped with a warning naming it and the one used instead;
+    when ``write``, it is renamed ``*.pt.corrupt`` (kept for a look, and never taken again for
+    a checkpoint nor overwritten by the resumed run's own write of that step).
+    """
+    broken: list[str] = []
+    for path in reversed(checkpoints(run_dir / "checkpoints")):
+        try:
+            state = _read_checkpoint(path)
+        except CheckpointError as err:
+            broken.append(str(err))
+            if write:
+                path.rename(path.with_name(path.name + ".corrupt"))
+            continue
+        if broken:
+            aside = " (renamed *.pt.corrupt)" if write else ""
+            warnings.warn(
+                f"{run_dir}: skipped broken checkpoint(s){aside}: {'; '.join(broken)}; "
+                f"resuming from {path}",
+                stacklevel=3,
+            )
+        return path, state
+    if broken:
+        raise RunDirError(f"{run_dir} has no readable checkpoint: {'; '.join(broken)}")
+    return None, None
 
 
 def _checkpoint_at(run_dir: Path, step: int) -> Path:
     """The kept checkpoint of ``step``; RunDirError naming the kept steps if there is none."""
     path = run_dir / "checkpoints" / f"step_{step:09d}.pt"
     if not path.is_file():
-        kept = sorted(
-            int(p.stem.split("_")[1]) for p in (run_dir / "checkpoints").glob("step_*.pt")
-        )
+        kept = sorted(int(p.stem.split("_")[1]) for p in checkpoints(run_dir / "checkpoints"))
         raise RunDirError(
             f"{run_dir} has no checkpoint of step {step}; kept steps: {kept or 'none'} "
             "(keep_checkpoints sets how many are kept)"
@@ -299,30 +400,47 @@ def _checkpoint_at(run_dir: Path, step: int) -> Path:
     return path
 
 
-def restore(recipe: Recipe, step: int | None = None) -> int:
+def restore(recipe: Recipe, step: int | None = None, *, write: bool = True) -> int:
     """Seed and build ``recipe`` in its run folder, and load its newest checkpoint if any.
+
+    The newest checkpoint that loads is used: a truncated or corrupt newer one is skipped with
+    a warning naming both files (and, when ``write``, renamed ``*.pt.corrupt``).
 
     Args:
         recipe: the recipe, holding its config.
         step: load the kept checkpoint of this step instead of the newest (e.g. to evaluate a
             learning curve from ``keep_checkpoints`` checkpoints).
+        write: write the run's ``config.yaml`` and set broken checkpoints aside (training);
+            ``False`` for readers, which change nothing in the folder.
 
     Returns:
         The step the recipe is at (0 without a checkpoint); also stored as ``recipe.step``.
 
     Raises:
-        RunDirError: if the run folder belongs to something else, a checkpoint is not ours, or
-            ``step`` has no kept checkpoint.
+        RunDirError: if the run folder belongs to something else, a checkpoint is not ours,
+            ``step`` has no kept checkpoint, or no checkpoint of the folder is readable.
     """
     cfg = recipe.cfg
     info = init_process_group(cfg.device)
     recipe.world, recipe.sharder = info, BatchSharder(info)
-    ckpt = _prepare_run_dir(recipe, recipe.run_dir) if info.is_main else None
-    if info.distributed:
-        dist.barrier()  # rank 0 has checked and written the run folder
-        ckpt = latest_checkpoint(recipe.run_dir / "checkpoints")
-    if step is not None:
-        ckpt = _checkpoint_at(recipe.run_dir, step)
+    ckpt: Path | None = None
+    state: dict[str, Any] | None = None
+    if info.is_main:
+        _prepare_run_dir(recipe, recipe.run_dir, write)
+        if step is not None:
+            ckpt = _checkpoint_at(recipe.run_dir, step)
+            try:
+                state = _read_checkpoint(ckpt)
+            except CheckpointError as err:
+                raise RunDirError(str(err)) from err
+        else:
+            ckpt, state = _newest_readable(recipe.run_dir, write)
+    if info.distributed:  # rank 0 has checked the folder and chosen the checkpoint
+        chosen = [None if ckpt is None else str(ckpt)]
+        dist.broadcast_object_list(chosen, src=0)
+        if not info.is_main and chosen[0] is not None:
+            ckpt = Path(chosen[0])
+            state = _read_checkpoint(ckpt)
     torch.set_num_threads(cfg.num_threads)
     if cfg.deterministic:
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
@@ -344,20 +462,126 @@ def restore(recipe: Recipe, step: int | None = None) -> int:
         recipe.build()
     recipe.step = 0
     rank_states = None
-    if ckpt is not None:
-        state = torch.load(ckpt, map_location="cpu", weights_only=False)
-        if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-            raise RunDirError(f"{ckpt} is not a checkpoint of torchrl_goalplan.recipes")
+    recipe._engine_state = {}
+    if state is not None:
         recipe.load_state_dict(state["recipe"])
         set_rng_state(state["rng"])
         rank_states = state.get("rank_rng")
         recipe.step = int(state["step"])
+        recipe._engine_state = state.get("engine") or {}
     recipe.sharder.split_streams(cfg.seed, recipe.step, rank_states)
     return recipe.step
 
 
+class _NonFiniteSkipper:
+    """Skips every optimiser step whose gradients hold a NaN or inf (``nonfinite="skip"``).
+
+    A step pre-hook on each optimiser (registered after the ranks' gradient averaging, so
+    that every rank decides alike) drops the gradients of such a step, which optimisers then
+    leave alone. Deciding needs the gradients' finiteness on the host: one sync per optimiser
+    step, paid only by runs that ask for skipping.
+    """
+
+    def __init__(self, optimizers: Mapping[str, torch.optim.Optimizer], skipped: int) -> None:
+        self.skipped = skipped
+        self._handles = [opt.register_step_pre_hook(self._hook) for opt in optimizers.values()]
+
+    def _hook(self, optimizer: torch.optim.Optimizer, args: Any, kwargs: Any) -> None:
+        params = [p for group in optimizer.param_groups for p in group["params"]]
+        grads = [p.grad for p in params if p.grad is not None]
+        if not grads:
+            return
+        finite = torch.stack([torch.isfinite(g).all() for g in grads]).all()
+        if not bool(finite):
+            for p in params:
+                p.grad = None
+            self.skipped += 1
+
+    def remove(self) -> None:
+        """Remove the hooks."""
+        for handle in self._handles:
+            handle.remove()
+
+
+def _truncate_csv_logs(run_dir: Path, step: int) -> None:
+    """Drop the CSV logger's rows after ``step``: the resumed run logs those steps again."""
+    for path in (run_dir / "logs" / "scalars").glob("*.csv"):
+        lines = path.read_text().splitlines(keepends=True)
+        kept = [ln for ln in lines if ln.strip() and int(float(ln.split(",", 1)[0])) <= step]
+        if len(kept) != len(lines):
+            atomic_write_text("".join(kept), path)
+
+
+def _window_means(
+    window: Mapping[str, list[torch.Tensor]], skip: bool
+) -> tuple[list[str], torch.Tensor, torch.Tensor]:
+    """The names, the per-step values ``(K, W)`` and the means ``(K,)`` of a log window.
+
+    With ``skip``, the mean leaves out non-finite values (the skipped updates).
+    """
+    names = list(window)
+    values = torch.stack([torch.stack(window[k]).float() for k in names])
+    if skip:
+        finite = values.isfinite()
+        means = torch.where(finite, values, 0.0).sum(1) / finite.sum(1)
+    else:
+        means = values.mean(1)
+    return names, values, means
+
+
+def _agree_to_stop(stop: StopRequest, world: ProcessInfo, device: torch.device) -> int:
+    """The signal every rank stops for (0: go on); one small all_reduce under torchrun."""
+    signum = stop.signum or 0
+    if world.distributed:
+        flag = torch.tensor([signum], dtype=torch.int64, device=device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        signum = int(flag.item())
+    return signum
+
+
+#: Set once per process: a torchrun rank stops when its agent dies.
+_PARENT_WATCH: list[Any] = []
+_PARENT_DIED: list[bool] = []
+
+
+def _watch_torchrun_agent() -> None:
+    """Under torchrun, SIGTERM this rank when the agent dies (once per process)."""
+    if _PARENT_WATCH or not (launched_by_torchrun() or "TORCHELASTIC_RUN_ID" in os.environ):
+        return
+
+    def on_death() -> None:
+        _PARENT_DIED.append(True)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    _PARENT_WATCH.append(watch_parent(on_death))
+
+
+def _lock_run(recipe: Recipe, info: ProcessInfo) -> RunLock | None:
+    """Rank 0 takes the run folder's lock; under torchrun every rank learns the outcome."""
+    lock, error = None, None
+    if info.is_main:
+        try:
+            lock = RunLock(recipe.run_dir).acquire()
+        except RunInUseError as err:
+            error = str(err)
+    if info.distributed:
+        shared = [error]
+        dist.broadcast_object_list(shared, src=0)
+        error = shared[0]
+    if error is not None:
+        raise RunInUseError(error)
+    return lock
+
+
 def train(recipe: Recipe, *, progress: bool = True, stop_after: int | None = None) -> Recipe:
     """Build ``recipe``, resume it from its newest checkpoint if any, and train it.
+
+    While it trains, the run folder is locked (:class:`~torchrl_goalplan.runs.RunLock`, rank 0
+    holds it under torchrun), and SIGTERM / SIGINT finish the current update, write a
+    checkpoint and raise :class:`~torchrl_goalplan.runs.Preempted` (every rank at the same
+    step); under torchrun a rank whose agent died stops the same way. A metric that turns NaN
+    or infinite raises :class:`NonFiniteLossError` (``nonfinite="raise"``) before any
+    checkpoint holds it, or its update is skipped and counted (``"skip"``).
 
     Args:
         recipe: the recipe, holding its config.
@@ -371,7 +595,22 @@ def train(recipe: Recipe, *, progress: bool = True, stop_after: int | None = Non
 
     Raises:
         RunDirError: if the run folder belongs to something else, or a checkpoint is not ours.
+        RunInUseError: if another live process holds the run folder.
+        Preempted: after a stop on a signal (the checkpoint is written).
+        NonFiniteLossError: naming the step, the metric and the last checkpoint.
+        CheckpointError: if a checkpoint cannot be written (the former ones stay intact).
     """
+    info = init_process_group(recipe.cfg.device)
+    _watch_torchrun_agent()
+    lock = _lock_run(recipe, info)
+    try:
+        return _train(recipe, progress, stop_after)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _train(recipe: Recipe, progress: bool, stop_after: int | None) -> Recipe:
     cfg = recipe.cfg
     run_dir = recipe.run_dir
     start = restore(recipe)
@@ -381,6 +620,9 @@ def train(recipe: Recipe, *, progress: bool = True, stop_after: int | None = Non
     if start >= end:
         return recipe
     world = recipe.world
+    saved = recipe._engine_state
+    if world.is_main and start > 0 and cfg.logger == "csv":
+        _truncate_csv_logs(run_dir, start)
     logger = make_logger(cfg.logger, run_dir) if world.is_main else None
     # gloo reduces host tensors, nccl device ones
     comm_device = (
@@ -388,14 +630,30 @@ def train(recipe: Recipe, *, progress: bool = True, stop_after: int | None = Non
         if dist.is_initialized() and (dist.get_backend() == "nccl")
         else torch.device("cpu")
     )
+    skip = cfg.nonfinite == "skip"
+    skipper = (
+        _NonFiniteSkipper(recipe.optimizers, int(saved.get("nonfinite_skipped", 0)))
+        if skip
+        else None
+    )
+    # a checkpoint taken inside a log window (a stop on a signal) holds the window so far
+    window: dict[str, list[torch.Tensor]] = {
+        k: list(v.unbind(0)) for k, v in (saved.get("log_window") or {}).items()
+    }
 
-    def checkpoint(step: int) -> None:
+    def checkpoint(step: int) -> Path | None:
         rank_states = None
         if world.distributed:
             average_buffers(recipe.modules)
             rank_states = [None] * world.world_size
             dist.all_gather_object(rank_states, rng_state())
+        path = None
         if world.is_main:
+            engine_state: dict[str, Any] = {
+                "log_window": {k: torch.stack(v) for k, v in window.items()},
+            }
+            if skipper is not None:
+                engine_state["nonfinite_skipped"] = skipper.skipped
             payload = {
                 "format": CHECKPOINT_FORMAT,
                 "recipe_name": recipe.name,
@@ -405,12 +663,27 @@ def train(recipe: Recipe, *, progress: bool = True, stop_after: int | None = Non
                 "rng": recipe.sharder.state(),
                 "rank_rng": rank_states,
                 "world_size": world.world_size,
+                "engine": engine_state,
             }
-            save_checkpoint(run_dir / "checkpoints", step, payload, cfg.keep_checkpoints)
+            path = save_checkpoint(run_dir / "checkpoints", step, payload, cfg.keep_checkpoints)
         if world.distributed:
             dist.barrier()  # no rank runs ahead of a checkpoint being written
+        return path
 
-    window: dict[str, list[torch.Tensor]] = {}
+    def refuse_nonfinite(names: list[str], values: torch.Tensor, done: int) -> None:
+        bad = ~values.isfinite()
+        if skip or not bool(bad.any()):
+            return
+        # the first bad step, then the first bad metric of that step
+        col, row = divmod(int(bad.t().reshape(-1).nonzero()[0]), bad.shape[0])
+        first = done - values.shape[1] + col  # 0-based, as Recipe.update(step) counts
+        last = latest_checkpoint(run_dir / "checkpoints")
+        raise NonFiniteLossError(
+            f"{run_dir}: {names[row]} is {values[row, col].item()} at step {first}; training "
+            f"stopped, the last checkpoint ({last or 'none: none was written yet'}) was written "
+            "before it. Set nonfinite='skip' to skip updates with non-finite gradients instead"
+        )
+
     bar = progress_bar(
         range(start, end),
         desc=recipe.name,
@@ -424,28 +697,50 @@ def train(recipe: Recipe, *, progress: bool = True, stop_after: int | None = Non
         if cfg.autocast == "bf16"
         else contextlib.nullcontext()
     )
-    for step in bar:
-        with amp:
-            metrics = recipe.update(step)
-        for key, value in metrics.items():
-            window.setdefault(key, []).append(value.detach())
-        done = step + 1
-        if done % cfg.log_every == 0 or done == end:
-            names = list(window)
-            means = torch.stack([torch.stack(window[k]).float().mean() for k in names])
-            if world.distributed:  # the ranks' mean
-                means = means.to(comm_device)
-                dist.all_reduce(means)
-                means = means / world.world_size
-            now = time.perf_counter()
-            if logger is not None:
-                for key, value in zip(names, means.tolist(), strict=True):  # the one host sync
-                    logger.log_scalar(key, value, step=done)
-                logger.log_scalar("updates_per_second", (done - last) / (now - t0), step=done)
-            t0, last = now, done
-            window.clear()
-        if done % cfg.checkpoint_every == 0 or done == end:
-            checkpoint(done)
-        recipe.step = done
-    bar.close()
+    try:
+        with StopRequest() as stop:
+            for step in bar:
+                with amp:
+                    metrics = recipe.update(step)
+                for key, value in metrics.items():
+                    window.setdefault(key, []).append(value.detach())
+                done = step + 1
+                if done % cfg.log_every == 0 or done == end:
+                    names, values, means = _window_means(window, skip)
+                    if world.distributed:  # the ranks' mean
+                        means = means.to(comm_device)
+                        dist.all_reduce(means)
+                        means = means / world.world_size
+                    host = means.tolist()  # the one host sync of a window
+                    if not all(math.isfinite(v) for v in host):
+                        refuse_nonfinite(names, values, done)
+                    now = time.perf_counter()
+                    if logger is not None:
+                        for key, value in zip(names, host, strict=True):
+                            logger.log_scalar(key, value, step=done)
+                        logger.log_scalar("updates_per_second", (done - last) / (now - t0), done)
+                        if skipper is not None:
+                            logger.log_scalar("nonfinite_skipped", skipper.skipped, step=done)
+                    t0, last = now, done
+                    window.clear()
+                signum = _agree_to_stop(stop, world, comm_device)
+                if signum and window:  # a stop inside a window: its values go in the checkpoint
+                    names, values, _ = _window_means(window, skip)
+                    refuse_nonfinite(names, values, done)
+                path = None
+                if done % cfg.checkpoint_every == 0 or done == end or signum:
+                    path = checkpoint(done)
+                recipe.step = done
+                if signum:
+                    why = _SIGNAL_NAMES.get(signum, f"signal {signum}")
+                    if _PARENT_DIED:
+                        why += " (the torchrun agent died)"
+                    raise Preempted(signum, done, path, why)
+    finally:
+        bar.close()
+        if skipper is not None:
+            skipper.remove()
     return recipe
+
+
+_SIGNAL_NAMES = {int(signal.SIGTERM): "SIGTERM", int(signal.SIGINT): "SIGINT"}

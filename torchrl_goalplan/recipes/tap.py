@@ -515,7 +515,7 @@ class TAPRecipe(Recipe):
         root = cfg.dataset_path
         if not root.exists():  # in a subprocess: torch runs slower after MuJoCo (docs/tap.md)
             cmd = [
-                sys.executable, "-m", "torchrl_goalplan.data.reward_tasks", "--env", cfg.task,
+                sys.executable, "-m", "torchrl_goalplan.cli", "reward-data", "--env", cfg.task,
                 "--root", str(root), "--sac-steps", str(cfg.sac_steps), "--init-random-steps",
                 str(cfg.sac_init_random_steps), "--random-episodes", str(cfg.random_episodes),
                 "--seed", str(cfg.data_seed),

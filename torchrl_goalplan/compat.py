@@ -51,8 +51,11 @@ __all__ = [
     "lerobot_create_dataset",
     "lerobot_discard_pending_episode",
     "lerobot_stop_image_writer",
+    "load_dataset",
     "ogbench_error",
     "prioritized_sampling_error",
+    "register_dataset",
+    "torchrl_dataset_registry",
     "versions",
 ]
 
@@ -169,6 +172,84 @@ def is_prioritized_sampler(sampler: Any) -> bool:
     from torchrl.data.replay_buffers.samplers import PrioritizedSampler
 
     return isinstance(sampler, PrioritizedSampler)
+
+
+# --------------------------------------------------------------------------- dataset registry
+
+#: The registry used where torchrl has none (torchrl 0.13): prefix -> "module:attribute".
+_DATASET_REGISTRY: dict[str, str] = {}
+
+
+def torchrl_dataset_registry() -> tuple[Any, Any] | None:
+    """TorchRL's ``(register_dataset, load_dataset)``, or ``None`` where it has no registry.
+
+    torchrl 0.15 has ``torchrl.data.datasets.register_dataset`` / ``load_dataset``
+    (``"prefix:name"`` ids); torchrl 0.13 (the Python 3.11 set) has neither.
+
+    Returns:
+        The two functions, or ``None``.
+    """
+    try:
+        module = importlib.import_module("torchrl.data.datasets")
+    except ImportError:  # pragma: no cover - torchrl is a dependency
+        return None
+    register = getattr(module, "register_dataset", None)
+    load = getattr(module, "load_dataset", None)
+    return None if register is None or load is None else (register, load)
+
+
+def register_dataset(prefix: str, factory: str) -> None:
+    """Register a dataset factory under ``prefix``, in TorchRL's registry where there is one.
+
+    The factory is always recorded here too, for :func:`load_dataset`'s fallback. A prefix that
+    TorchRL already knows (its own, or registered by another package) is left as it is.
+
+    Args:
+        prefix: the part before ``":"`` of the dataset ids (e.g. ``"ogbench"``).
+        factory: ``"module:attribute"`` of a callable ``factory(name, **kwargs)``, imported on
+            first use.
+    """
+    prefix = prefix.lower().strip()
+    _DATASET_REGISTRY.setdefault(prefix, factory)
+    registry = torchrl_dataset_registry()
+    if registry is not None:
+        with contextlib.suppress(KeyError):  # already registered: keep the existing entry
+            registry[0](prefix, factory)
+
+
+def load_dataset(dataset_id: str, **kwargs: Any) -> Any:
+    """``torchrl.data.datasets.load_dataset`` where it exists, else the same from our registry.
+
+    Args:
+        dataset_id: ``"prefix:name"``, e.g. ``"ogbench:pointmaze-medium-navigate-v0"``.
+        **kwargs: passed to the dataset's factory (``root=...``).
+
+    Returns:
+        What the factory returns (for ``"ogbench"``: a TorchRL replay buffer over the file).
+
+    Raises:
+        ValueError: an id without a prefix, or an unknown prefix.
+
+    Examples:
+        >>> import torchrl_goalplan.data  # registers "ogbench"
+        >>> try:
+        ...     load_dataset("ogbench:no-such-dataset-v0", root="/nonexistent")
+        ... except FileNotFoundError as err:
+        ...     print(str(err)[:60])
+        OGBench dataset 'no-such-dataset-v0': /nonexistent/no-such-d
+    """
+    registry = torchrl_dataset_registry()
+    if registry is not None:
+        return registry[1](dataset_id, **kwargs)
+    prefix, sep, name = dataset_id.partition(":")
+    factory = _DATASET_REGISTRY.get(prefix.lower().strip())
+    if not sep or factory is None:
+        raise ValueError(
+            f"dataset_id must be 'prefix:name' with a registered prefix, got {dataset_id!r}; "
+            f"registered prefixes: {sorted(_DATASET_REGISTRY)}."
+        )
+    module_name, attribute = factory.split(":", 1)
+    return getattr(importlib.import_module(module_name), attribute)(name, **kwargs)
 
 
 # --------------------------------------------------------------------------- lerobot

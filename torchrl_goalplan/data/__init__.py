@@ -3,6 +3,7 @@
 Everything public is re-exported here, flat (``from torchrl_goalplan.data import ...``).
 """
 
+from torchrl_goalplan.compat import register_dataset as _compat_register
 from torchrl_goalplan.data.collect import CollectionResult, collect_dataset
 from torchrl_goalplan.data.goal_chunks import (
     GoalChunkSampler,
@@ -34,6 +35,14 @@ from torchrl_goalplan.data.lerobot_io import (
     read_sidecar,
 )
 from torchrl_goalplan.data.maze_expert import MazeGeometry, MazeWaypointPolicy, OGBenchOraclePolicy
+from torchrl_goalplan.data.ogbench_files import (
+    OGBenchDatasetError,
+    convert_dataset,
+    export_ogbench_dataset,
+    load_ogbench_dataset,
+    ogbench_achieved_goal,
+    ogbench_experience_replay,
+)
 from torchrl_goalplan.data.policies import (
     POLICY_NAMES,
     CorrelatedNoisePolicy,
@@ -92,4 +101,14 @@ __all__ = [
     "make_reward_env",
     "make_sac_actor",
     "train_sac",
+    "OGBenchDatasetError",
+    "convert_dataset",
+    "export_ogbench_dataset",
+    "load_ogbench_dataset",
+    "ogbench_achieved_goal",
+    "ogbench_experience_replay",
 ]
+
+# torchrl.data.datasets.load_dataset("ogbench:NAME", root=DIR) (compat.load_dataset without
+# torchrl's registry) reads DIR/NAME.npz
+_compat_register("ogbench", "torchrl_goalplan.data.ogbench_files:ogbench_experience_replay")

@@ -9,6 +9,7 @@
     torchrl-goalplan eval outputs/gcbc_s1                     # re-evaluate a run's checkpoint
     torchrl-goalplan aggregate outputs/gcbc_s*                # pool runs' results over seeds
     torchrl-goalplan collect --env FetchReach-v4 ...          # the LeRobot collector
+    torchrl-goalplan convert data/x.npz data/x_lerobot        # OGBench .npz <-> LeRobot folder
     torchrl-goalplan crossbreed --mbold RUN --goplan RUN --tap RUN --out DIR  # recombined parts
     torchrun --nproc_per_node 2 -m torchrl_goalplan.cli train gcbc --preset quick  # 2 processes
 
@@ -42,7 +43,7 @@ from torchrl_goalplan.training import (
 
 __all__ = ["main"]
 
-USAGE = """usage: torchrl-goalplan {recipes,train,eval,aggregate,collect,crossbreed} ...
+USAGE = """usage: torchrl-goalplan {recipes,train,eval,aggregate,collect,convert,crossbreed} ...
 
   recipes                      list the recipes and their presets
   train RECIPE [--preset NAME] [--config FILE.yaml] [--key value ...]
@@ -51,6 +52,8 @@ USAGE = """usage: torchrl-goalplan {recipes,train,eval,aggregate,collect,crossbr
   eval RUN_DIR [--step N]      evaluate a run's newest checkpoint again (or its kept step N)
   aggregate RUN_DIR ...        pool the runs' results (mean and 95% interval over runs)
   collect ...                  collect a LeRobot dataset (see `collect --help`)
+  convert SRC DST [--task NAME] [--fps N] [--overwrite]
+                               an OGBench .npz dataset to a LeRobot v3.0 folder, or back
   crossbreed ...               the papers' planners with each other's models and costs, on the
                                same goals (see `crossbreed --help`)
 """
@@ -165,6 +168,41 @@ def _eval(argv: list[str]) -> int:
     return 0
 
 
+CONVERT_USAGE = "usage: torchrl-goalplan convert SRC DST [--task NAME] [--fps N] [--overwrite]"
+
+
+def _convert(argv: list[str]) -> int:
+    from torchrl_goalplan.data.ogbench_files import convert_dataset
+
+    if "--help" in argv or "-h" in argv:
+        print(CONVERT_USAGE)
+        print("  SRC.npz -> DST folder: OGBench's file as a LeRobot v3.0 dataset (--task: its")
+        print("  OGBench dataset name, default the file's name); SRC folder -> DST.npz: back.")
+        return 0
+    words, options = [], {"task": None, "fps": 10, "overwrite": False}
+    it = iter(argv)
+    for word in it:
+        if word == "--overwrite":
+            options["overwrite"] = True
+        elif word in ("--task", "--fps"):
+            value = next(it, None)
+            if value is None or (word == "--fps" and not value.isdigit()):
+                print(f"torchrl-goalplan convert: {word} needs a value", file=sys.stderr)
+                return 2
+            options[word[2:]] = int(value) if word == "--fps" else value
+        elif word.startswith("-"):
+            print(f"torchrl-goalplan convert: unknown option {word!r}", file=sys.stderr)
+            return 2
+        else:
+            words.append(word)
+    if len(words) != 2:
+        print(CONVERT_USAGE, file=sys.stderr)
+        return 2
+    dst = convert_dataset(words[0], words[1], **options)
+    print(f"converted {words[0]} -> {dst}")
+    return 0
+
+
 def aggregate(run_dirs: Sequence[str | Path]) -> str:
     """Pool ``results.json`` of several runs: per method, means and 95% intervals over runs.
 
@@ -263,12 +301,21 @@ def main(argv: Sequence[str] | None = None) -> int:
             from torchrl_goalplan.data.collect import main as collect_main
 
             return collect_main(rest)
+        if command == "convert":
+            return _convert(rest)
         if command == "crossbreed":
             from torchrl_goalplan.recipes.crossbreed import run_command
 
             print(run_command(rest))
             return 0
-    except (ConfigError, RunDirError, FileNotFoundError, KeyError, ValueError) as err:
+    except (
+        ConfigError,
+        RunDirError,
+        FileNotFoundError,
+        FileExistsError,
+        KeyError,
+        ValueError,
+    ) as err:
         print(f"torchrl-goalplan {command}: {err}", file=sys.stderr)
         return 2
     print(f"unknown command {command!r}\n\n{USAGE}", file=sys.stderr)

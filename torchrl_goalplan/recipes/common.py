@@ -81,8 +81,12 @@ def load_or_collect(
 ) -> TensorDict:
     """Load the LeRobot dataset at ``root``, collecting it first if the folder does not exist.
 
+    A ``root`` ending in ``.npz`` is an OGBench dataset file (Park et al. 2024), read with
+    :func:`~torchrl_goalplan.data.load_ogbench_dataset` for ``task`` (which checks that the
+    file fits the task's env); it is never collected.
+
     Args:
-        root: the dataset folder.
+        root: the dataset folder, or an OGBench ``.npz`` file.
         task: task id of :func:`~torchrl_goalplan.envs.make_env`.
         policy: behaviour policy name of :func:`~torchrl_goalplan.data.make_policy`.
         num_episodes: episodes to collect.
@@ -104,10 +108,18 @@ def load_or_collect(
     Raises:
         RuntimeError: if ``root`` holds an interrupted collection (its sidecar says so) or the
             collector failed.
+        FileNotFoundError: if ``root`` is an ``.npz`` path that does not exist.
+        OGBenchDatasetError: if the ``.npz`` file is not a dataset of ``task``.
     """
-    from torchrl_goalplan.data import load_lerobot_dataset, read_sidecar
+    from torchrl_goalplan.data import load_lerobot_dataset, load_ogbench_dataset, read_sidecar
 
     root = Path(root)
+    if root.suffix == ".npz":
+        if not root.exists():
+            raise FileNotFoundError(
+                f"dataset_root {root} does not exist (an .npz dataset is read, never collected)"
+            )
+        return load_ogbench_dataset(root, task=task)
     if not root.exists():
         cmd = [
             sys.executable, "-m", "torchrl_goalplan.data.collect", "--env", task,
@@ -148,7 +160,8 @@ def recipe_dataset(
 ) -> TensorDict:
     """:func:`load_or_collect` with a recipe config's data fields.
 
-    Reads ``dataset_root`` (``''``: ``<run_dir>/dataset``), ``task``, ``num_episodes``,
+    Reads ``dataset_root`` (``''``: ``<run_dir>/dataset``; a path ending in ``.npz``: an OGBench
+    dataset file), ``task``, ``num_episodes``,
     ``episode_steps``, ``collect_envs`` and ``seed`` from ``recipe.cfg``.
 
     Args:

@@ -55,7 +55,8 @@ class GCBCConfig(TrainConfig):
     task: str = "FetchReach-v4"
     "Task id of torchrl_goalplan.envs.make_env."
     dataset_root: str = ""
-    "LeRobot dataset folder; collected there if missing ('' -> <run_dir>/dataset)."
+    "LeRobot dataset folder; collected there if missing ('' -> <run_dir>/dataset). A path "
+    "ending in .npz is an OGBench dataset file (read, never collected)."
     policy: str = "scripted"
     "Behaviour policy of the collection (torchrl_goalplan.data.make_policy names)."
     policy_kwargs: dict = field(default_factory=dict)

@@ -96,7 +96,8 @@ class GOPlanConfig(TrainConfig):
     task: str = "FetchReach-v4"
     "Task id of torchrl_goalplan.envs.make_env (a Fetch task: achieved goal inside the state)."
     dataset_root: str = ""
-    "LeRobot dataset folder; collected there if missing ('' -> <run_dir>/dataset)."
+    "LeRobot dataset folder; collected there if missing ('' -> <run_dir>/dataset). A path "
+    "ending in .npz is an OGBench dataset file (read, never collected)."
     policy: Literal["correlated_noise", "uniform", "scripted"] = "correlated_noise"
     "Behaviour policy of the collection."
     noise_std: float | None = None

@@ -517,7 +517,8 @@ class MBOLDConfig(TrainConfig):
     task: str = "reach-v3"
     "Task id of torchrl_goalplan.envs.make_env (any state task; MBOLD's are Meta-World's)."
     dataset_root: str = ""
-    "LeRobot dataset folder; collected there if missing ('' -> <run_dir>/dataset)."
+    "LeRobot dataset folder; collected there if missing ('' -> <run_dir>/dataset). A path "
+    "ending in .npz is an OGBench dataset file (read, never collected)."
     num_episodes: int = 2000
     "Random episodes collected when the dataset does not exist (MBOLD: 10,000)."
     episode_steps: int = 30

@@ -302,18 +302,18 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise OGBenchDatasetError(f"{path} is not a file (an OGBench dataset is one .npz file).")
     try:
-        with np.load(path, allow_pickle=False) as npz:
-            if not isinstance(npz, np.lib.npyio.NpzFile):
-                raise OGBenchDatasetError(f"{path} is a single .npy array, not an .npz dataset.")
-            return {k: npz[k] for k in npz.files}
-    except AttributeError:  # np.load of a .npy returns an ndarray, which has no __exit__
-        raise OGBenchDatasetError(f"{path} is a single .npy array, not an .npz dataset.") from None
+        npz = np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
-        if isinstance(err, OGBenchDatasetError):
-            raise
         raise OGBenchDatasetError(
             f"{path} is not a readable .npz file (an OGBench dataset): {err}"
         ) from err
+    if not isinstance(npz, np.lib.npyio.NpzFile):
+        raise OGBenchDatasetError(f"{path} is a single .npy array, not an .npz dataset.")
+    try:
+        with npz:
+            return {k: npz[k] for k in npz.files}
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
+        raise OGBenchDatasetError(f"{path}: an array cannot be read ({err}).") from err
 
 
 def _check_flags(values: np.ndarray, key: str, where: str) -> np.ndarray:

@@ -634,16 +634,15 @@ def export_ogbench_dataset(
     Examples:
         >>> import tempfile, numpy as np, torch
         >>> from tensordict import TensorDict
-        >>> obs = torch.arange(8.0).reshape(4, 2)
-        >>> data = TensorDict({"observation": obs, "action": torch.ones(4, 2),
+        >>> states = torch.arange(12.0).reshape(6, 2)  # 2 trajectories of 3 states
+        >>> rows = torch.tensor([0, 1, 3, 4])  # the transitions start at these states
+        >>> data = TensorDict({"observation": states[rows], "action": torch.ones(4, 2),
         ...                    "episode": torch.tensor([0, 0, 1, 1]),
-        ...                    ("next", "observation"): obs + 2}, [4])
-        >>> data["next", "observation"][1] = torch.tensor([9.0, 9.0])
-        >>> data["observation"][3] = data["next", "observation"][2]
+        ...                    ("next", "observation"): states[rows + 1]}, [4])
         >>> path = export_ogbench_dataset(data, tempfile.mkdtemp() + "/maze.npz")
         >>> f = np.load(path)
-        >>> f["observations"].shape, f["terminals"].tolist()
-        ((6, 2), [0.0, 0.0, 1.0, 0.0, 0.0, 1.0])
+        >>> f["terminals"].tolist(), bool((f["observations"] == states.numpy()).all())
+        ([0.0, 0.0, 1.0, 0.0, 0.0, 1.0], True)
     """
     path = Path(path).expanduser()
     if path.suffix != ".npz":
@@ -787,8 +786,8 @@ def convert_dataset(
         >>> d = tempfile.mkdtemp()
         >>> np.savez(f"{d}/pointmaze-medium-navigate-v0.npz",
         ...          observations=np.random.rand(6, 2).astype(np.float32),
-        ...          actions=np.zeros((6, 2), np.float32), terminals=np.eye(3, dtype=np.float32)[
-        ...              [0, 0, 2, 0, 0, 2], 2])
+        ...          actions=np.zeros((6, 2), np.float32),
+        ...          terminals=np.array([0, 0, 1, 0, 0, 1], np.float32))
         >>> _ = convert_dataset(f"{d}/pointmaze-medium-navigate-v0.npz", f"{d}/lerobot")
         >>> _ = convert_dataset(f"{d}/lerobot", f"{d}/back.npz")
         >>> np.load(f"{d}/back.npz")["terminals"].tolist()

@@ -179,9 +179,7 @@ def test_ranks_stop_when_the_torchrun_agent_is_killed(tmp_path):
             assert agent.poll() is None, "torchrun ended early"
             time.sleep(0.2)
         ranks = [
-            int(p)
-            for p in os.listdir("/proc")
-            if p.isdigit() and _parent_of(int(p)) == agent.pid
+            int(p) for p in os.listdir("/proc") if p.isdigit() and _parent_of(int(p)) == agent.pid
         ]
         assert len(ranks) == 2
         agent.send_signal(signal.SIGKILL)  # the agent alone: its ranks are in its session

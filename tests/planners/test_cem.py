@@ -97,7 +97,7 @@ def td_of(obs, goal, **extra):
 # --------------------------------------------------------------------------- defaults, specs
 def test_defaults_are_mbold():
     spec = Bounded(-1.0, 1.0, shape=(4,))
-    p = GoalConditionedCEMPlanner(point_mass, LastStateMSECost(), spec)
+    p = GoalConditionedCEMPlanner(point_mass, LastStateMSECost(), spec, init_std=MBOLD_INIT_STD)
     assert (p.num_candidates, p.num_iterations, p.num_elites, p.horizon) == (200, 3, 10, 13)
     assert p.replan_every == 6 and p.beta == 0.5 and p.return_mode == "best"
     torch.testing.assert_close(p.init_std, torch.tensor(MBOLD_INIT_STD))
@@ -106,8 +106,8 @@ def test_defaults_are_mbold():
 
 def test_invalid_arguments_raise():
     spec = Bounded(-1.0, 1.0, shape=(2,))
-    with pytest.raises(ValueError, match="init_std"):
-        GoalConditionedCEMPlanner(point_mass, LastStateMSECost(), spec)  # 4-d default, 2-d spec
+    with pytest.raises(ValueError, match="init_std has 4 entries"):  # MBOLD's 4-d std, 2-d spec
+        GoalConditionedCEMPlanner(point_mass, LastStateMSECost(), spec, init_std=MBOLD_INIT_STD)
     with pytest.raises(ValueError, match="num_elites"):
         make_planner(num_elites=300)
     with pytest.raises(ValueError, match="replan_every"):

@@ -11,7 +11,7 @@ import json
 import math
 import tempfile
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -109,19 +109,61 @@ def _read_parquet(path: Path, columns: Sequence[str] | None = None):
     import pyarrow.parquet as pq
 
     if not path.is_file():
-        raise LeRobotDatasetError(f"Missing file {path} (the dataset is incomplete).")
+        raise LeRobotDatasetError(f"{path} is missing (the dataset is incomplete).")
     try:
         return pq.read_table(path, columns=list(columns) if columns is not None else None)
     except (pa.ArrowException, OSError, ValueError) as err:
         raise LeRobotDatasetError(
-            f"Cannot read {path}: {err}. The file is corrupt or was not finalized "
-            "(LeRobotDataset.finalize() writes the parquet footers)."
+            f"{path} is truncated or not a parquet file ({err}). A LeRobot file is complete "
+            "only once LeRobotDataset.finalize() has written its parquet footer."
         ) from err
 
 
-def _read_episodes(root: Path) -> dict[str, np.ndarray]:
+def _check_parquet_footer(path: Path) -> None:
+    """Check that ``path`` is a complete parquet file, reading only its footer."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    if not path.is_file():
+        raise LeRobotDatasetError(f"{path} is missing (the dataset is incomplete).")
+    try:
+        pq.read_metadata(path)
+    except (pa.ArrowException, OSError, ValueError) as err:
+        raise LeRobotDatasetError(
+            f"{path} is truncated or not a parquet file ({err}). A LeRobot file is complete "
+            "only once LeRobotDataset.finalize() has written its parquet footer."
+        ) from err
+
+
+def _first_duplicate(values: np.ndarray) -> tuple[int, int] | None:
+    """Positions ``(i, j)``, ``i < j``, of the first value of ``values`` that appears twice."""
+    order = np.argsort(values, kind="stable")
+    same = np.flatnonzero(values[order][1:] == values[order][:-1])
+    if not same.size:
+        return None
+    pair = order[same]
+    k = int(np.argmin(order[same + 1]))  # the duplicate whose second occurrence comes first
+    return int(pair[k]), int(order[same[k] + 1])
+
+
+_EPISODE_COLUMNS = ("episode_index", "length", "data/chunk_index", "data/file_index")
+
+
+def _read_episodes(root: Path, info: dict[str, Any]) -> tuple[dict[str, np.ndarray], list[Path]]:
+    """Read and check ``meta/episodes``: one row per episode, sorted by episode index.
+
+    Besides the metadata columns, ``"_file"`` (index into the returned file list) and
+    ``"_row"`` (row in that file) say where each episode's row came from.
+    """
     files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+    expected_eps = info.get("total_episodes")
     if not files:
+        if isinstance(expected_eps, int) and expected_eps > 0:
+            raise LeRobotDatasetError(
+                f"{root / 'meta' / 'episodes'} holds no parquet file, but {root / 'meta'}"
+                f"/info.json says the dataset has {expected_eps} episodes (the dataset is "
+                "incomplete)."
+            )
         raise LeRobotDatasetError(
             f"{root} has no episodes (no meta/episodes/*/*.parquet): the dataset is empty or "
             "was not finalized."
@@ -129,48 +171,237 @@ def _read_episodes(root: Path) -> dict[str, np.ndarray]:
     import pyarrow as pa
 
     tables = [_read_parquet(f) for f in files]
+    for f, t in zip(files, tables, strict=True):
+        lacking = [c for c in _EPISODE_COLUMNS if c not in t.column_names]
+        if lacking:
+            raise LeRobotDatasetError(f"{f} lacks the episode metadata columns {lacking}.")
     names = set(tables[0].column_names)
     for t in tables[1:]:
         names &= set(t.column_names)
-    base = ("episode_index", "length", "dataset_from_index", "dataset_to_index")
     wanted = [
         c
         for c in tables[0].column_names
-        if c in names and (c in base or c.startswith(("data/", "videos/")))
+        if c in names and (c in _EPISODE_COLUMNS or c.startswith(("data/", "videos/")))
     ]
     table = pa.concat_tables([t.select(wanted) for t in tables])
+    for c in wanted:
+        if table.column(c).null_count:
+            raise LeRobotDatasetError(f"{root / 'meta' / 'episodes'}: column {c!r} has nulls.")
     out = {c: table.column(c).to_numpy() for c in wanted}
-    for col in ("episode_index", "length", "data/chunk_index", "data/file_index"):
-        if col not in out:
-            raise LeRobotDatasetError(f"{root}: episode metadata lacks the column {col!r}.")
-    order = np.argsort(out["episode_index"], kind="stable")
-    return {c: v[order] for c, v in out.items()}
+    out["_file"] = np.concatenate([np.full(t.num_rows, k) for k, t in enumerate(tables)])
+    out["_row"] = np.concatenate([np.arange(t.num_rows) for t in tables])
+    episode = out["episode_index"]
+    dup = _first_duplicate(episode)
+    if dup is not None:
+        (fa, ra), (fb, rb) = ((files[out["_file"][i]], out["_row"][i]) for i in dup)
+        where = f"rows {ra} and {rb}" if fa == fb else f"row {ra}, and row {rb} of {fb}"
+        raise LeRobotDatasetError(f"{fa}: episode index {episode[dup[0]]} appears twice ({where}).")
+    lengths = out["length"]
+    empty = np.flatnonzero(lengths <= 0)
+    if empty.size:
+        i = int(empty[0])
+        raise LeRobotDatasetError(
+            f"{files[out['_file'][i]]}: episode {episode[i]} has {lengths[i]} frames (row "
+            f"{out['_row'][i]}); LeRobot never writes an empty episode."
+        )
+    info_path = root / "meta" / "info.json"
+    for key, value, what in (
+        ("total_episodes", episode.size, "episodes"),
+        ("total_frames", int(lengths.sum()), "frames"),
+    ):
+        declared = info.get(key)
+        if isinstance(declared, int) and declared != value:
+            raise LeRobotDatasetError(
+                f"{root / 'meta' / 'episodes'} lists {value} {what}, but {info_path} says "
+                f"{key} = {declared} (a metadata file is missing or stale: the dataset is "
+                "incomplete)."
+            )
+    order = np.argsort(episode, kind="stable")
+    return {c: v[order] for c, v in out.items()}, files
+
+
+def _check_video_ranges(
+    root: Path,
+    info: dict[str, Any],
+    ep_meta: dict[str, np.ndarray],
+    meta_files: list[Path],
+    video_features: Sequence[str],
+) -> None:
+    """Refuse an episode whose video range in ``meta/episodes`` is shorter than the episode."""
+    fps = float(info["fps"])
+    lengths = ep_meta["length"]
+    for key in video_features:
+        cols = [f"videos/{key}/{c}" for c in ("chunk_index", "file_index", "from_timestamp")]
+        missing = [c for c in cols if c not in ep_meta]
+        if missing:
+            raise LeRobotDatasetError(
+                f"{root / 'meta' / 'episodes'}: video feature {key!r} lacks the columns {missing}."
+            )
+        to_col = f"videos/{key}/to_timestamp"
+        if to_col not in ep_meta:
+            continue
+        span = (ep_meta[to_col] - ep_meta[cols[2]]) * fps
+        short = np.flatnonzero(span < lengths - 0.5)
+        if not short.size:
+            continue
+        i = int(short[0])
+        path = root / info["video_path"].format(
+            video_key=key,
+            chunk_index=int(ep_meta[cols[0]][i]),
+            file_index=int(ep_meta[cols[1]][i]),
+        )
+        raise LeRobotDatasetError(
+            f"{path} holds {max(round(float(span[i])), 0)} frames for episode "
+            f"{ep_meta['episode_index'][i]} but the episode has {lengths[i]} "
+            f"({meta_files[ep_meta['_file'][i]]} gives {key!r} the range "
+            f"{float(ep_meta[cols[2]][i]):g} s to {float(ep_meta[to_col][i]):g} s at "
+            f"{fps:g} fps)."
+        )
+
+
+def _check_rows(
+    path: Path,
+    episode: np.ndarray,
+    frame: np.ndarray,
+    file_meta: dict[str, np.ndarray],
+    all_episodes: np.ndarray,
+) -> None:
+    """Check a data file's ``episode_index`` / ``frame_index`` columns (in file order).
+
+    Every episode must be one contiguous run of rows with ``frame_index`` 0, 1, ..., as many
+    rows as ``meta/episodes`` says, in the file that ``meta/episodes`` names.
+    """
+    n = episode.size
+    idx = np.arange(n)
+    new_episode = np.ones(n, dtype=bool)
+    new_episode[1:] = episode[1:] != episode[:-1]
+    run_first = np.maximum.accumulate(np.where(new_episode, idx, 0)) if n else idx
+    # frame_index back to 0 inside a run that started at 0: the same index written again
+    restart = ~new_episode & (frame == 0) & (frame[run_first] == 0)
+    starts = np.flatnonzero(new_episode | restart)
+    ends = np.append(starts[1:], n)
+    run_episode = episode[starts]
+    unknown = np.flatnonzero(~np.isin(run_episode, all_episodes))
+    if unknown.size:
+        k = int(unknown[0])
+        raise LeRobotDatasetError(
+            f"{path}: rows {starts[k]}-{ends[k] - 1} hold episode {run_episode[k]}, which "
+            "meta/episodes does not list."
+        )
+    dup = _first_duplicate(run_episode)
+    if dup is not None:
+        a, b = dup
+        raise LeRobotDatasetError(
+            f"{path}: episode index {run_episode[a]} appears twice (rows {starts[a]}-"
+            f"{ends[a] - 1} and {starts[b]}-{ends[b] - 1})."
+        )
+    elsewhere = np.flatnonzero(~np.isin(run_episode, file_meta["episode_index"]))
+    if elsewhere.size:
+        k = int(elsewhere[0])
+        raise LeRobotDatasetError(
+            f"{path}: rows {starts[k]}-{ends[k] - 1} hold episode {run_episode[k]}, which "
+            "meta/episodes places in another data file."
+        )
+    expected = idx - np.repeat(starts, ends - starts)
+    bad = np.flatnonzero(frame != expected)
+    if bad.size:
+        i = int(bad[0])
+        if new_episode[i]:
+            what = f"starts at {frame[i]} (row {i}) instead of 0"
+        else:
+            what = f"jumps from {frame[i - 1]} to {frame[i]} at row {i}"
+        raise LeRobotDatasetError(
+            f"{path}: frame_index of episode {episode[i]} {what}: frames missing or out of order."
+        )
+    meta_episode, meta_length = file_meta["episode_index"], file_meta["length"]
+    sorter = np.argsort(run_episode, kind="stable")
+    pos = np.minimum(np.searchsorted(run_episode, meta_episode, sorter=sorter), starts.size - 1)
+    found = (
+        run_episode[sorter[pos]] == meta_episode
+        if starts.size
+        else np.zeros(meta_episode.size, dtype=bool)
+    )
+    absent = np.flatnonzero(~found)
+    if absent.size:
+        k = int(absent[0])
+        raise LeRobotDatasetError(
+            f"{path} has no rows of episode {meta_episode[k]} (meta/episodes says it has "
+            f"{meta_length[k]} frames there)."
+        )
+    counts = (ends - starts)[sorter[pos]]
+    wrong = np.flatnonzero(counts != meta_length)
+    if wrong.size:
+        k = int(wrong[0])
+        raise LeRobotDatasetError(
+            f"{path} holds {counts[k]} frames of episode {meta_episode[k]}, meta/episodes "
+            f"says {meta_length[k]}."
+        )
 
 
 # --------------------------------------------------------------------------- columns
 
 
-def _column_to_numpy(column, n: int, shape: Sequence[int], name: str) -> np.ndarray:
-    import pyarrow as pa
+def _column_to_numpy(
+    column, n: int, ft: dict, name: str, path: Path, where: Callable[[int], str]
+) -> np.ndarray:
+    """One numeric feature column as an ``(n, *shape)`` array, its shape and dtype checked.
 
+    Lists are unnested level by level; every list of a level must have the same length (a
+    ragged column would otherwise shift values between frames), the dims must have as many
+    values as ``info.json``'s shape, and the values must have its dtype.
+    """
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    shape = [int(s) for s in ft["shape"]]
     arr = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
-    if arr.null_count:
-        raise LeRobotDatasetError(f"Feature {name!r} has {arr.null_count} missing values.")
-    while (
-        pa.types.is_list(arr.type)
-        or pa.types.is_large_list(arr.type)
-        or (pa.types.is_fixed_size_list(arr.type))
-    ):
+    if isinstance(arr.type, pa.ExtensionType):  # e.g. Hugging Face's Array2D
+        arr = arr.storage
+    dims: list[int] = []
+    while True:
+        if arr.null_count:
+            first = int(np.flatnonzero(~arr.is_valid().to_numpy(zero_copy_only=False))[0])
+            at = where(first) if not dims else f"value {first}"
+            raise LeRobotDatasetError(
+                f"{path}: feature {name!r} has {arr.null_count} missing values (first at {at})."
+            )
+        if pa.types.is_fixed_size_list(arr.type):
+            dims.append(arr.type.list_size)
+        elif pa.types.is_list(arr.type) or pa.types.is_large_list(arr.type):
+            lens = pc.list_value_length(arr).to_numpy(zero_copy_only=False)
+            usual = np.bincount(lens).argmax() if lens.size else 0
+            odd = np.flatnonzero(lens != usual)
+            if odd.size:
+                at = where(int(odd[0])) if not dims else f"list {int(odd[0])}"
+                raise LeRobotDatasetError(
+                    f"{path}: feature {name!r} has lists of {lens.min()} to {lens.max()} values "
+                    f"(the first odd one: {at}), info.json says shape {shape}."
+                )
+            dims.append(int(lens[0]) if lens.size else 0)
+        else:
+            break
         arr = arr.flatten()
+    if math.prod(dims) != math.prod(shape) or (len(dims) == len(shape) and dims != shape):
+        raise LeRobotDatasetError(
+            f"{path}: feature {name!r} has shape {dims}"
+            f"{'' if dims else ' (one value per frame)'}, info.json says {shape}."
+        )
+    try:
+        declared = np.dtype(ft["dtype"])
+    except TypeError:
+        declared = None
+    try:
+        stored = np.dtype(arr.type.to_pandas_dtype())
+    except (NotImplementedError, TypeError):
+        stored = None
+    if declared is not None and stored != declared:
+        raise LeRobotDatasetError(
+            f"{path}: feature {name!r} is {stored if stored is not None else arr.type}, "
+            f"info.json says {ft['dtype']}."
+        )
     values = arr.to_numpy(zero_copy_only=False)
     if not values.flags.writeable:
         values = values.copy()
-    per_frame = math.prod(shape)
-    if values.size != n * per_frame:
-        raise LeRobotDatasetError(
-            f"Feature {name!r}: {values.size / max(n, 1):g} values per frame, but info.json "
-            f"declares shape {list(shape)} ({per_frame} values)."
-        )
     return values.reshape(n, *shape)
 
 
@@ -184,7 +415,9 @@ def _hwc_shape(ft: dict) -> tuple[int, int, int]:
     return shape
 
 
-def _decode_images(column, n: int, ft: dict, name: str, root: Path) -> torch.Tensor:
+def _decode_images(
+    column, n: int, ft: dict, name: str, root: Path, path: Path, where: Callable[[int], str]
+) -> torch.Tensor:
     from torchvision.io import ImageReadMode, decode_image
 
     h, w, c = _hwc_shape(ft)
@@ -193,37 +426,50 @@ def _decode_images(column, n: int, ft: dict, name: str, root: Path) -> torch.Ten
     blobs = arr.field("bytes").to_pylist()
     paths = arr.field("path").to_pylist() if arr.type.get_field_index("path") >= 0 else [None] * n
     out = torch.empty((n, h, w, c), dtype=torch.uint8)
-    for i, (blob, path) in enumerate(zip(blobs, paths, strict=True)):
+    for i, (blob, rel) in enumerate(zip(blobs, paths, strict=True)):
         if blob is None:
-            if not path:
-                raise LeRobotDatasetError(f"Image feature {name!r}: frame {i} has no data.")
-            p = Path(path) if Path(path).is_absolute() else root / path
+            if not rel:
+                raise LeRobotDatasetError(
+                    f"{path}: image feature {name!r} has no data at {where(i)}."
+                )
+            p = Path(rel) if Path(rel).is_absolute() else root / rel
+            if not p.is_file():
+                raise LeRobotDatasetError(
+                    f"{p} is missing (image feature {name!r}, {where(i)} of {path})."
+                )
             blob = p.read_bytes()
         try:
             img = decode_image(torch.frombuffer(bytearray(blob), dtype=torch.uint8), mode=mode)
         except RuntimeError as err:
-            raise LeRobotDatasetError(f"Image feature {name!r}: frame {i} is corrupt.") from err
+            raise LeRobotDatasetError(
+                f"{path}: image feature {name!r} at {where(i)} is not a decodable image ({err})."
+            ) from err
         img = img.permute(1, 2, 0)
         if tuple(img.shape) != (h, w, c):
             raise LeRobotDatasetError(
-                f"Image feature {name!r}: frame {i} has shape {tuple(img.shape)}, info.json "
-                f"declares {(h, w, c)} (HWC)."
+                f"{path}: image feature {name!r} at {where(i)} has shape "
+                f"{list(img.shape)} (HWC), info.json says {[h, w, c]}."
             )
         out[i] = img
     return out
 
 
 class _VideoCache:
-    """Decode whole mp4 files once (PyAV) and hand out episodes' frames, uint8 HWC."""
+    """Decode whole mp4 files once (PyAV) and hand out episodes' frames, uint8 HWC.
+
+    Frames are matched to an episode by their timestamps (as LeRobot does): the frames of
+    episode ``e`` are those at ``from_timestamp + k / fps``, ``k < length``, within half a
+    frame. A file that lacks some of them is refused, wherever the frames are missing.
+    """
 
     def __init__(self, root: Path, info: dict, backend: str) -> None:
         self.root = root
         self.info = info
         self.fps = float(info["fps"])
         self.backend = backend
-        self._cache: dict[str, tuple[Path, torch.Tensor]] = {}
+        self._cache: dict[str, tuple[Path, torch.Tensor, np.ndarray]] = {}
 
-    def _decode_file(self, path: Path) -> torch.Tensor:
+    def _decode_file(self, path: Path) -> tuple[torch.Tensor, np.ndarray]:
         import av
 
         try:
@@ -231,13 +477,19 @@ class _VideoCache:
                 stream = container.streams.video[0]
                 stream.thread_type = "AUTO"
                 frames = [
-                    (frame.pts if frame.pts is not None else i, frame.to_ndarray(format="rgb24"))
+                    (
+                        frame.time if frame.time is not None else i / self.fps,
+                        frame.to_ndarray(format="rgb24"),
+                    )
                     for i, frame in enumerate(container.decode(stream))
                 ]
         except (av.error.FFmpegError, IndexError, OSError) as err:
-            raise LeRobotDatasetError(f"Cannot decode video {path}: {err}.") from err
+            raise LeRobotDatasetError(f"{path} is not a decodable video ({err}).") from err
+        if not frames:
+            raise LeRobotDatasetError(f"{path} holds no video frames.")
         frames.sort(key=lambda x: x[0])
-        return torch.from_numpy(np.stack([f for _, f in frames]))
+        times = np.array([t for t, _ in frames], dtype=np.float64)
+        return torch.from_numpy(np.stack([f for _, f in frames])), times
 
     def frames(self, key: str, episode: dict[str, Any], length: int) -> torch.Tensor:
         chunk = int(episode[f"videos/{key}/chunk_index"])
@@ -245,6 +497,11 @@ class _VideoCache:
         path = self.root / self.info["video_path"].format(
             video_key=key, chunk_index=chunk, file_index=file
         )
+        if not path.is_file():
+            raise LeRobotDatasetError(
+                f"{path} is missing (the dataset is incomplete): video feature {key!r} of "
+                f"episode {episode['episode_index']}."
+            )
         from_ts = float(episode[f"videos/{key}/from_timestamp"])
         if self.backend != "pyav":
             from lerobot.datasets.video_utils import decode_video_frames  # same API in 0.4-0.7
@@ -254,17 +511,21 @@ class _VideoCache:
             return (out * 255).round().to(torch.uint8).permute(0, 2, 3, 1)
         cached = self._cache.get(key)
         if cached is None or cached[0] != path:
-            if not path.is_file():
-                raise LeRobotDatasetError(f"Missing video file {path}.")
-            self._cache[key] = cached = (path, self._decode_file(path))
-        start = int(round(from_ts * self.fps))
-        video = cached[1]
-        if start + length > video.shape[0]:
+            self._cache[key] = cached = (path, *self._decode_file(path))
+        _, video, times = cached
+        wanted = from_ts + np.arange(length) / self.fps
+        tol = 0.5 / self.fps
+        idx = np.searchsorted(times, wanted - tol)
+        near = np.minimum(idx, times.size - 1)
+        found = (idx < times.size) & (np.abs(times[near] - wanted) <= tol)
+        if not found.all():
             raise LeRobotDatasetError(
-                f"Video {path} has {video.shape[0]} frames; episode needs frames "
-                f"{start}..{start + length - 1}."
+                f"{path} holds {int(found.sum())} frames for episode "
+                f"{episode['episode_index']} but the episode has {length} (video feature "
+                f"{key!r}: frames from {from_ts:g} s at {self.fps:g} fps; its last frame is "
+                f"at {times[-1]:g} s)."
             )
-        return video[start : start + length]
+        return video[torch.from_numpy(near)]
 
 
 # --------------------------------------------------------------------------- key map
@@ -427,7 +688,9 @@ def load_lerobot_dataset(
     to_shift = [k for k in obs_keys if k not in static] if missing_next == "shift" else []
     drop_last = bool(to_shift)
 
-    ep_meta = _read_episodes(root)
+    _check_parquet_footer(root / "meta" / "tasks.parquet")
+    ep_meta, meta_files = _read_episodes(root, info)
+    full_meta = ep_meta
     all_eps = ep_meta["episode_index"]
     if episodes is not None:
         wanted = np.asarray(sorted(set(int(e) for e in episodes)), dtype=np.int64)
@@ -442,11 +705,26 @@ def load_lerobot_dataset(
     lengths = ep_meta["length"].astype(np.int64)
     if lengths.size == 0 or int(lengths.sum()) == 0:
         raise LeRobotDatasetError(f"{root}: the dataset (or the selected episodes) is empty.")
-    if drop_last and bool((lengths < 2).any()):
-        raise LeRobotDatasetError(
-            "Episodes of length 1 have no transition once next observations are shifted in; "
-            "pass missing_next='skip'."
-        )
+    _check_video_ranges(
+        root, info, ep_meta, meta_files, [f for f in kmap if features[f]["dtype"] == "video"]
+    )
+    if drop_last:
+        single = np.flatnonzero(lengths < 2)
+        if single.size == lengths.size:
+            raise LeRobotDatasetError(
+                f"{root}: every selected episode has 1 frame, so none has a transition once "
+                f"the next observations of {to_shift} are shifted in (missing_next='shift'); "
+                "pass missing_next='skip' or store next observations."
+            )
+        if single.size:
+            where = sorted({str(meta_files[k]) for k in ep_meta["_file"][single]})
+            warnings.warn(
+                f"{', '.join(where)}: episodes {ep_meta['episode_index'][single].tolist()} have "
+                f"1 frame, so no transition once the next observations of {to_shift} are "
+                "shifted in (missing_next='shift'); they are left out, as every episode's last "
+                "frame is.",
+                stacklevel=2,
+            )
     total = int(lengths.sum() - (lengths.size if drop_last else 0))
 
     videos = _VideoCache(root, info, video_backend)
@@ -459,16 +737,28 @@ def load_lerobot_dataset(
     file_ids = list(
         dict.fromkeys(zip(ep_meta["data/chunk_index"], ep_meta["data/file_index"], strict=True))
     )
+
+    def in_file(meta: dict[str, np.ndarray], chunk: int, file: int) -> dict[str, np.ndarray]:
+        mask = (meta["data/chunk_index"] == chunk) & (meta["data/file_index"] == file)
+        return {c: v[mask] for c, v in meta.items()}
+
     for chunk_idx, file_idx in file_ids:
-        in_file = (ep_meta["data/chunk_index"] == chunk_idx) & (
-            ep_meta["data/file_index"] == file_idx
-        )
-        file_eps = {c: v[in_file] for c, v in ep_meta.items()}
         path = root / info["data_path"].format(chunk_index=int(chunk_idx), file_index=int(file_idx))
         td = _load_file(
-            path, columns, kmap, features, file_eps, videos, root, check_finite=check_finite
+            path,
+            columns,
+            kmap,
+            features,
+            in_file(ep_meta, chunk_idx, file_idx),
+            in_file(full_meta, chunk_idx, file_idx),
+            all_eps,
+            videos,
+            root,
+            check_finite=check_finite,
         )
         td = _complete_transitions(td, to_shift, drop_last)
+        if td.shape[0] == 0:  # only one-frame episodes, all shifted away
+            continue
         if storage == "memory":
             chunks.append(td)
             continue
@@ -496,36 +786,49 @@ def _load_file(
     kmap: dict[str, NestedKey],
     features: dict[str, dict],
     file_eps: dict[str, np.ndarray],
+    file_meta: dict[str, np.ndarray],
+    all_episodes: np.ndarray,
     videos: _VideoCache,
     root: Path,
     *,
     check_finite: bool,
 ) -> TensorDict:
-    """Read the selected episodes of one parquet data file into a TensorDict [n]."""
-    import pyarrow.compute as pc
+    """Read the selected episodes ``file_eps`` of one parquet data file into a TensorDict [n].
 
+    ``file_meta`` is every episode that ``meta/episodes`` places in this file, ``all_episodes``
+    every episode index of the dataset: the whole file's rows are checked against them.
+    """
     table = _read_parquet(path)
     missing = [c for c in columns if c not in table.column_names]
     if missing:
         raise LeRobotDatasetError(f"{path} lacks the columns {missing} declared in info.json.")
     table = table.select(columns)
-    ep_ids = file_eps["episode_index"]
-    table = table.filter(pc.is_in(table.column("episode_index"), value_set=_pa_array(ep_ids)))
-    order = np.lexsort(
-        (table.column("frame_index").to_numpy(), table.column("episode_index").to_numpy())
+    index_cols = {}
+    for col in ("episode_index", "frame_index"):
+        column = table.column(col)
+        if column.null_count:
+            raise LeRobotDatasetError(f"{path}: column {col!r} has {column.null_count} nulls.")
+        index_cols[col] = column.to_numpy().astype(np.int64)
+    _check_rows(
+        path, index_cols["episode_index"], index_cols["frame_index"], file_meta, all_episodes
     )
-    table = table.take(order)
+    # rows checked: each episode is one run in frame order, so a stable sort by episode suffices
+    rows = np.flatnonzero(np.isin(index_cols["episode_index"], file_eps["episode_index"]))
+    rows = rows[np.argsort(index_cols["episode_index"][rows], kind="stable")]
+    table = table.take(rows)
     n = table.num_rows
     expected = int(file_eps["length"].sum())
-    if n != expected:
+    if n != expected:  # guaranteed by _check_rows
         raise LeRobotDatasetError(
-            f"{path} has {n} frames for episodes {ep_ids.tolist()}, the metadata says {expected}."
+            f"{path} has {n} frames for episodes {file_eps['episode_index'].tolist()}, the "
+            f"metadata says {expected}."
         )
-    episode = torch.from_numpy(table.column("episode_index").to_numpy().astype(np.int64))
-    step = torch.from_numpy(table.column("frame_index").to_numpy().astype(np.int64))
-    expected_steps = np.concatenate([np.arange(int(length)) for length in file_eps["length"]])
-    if not np.array_equal(step.numpy(), expected_steps):
-        raise LeRobotDatasetError(f"{path}: frame indices are not 0..length-1 in every episode.")
+    episode = torch.from_numpy(index_cols["episode_index"][rows])
+    step = torch.from_numpy(index_cols["frame_index"][rows])
+
+    def where(i: int) -> str:
+        return f"row {rows[i]} (episode {int(episode[i])}, frame {int(step[i])})"
+
     td = TensorDict({"episode": episode, "step": step}, batch_size=[n])
     for feature, key in kmap.items():
         ft = features[feature]
@@ -539,32 +842,26 @@ def _load_file(
             h, w, c = _hwc_shape(ft)
             if tuple(value.shape[1:]) != (h, w, c):
                 raise LeRobotDatasetError(
-                    f"Video feature {feature!r} decodes to {tuple(value.shape[1:])}, info.json "
-                    f"declares {(h, w, c)} (HWC)."
+                    f"{root}: video feature {feature!r} decodes to {list(value.shape[1:])} (HWC), "
+                    f"info.json says {[h, w, c]}."
                 )
         elif ft["dtype"] == "image":
-            value = _decode_images(table.column(feature), n, ft, feature, root)
+            value = _decode_images(table.column(feature), n, ft, feature, root, path, where)
         elif ft["dtype"] == "string":
             raise LeRobotDatasetError(f"Feature {feature!r} holds strings; drop it from key_map.")
         else:
-            shape = [int(s) for s in ft["shape"]]
-            value = torch.from_numpy(_column_to_numpy(table.column(feature), n, shape, feature))
+            value = torch.from_numpy(
+                _column_to_numpy(table.column(feature), n, ft, feature, path, where)
+            )
             if check_finite and value.is_floating_point() and not bool(torch.isfinite(value).all()):
                 bad = (~torch.isfinite(value.reshape(n, -1))).any(-1).nonzero()[0].item()
                 raise LeRobotDatasetError(
-                    f"Feature {feature!r} has NaN/inf values (first at frame {bad} of "
-                    f"{path.name}, episode {int(episode[bad])} step {int(step[bad])})."
+                    f"{path}: feature {feature!r} has NaN/inf values (first at {where(bad)})."
                 )
         if key in DONE_KEYS:
             value = _as_bool_col(value)
         td.set(key, value)
     return td
-
-
-def _pa_array(values: np.ndarray):
-    import pyarrow as pa
-
-    return pa.array(values.astype(np.int64))
 
 
 def _complete_transitions(td: TensorDict, to_shift: list[NestedKey], drop_last: bool) -> TensorDict:

@@ -603,6 +603,20 @@ def load_lerobot_dataset(
       was off at collection time, in which case the shift applies to ``"pixels"``.
     * **done** missing: ``True`` on each episode's last frame. **terminated** missing: ``False``.
       **truncated** missing: ``done & ~terminated``.
+    * **one-frame episodes**: with stored next observations, a one-frame episode is one whole
+      transition ``(s_0, a_0, s_1)`` and is kept. When next observations are shifted in, it has
+      no transition (its only frame is its last one, dropped like every episode's last frame),
+      so it is left out with a :class:`UserWarning` naming its ``meta/episodes`` file and
+      index; if every selected episode has one frame, the load is refused.
+
+    The dataset is checked before anything is returned, cheaply (whole columns at once): the
+    metadata (no empty or repeated episode, totals as ``info.json`` says, ``meta/tasks.parquet``
+    present and complete), every data file read (each episode one run of rows with
+    ``frame_index`` 0, 1, ... in file order, as many rows as ``meta/episodes`` says, no rows of
+    unknown episodes), every loaded feature's shape and dtype against ``info.json``, and each
+    video episode's frames (matched by timestamp, as LeRobot does, and its range in
+    ``meta/episodes``). The dataset folder is only read, whether the load succeeds or not.
+    docs/datasets.md lists the refusals and their messages.
 
     Why this loader and not TorchRL's (0.14+): ``lerobot_columns_to_tensordict`` maps columns
     that are already decoded to keys, the one-line ``td.set`` step here; the work of this
@@ -641,12 +655,26 @@ def load_lerobot_dataset(
 
     Raises:
         FileNotFoundError: ``root`` does not exist.
-        LeRobotDatasetError: not a LeRobot v3 dataset, malformed ``info.json``, corrupt or
-            truncated parquet/video files, wrong shapes, NaNs, or an empty selection (also a
-            :class:`ValueError`).
+        LeRobotDatasetError: (a :class:`ValueError`) the dataset is not one this function can
+            load faithfully. The message starts with the offending file's path and says what is
+            wrong: not a LeRobot v3 dataset or a malformed ``info.json``; a missing file
+            (``meta/tasks.parquet``, ``meta/episodes/*``, a data or video file); a truncated or
+            corrupt parquet, PNG or video file; an episode with 0 frames or whose index appears
+            twice (in ``meta/episodes`` or in a data file); totals that disagree with
+            ``info.json``; a ``frame_index`` that does not run 0, 1, ... in file order (frames
+            missing or out of order); an episode with more or fewer rows than
+            ``meta/episodes`` says, or rows of an episode it does not list; a feature whose
+            shape (ragged lists included) or dtype differs from ``info.json``; a video holding
+            fewer frames for an episode than the episode has; NaN/inf values
+            (``check_finite``); an empty selection; one-frame episodes only, with shifted next
+            observations.
         KeyError: ``key_map`` names a feature the dataset lacks (the message lists the available
             features), or ``episodes`` names unknown episodes.
         ValueError: bad ``storage`` / ``missing_next`` values.
+
+    Warns:
+        UserWarning: when next observations are shifted in and some selected episodes have
+            one frame (left out, see above).
 
     Examples:
         >>> import tempfile, torch

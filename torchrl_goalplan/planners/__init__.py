@@ -1,4 +1,4 @@
-"""Planners: goal-conditioned CEM (MBOLD), ensemble rollouts (GOPlan), latent beam search (TAP).
+"""Planners: CEM (MBOLD), ensemble rollouts (GOPlan), latent beam search (TAP), waypoints (SoRB).
 
 Everything public is re-exported here, flat (``from torchrl_goalplan.planners import ...``).
 """
@@ -38,6 +38,22 @@ from torchrl_goalplan.planners.goplan import (
     as_policy_fn,
 )
 from torchrl_goalplan.planners.latent_beam import DiscountedReturnScore, LatentBeamPlanner
+from torchrl_goalplan.planners.waypoints import (
+    EuclideanDistance,
+    GoalValueStepDistance,
+    LearnedStepDistance,
+    MazeOracleDistance,
+    StepDistance,
+    VAEStepDistance,
+    WaypointGraph,
+    WaypointPlanner,
+    all_pairs_shortest_paths,
+    farthest_point_sampling,
+    floyd_warshall,
+    nearest_nodes,
+    pairwise_distances,
+    select_nodes,
+)
 
 __all__ = [
     "GoalModelEnv",
@@ -72,4 +88,18 @@ __all__ = [
     "TensorDictCallable",
     "as_tensor_callable",
     "correlated_noise_filter_matrix",
+    "StepDistance",
+    "EuclideanDistance",
+    "MazeOracleDistance",
+    "LearnedStepDistance",
+    "GoalValueStepDistance",
+    "VAEStepDistance",
+    "pairwise_distances",
+    "farthest_point_sampling",
+    "nearest_nodes",
+    "select_nodes",
+    "floyd_warshall",
+    "all_pairs_shortest_paths",
+    "WaypointGraph",
+    "WaypointPlanner",
 ]

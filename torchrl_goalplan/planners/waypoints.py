@@ -677,7 +677,8 @@ class WaypointGraph(nn.Module):
 
     Attributes:
         weights: ``(K, K)`` pruned edge weights (``inf``: no edge, 0 on the diagonal).
-        dist: ``(K, K)`` shortest-path lengths.
+        dist: ``(K, K)`` shortest-path lengths (``dist_t``: its transpose, contiguous, for
+            row gathers of the distances *to* a node).
         next_hop: ``(K, K)`` int64 successors (``-1``: unreachable).
 
     Raises:
@@ -748,6 +749,7 @@ class WaypointGraph(nn.Module):
         self.register_buffer("node_target", target.clone(), persistent=False)
         self.register_buffer("weights", weights, persistent=False)
         self.register_buffer("dist", dist, persistent=False)
+        self.register_buffer("dist_t", dist.T.contiguous(), persistent=False)
         self.register_buffer("next_hop", nxt, persistent=False)
         self.num_episode_edges = 0 if edges is None else int(edges.shape[0])
 
@@ -865,9 +867,13 @@ class WaypointPlanner(TensorDictModuleBase):
        ``dg[b, j] = d(n_j, g_b)``;
     2. the path: ``(i*, j*) = argmin ds[b, i] + D[i, j] + dg[b, j]`` (the goal side restricted
        to the ``goal_neighbors`` nodes of smallest ``dg``, which keeps it ``(B, K, m)``);
-    3. the waypoint: walking ``next_hop`` from ``i*`` towards ``j*``, the farthest node ``p``
-       with ``ds[b, i*] + D[i*, p] <= reach`` (``i*`` itself when none is), and the real goal
-       when the whole path, or the direct ``d(s_b, g_b)``, is within ``reach``.
+    3. the waypoint: the farthest node ``p`` on a shortest path from ``i*`` to ``j*``
+       (``D[i*, p] + D[p, j*] = D[i*, j*]``) with ``ds[b, i*] + D[i*, p] <= reach`` (``i*``
+       when ``i*`` itself is out of reach); when that is ``i*`` and
+       the state has arrived there (``ds[b, i*] <= arrival_radius``), the node after it (so
+       that a controller standing on a node is not handed that node); the real goal when the
+       whole path, or the direct ``d(s_b, g_b)``, is within ``reach``, or when the state has
+       arrived at the goal's node ``j*``.
 
     The controller is then called with ``goal_key`` set to the waypoint (the node's
     ``waypoint_node_key`` entry, its achieved goal by default) and the original goal is put
@@ -883,7 +889,7 @@ class WaypointPlanner(TensorDictModuleBase):
     sees the same tensordict (with the waypoint as goal), so its own ``is_init`` handling (e.g.
     :class:`~torchrl_goalplan.planners.GoalConditionedCEMPlanner`'s warm starts) is unchanged.
 
-    Host synchronisations: none inside :meth:`plan` (a fixed ``max_hops`` walk of gathers); with
+    Host synchronisations: none inside :meth:`plan` (``(B, K)`` tensor ops only); with
     ``replan_every > 1`` one ``need.any()`` per step (as the CEM planner), and one
     ``no_path.any()`` per replanning step until the first no-path warning has been given.
 
@@ -895,10 +901,10 @@ class WaypointPlanner(TensorDictModuleBase):
     Keyword Args:
         reach: the farthest a waypoint may be (steps, in the distance's units); e.g. SoRB's
             ``MaxDist``, or one cell for :class:`MazeOracleDistance`.
+        arrival_radius: distance at which the state counts as arrived at the path's first node
+            (default ``reach / 4``).
         goal_neighbors: ``m``, nodes through which the goal joins the graph.
         replan_every: steps between replans (``1``: every step).
-        max_hops: path nodes walked from ``i*`` (default: ``reach`` over the shortest edge,
-            plus one, at most ``K``).
         observation_key: the state the distance reads as its source.
         goal_key: the goal (read, rewritten for the controller, restored).
         waypoint_node_key: the node entry given as the waypoint (default: the graph's
@@ -934,9 +940,9 @@ class WaypointPlanner(TensorDictModuleBase):
         graph: WaypointGraph,
         *,
         reach: float,
+        arrival_radius: float | None = None,
         goal_neighbors: int = 16,
         replan_every: int = 1,
-        max_hops: int | None = None,
         observation_key: NestedKey = "observation",
         goal_key: NestedKey = "desired_goal",
         waypoint_node_key: NestedKey | None = None,
@@ -968,15 +974,9 @@ class WaypointPlanner(TensorDictModuleBase):
         self.policy = policy
         self.graph = graph
         self.reach = float(reach)
+        self.arrival_radius = self.reach / 4 if arrival_radius is None else float(arrival_radius)
         self.goal_neighbors = min(int(goal_neighbors), graph.num_nodes)
         self.replan_every = int(replan_every)
-        if max_hops is None:
-            w = graph.weights.clone()
-            w.fill_diagonal_(_INF)
-            positive = w[torch.isfinite(w) & (w > 0)]
-            w_min = float(positive.min()) if positive.numel() else 1.0
-            max_hops = int(math.ceil(self.reach / max(w_min, 1e-6))) + 1
-        self.max_hops = max(1, min(int(max_hops), graph.num_nodes))
         self.observation_key, self.goal_key = observation_key, goal_key
         self.waypoint_key, self.no_path_key = waypoint_key, no_path_key
         self.is_init_key = is_init_key
@@ -1015,12 +1015,8 @@ class WaypointPlanner(TensorDictModuleBase):
                 f"{self.goal_key!r} has per-env shape {tuple(goal.shape[1:])} but the graph's "
                 f"node targets ({self.graph.target_key!r}) have {tuple(tgt.shape[1:])}"
             )
-        for name, value in (("state", obs), ("goal", goal)):
-            if value.is_floating_point() and not bool(torch.isfinite(value).all()):
-                raise ValueError(
-                    f"WaypointPlanner: the {name} holds NaN or inf values; waypoints cannot be "
-                    "planned from it"
-                )
+        check_finite("state", obs)  # a device-side assertion off the CPU (no host sync)
+        check_finite("goal", goal)
 
     @torch.no_grad()
     def plan(self, observation: Tensor, goal: Tensor) -> tuple[Tensor, Tensor]:
@@ -1047,7 +1043,7 @@ class WaypointPlanner(TensorDictModuleBase):
             dg = dg.masked_fill(dg > g.max_edge_length, _INF)
         direct = _squeeze_rows(g.distance(observation, goal), b).float()
         dg_top, j_top = dg.topk(m, dim=1, largest=False)  # (B, m)
-        via = dist[:, j_top].permute(1, 0, 2) + dg_top[:, None, :]  # (B, K, m)
+        via = g.dist_t[j_top].transpose(1, 2) + dg_top[:, None, :]  # (B, K, m): D[i, j_m] + dg
         to_goal, arg = via.min(-1)  # (B, K)
         best, start = (ds + to_goal).min(-1)  # (B,)
         exit_node = j_top.gather(1, arg.gather(1, start[:, None])).squeeze(1)  # (B,)
@@ -1055,12 +1051,20 @@ class WaypointPlanner(TensorDictModuleBase):
         reachable = torch.isfinite(best)
         start = torch.where(reachable, start, torch.zeros_like(start))
         exit_node = torch.where(reachable, exit_node, torch.zeros_like(exit_node))
-        node, cur = start, start
-        for _ in range(self.max_hops):
-            cur = nxt[cur, exit_node].clamp_min(0)
-            ok = cost0 + dist[start, cur] <= self.reach
-            node = torch.where(ok, cur, node)
+        # the path s -> p_0 = start -> ... -> exit -> g: the farthest node p on a shortest path
+        # from p_0 to the exit (D[p_0, p] + D[p, exit] = D[p_0, exit]) within reach of s (p_0 when
+        # p_0 itself is out of reach): a few (B, K) ops, no walk, no host synchronisation
+        d_start = dist[start]  # (B, K): D[p_0, p]
+        d_exit = g.dist_t[exit_node]  # (B, K): D[p, exit]
+        length = d_start.gather(1, exit_node[:, None])  # (B, 1)
+        on_path = d_start + d_exit <= length * (1 + 1e-5) + 1e-4
+        within = on_path & (cost0[:, None] + d_start <= self.reach)
+        far = torch.where(within, d_start, torch.full_like(d_start, -1.0)).argmax(-1)
+        node = torch.where(cost0 <= self.reach, far, start)
+        arrived = (node == start) & (cost0 <= self.arrival_radius)
+        node = torch.where(arrived, nxt[start, exit_node].clamp_min(0), node)
         use_goal = (~reachable) | (best <= self.reach) | (direct <= self.reach)
+        use_goal |= arrived & (start == exit_node)
         wp = torch.where(
             use_goal.reshape(b, *([1] * (goal.dim() - 1))),
             goal,

@@ -1,0 +1,380 @@
+"""Waypoint planning over a graph of dataset states (planners/waypoints.py, issue #31)."""
+
+import os
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+
+from torchrl_goalplan.data.maze_expert import MazeGeometry
+from torchrl_goalplan.planners import (
+    EuclideanDistance,
+    GoalValueStepDistance,
+    LearnedStepDistance,
+    MazeOracleDistance,
+    VAEStepDistance,
+    WaypointGraph,
+    WaypointPlanner,
+    all_pairs_shortest_paths,
+    farthest_point_sampling,
+    floyd_warshall,
+    pairwise_distances,
+    select_nodes,
+)
+
+ROOT = Path(__file__).resolve().parents[2]
+
+# a 7 x 7 grid with blocked cells (1), free cells (0)
+GRID = [
+    [0, 0, 0, 1, 0, 0, 0],
+    [0, 1, 0, 1, 0, 1, 0],
+    [0, 1, 0, 0, 0, 1, 0],
+    [0, 1, 1, 1, 1, 1, 0],
+    [0, 0, 0, 1, 0, 0, 0],
+    [1, 1, 0, 1, 0, 1, 1],
+    [0, 0, 0, 1, 0, 0, 1],
+]
+
+
+def _bfs(grid):
+    """Breadth-first search from every free cell: {(a, b): steps}."""
+    free = [(i, j) for i, r in enumerate(grid) for j, v in enumerate(r) if v == 0]
+    out = {}
+    for src in free:
+        dist, frontier = {src: 0}, [src]
+        while frontier:
+            nxt = []
+            for i, j in frontier:
+                for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+                    c = (i + di, j + dj)
+                    if c in free and c not in dist:
+                        dist[c] = dist[(i, j)] + 1
+                        nxt.append(c)
+            frontier = nxt
+        for dst in free:
+            out[src, dst] = dist.get(dst, float("inf"))
+    return free, out
+
+
+@pytest.mark.parametrize("method", ["floyd_warshall", "dijkstra"])
+def test_shortest_paths_equal_bfs_on_grid(method):
+    free, bfs = _bfs(GRID)
+    xy = torch.tensor(free, dtype=torch.float32)
+    nodes = TensorDict({"observation": xy, "achieved_goal": xy}, [len(free)])
+    graph = WaypointGraph(nodes, EuclideanDistance(), max_edge_length=1.0, method=method)
+    for a, ca in enumerate(free):
+        for b, cb in enumerate(free):
+            assert graph.dist[a, b].item() == bfs[ca, cb]
+            path = graph.path(a, b)
+            if bfs[ca, cb] == float("inf"):
+                assert path == [] and graph.next_hop[a, b] == -1
+                continue
+            assert len(path) == bfs[ca, cb] + 1 and path[0] == a and path[-1] == b
+            steps = (xy[path[1:]] - xy[path[:-1]]).abs().sum(-1)
+            assert bool((steps == 1).all())  # every hop moves to a 4-neighbour
+
+
+def test_floyd_warshall_matches_dijkstra_on_random_graph():
+    g = torch.Generator().manual_seed(0)
+    w = torch.rand(40, 40, generator=g) * 10
+    w[torch.rand(40, 40, generator=g) < 0.8] = float("inf")
+    d1, n1 = floyd_warshall(w)
+    d2, _ = all_pairs_shortest_paths(w, "dijkstra")
+    assert torch.allclose(d1, d2, atol=1e-4) or bool(
+        ((d1 - d2).abs() < 1e-4).logical_or(d1.isinf() & d2.isinf()).all()
+    )
+    # the next hop is a first step of a shortest path: w[i, n] + d[n, j] == d[i, j]
+    ok = torch.isfinite(d1) & ~torch.eye(40, dtype=torch.bool)
+    i, j = ok.nonzero(as_tuple=True)
+    n = n1[i, j]
+    assert torch.allclose(w[i, n] + d1[n, j], d1[i, j], atol=1e-4)
+
+
+# ------------------------------------------------------------------ toy with a wall
+WALL_X, WALL_TOP, STEP = (1.8, 2.2), 3.0, 0.25
+
+
+def _in_wall(p):
+    return (p[:, 0] > WALL_X[0]) & (p[:, 0] < WALL_X[1]) & (p[:, 1] < WALL_TOP)
+
+
+def toy_step(pos, action):
+    """position += clipped action, in 5 sub-steps; a blocked sub-step slides along the wall."""
+    delta = action.clamp(-STEP, STEP) / 5
+    only_x, only_y = delta * torch.tensor([1.0, 0.0]), delta * torch.tensor([0.0, 1.0])
+    for _ in range(5):
+        new, nx, ny = ((pos + d).clamp(0.0, 4.0) for d in (delta, only_x, only_y))
+        slide = torch.where(_in_wall(nx)[:, None], torch.where(_in_wall(ny)[:, None], pos, ny), nx)
+        pos = torch.where(_in_wall(new)[:, None], slide, new)
+    return pos
+
+
+def toy_dataset(num_envs=40, steps=150, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    pos = torch.rand(num_envs, 2, generator=g) * torch.tensor([1.7, 4.0])
+    pos[num_envs // 2 :, 0] += 2.3  # half the walks start right of the wall
+    rows = []
+    for _ in range(steps):
+        rows.append(pos)
+        pos = toy_step(pos, (torch.rand(num_envs, 2, generator=g) * 2 - 1) * STEP)
+    obs = torch.stack(rows, 1).reshape(-1, 2)  # [env, t] flattened: episodes contiguous
+    return TensorDict(
+        {
+            "observation": obs,
+            "achieved_goal": obs.clone(),
+            "episode": torch.arange(num_envs).repeat_interleave(steps),
+            "step": torch.arange(steps).repeat(num_envs),
+        },
+        [num_envs * steps],
+    )
+
+
+def greedy_actor():
+    return TensorDictModule(
+        lambda s, g: (g - s).clamp(-STEP, STEP), ["observation", "desired_goal"], ["action"]
+    )
+
+
+def run_toy(policy, start, goal, steps=80):
+    pos = start.clone()
+    for t in range(steps):
+        init = torch.full((len(pos), 1), t == 0)
+        td = TensorDict({"observation": pos, "desired_goal": goal, "is_init": init}, [len(pos)])
+        pos = toy_step(pos, policy(td)["action"])
+    return (pos - goal).norm(dim=-1) < 0.2
+
+
+@pytest.fixture(scope="module")
+def toy_graph():
+    data = toy_dataset()
+    # steps of STEP length; edges at most 1.5 steps (0.375 < the wall's 0.4 width)
+    return WaypointGraph.from_dataset(
+        data, 250, EuclideanDistance(step_size=STEP), max_edge_length=1.5
+    )
+
+
+TOY_STARTS = torch.tensor([[1.0, 1.0], [1.0, 0.3], [3.0, 1.0], [0.5, 2.0]])
+TOY_GOALS = torch.tensor([[3.0, 1.0], [3.5, 0.5], [1.0, 0.5], [3.2, 2.5]])
+
+
+def test_toy_wall_waypoints_reach_goals_the_greedy_controller_cannot(toy_graph):
+    bare = run_toy(greedy_actor(), TOY_STARTS, TOY_GOALS)
+    assert not bare.any()  # every goal is behind the wall
+    planner = WaypointPlanner(greedy_actor(), toy_graph, reach=1.4)
+    assert run_toy(planner, TOY_STARTS, TOY_GOALS).all()
+    planner = WaypointPlanner(greedy_actor(), toy_graph, reach=1.4, replan_every=3)
+    assert run_toy(planner, TOY_STARTS, TOY_GOALS).all()
+
+
+def test_batched_goals_give_the_same_waypoints_as_one_env_at_a_time(toy_graph):
+    g = torch.Generator().manual_seed(1)
+    data = toy_dataset(num_envs=4, steps=30, seed=3)
+    states = data["observation"][torch.randperm(len(data), generator=g)[:12]]
+    goals = toy_graph.node_target[torch.randperm(toy_graph.num_nodes, generator=g)[:12]] + 0.05
+    planner = WaypointPlanner(greedy_actor(), toy_graph, reach=2.0)
+    wp, no_path = planner.plan(states, goals)
+    for b in range(len(states)):
+        wp1, np1 = planner.plan(states[b : b + 1], goals[b : b + 1])
+        assert torch.equal(wp1[0], wp[b]) and bool(np1[0] == no_path[b])
+    # through forward, with a [3, 4] batch
+    td = TensorDict(
+        {"observation": states.reshape(3, 4, 2), "desired_goal": goals.reshape(3, 4, 2)}, [3, 4]
+    )
+    out = planner(td)
+    assert torch.equal(out["waypoint", "goal"].reshape(12, 2), wp)
+    assert torch.equal(out["desired_goal"].reshape(12, 2), goals)  # the real goal is restored
+    assert out["waypoint", "no_path"].shape == (3, 4, 1)
+
+
+def test_replan_every_keeps_waypoints_and_is_init_replans(toy_graph):
+    planner = WaypointPlanner(greedy_actor(), toy_graph, reach=1.4, replan_every=100)
+    td = TensorDict({"observation": TOY_STARTS, "desired_goal": TOY_GOALS}, [4])
+    w0 = planner(td.clone())["waypoint", "goal"]
+    moved = td.clone()
+    moved["observation"] = TOY_GOALS.clone()  # far away: a replan would change the waypoints
+    assert torch.equal(planner(moved.clone())["waypoint", "goal"], w0)
+    moved["is_init"] = torch.tensor([[True], [False], [False], [False]])
+    w2 = planner(moved.clone())["waypoint", "goal"]
+    assert torch.equal(w2[0], TOY_GOALS[0]) and torch.equal(w2[1:], w0[1:])
+    planner.reset(torch.tensor([False, True, False, False]))
+    moved["is_init"][:] = False
+    w3 = planner(moved.clone())["waypoint", "goal"]
+    assert torch.equal(w3[1], TOY_GOALS[1]) and torch.equal(w3[2:], w0[2:])
+
+
+def test_no_path_gives_the_goal_warns_once_and_flags():
+    xy = torch.tensor([[0.0, 0.0], [1.0, 0.0], [10.0, 0.0], [11.0, 0.0]])
+    nodes = TensorDict({"observation": xy, "achieved_goal": xy}, [4])
+    graph = WaypointGraph(nodes, EuclideanDistance(), max_edge_length=1.5)
+    planner = WaypointPlanner(greedy_actor(), graph, reach=1.2)
+    td = TensorDict(
+        {"observation": torch.zeros(2, 2), "desired_goal": torch.tensor([[11.0, 0.0], [1.0, 0.5]])},
+        [2],
+    )
+    with pytest.warns(UserWarning, match="no path"):
+        out = planner(td.clone())
+    assert out["waypoint", "no_path"].squeeze(-1).tolist() == [True, False]
+    assert torch.equal(out["waypoint", "goal"][0], td["desired_goal"][0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = planner(td.clone())  # warned once only
+    assert out["waypoint", "no_path"].squeeze(-1).tolist() == [True, False]
+
+
+def test_refusals_have_clear_messages(toy_graph):
+    data = toy_dataset(num_envs=2, steps=5)
+    with pytest.raises(ValueError, match="num_nodes=11 but the dataset has 10"):
+        select_nodes(data, 11)
+    with pytest.raises(KeyError, match="no \\['pixels'\\]"):
+        select_nodes(data, 3, key="pixels")
+    with pytest.raises(ValueError, match="flat"):
+        select_nodes(data.reshape(2, 5), 3)
+    with pytest.raises(TypeError, match="TensorDict"):
+        select_nodes({"achieved_goal": torch.zeros(3, 2)}, 2)
+    bad = data.clone()
+    bad["achieved_goal"][3, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        select_nodes(bad, 3)
+    with pytest.raises(ValueError, match="num <= 4"):
+        farthest_point_sampling(torch.zeros(4, 2), 5)
+    with pytest.raises(ValueError, match="square"):
+        floyd_warshall(torch.zeros(3, 4))
+    with pytest.raises(ValueError, match=">= 0"):
+        floyd_warshall(-torch.ones(3, 3))
+    with pytest.raises(ValueError, match="method"):
+        all_pairs_shortest_paths(torch.zeros(3, 3), "bellman")
+    nodes = select_nodes(data, 4)
+    with pytest.raises(ValueError, match="max_edge_length"):
+        WaypointGraph(nodes, EuclideanDistance(), max_edge_length=0.0)
+    with pytest.raises(ValueError, match="edges must index"):
+        WaypointGraph(nodes, EuclideanDistance(), edges=torch.tensor([[0, 9]]))
+    with pytest.raises(ValueError, match="\\(M,\\)"):
+        WaypointGraph(nodes, lambda s, g: torch.zeros(len(s), 3))
+    with pytest.raises(TypeError, match="TensorDict module"):
+        WaypointPlanner(lambda td: td, toy_graph, reach=1.0)
+    with pytest.raises(ValueError, match="reach"):
+        WaypointPlanner(greedy_actor(), toy_graph, reach=0.0)
+    with pytest.raises(ValueError, match="waypoint_node_key"):
+        WaypointPlanner(greedy_actor(), toy_graph, reach=1.0, waypoint_node_key="pixels")
+    planner = WaypointPlanner(greedy_actor(), toy_graph, reach=1.0)
+    with pytest.raises(KeyError, match="desired_goal"):
+        planner(TensorDict({"observation": torch.zeros(2, 2)}, [2]))
+    with pytest.raises(ValueError, match="per-env shape \\(3,\\)"):
+        planner(
+            TensorDict({"observation": torch.zeros(2, 2), "desired_goal": torch.zeros(2, 3)}, [2])
+        )
+    nan_goal = torch.tensor([[0.0, 0.0], [float("nan"), 1.0]])
+    with pytest.raises(ValueError, match="goal holds NaN"):
+        planner(TensorDict({"observation": torch.zeros(2, 2), "desired_goal": nan_goal}, [2]))
+    with pytest.raises(ValueError, match="state holds NaN"):
+        planner(TensorDict({"observation": nan_goal, "desired_goal": torch.zeros(2, 2)}, [2]))
+    with pytest.raises(TypeError, match="distance"):
+        LearnedStepDistance(object())
+    with pytest.raises(ValueError, match="gamma"):
+        GoalValueStepDistance(lambda s, g: s[:, 0], gamma=1.0)
+
+
+def test_learned_adapters_give_steps():
+    from torchrl_goalplan.modules import (
+        GCStateActor,
+        GCStateQValue,
+        GoalValue,
+        StateVAE,
+        make_gc_actor,
+        make_gc_qvalue,
+    )
+    from torchrl_goalplan.objectives import GCDistanceLoss
+
+    s, g = torch.randn(6, 4), torch.randn(6, 2)
+    loss = GCDistanceLoss(
+        make_gc_actor(GCStateActor(4, 2, 2, num_cells=(8,))),
+        make_gc_qvalue(GCStateQValue(4, 2, 2, num_cells=(8,))),
+    )
+    d = LearnedStepDistance(loss)
+    td = TensorDict({"observation": s, "desired_goal": g}, [6])
+    assert torch.allclose(d(s, g), loss.distance(td).clamp_min(0).detach())
+    # GOPlan's value: V = gamma^(d - 1) -> d; the TensorDict module GoalValue is accepted
+    gamma = 0.9
+    v = GoalValueStepDistance(lambda s, g: gamma ** (s[:, 0].abs() + 2), gamma=gamma)
+    assert torch.allclose(v(s, g), s[:, 0].abs() + 3, atol=1e-4)
+    paper = GoalValueStepDistance(
+        lambda s, g: gamma ** (s[:, 0].abs() + 2) / (1 - gamma),
+        gamma=gamma,
+        stop_bootstrap_on_success=False,
+    )
+    assert torch.allclose(paper(s, g), s[:, 0].abs() + 3, atol=1e-4)
+    assert GoalValueStepDistance(GoalValue(4, 2, num_cells=(8,)), gamma=0.98)(s, g).shape == (6,)
+    vae = VAEStepDistance(StateVAE(4, 2, num_cells=(8,)), steps_per_unit=3.0)
+    assert vae(s, s[:, :4]).abs().max() < 1e-5 and vae(s, s.flip(0)).shape == (6,)
+    # the generic pairwise path equals the fast one
+    e = EuclideanDistance(goal_indices=(0, 1))
+    assert torch.allclose(
+        pairwise_distances(e, s, g), pairwise_distances(lambda a, b: e(a, b), s, g, chunk_size=7)
+    )
+
+
+# ------------------------------------------------------------------ PointMaze UMaze, oracle
+@pytest.fixture(scope="module")
+def umaze():
+    from torchrl_goalplan.data.maze_expert import MazeWaypointPolicy
+    from torchrl_goalplan.envs import make_env
+
+    env = make_env("PointMaze_UMaze-v3", seed=0)
+    geo = MazeGeometry.from_env(env)
+    policy = MazeWaypointPolicy(geo, noise_std=0.3, seed=0)
+    with torch.no_grad():
+        data = env.rollout(300, policy, break_when_any_done=False)
+    env.close()
+    data = data.exclude("next")
+    data["episode"] = torch.zeros(len(data), dtype=torch.long)
+    data["step"] = torch.arange(len(data))
+    return geo, data
+
+
+def p_controller(kp=10.0, kd=1.0):
+    def act(obs, goal):
+        return (kp * (goal - obs[..., :2]) - kd * obs[..., 2:4]).clamp(-1, 1)
+
+    return TensorDictModule(act, ["observation", "desired_goal"], ["action"])
+
+
+def test_oracle_graph_solves_every_umaze_test_goal(umaze):
+    from torchrl_goalplan.envs import generate_test_goals, make_env
+
+    geo, data = umaze
+    graph = WaypointGraph.from_dataset(data, 60, MazeOracleDistance(geo), max_edge_length=1.5)
+    goals = generate_test_goals("PointMaze_UMaze-v3", 12, seed=0)
+    results = {}
+    for name, policy in (
+        ("bare", p_controller()),
+        ("waypoints", WaypointPlanner(p_controller(), graph, reach=1.0, replan_every=2)),
+    ):
+        env = make_env("PointMaze_UMaze-v3", seed=0, num_envs=12, test_goals=goals)
+        with torch.no_grad():
+            out = env.rollout(300, policy, break_when_any_done=False)
+        env.close()
+        results[name] = out["next", "success"].any(1).squeeze(-1)
+        if name == "waypoints":
+            assert not out["waypoint", "no_path"].any()
+            assert torch.equal(out["desired_goal"][:, -1], out["desired_goal"][:, 0])
+    assert results["waypoints"].all(), results
+    assert not results["bare"].all(), results  # some goals are around the U's wall
+
+
+def test_benchmark_smoke():
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "bench_waypoints.py"), "--smoke"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+        check=False,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "overhead" in out.stdout and "CPU" in out.stdout

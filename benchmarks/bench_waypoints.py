@@ -53,7 +53,7 @@ def maze_dataset(n: int, obs_dim: int, seed: int = 0) -> TensorDict:
     steps = 500
     episodes = max(1, n // steps)
     walk = torch.randn(episodes, steps, 2, generator=g).mul(0.1).cumsum(1)
-    walk = walk + torch.rand(episodes, 1, 2, generator=g) * 20
+    walk = walk + torch.rand(episodes, 1, 2, generator=g) * 5
     xy = walk.reshape(-1, 2)[:n]
     obs = torch.cat([xy, torch.randn(len(xy), obs_dim - 2, generator=g)], -1)
     return TensorDict(
@@ -83,6 +83,13 @@ def bench_build(data: TensorDict, k: int, distance, max_edge: float, fw_limit: i
     )
     t_map, _ = timed(lambda: nearest_nodes(data["achieved_goal"], nodes["achieved_goal"]))
     w = torch.where(w <= max_edge, w, torch.full_like(w, float("inf")))
+    off = w.clone()
+    off.fill_diagonal_(float("inf"))
+    knn = torch.zeros_like(w, dtype=torch.bool).scatter_(
+        1, off.topk(16, largest=False).indices, True
+    )
+    w = torch.where(knn, w, torch.full_like(w, float("inf")))
+    w.fill_diagonal_(0.0)
     t_dij, (d_dij, _) = timed(lambda: all_pairs_shortest_paths(w, "dijkstra"))
     t_fw = float("nan")
     if k <= fw_limit:
@@ -173,6 +180,7 @@ def main(argv=None) -> None:
     obs_dim, goal_dim, action_dim = 29, 2, 8
     print(f"CPU: {cpu_name()}, 1 torch thread, core {args.core}; torch {torch.__version__}")
     data = maze_dataset(n, obs_dim)
+    all_pairs_shortest_paths(torch.zeros(2, 2), "dijkstra")  # import SciPy before timing
     distance = EuclideanDistance(goal_indices=(0, 1), step_size=0.1)
     print(
         f"\n## graph build (dataset of {len(data)} rows, Euclidean distance, edges <= 10 steps)\n"
@@ -191,7 +199,7 @@ def main(argv=None) -> None:
             flush=True,
         )
     graph = WaypointGraph.from_dataset(
-        data, step_k, distance, max_edge_length=10.0, method="dijkstra"
+        data, step_k, distance, max_edge_length=10.0, k_neighbors=16, method="dijkstra"
     )
     actor = make_actor(obs_dim, goal_dim, action_dim)
     steps, repeats = (5, 2) if smoke else (50, 5)
@@ -199,7 +207,7 @@ def main(argv=None) -> None:
     print("| envs | replan every | actor ms | actor + waypoints ms | overhead |")
     print("|---|---|---|---|---|")
     for envs in (1, 50):
-        for every in (1, 10):
+        for every in (1, 10, 50):
             t = bench_step(graph, actor, data, envs, steps, every, repeats)
             over = t["wrapped"] / t["actor"] - 1
             print(

@@ -1088,17 +1088,16 @@ class WaypointPlanner(TensorDictModuleBase):
             KeyError: if the observation or the goal is absent.
             ValueError: see :meth:`plan`.
         """
-        present = tensordict.keys(include_nested=True)
-        for key in (self.observation_key, self.goal_key):
-            if key not in present:
+        goal = tensordict.get(self.goal_key, None)
+        obs = tensordict.get(self.observation_key, None)
+        for key, value in ((self.observation_key, obs), (self.goal_key, goal)):
+            if value is None:
                 raise KeyError(
                     f"WaypointPlanner reads {key!r}, absent from the tensordict (keys: "
-                    f"{sorted(map(str, present))})"
+                    f"{sorted(map(str, tensordict.keys(include_nested=True)))})"
                 )
         batch = tensordict.batch_size
         b = batch.numel()
-        goal = tensordict.get(self.goal_key)
-        obs = tensordict.get(self.observation_key)
         gshape = goal.shape[len(batch) :]
         obs_f, goal_f = obs.reshape(b, *obs.shape[len(batch) :]), goal.reshape(b, *gshape)
         device = goal.device

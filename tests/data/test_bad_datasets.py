@@ -303,21 +303,6 @@ def _state_with(values_per_frame):
             "feature 'observation.state' has lists of 2 to 4 values (the first odd one: row 0 "
             "(episode 0, frame 0))",
         ),
-    ],
-    ids=["data-wider", "info-wider", "ragged"],
-)
-def test_feature_shape_differs_from_info(copy_of, edit_data, edit_info, what):
-    root = copy_of("state")
-    if edit_data is not None:
-        _edit_parquet(root / DATA, edit_data)
-    if edit_info is not None:
-        _edit_json(root / INFO, edit_info)
-    _refused(root, root / DATA, what)
-
-
-@pytest.mark.parametrize(
-    "edit_data, edit_info, what",
-    [
         # a tool stored rounded actions as integers, info.json still says float32
         (
             lambda t: _set(
@@ -332,9 +317,9 @@ def test_feature_shape_differs_from_info(copy_of, edit_data, edit_info, what):
             "feature 'next.reward' is float32, info.json says float64",
         ),
     ],
-    ids=["int-data", "float64-info"],
+    ids=["data-wider", "info-wider", "ragged", "int-data", "float64-info"],
 )
-def test_feature_dtype_differs_from_info(copy_of, edit_data, edit_info, what):
+def test_feature_shape_or_dtype_differs_from_info(copy_of, edit_data, edit_info, what):
     root = copy_of("state")
     if edit_data is not None:
         _edit_parquet(root / DATA, edit_data)

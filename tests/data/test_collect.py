@@ -167,9 +167,10 @@ def test_python_dash_m(tmp_path):
     root = tmp_path / "m"
     env = {**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"}
     args = "--env PointMaze_UMaze-v3 --episodes 1 --episode-steps 3 --no-progress --root"
-    cmd = [sys.executable, "-m", "torchrl_goalplan.data.collect", *args.split(), str(root)]
+    cmd = [sys.executable, "-m", "torchrl_goalplan.cli", "collect", *args.split(), str(root)]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "found in sys.modules" not in proc.stderr  # no runpy warning
     assert "wrote 1 episodes / 3 frames" in proc.stdout
     assert load_lerobot_dataset(root).shape == (3,)
 

@@ -43,6 +43,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 
 from torchrl_goalplan.planners.common import as_tensor_callable, check_finite
+from torchrl_goalplan.planners.compose import LearnedDistanceCost
 
 __all__ = [
     "StepDistance",
@@ -200,7 +201,7 @@ def _squeeze_rows(out: Tensor, m: int) -> Tensor:
     return out
 
 
-class LearnedStepDistance(nn.Module):
+class LearnedStepDistance(LearnedDistanceCost):
     """A loss's learned distance in steps: ``loss.distance(td)`` on ``(source, target)`` pairs.
 
     For :class:`~torchrl_goalplan.objectives.GCDistanceLoss` (MBOLD: the TD3 + CQL critic's
@@ -208,7 +209,9 @@ class LearnedStepDistance(nn.Module):
     optimal critic) and :class:`~torchrl_goalplan.objectives.TemporalDistanceLoss` (a regressed
     offset in steps, clipped at its ``maxdist`` during training: edges longer than ``maxdist``
     cannot be told apart, so prune at ``max_edge_length < maxdist``). Negative outputs are
-    clamped to 0. Called without gradients.
+    clamped to 0. Called without gradients. It is the planning cost
+    :class:`~torchrl_goalplan.planners.LearnedDistanceCost` read on one state instead of a
+    predicted trajectory's last.
 
     Args:
         loss: any object with ``distance(tensordict) -> (M,)`` (or ``(M, 1)``).
@@ -228,26 +231,10 @@ class LearnedStepDistance(nn.Module):
         tensor([2., 2.])
     """
 
-    def __init__(
-        self,
-        loss: Any,
-        *,
-        observation_key: NestedKey = "observation",
-        goal_key: NestedKey = "desired_goal",
-    ) -> None:
-        super().__init__()
-        if not callable(getattr(loss, "distance", None)):
-            raise TypeError(f"{type(loss).__name__} has no distance(tensordict) method")
-        self.loss = loss
-        self.observation_key = observation_key
-        self.goal_key = goal_key
-
     @torch.no_grad()
     def forward(self, source: Tensor, target: Tensor) -> Tensor:
         """``(M, D_s), (M, G) -> (M,)`` steps."""
-        m = source.shape[0]
-        td = TensorDict({self.observation_key: source, self.goal_key: target}, batch_size=[m])
-        return _squeeze_rows(self.loss.distance(td), m).clamp_min(0.0)
+        return super().forward(source.unsqueeze(1), target).clamp_min(0.0)
 
 
 class GoalValueStepDistance(nn.Module):

@@ -23,6 +23,7 @@ trains on from there and evaluates again, keeping the earlier step's results.
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import os
@@ -54,6 +55,8 @@ USAGE = """usage: torchrl-goalplan {recipes,train,eval,aggregate,collect,reward-
                                train (or resume) a recipe, then evaluate it
   train RECIPE --help          every config field with its type, default and doc
   eval RUN_DIR [--step N]      evaluate a run's newest checkpoint again (or its kept step N)
+  eval RUN_DIR --waypoints {oracle,euclidean,run} [--graph-nodes N] [--reach R] ...
+                               every method with waypoints over a graph of the run's dataset
   aggregate RUN_DIR ...        pool the runs' results (mean and 95% interval over runs)
   collect ...                  collect a LeRobot dataset (see `collect --help`)
   reward-data ...              SAC replay + random episodes of a reward task (TAP's data)
@@ -64,7 +67,9 @@ USAGE = """usage: torchrl-goalplan {recipes,train,eval,aggregate,collect,reward-
 """
 
 
-def _write_results(recipe: Recipe, rows: list[dict[str, Any]], newest: bool = True) -> str:
+def _write_results(
+    recipe: Recipe, rows: list[dict[str, Any]], newest: bool = True, stem: str = "results"
+) -> str:
     """``results.json`` / ``results.md`` (the newest evaluation), and a copy named by the step.
 
     The copies keep every evaluated step: a run continued to more ``--steps`` rewrites
@@ -76,9 +81,9 @@ def _write_results(recipe: Recipe, rows: list[dict[str, Any]], newest: bool = Tr
     run_dir = recipe.run_dir
     table = recipe.results_table(rows)
     text = json.dumps(rows, indent=2) + "\n"
-    step_stem = f"results_step{recipe.step:09d}"
+    step_stem = f"{stem}_step{recipe.step:09d}"
     _keep_former(run_dir, step_stem, rows)
-    stems = ["results"] if newest else []
+    stems = [stem] if newest else []
     for stem in (*stems, step_stem):
         atomic_write_text(text, run_dir / f"{stem}.json")
         atomic_write_text(table + "\n", run_dir / f"{stem}.md")
@@ -164,23 +169,64 @@ def _train(argv: list[str]) -> int:
     return 0
 
 
+def _eval_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="torchrl-goalplan eval",
+        description="Evaluate a run's newest (or a kept) checkpoint again; with --waypoints, "
+        "every method with its goals rewritten by waypoints on a graph of the run's dataset.",
+    )
+    p.add_argument("run_dir", help="the run folder")
+    p.add_argument("--step", type=int, default=None, help="a kept checkpoint's step")
+    p.add_argument(
+        "--waypoints",
+        choices=("oracle", "euclidean", "run"),
+        default=None,
+        help="the graph's distance: the maze's true one, the straight line, or another run's "
+        "learned distance (--graph-distance-run)",
+    )
+    p.add_argument("--graph-nodes", type=int, default=1000, help="graph nodes (default 1000)")
+    p.add_argument("--graph-distance-run", default="", help="run whose learned distance to use")
+    p.add_argument("--reach", type=float, default=None, help="farthest waypoint")
+    p.add_argument("--max-edge", type=float, default=None, help="longest graph edge")
+    p.add_argument("--replan-every", type=int, default=1, help="steps between replans")
+    p.add_argument("--graph-method", choices=("dijkstra", "floyd_warshall"), default="dijkstra")
+    return p
+
+
 def _eval(argv: list[str]) -> int:
-    usage = "usage: torchrl-goalplan eval RUN_DIR [--step N]"
-    step = None
-    if len(argv) == 3 and argv[1] == "--step" and argv[2].isdigit():
-        argv, step = argv[:1], int(argv[2])
-    if len(argv) != 1 or argv[0].startswith("-"):
-        print(usage, file=sys.stderr)
-        return 2
-    if not (Path(argv[0]) / "config.yaml").is_file():
-        load_run(argv[0], step)  # raises the reader's error, before any lock file is made
-    with RunLock(argv[0]):  # evaluation writes results: one writer at a time
-        recipe = load_run(argv[0], step)
-        rows = recipe.evaluate()
+    args = _eval_parser().parse_args(argv)
+    run_dir = args.run_dir
+    if not (Path(run_dir) / "config.yaml").is_file():
+        load_run(run_dir, args.step)  # raises the reader's error, before any lock file is made
+    with RunLock(run_dir):  # evaluation writes results: one writer at a time
+        recipe = load_run(run_dir, args.step)
+        if args.waypoints is None:
+            rows = recipe.evaluate()
+            if not rows:
+                print(f"recipe {recipe.name} has nothing to evaluate")
+                return 0
+            print(_write_results(recipe, rows, newest=args.step is None))
+            return 0
+        from torchrl_goalplan.recipes import waypoints
+
+        options = waypoints.WaypointOptions(
+            distance=args.waypoints,
+            distance_run=args.graph_distance_run,
+            nodes=args.graph_nodes,
+            reach=args.reach,
+            max_edge_length=args.max_edge,
+            replan_every=args.replan_every,
+            method=args.graph_method,
+        )
+        graph = waypoints.build_graph(recipe, options, waypoints.run_dataset(recipe))
+        with waypoints.waypoint_evaluation(graph, options) as planners:
+            rows = recipe.evaluate()
         if not rows:
             print(f"recipe {recipe.name} has nothing to evaluate")
             return 0
-        print(_write_results(recipe, rows, newest=step is None))
+        rows = waypoints.waypoint_rows(rows, options, planners)
+        print(_write_results(recipe, rows, newest=args.step is None,
+                             stem=waypoints.results_stem(options)))  # fmt: skip
     return 0
 
 

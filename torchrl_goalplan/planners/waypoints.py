@@ -972,6 +972,8 @@ class WaypointPlanner(TensorDictModuleBase):
         self.in_keys = list(dict.fromkeys(in_keys))
         self.out_keys = list(dict.fromkeys([*policy.out_keys, waypoint_key, no_path_key]))
         self.warned_no_path = False
+        # env steps at which a goal had no path, summed on the device (read it when done)
+        self.register_buffer("no_path_steps", torch.zeros((), dtype=torch.long), persistent=False)
         self.reset()
 
     # ------------------------------------------------------------------ cache
@@ -1122,4 +1124,5 @@ class WaypointPlanner(TensorDictModuleBase):
         out.set(self.goal_key, goal)
         out.set(self.waypoint_key, waypoint)
         out.set(self.no_path_key, self._no_path.reshape(*batch, 1))
+        self.no_path_steps += self._no_path.sum()
         return out

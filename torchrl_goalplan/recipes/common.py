@@ -237,6 +237,11 @@ def fixed_test_goals(run_dir: str | Path, task: str, num_goals: int, seed: int) 
     return cached_test_goals(path, task, lambda: generate_test_goals(task, num_goals, seed=seed))
 
 
+#: Wrappers applied to every policy :func:`evaluate_on_goals` runs, innermost first; set for a
+#: ``with`` block by :func:`torchrl_goalplan.recipes.waypoints.waypoint_evaluation`.
+_POLICY_WRAPPERS: list[Callable[[Any], Any]] = []
+
+
 def evaluate_on_goals(
     task: str,
     goals: TensorDictBase,
@@ -315,6 +320,8 @@ def evaluate_on_goals(
     spec = get_task(task)
     if policy_needs_env:
         policy = policy(env)
+    for wrap in _POLICY_WRAPPERS:  # e.g. waypoints (recipes.waypoints.waypoint_evaluation)
+        policy = wrap(policy)
     success, reached, distance, returns = [], [], [], []
     t0 = time.perf_counter()
     try:

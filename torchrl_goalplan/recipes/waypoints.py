@@ -1,0 +1,254 @@
+"""Waypoints around a trained run's methods: ``torchrl-goalplan eval RUN --waypoints ...``.
+
+Every goal-conditioned method that a recipe evaluates through
+:func:`~torchrl_goalplan.recipes.common.evaluate_on_goals` (GCBC, GCSL / WGCSL, GOPlan's
+planners, MBOLD's actor, Q-shooting and CEM, the image methods, the crossbreeds) can be
+evaluated again with its goal rewritten by a
+:class:`~torchrl_goalplan.planners.WaypointPlanner` over a graph of the run's own dataset
+(search on the replay buffer, Eysenbach et al. 2019, https://arxiv.org/abs/1906.05253).
+:func:`waypoint_evaluation` builds the graph and wraps, for the duration of a ``with`` block,
+every policy those evaluations build; the results rows are the recipe's own, with the method
+names marked (``"GCBC + waypoints (oracle)"``) and the count of episodes in which the graph
+had no path to the goal.
+
+Distances (``WaypointOptions.distance``):
+
+* ``"oracle"``: the maze's true shortest path over its cells
+  (:class:`~torchrl_goalplan.planners.MazeOracleDistance`, in cells), the upper bound;
+* ``"euclidean"``: the straight line between achieved goals, in goal units;
+* ``"run"``: the learned distance of another run (``distance_run``, an MBOLD run's
+  ``GCDistanceLoss.distance``, in steps).
+
+Example:
+    >>> opts = WaypointOptions(distance="oracle")
+    >>> opts.resolved_reach(), opts.resolved_max_edge()   # one and a half cells, two cells
+    (1.5, 2.0)
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_goalplan.planners.waypoints import (
+    EuclideanDistance,
+    LearnedStepDistance,
+    MazeOracleDistance,
+    WaypointGraph,
+    WaypointPlanner,
+)
+from torchrl_goalplan.recipes.config import ConfigError
+
+__all__ = [
+    "WaypointOptions",
+    "build_graph",
+    "results_stem",
+    "run_dataset",
+    "waypoint_evaluation",
+    "waypoint_rows",
+]
+
+#: (reach, max_edge_length) by distance, in the distance's units.
+_DEFAULTS = {"oracle": (1.5, 2.0), "euclidean": (1.5, 2.0), "run": (10.0, 15.0)}
+
+
+@dataclass
+class WaypointOptions:
+    """How the waypoint graph of an evaluation is built and used.
+
+    Attributes:
+        distance: ``"oracle"`` (maze tasks), ``"euclidean"`` or ``"run"``.
+        distance_run: the run folder whose learned distance weighs the edges (``"run"``).
+        nodes: graph nodes, by farthest-point sampling of the dataset's achieved goals.
+        reach: the farthest a waypoint may be (default: 1.5 for oracle / euclidean, in cells
+            or goal units, 10 steps for a learned distance).
+        max_edge_length: longer edges are pruned (default: 2.0, or 15 steps).
+        replan_every: steps between replans.
+        method: all-pairs shortest paths, ``"dijkstra"`` (SciPy, fast on CPUs for sparse
+            graphs) or ``"floyd_warshall"`` (torch, any device).
+    """
+
+    distance: Literal["oracle", "euclidean", "run"] = "oracle"
+    distance_run: str = ""
+    nodes: int = 1000
+    reach: float | None = None
+    max_edge_length: float | None = None
+    replan_every: int = 1
+    method: Literal["dijkstra", "floyd_warshall"] = "dijkstra"
+
+    def __post_init__(self) -> None:
+        if self.distance not in _DEFAULTS:
+            raise ConfigError(f"--waypoints {self.distance!r}: choose from {sorted(_DEFAULTS)}")
+        if (self.distance == "run") != bool(self.distance_run):
+            raise ConfigError(
+                "--waypoints run needs --graph-distance-run RUN_DIR (and only it takes one)"
+            )
+        if self.nodes < 2 or self.replan_every < 1:
+            raise ConfigError(
+                f"need --graph-nodes >= 2 and --replan-every >= 1, got {self.nodes}, "
+                f"{self.replan_every}"
+            )
+        if self.method not in ("dijkstra", "floyd_warshall"):
+            raise ConfigError(f"--graph-method {self.method!r}: dijkstra or floyd_warshall")
+
+    def resolved_reach(self) -> float:
+        """``reach``, or its default for the distance."""
+        return self.reach if self.reach is not None else _DEFAULTS[self.distance][0]
+
+    def resolved_max_edge(self) -> float:
+        """``max_edge_length``, or its default for the distance."""
+        if self.max_edge_length is not None:
+            return self.max_edge_length
+        return _DEFAULTS[self.distance][1]
+
+    @property
+    def label(self) -> str:
+        """The suffix of the method names and results files, e.g. ``waypoints (oracle)``."""
+        return f"waypoints ({self.distance})"
+
+
+def _distance(recipe: Any, options: WaypointOptions) -> torch.nn.Module:
+    """The step distance the options name, for the run's task."""
+    from torchrl_goalplan.envs import get_task, make_env
+
+    task = recipe.cfg.task
+    spec = get_task(task)
+    if options.distance == "oracle":
+        from torchrl_goalplan.data.maze_expert import MazeGeometry
+
+        env = make_env(task)
+        try:
+            geometry = MazeGeometry.from_env(env)
+        except (TypeError, ValueError, AttributeError) as err:
+            raise ConfigError(f"--waypoints oracle needs a maze task; {task} is not one") from err
+        finally:
+            env.close()
+        return MazeOracleDistance(geometry, goal_indices=spec.achieved_indices)
+    if options.distance == "euclidean":
+        return EuclideanDistance(goal_indices=spec.achieved_indices)
+    from torchrl_goalplan.recipes import load_run
+
+    other = load_run(options.distance_run)
+    loss = getattr(other, "distance_loss", None)
+    if loss is None:
+        raise ConfigError(
+            f"--graph-distance-run {options.distance_run}: a {other.name} run has no learned "
+            "distance (an MBOLD run has one)"
+        )
+    if other.cfg.task != task:
+        raise ConfigError(
+            f"--graph-distance-run {options.distance_run} was trained on {other.cfg.task}, "
+            f"this run on {task}"
+        )
+    return LearnedStepDistance(loss.eval())
+
+
+def build_graph(recipe: Any, options: WaypointOptions, data: TensorDictBase) -> WaypointGraph:
+    """The waypoint graph over ``data`` (a run's dataset) with the options' distance.
+
+    Args:
+        recipe: the restored run (its ``cfg.task`` names the task).
+        options: the graph's options.
+        data: flat ``[N]`` transitions with ``observation``, ``achieved_goal``, ``episode``
+            and ``step``.
+
+    Returns:
+        The graph, its shortest paths computed.
+
+    Raises:
+        ConfigError: for an oracle on a task that is not a maze, a distance run without a
+            learned distance or of another task, or more nodes than transitions.
+    """
+    if options.nodes > data.shape[0]:
+        raise ConfigError(
+            f"--graph-nodes {options.nodes} is more than the dataset's {data.shape[0]} transitions"
+        )
+    return WaypointGraph.from_dataset(
+        data,
+        options.nodes,
+        _distance(recipe, options),
+        max_edge_length=options.resolved_max_edge(),
+        method=options.method,
+    )
+
+
+@contextlib.contextmanager
+def waypoint_evaluation(graph: WaypointGraph, options: WaypointOptions) -> Iterator[list[Any]]:
+    """Wrap every policy that :func:`~.common.evaluate_on_goals` builds in a waypoint planner.
+
+    Args:
+        graph: from :func:`build_graph`.
+        options: reach and replanning of the planners.
+
+    Yields:
+        The list of planners made in the block (one per evaluation), e.g. to read their
+        no-path counts.
+    """
+    from torchrl_goalplan.recipes import common
+
+    made: list[WaypointPlanner] = []
+
+    def wrap(policy: Any) -> WaypointPlanner:
+        planner = WaypointPlanner(
+            policy, graph, reach=options.resolved_reach(), replan_every=options.replan_every
+        )
+        made.append(planner)
+        return planner
+
+    common._POLICY_WRAPPERS.append(wrap)
+    try:
+        yield made
+    finally:
+        common._POLICY_WRAPPERS.remove(wrap)
+
+
+def waypoint_rows(
+    rows: list[dict[str, Any]], options: WaypointOptions, planners: list[WaypointPlanner]
+) -> list[dict[str, Any]]:
+    """The recipe's result rows, the method names marked by the options' label.
+
+    Args:
+        rows: the recipe's :meth:`~torchrl_goalplan.recipes.Recipe.evaluate` rows.
+        options: the graph's options.
+        planners: the planners :func:`waypoint_evaluation` made (their no-path counts).
+
+    Returns:
+        The rows, each with ``waypoints`` (the options) and ``no_path_steps`` (env steps at
+        which the graph had no path to the goal, summed over the evaluation's planners).
+    """
+    no_path = sum(int(p.no_path_steps) for p in planners)
+    info = {"distance": options.distance, "nodes": options.nodes, "reach": options.resolved_reach()}
+    return [
+        {**row, "method": f"{row['method']} + {options.label}", "waypoints": info,
+         "no_path_steps": no_path}
+        for row in rows
+    ]  # fmt: skip
+
+
+def results_stem(options: WaypointOptions) -> str:
+    """The results files' stem: ``results_waypoints-oracle`` (never the run's own results)."""
+    return f"results_waypoints-{options.distance}"
+
+
+def run_dataset(recipe: Any) -> TensorDictBase:
+    """The run's dataset, read again from where the run found it (nothing is collected).
+
+    Raises:
+        ConfigError: if it is not there.
+    """
+    from torchrl_goalplan.data import load_lerobot_dataset
+    from torchrl_goalplan.data.ogbench_files import load_ogbench_dataset
+
+    root = getattr(recipe.cfg, "dataset_root", "") or str(recipe.run_dir / "dataset")
+    path = Path(root)
+    if not path.exists():
+        raise ConfigError(f"the run's dataset {path} is not there: the graph is built from it")
+    if path.suffix == ".npz":
+        return load_ogbench_dataset(path, task=recipe.cfg.task)
+    return load_lerobot_dataset(path)

@@ -325,3 +325,17 @@ def test_the_collection_subprocess_uses_the_command_line_entry_point():
     pattern = re.compile(r'"-m",\s*"torchrl_goalplan\.(data|recipes|envs)\.')
     spawned = [p for p in source if pattern.search(p.read_text())]
     assert spawned == []  # `-m torchrl_goalplan.data.X` would import X twice (runpy warns)
+
+
+def test_a_metric_of_some_updates_only_is_logged_and_checked(tmp_path):
+    """A metric returned every other update has its own count in the window."""
+
+    class Sparse(ToyRecipe):
+        def update(self, step):
+            out = dict(super().update(step))
+            if step % 2:
+                out["sparse"] = torch.tensor(float("nan") if step == 13 else 1.0)
+            return out
+
+    with pytest.raises(NonFiniteLossError, match="sparse is nan at step 13"):
+        train(Sparse(ToyConfig(run_dir=str(tmp_path / "run"), steps=20, log_every=10)))

@@ -514,18 +514,20 @@ def _truncate_csv_logs(run_dir: Path, step: int) -> None:
 
 def _window_means(
     window: Mapping[str, list[torch.Tensor]], skip: bool
-) -> tuple[list[str], torch.Tensor, torch.Tensor]:
-    """The names, the per-step values ``(K, W)`` and the means ``(K,)`` of a log window.
+) -> tuple[list[str], list[torch.Tensor], torch.Tensor]:
+    """The names, the values (one tensor per metric) and the means ``(K,)`` of a log window.
 
-    With ``skip``, the mean leaves out non-finite values (the skipped updates).
+    A metric may be returned by only some updates, so each has its own count. With ``skip``,
+    the mean leaves out non-finite values (the skipped updates).
     """
     names = list(window)
-    values = torch.stack([torch.stack(window[k]).float() for k in names])
+    values = [torch.stack(window[k]).float() for k in names]
     if skip:
-        finite = values.isfinite()
-        means = torch.where(finite, values, 0.0).sum(1) / finite.sum(1)
+        means = torch.stack(
+            [torch.where(v.isfinite(), v, 0.0).sum() / v.isfinite().sum() for v in values]
+        )
     else:
-        means = values.mean(1)
+        means = torch.stack([v.mean() for v in values])
     return names, values, means
 
 
@@ -640,6 +642,7 @@ def _train(recipe: Recipe, progress: bool, stop_after: int | None) -> Recipe:
     window: dict[str, list[torch.Tensor]] = {
         k: list(v.unbind(0)) for k, v in (saved.get("log_window") or {}).items()
     }
+    window_steps: dict[str, list[int]] = dict(saved.get("log_window_steps") or {})
 
     def checkpoint(step: int) -> Path | None:
         rank_states = None
@@ -651,6 +654,7 @@ def _train(recipe: Recipe, progress: bool, stop_after: int | None) -> Recipe:
         if world.is_main:
             engine_state: dict[str, Any] = {
                 "log_window": {k: torch.stack(v) for k, v in window.items()},
+                "log_window_steps": window_steps,
             }
             if skipper is not None:
                 engine_state["nonfinite_skipped"] = skipper.skipped
@@ -670,16 +674,21 @@ def _train(recipe: Recipe, progress: bool, stop_after: int | None) -> Recipe:
             dist.barrier()  # no rank runs ahead of a checkpoint being written
         return path
 
-    def refuse_nonfinite(names: list[str], values: torch.Tensor, done: int) -> None:
-        bad = ~values.isfinite()
-        if skip or not bool(bad.any()):
+    def refuse_nonfinite(names: list[str], values: list[torch.Tensor]) -> None:
+        if skip:
             return
-        # the first bad step, then the first bad metric of that step
-        col, row = divmod(int(bad.t().reshape(-1).nonzero()[0]), bad.shape[0])
-        first = done - values.shape[1] + col  # 0-based, as Recipe.update(step) counts
+        found = []  # (step, metric, value) of each metric's first non-finite value
+        for name, v in zip(names, values, strict=True):
+            bad = (~v.isfinite()).nonzero()
+            if len(bad):
+                i = int(bad[0])
+                found.append((window_steps[name][i], name, v[i].item()))
+        if not found:
+            return
+        first, name, value = min(found)  # 0-based steps, as Recipe.update(step) counts
         last = latest_checkpoint(run_dir / "checkpoints")
         raise NonFiniteLossError(
-            f"{run_dir}: {names[row]} is {values[row, col].item()} at step {first}; training "
+            f"{run_dir}: {name} is {value} at step {first}; training "
             f"stopped, the last checkpoint ({last or 'none: none was written yet'}) was written "
             "before it. Set nonfinite='skip' to skip updates with non-finite gradients instead"
         )
@@ -704,6 +713,7 @@ def _train(recipe: Recipe, progress: bool, stop_after: int | None) -> Recipe:
                     metrics = recipe.update(step)
                 for key, value in metrics.items():
                     window.setdefault(key, []).append(value.detach())
+                    window_steps.setdefault(key, []).append(step)
                 done = step + 1
                 if done % cfg.log_every == 0 or done == end:
                     names, values, means = _window_means(window, skip)
@@ -713,7 +723,7 @@ def _train(recipe: Recipe, progress: bool, stop_after: int | None) -> Recipe:
                         means = means / world.world_size
                     host = means.tolist()  # the one host sync of a window
                     if not all(math.isfinite(v) for v in host):
-                        refuse_nonfinite(names, values, done)
+                        refuse_nonfinite(names, values)
                     now = time.perf_counter()
                     if logger is not None:
                         for key, value in zip(names, host, strict=True):
@@ -723,10 +733,11 @@ def _train(recipe: Recipe, progress: bool, stop_after: int | None) -> Recipe:
                             logger.log_scalar("nonfinite_skipped", skipper.skipped, step=done)
                     t0, last = now, done
                     window.clear()
+                    window_steps.clear()
                 signum = _agree_to_stop(stop, world, comm_device)
                 if signum and window:  # a stop inside a window: its values go in the checkpoint
                     names, values, _ = _window_means(window, skip)
-                    refuse_nonfinite(names, values, done)
+                    refuse_nonfinite(names, values)
                 path = None
                 if done % cfg.checkpoint_every == 0 or done == end or signum:
                     path = checkpoint(done)

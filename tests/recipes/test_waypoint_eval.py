@@ -1,0 +1,56 @@
+"""`torchrl-goalplan eval RUN --waypoints ...`: a run's methods with waypoints on its dataset."""
+
+import json
+
+import pytest
+
+from torchrl_goalplan.cli import main
+from torchrl_goalplan.recipes import train
+from torchrl_goalplan.recipes.common import _POLICY_WRAPPERS
+from torchrl_goalplan.recipes.gcbc import GCBCConfig, GCBCRecipe
+
+TASK = "PointMaze_UMaze-v3"
+
+
+@pytest.fixture(scope="module")
+def gcbc_run(tmp_path_factory):
+    run = tmp_path_factory.mktemp("wp") / "gcbc"
+    cfg = GCBCConfig(
+        run_dir=str(run), task=TASK, policy="maze_waypoint", num_episodes=6,
+        episode_steps=60, steps=40, log_every=20, checkpoint_every=40, cells=(32, 32),
+        batch_size=64, num_goals=4, eval_envs=4,
+    )  # fmt: skip
+    train(GCBCRecipe(cfg), progress=False)
+    assert main(["eval", str(run)]) == 0
+    return run
+
+
+def test_eval_with_oracle_waypoints_writes_its_own_results(gcbc_run, capsys):
+    own = (gcbc_run / "results.json").read_text()
+    assert main(["eval", str(gcbc_run), "--waypoints", "oracle", "--graph-nodes", "40"]) == 0
+    assert "+ waypoints (oracle)" in capsys.readouterr().out
+    rows = json.loads((gcbc_run / "results_waypoints-oracle.json").read_text())
+    assert [r["method"] for r in rows] == [
+        f"{r['method']} + waypoints (oracle)" for r in json.loads(own)
+    ]
+    assert rows[0]["waypoints"] == {"distance": "oracle", "nodes": 40, "reach": 1.5}
+    assert rows[0]["no_path_steps"] >= 0 and rows[0]["episodes"] == 4
+    assert (gcbc_run / "results.json").read_text() == own  # the run's own results stay
+    assert _POLICY_WRAPPERS == []  # the wrapping ended with the evaluation
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--waypoints", "run"], "needs --graph-distance-run"),
+        (["--waypoints", "oracle", "--graph-nodes", "100000"], "more than the dataset's"),
+        (
+            ["--waypoints", "run", "--graph-distance-run", "{run}", "--graph-nodes", "40"],
+            "has no learned distance",
+        ),
+    ],
+)
+def test_eval_waypoint_refusals(gcbc_run, capsys, argv, message):
+    argv = [a.replace("{run}", str(gcbc_run)) for a in argv]
+    assert main(["eval", str(gcbc_run), *argv]) == 2
+    assert message in capsys.readouterr().err

@@ -1,53 +1,53 @@
-r"""Training throughput (updates/s) of the MBOLD and GOPlan recipes: today's loop vs its floors.
+r"""Training throughput (updates/s) of the MBOLD and GOPlan recipes against their floors.
 
 For each recipe, at unchanged settings (same networks, batch and data), one run times:
 
-1. ``today``: the update exactly as the former example trainer did it before the recipes
-   (read from git at :data:`LEGACY_REV` once the file left the tree). The script is
-   loaded as a module and its own ``Config`` and builders are used (MBOLD: ``make_buffers``,
-   ``make_models``; GOPlan: its ``Config``, ``QUICK`` preset and ``update``, with the pretrain
-   models built by the lines of ``main`` copied here, since ``main`` has no builder function);
-   the body of the training loop is replicated without its logging: replay-buffer sampling,
-   the TensorDict losses of ``torchrl_goalplan.objectives``, Adam, the target update.
-2. ``new loop, ...``: the recipes' update at the same settings, ``MBOLDRecipe.update`` (the
-   recipe's defaults are the example's) and ``GOPlanRecipe.update`` in its pretraining phase
-   (``--preset quick``, the example's ``QUICK`` sizes): ``loss modules`` calls the TorchRL loss
-   modules as today's loop does, ``fused`` the recipes' default fused step
+1. ``recipe, ...``: the engine's update (``torchrl-goalplan train mbold / goplan``),
+   ``MBOLDRecipe`` at its defaults and ``GOPlanRecipe`` in its pretraining phase at
+   ``--preset quick``: ``loss modules`` (``impl: modules``, the reference: the TorchRL loss
+   modules of ``torchrl_goalplan.objectives``, replay-buffer sampling, Adam, the target
+   update), ``fused (default)`` the recipes' default fused step
    (``torchrl_goalplan.recipes.fused``: the same losses as plain tensor code on the loss
    modules' own parameters), ``fused + compile`` (MBOLD) the same with its losses in
    ``torch.compile``. All use fused Adam and sample from the TorchRL replay buffers.
-3. ``plain torch``: the same update in plain tensors (no TensorDict, no loss module, no replay
+2. ``plain torch``: the same update in plain tensors (no TensorDict, no loss module, no replay
    buffer: index sampling on flat tensors), the same math at the same shapes (twin critics and
    the dynamics ensemble as stacked weights and batched matmuls, as TorchRL's ``vmap`` and
-   ``EnsembleLinear`` do). ``--check`` verifies that it computes today's losses.
-4. ``matmul bound``: only the matmuls of the nn.Linear layers of that update, recorded from one
+   ``EnsembleLinear`` do). ``--check`` verifies that it computes the recipe's losses.
+3. ``matmul bound``: only the matmuls of the nn.Linear layers of that update, recorded from one
    plain-torch update (shapes, and whether the weight and the input need gradients), replayed
    as ``mm`` / ``bmm`` into preallocated outputs: forward, and for backward ``dX = dY @ W^T``
    and ``dW = X^T @ dY`` where autograd computes them (about 3x the forward FLOPs).
 
+This script reads no code from git: the former example trainers' loops (``today`` in the
+tables of ``docs/benchmarks.md`` up to 2026-12-17) are frozen measurements there, of code that
+no longer exists.
+
 Variants are callables ``fn(n)`` running ``n`` updates, kept in a dict per recipe
-(``recipe.variants`` in ``build_mbold`` / ``build_goplan``): another variant (say, a new loop,
-eager and compiled) is one more entry. They are timed interleaved (every repeat runs each
-variant once, in turn), best of ``--repeats``, after ``--warmup`` untimed updates. Table
-columns: ``x today`` = today's time / the variant's; ``fraction of the matmul bound`` = the
-bound's time / the variant's (1 = nothing but the matmuls).
+(``recipe.variants`` in ``build_mbold`` / ``build_goplan``): another variant is one more
+entry. They are timed interleaved (every repeat runs each variant once, in turn), best of
+``--repeats``, after ``--warmup`` untimed updates. Table columns: ``x loss modules`` = the
+loss-modules update's time / the variant's; ``fraction of the matmul bound`` = the bound's
+time / the variant's (1 = nothing but the matmuls).
 
-What "one update" is. MBOLD (``train``'s loop): one ``GCDistanceLoss`` update (TD3 with twin
-critics, target policy smoothing, Lagrangian CQL over 10 uniform actions, actor, alpha; critic,
-actor and alpha Adams; ``SoftUpdate``) on 64 relabelled transitions (50% geometric positives,
-50% proprio-neighbour negatives, exact-match success), plus one ``ResidualStatePredictor``
-update (``MultiStepPredictionLoss``, 13 autoregressive steps) on 64 windows of 14 steps from a
-``SliceSampler`` buffer. GOPlan (stage 2a of ``main``): ``DynamicsEnsembleLoss``, then the
-discriminator and the generator of ``AdvantageWeightedCGANLoss``, then ``GoalValueLoss``, each
-with its Adam, and the target ``SoftUpdate`` every ``target_update_every`` steps, on
-``batch_size`` transitions of a ``FutureUniformGoals`` buffer.
+What "one update" is. MBOLD (``MBOLDRecipe.update``): one ``GCDistanceLoss`` update (TD3 with
+twin critics, target policy smoothing, Lagrangian CQL over 10 uniform actions, actor, alpha;
+critic, actor and alpha Adams; ``SoftUpdate``) on 64 relabelled transitions (50% geometric
+positives, 50% proprio-neighbour negatives, exact-match success), plus one
+``ResidualStatePredictor`` update (``MultiStepPredictionLoss``, 13 autoregressive steps) on 64
+windows of 14 steps from a ``SliceSampler`` buffer. GOPlan (``GOPlanRecipe``'s pretraining
+step): ``DynamicsEnsembleLoss``, then the discriminator and the generator of
+``AdvantageWeightedCGANLoss``, then ``GoalValueLoss``, each with its Adam, and the target
+``SoftUpdate`` every ``target_update_every`` steps, on ``batch_size`` transitions of a
+``FutureUniformGoals`` buffer.
 
-``--check`` builds a fresh ``today`` and a ``plain torch`` with today's parameters copied in,
-feeds both the same sampled batches (today's buffer samples, converted to tensors) and the
-same random draws (``torch.manual_seed`` before each update: TD3's target noise, then the CQL
-actions; the CGAN noise), and asserts equal losses (rtol 1e-4) at ``--check-steps`` consecutive
-updates, then equal parameters and targets; it also compares the plain sampler's relabelled
-success / reward rate with the buffer's.
+``--check`` builds a fresh ``recipe, loss modules`` and a ``plain torch`` with its parameters
+copied in, feeds both the same sampled batches (the recipe's buffer samples, converted to
+tensors) and the same random draws (``torch.manual_seed`` before each update: TD3's target
+noise, then the CQL actions; the CGAN noise), and asserts equal losses (rtol 1e-4) at
+``--check-steps`` consecutive updates, then equal parameters and targets; it also compares the
+plain sampler's relabelled success / reward rate with the buffer's. ``--smoke`` runs the check
+(2 updates) and then times every variant but the compiled one for 2 updates, on 20 episodes.
 
 Data: no MuJoCo collection; a synthetic flat TensorDict with the keys, shapes and dtypes of
 ``load_lerobot_dataset`` (reach-v3: 200 episodes x 30 steps, obs 36 = two stacked 18-d frames,
@@ -57,6 +57,7 @@ and the normalisation statistics behave like real data.
 
 Usage::
 
+    MUJOCO_GL=egl HF_HUB_OFFLINE=1 python benchmarks/bench_training.py --smoke   # seconds
     MUJOCO_GL=egl HF_HUB_OFFLINE=1 python benchmarks/bench_training.py --check
     MUJOCO_GL=egl HF_HUB_OFFLINE=1 python benchmarks/bench_training.py --threads 1
     MUJOCO_GL=egl HF_HUB_OFFLINE=1 python benchmarks/bench_training.py --recipes mbold \
@@ -68,7 +69,6 @@ from __future__ import annotations
 
 import argparse
 import cProfile
-import importlib.util
 import io
 import math
 import os
@@ -79,7 +79,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from types import ModuleType
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -93,47 +92,7 @@ from tensordict import TensorDict  # noqa: E402
 from torchrl_goalplan.data.knn import cross_episode_neighbors  # noqa: E402
 from torchrl_goalplan.envs.tasks import get_task  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 RECIPES = ("mbold", "goplan")
-
-
-#: The commit whose example trainers are "today's loop": the last one before the recipes
-#: replaced them (``examples/mbold/train.py``, ``examples/goplan/train.py``).
-LEGACY_REV = "c903167"
-
-
-def load_example(relpath: str, name: str) -> ModuleType:
-    """Imports a former example trainer (e.g. ``examples/mbold/train.py``) as a module.
-
-    The file is read from the working tree if it is still there, else from git at
-    :data:`LEGACY_REV` (``git show``), so "today's loop" stays the loop as it was before the
-    recipes, against the package as it is now.
-
-    Raises:
-        RuntimeError: if the file is neither in the tree nor in git (e.g. a shallow clone).
-    """
-    import subprocess
-    import tempfile
-
-    path = ROOT / relpath
-    if not path.exists():
-        res = subprocess.run(
-            ["git", "-C", str(ROOT), "show", f"{LEGACY_REV}:{relpath}"],
-            capture_output=True,
-            text=True,
-        )
-        if res.returncode:
-            raise RuntimeError(
-                f"{relpath} is not in the tree and `git show {LEGACY_REV}:{relpath}` failed "
-                f"({res.stderr.strip()}); fetch the full history (git fetch --unshallow)"
-            )
-        path = Path(tempfile.mkdtemp(prefix="bench_legacy_")) / Path(relpath).name
-        path.write_text(res.stdout)
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod  # dataclasses resolve their module through sys.modules
-    spec.loader.exec_module(mod)
-    return mod
 
 
 # ============================================================================ matmul recording
@@ -367,20 +326,20 @@ PARAM_RTOL, PARAM_ATOL = 1e-4, 1e-4
 
 
 def _close(name: str, a: torch.Tensor, b: torch.Tensor, rtol: float, atol: float) -> float:
-    """Max abs difference of ``a`` (today) and ``b`` (plain); raises beyond the tolerance."""
+    """Max abs difference of ``a`` (the recipe) and ``b`` (plain); raises beyond tolerance."""
     a, b = a.detach().double(), b.detach().double()
     err = (a - b).abs().max().item()
     ok = bool(((a - b).abs() <= atol + rtol * b.abs()).all())
     if not ok:
         bad = ((a - b).abs() - atol - rtol * b.abs()).flatten().argmax()
         raise AssertionError(
-            f"{name}: max |diff| {err:.2e}; worst element today {a.flatten()[bad].item()} vs "
+            f"{name}: max |diff| {err:.2e}; worst element recipe {a.flatten()[bad].item()} vs "
             f"plain {b.flatten()[bad].item()}"
         )
     return err
 
 
-def compare(history: list[tuple[dict, dict]], params_today: dict, params_plain: dict) -> list[str]:
+def compare(history: list[tuple[dict, dict]], params_ref: dict, params_plain: dict) -> list[str]:
     """Asserts equal losses at every step and equal parameters after them; returns a report."""
     lines = []
     for name in history[0][0]:
@@ -389,61 +348,52 @@ def compare(history: list[tuple[dict, dict]], params_today: dict, params_plain: 
             for k, (lt, lp) in enumerate(history)
         ]
         values = ", ".join(f"{float(lt[name].detach()):.6g}" for lt, _ in history)
-        lines.append(f"{name}: today [{values}]; max |today - plain| {max(errs):.1e}")
-    for name, tensors in params_today.items():
+        lines.append(f"{name}: recipe [{values}]; max |recipe - plain| {max(errs):.1e}")
+    for name, tensors in params_ref.items():
         errs = [
             _close(f"{name}[{i}]", a, b, PARAM_RTOL, PARAM_ATOL)
             for i, (a, b) in enumerate(zip(tensors, params_plain[name], strict=True))
         ]
         lines.append(
             f"{name} ({len(tensors)} tensors) after {len(history)} updates: "
-            f"max |today - plain| {max(errs):.1e}"
+            f"max |recipe - plain| {max(errs):.1e}"
         )
     return lines
 
 
 # ---------------------------------------------------------------------------- MBOLD
-class MboldToday:
-    """The MBOLD state recipe's update, built and run as ``examples/mbold/train.py`` does."""
+class MboldModules:
+    """``torchrl-goalplan train mbold``'s reference update through the TorchRL loss modules.
 
-    def __init__(self, mod: ModuleType, cfg, data: TensorDict) -> None:
-        self.cfg = cfg
-        self.distance_rb, self.predictor_rb = mod.make_buffers(cfg, data)
-        self.m = mod.make_models(cfg, data)
-        self.m["distance_loss"].train()
+    An :class:`~torchrl_goalplan.recipes.MBOLDRecipe` with ``impl="modules"``: its buffers,
+    networks, losses and optimisers, stepped by ``MBOLDRecipe._update_modules`` (what
+    ``MBOLDRecipe.update`` runs for ``impl: modules``), so that ``--check`` can feed it given
+    batches.
+    """
+
+    def __init__(self, args, data: TensorDict) -> None:
+        from torchrl_goalplan.recipes import MBOLDConfig, MBOLDRecipe
+
+        self.cfg = MBOLDConfig(
+            task="reach-v3", num_threads=args.threads, seed=args.seed, impl="modules"
+        )
+        torch.manual_seed(args.seed)
+        self.recipe = MBOLDRecipe(self.cfg)
+        self.recipe.setup(data)
+        self.distance_loss = self.recipe.distance_loss
+        self.predictor = self.recipe.predictor
+        self.prediction_loss = self.recipe.prediction_loss
         self.step_count = 0
 
-    def step(self, batch: TensorDict | None = None, windows: TensorDict | None = None):
-        """The body of ``train``'s ``for step in bar:`` loop, logging and checkpoints left out.
+    def sample(self) -> tuple[TensorDict, TensorDict]:
+        """The recipe's relabelled distance batch and ``[B, h + 1]`` predictor windows."""
+        return self.recipe.sample()
 
-        ``batch`` / ``windows``: given (for ``--check``), they replace the buffers' samples.
-        """
-        cfg, m = self.cfg, self.m
-        dist_loss, pred_loss, optims = m["distance_loss"], m["prediction_loss"], m["optims"]
-        step = self.step_count
-        # distance: TD3 + Lagrangian CQL (MBOLD appendix A.1)
+    def step(self, batch: TensorDict | None = None, windows: TensorDict | None = None):
+        """One distance update and one predictor update (given batches, or sampled)."""
         if batch is None:
-            batch = self.distance_rb.sample().to(cfg.device)
-        out = dist_loss(batch)
-        update_actor = step % cfg.policy_delay == 0
-        total = out["loss_qvalue"] + out["loss_cql"] + out["loss_alpha"]
-        if update_actor:
-            total = total + out["loss_actor"]
-        for name in ("critic", "actor", "alpha"):
-            optims[name].zero_grad()
-        total.backward()
-        optims["critic"].step()
-        optims["alpha"].step()
-        if update_actor:
-            optims["actor"].step()
-        m["updater"].step()
-        # predictor: multi-step l2 (Eq. 1) on [B, h + 1] windows
-        if windows is None:
-            windows = self.predictor_rb.sample().to(cfg.device).reshape(-1, cfg.cem_horizon + 1)
-        pout = pred_loss(windows)
-        optims["predictor"].zero_grad()
-        pout["loss_prediction"].backward()
-        optims["predictor"].step()
+            batch, windows = self.sample()
+        out, pout = self.recipe._update_modules(self.step_count, batch, windows)
         self.step_count += 1
         return out, pout
 
@@ -459,7 +409,7 @@ class MboldToday:
 
     def parameters(self) -> dict[str, list[torch.Tensor]]:
         """Trained parameters and targets, in the plain version's order."""
-        dl = self.m["distance_loss"]
+        dl = self.distance_loss
 
         def weights(td):
             return [v for k, v in td.items(True, True) if k[-1] in ("weight", "bias")]
@@ -470,21 +420,21 @@ class MboldToday:
             "target_actor": weights(dl.target_actor_network_params),
             "target_critic": weights(dl.target_qvalue_network_params),
             "log_alpha": [dl.log_alpha],
-            "predictor": list(self.m["predictor"].net.parameters()),
+            "predictor": list(self.predictor.net.parameters()),
         }
 
 
 class MboldPlain:
     """The same MBOLD update in plain torch tensors (same math, same shapes)."""
 
-    def __init__(self, cfg, data: TensorDict, today: MboldToday) -> None:
-        self.cfg = cfg
+    def __init__(self, data: TensorDict, ref: MboldModules) -> None:
+        cfg = self.cfg = ref.cfg
         spec = get_task(cfg.task)
-        if not (cfg.distance_input_norm and cfg.distance_relative_goal):
+        if not (cfg.input_norm and cfg.relative_goal):
             raise NotImplementedError("plain MBOLD mirrors distance_input_norm + relative goal")
         if cfg.random_goal_fraction or cfg.train_success != "exact" or cfg.policy_delay != 1:
             raise NotImplementedError("plain MBOLD mirrors the default goal and actor settings")
-        dl = today.m["distance_loss"]
+        dl = ref.distance_loss
         self.gamma = float(dl.value_estimator.gamma)
         self.policy_noise, self.noise_clip = float(dl.policy_noise), float(dl.noise_clip)
         self.low, self.high = float(dl.min_action), float(dl.max_action)
@@ -496,21 +446,21 @@ class MboldPlain:
         self.goal_slice = anet.goal_slice
         self.obs_loc, self.obs_scale = anet.obs_loc.clone(), anet.obs_scale.clone()
         self.goal_loc, self.goal_scale = anet.goal_loc.clone(), anet.goal_scale.clone()
-        p = today.parameters()
+        p = ref.parameters()
         self.actor = clone_params(p["actor"])
         self.critic = clone_params(p["critic"])
         self.target_actor = [t.detach().clone() for t in p["target_actor"]]
         self.target_critic = [t.detach().clone() for t in p["target_critic"]]
         self.log_alpha = clone_params(p["log_alpha"])[0]
         self.predictor = clone_params(p["predictor"])
-        pred = today.m["predictor"]
+        pred = ref.predictor
         self.p_obs_loc, self.p_obs_scale = pred.obs_loc.clone(), pred.obs_scale.clone()
         self.p_diff_loc, self.p_diff_scale = pred.diff_loc.clone(), pred.diff_scale.clone()
         self.p_delta_scale = pred.delta_scale.clone()
         half = spec.obs_dim // 2
         assert pred.diff_first.tolist() == list(range(half)), "velocity features expected"
         self.half = half
-        err = today.m["prediction_loss"].error_scale
+        err = ref.prediction_loss.error_scale
         self.error_scale = None if err is None else err.clone()
         self.horizon = cfg.cem_horizon
         lr = cfg.distance_lr
@@ -565,7 +515,7 @@ class MboldPlain:
 
     @staticmethod
     def batch_from_td(batch: TensorDict) -> dict[str, torch.Tensor]:
-        """Today's sampled TensorDict -> the plain batch (for ``--check``)."""
+        """The recipe's sampled TensorDict -> the plain batch (for ``--check``)."""
         return {
             "obs": batch["observation"],
             "goal": batch["desired_goal"],
@@ -578,7 +528,7 @@ class MboldPlain:
 
     @staticmethod
     def windows_from_td(windows: TensorDict) -> dict[str, torch.Tensor]:
-        """Today's ``[B, h + 1]`` windows -> the plain windows (for ``--check``)."""
+        """The recipe's ``[B, h + 1]`` windows -> the plain windows (for ``--check``)."""
         return {
             "obs": windows["observation"],
             "action": windows["action"],
@@ -704,7 +654,7 @@ class MboldPlain:
             self.step()
 
     def parameters(self) -> dict[str, list[torch.Tensor]]:
-        """Trained parameters and targets, in today's order."""
+        """Trained parameters and targets, in the recipe's order."""
         return {
             "actor": self.actor,
             "critic": self.critic,
@@ -716,36 +666,34 @@ class MboldPlain:
 
 
 def build_mbold(args) -> Recipe:
-    """The MBOLD state recipe (reach-v3) at the example's default settings."""
-    mod = load_example("examples/mbold/train.py", "bench_mbold_train")
-    cfg = mod.Config(task="reach-v3", num_threads=args.threads, seed=args.seed)
-    data = synthetic_reach(args.episodes or 200, cfg.episode_steps, seed=args.seed)
-    torch.manual_seed(args.seed)
-    today = MboldToday(mod, cfg, data)
-    plain = MboldPlain(cfg, data, today)
-    ops = record_matmuls(MboldPlain(cfg, data, today).step)
+    """The MBOLD state recipe (reach-v3) at its default settings."""
+    from torchrl_goalplan.recipes import MBOLDConfig
+
+    steps = MBOLDConfig(task="reach-v3").episode_steps
+    data = synthetic_reach(args.episodes or 200, steps, seed=args.seed)
+    ref = MboldModules(args, data)
+    cfg = ref.cfg
+    plain = MboldPlain(data, ref)
+    ops = record_matmuls(MboldPlain(data, ref).step)
 
     def check(steps: int) -> list[str]:
-        t = MboldToday(mod, cfg, data)
+        m = MboldModules(args, data)
         torch.manual_seed(args.seed + 1)
-        p = MboldPlain(cfg, data, t)
+        p = MboldPlain(data, m)
         history = []
         for k in range(steps):
-            batch = t.distance_rb.sample()
-            windows = t.predictor_rb.sample().reshape(-1, cfg.cem_horizon + 1)
+            batch, windows = m.sample()
             torch.manual_seed(1000 + k)  # same target-noise and CQL actions in both
-            lt = t.losses(*t.step(batch, windows))
+            lm = m.losses(*m.step(batch, windows))
             torch.manual_seed(1000 + k)
-            history.append((lt, p.step(p.batch_from_td(batch), p.windows_from_td(windows))))
-        lines = compare(history, t.parameters(), p.parameters())
+            history.append((lm, p.step(p.batch_from_td(batch), p.windows_from_td(windows))))
+        lines = compare(history, m.parameters(), p.parameters())
         # the plain sampler: same goal mix as the buffer (success rate of relabelled goals)
         n = 200
-        s_today = sum(
-            float(t.distance_rb.sample()["next", "success"].float().mean()) for _ in range(n)
-        )
+        s_ref = sum(float(m.sample()[0]["next", "success"].float().mean()) for _ in range(n))
         s_plain = sum(float(p.sample()["success"].float().mean()) for _ in range(n))
         lines.append(
-            f"relabelled success fraction over {n} batches: buffer {s_today / n:.3f}, "
+            f"relabelled success fraction over {n} batches: buffer {s_ref / n:.3f}, "
             f"plain sampler {s_plain / n:.3f} (geometric positives hit s_t+1 with p = 0.3)"
         )
         return lines
@@ -756,17 +704,19 @@ def build_mbold(args) -> Recipe:
         f"10 CQL actions, twin critics; predictor {cfg.predictor_cells}, "
         f"{cfg.predictor_batch_size} windows x {cfg.cem_horizon + 1}"
     )
+    variants = {
+        "recipe, loss modules": ref.run,
+        "recipe, fused (default)": mbold_recipe_loop(args, data, impl="fused"),
+        "recipe, fused + compile": mbold_recipe_loop(args, data, impl="fused", compile=True),
+        "plain torch": plain.run,
+        "matmul bound": make_matmul_bound(ops),
+    }
+    if args.no_compile:
+        del variants["recipe, fused + compile"]
     return Recipe(
-        name="MBOLD state (examples/mbold/train.py)",
+        name="MBOLD state (torchrl-goalplan train mbold)",
         settings=settings,
-        variants={
-            "today": today.run,
-            "new loop, loss modules": mbold_recipe_loop(args, data, impl="modules"),
-            "new loop, fused": mbold_recipe_loop(args, data, impl="fused"),
-            "new loop, fused + compile": mbold_recipe_loop(args, data, impl="fused", compile=True),
-            "plain torch": plain.run,
-            "matmul bound": make_matmul_bound(ops),
-        },
+        variants=variants,
         bound_ops=ops,
         check=check,
     )
@@ -791,85 +741,36 @@ def mbold_recipe_loop(args, data: TensorDict, **overrides) -> Callable[[int], No
 
 
 # ---------------------------------------------------------------------------- GOPlan
-class GoplanToday:
-    """GOPlan's pretraining update (``examples/goplan/train.py``, stage 2a)."""
+class GoplanModules:
+    """``torchrl-goalplan train goplan --preset quick``'s pretraining update, loss modules.
 
-    def __init__(self, mod: ModuleType, cfg, data: TensorDict) -> None:
-        # the lines of the example's main() that build the pretraining buffer and models
-        task = get_task(cfg.env_name)
-        obs_dim = data["observation"].shape[-1]
-        goal_dim = data["achieved_goal"].shape[-1]
-        act_dim = data["action"].shape[-1]
-        self.cfg, self.mod = cfg, mod
-        success_fn = mod.ThresholdSuccess(task.success_threshold)
-        self.rb = mod.GoalRelabelReplayBuffer(
-            {mod.FutureUniformGoals(): 1.0},
-            success_fn=success_fn,
-            storage=mod.LazyTensorStorage(data.shape[0]),
-            batch_size=cfg.batch_size,
-        )
-        self.rb.extend(data)
-        generator = mod.CGANGenerator(
-            obs_dim, goal_dim, act_dim, noise_dim=cfg.noise_dim, num_cells=(cfg.gan_cells,) * 2
-        )
-        discriminator = mod.CGANDiscriminator(
-            obs_dim, goal_dim, act_dim, num_cells=(cfg.gan_cells,) * 2
-        )
-        value = mod.GoalValue(obs_dim, goal_dim, num_cells=(cfg.value_cells,) * 2)
-        dynamics = mod.DynamicsEnsemble(
-            obs_dim, act_dim, num_members=cfg.dyn_members, num_cells=(cfg.dyn_cells,) * 2
-        )
-        for net in (generator, discriminator, value):
-            net.fit_normalization(data["observation"], data["achieved_goal"])
-        dynamics.fit_normalization(data["observation"], data["next", "observation"])
-        self.value_loss = mod.GoalValueLoss(value, gamma=cfg.gamma)
-        self.target_updater = mod.SoftUpdate(self.value_loss, tau=cfg.tau)
-        gan_kwargs = dict(
-            beta=cfg.beta,
-            max_weight=cfg.max_weight,
-            gamma=cfg.gamma,
-            fake_weighting=cfg.fake_weighting,
-        )
-        self.prior_loss = mod.AdvantageWeightedCGANLoss(
-            generator, discriminator, value, **gan_kwargs
-        )
-        self.dynamics_loss = mod.DynamicsEnsembleLoss(dynamics)
-        self.optimizers = {
-            "generator": torch.optim.Adam(generator.parameters(), lr=cfg.lr_generator),
-            "discriminator": torch.optim.Adam(discriminator.parameters(), lr=cfg.lr_discriminator),
-            "value": torch.optim.Adam(value.parameters(), lr=cfg.lr_value),
-            "dynamics": torch.optim.Adam(dynamics.parameters(), lr=cfg.lr_dynamics),
-        }
-        self.generator, self.discriminator = generator, discriminator
-        self.value, self.dynamics = value, dynamics
-        for m in (generator, discriminator, value, dynamics):
-            m.train()
+    A :class:`~torchrl_goalplan.recipes.GOPlanRecipe` with ``impl="modules"``, stepped by
+    ``GOPlanRecipe._pretrain_step`` (what ``GOPlanRecipe.update`` runs in the pretraining
+    phase), which takes a given batch for ``--check``.
+    """
+
+    KEYS = ("loss_dynamics", "loss_discriminator", "loss_generator", "loss_value", "weight")
+
+    def __init__(self, args, data: TensorDict) -> None:
+        from torchrl_goalplan.recipes import GOPlanConfig, GOPlanRecipe
+
+        cfg = GOPlanConfig.from_sources(preset="quick", overrides={"impl": ["modules"]})
+        cfg.num_threads, cfg.seed = args.threads, args.seed
+        self.cfg = cfg
+        torch.manual_seed(args.seed)
+        self.recipe = r = GOPlanRecipe(cfg)
+        r.setup(data)
+        self.rb, self.generator, self.discriminator = r.rb, r.generator, r.discriminator
+        self.value, self.dynamics = r.value, r.dynamics
+        self.prior_loss, self.value_loss = r.prior_loss, r.value_loss
         self.step_count = 0
 
     def step(self, batch: TensorDict | None = None) -> dict[str, torch.Tensor]:
-        """The body of the pretrain loop (``for step in bar:``), without logging / checkpoints."""
-        cfg, optimizers, update = self.cfg, self.optimizers, self.mod.update
-        step = self.step_count
-        if batch is None:
-            batch = self.rb.sample()  # relabelled goals, 0/1 rewards
-        dyn_out = self.dynamics_loss(batch)
-        update(optimizers["dynamics"], dyn_out["loss_dynamics"])
-        loss_d, info_d = self.prior_loss.discriminator_loss(batch)
-        update(optimizers["discriminator"], loss_d)
-        loss_g, _ = self.prior_loss.generator_loss(batch)  # with the updated D, as the code
-        update(optimizers["generator"], loss_g)
-        val_out = self.value_loss(batch)
-        update(optimizers["value"], val_out["loss_value"])
-        if step % cfg.target_update_every == 0:
-            self.target_updater.step()
+        """One pretraining step (dynamics, discriminator, generator, value; target update)."""
+        step = self.step_count % self.cfg.pretrain_steps  # stay in the pretraining phase
+        out = self.recipe._pretrain_step(step, batch)
         self.step_count += 1
-        return {
-            "loss_dynamics": dyn_out["loss_dynamics"],
-            "loss_discriminator": loss_d,
-            "loss_generator": loss_g,
-            "loss_value": val_out["loss_value"],
-            "weight": info_d["weight"],
-        }
+        return {k: out[f"pretrain/{k}"] for k in self.KEYS}
 
     def run(self, n: int) -> None:
         """``n`` updates."""
@@ -911,12 +812,12 @@ class GoplanToday:
 class GoplanPlain:
     """GOPlan's pretraining update in plain torch tensors (same math, same shapes)."""
 
-    def __init__(self, cfg, data: TensorDict, today: GoplanToday) -> None:
-        self.cfg = cfg
+    def __init__(self, data: TensorDict, ref: GoplanModules) -> None:
+        cfg = self.cfg = ref.cfg
         if cfg.fake_weighting != "none":
             raise NotImplementedError("plain GOPlan mirrors fake_weighting='none'")
-        p = today.parameters()
-        g, d, v = today.generator.module, today.discriminator.module, today.value.module
+        p = ref.parameters()
+        g, d, v = ref.generator.module, ref.discriminator.module, ref.value.module
         self.gen = clone_params(p["generator"])
         self.bn_stats = [t.clone() for t in p["generator_bn_stats"]]
         self.bn_eps = [norm.eps for norm in g.norms]
@@ -930,7 +831,7 @@ class GoplanPlain:
                    net.goal_norm.loc.clone(), net.goal_norm.scale.clone())
             for name, net in (("gen", g), ("disc", d), ("value", v))
         }  # fmt: skip
-        dyn = today.dynamics
+        dyn = ref.dynamics
         self.dyn_obs_loc = dyn.observation_norm.loc.clone()
         self.dyn_obs_scale = dyn.observation_norm.scale.clone()
         loc, scale = dyn._delta_loc_scale()
@@ -938,10 +839,10 @@ class GoplanPlain:
         self.noise_dim = g.noise_dim
         self.leaky = d.mlp[1].negative_slope
         self.clip = d.clip
-        pl = today.prior_loss
+        pl = ref.prior_loss
         self.beta, self.max_weight, self.offset = pl.beta, pl.max_weight, pl.weight_offset
-        self.gamma = today.value_loss.gamma
-        assert pl.stop_bootstrap_on_success and today.value_loss.stop_bootstrap_on_success
+        self.gamma = ref.value_loss.gamma
+        assert pl.stop_bootstrap_on_success and ref.value_loss.stop_bootstrap_on_success
         self.opt = {
             "generator": torch.optim.Adam(self.gen, lr=cfg.lr_generator),
             "discriminator": torch.optim.Adam(self.disc, lr=cfg.lr_discriminator),
@@ -951,7 +852,7 @@ class GoplanPlain:
         self.obs, self.next_obs = data["observation"], data["next", "observation"]
         self.next_ag, self.action = data["next", "achieved_goal"], data["action"]
         self.end, _, _ = episode_tables(data["episode"])
-        self.threshold = today.rb.relabeler.success_fn.threshold
+        self.threshold = ref.rb.relabeler.success_fn.threshold
         self.step_count = 0
 
     # -- sampling (GoalRelabelReplayBuffer with FutureUniformGoals, probability 1) ---------
@@ -973,7 +874,7 @@ class GoplanPlain:
 
     @staticmethod
     def batch_from_td(batch: TensorDict) -> dict[str, torch.Tensor]:
-        """Today's sampled TensorDict -> the plain batch (for ``--check``)."""
+        """The recipe's sampled TensorDict -> the plain batch (for ``--check``)."""
         return {
             "obs": batch["observation"],
             "goal": batch["desired_goal"],
@@ -1078,7 +979,7 @@ class GoplanPlain:
             self.step()
 
     def parameters(self) -> dict[str, list[torch.Tensor]]:
-        """Trained parameters and the target value, in today's order."""
+        """Trained parameters and the target value, in the recipe's order."""
         return {
             "generator": self.gen,
             "generator_bn_stats": self.bn_stats,
@@ -1090,48 +991,50 @@ class GoplanPlain:
 
 
 def build_goplan(args) -> Recipe:
-    """GOPlan pretraining (FetchReach-v4) with the ``--quick`` preset's networks and batch."""
-    mod = load_example("examples/goplan/train.py", "bench_goplan_train")
-    cfg = mod.Config(**{**mod.QUICK, "threads": args.threads, "seed": args.seed})
-    data = synthetic_fetch_reach(args.episodes or cfg.num_episodes, cfg.episode_steps, args.seed)
-    torch.manual_seed(args.seed)
-    today = GoplanToday(mod, cfg, data)
-    plain = GoplanPlain(cfg, data, today)
-    ops = record_matmuls(GoplanPlain(cfg, data, today).step)
+    """GOPlan pretraining (FetchReach-v4) with the ``quick`` preset's networks and batch."""
+    from torchrl_goalplan.recipes import GOPlanConfig
+
+    quick = GOPlanConfig.from_sources(preset="quick")
+    data = synthetic_fetch_reach(
+        args.episodes or quick.num_episodes, quick.episode_steps, args.seed
+    )
+    ref = GoplanModules(args, data)
+    cfg = ref.cfg
+    plain = GoplanPlain(data, ref)
+    ops = record_matmuls(GoplanPlain(data, ref).step)
 
     def check(steps: int) -> list[str]:
-        t = GoplanToday(mod, cfg, data)
-        p = GoplanPlain(cfg, data, t)
+        m = GoplanModules(args, data)
+        p = GoplanPlain(data, m)
         history = []
         for k in range(steps):
-            batch = t.rb.sample()
+            batch = m.rb.sample()
             torch.manual_seed(2000 + k)  # same generator noise in both
-            lt = t.step(batch)
+            lm = m.step(batch)
             torch.manual_seed(2000 + k)
-            history.append((lt, p.step(p.batch_from_td(batch))))
-        lines = compare(history, t.parameters(), p.parameters())
+            history.append((lm, p.step(p.batch_from_td(batch))))
+        lines = compare(history, m.parameters(), p.parameters())
         n = 100
-        r_today = sum(float(t.rb.sample()["next", "reward"].mean()) for _ in range(n))
+        r_ref = sum(float(m.rb.sample()["next", "reward"].mean()) for _ in range(n))
         r_plain = sum(float(p.sample()["reward"].mean()) for _ in range(n))
         lines.append(
-            f"relabelled reward over {n} batches: buffer {r_today / n:.3f}, "
+            f"relabelled reward over {n} batches: buffer {r_ref / n:.3f}, "
             f"plain sampler {r_plain / n:.3f}"
         )
         return lines
 
     settings = (
-        f"FetchReach-v4 synthetic {cfg.num_episodes} episodes x {cfg.episode_steps}; --quick "
-        f"sizes: GAN {cfg.gan_cells}x2 (noise {cfg.noise_dim}), V {cfg.value_cells}x2, "
-        f"dynamics {cfg.dyn_members} x {cfg.dyn_cells}x2, batch {cfg.batch_size}; "
-        f"target update every {cfg.target_update_every} steps"
+        f"FetchReach-v4 synthetic {data['episode'].unique().numel()} episodes x "
+        f"{cfg.episode_steps}; quick preset: GAN {cfg.gan_cells}x2 (noise {cfg.noise_dim}), "
+        f"V {cfg.value_cells}x2, dynamics {cfg.dyn_members} x {cfg.dyn_cells}x2, batch "
+        f"{cfg.batch_size}; target update every {cfg.target_update_every} steps"
     )
     return Recipe(
-        name="GOPlan pretraining (examples/goplan/train.py)",
+        name="GOPlan pretraining (torchrl-goalplan train goplan --preset quick)",
         settings=settings,
         variants={
-            "today": today.run,
-            "new loop, loss modules": goplan_recipe_loop(args, data, impl="modules"),
-            "new loop, fused": goplan_recipe_loop(args, data, impl="fused"),
+            "recipe, loss modules": ref.run,
+            "recipe, fused (default)": goplan_recipe_loop(args, data, impl="fused"),
             "plain torch": plain.run,
             "matmul bound": make_matmul_bound(ops),
         },
@@ -1162,6 +1065,8 @@ def goplan_recipe_loop(args, data: TensorDict, **overrides) -> Callable[[int], N
 
 
 BUILDERS = {"mbold": build_mbold, "goplan": build_goplan}
+#: the variant the others are compared with (``x loss modules``)
+BASELINE = "recipe, loss modules"
 
 
 # ============================================================================ timing, report
@@ -1182,14 +1087,14 @@ def time_variants(
 
 def print_table(recipe: Recipe, seconds: dict[str, float]) -> None:
     """The markdown table of one recipe."""
-    base = seconds.get("today")
+    base = seconds.get(BASELINE)
     bound = seconds.get("matmul bound")
-    print("| variant | updates/s | x today | ms/update | fraction of the matmul bound |")
+    print("| variant | updates/s | x loss modules | ms/update | fraction of the matmul bound |")
     print("| --- | ---: | ---: | ---: | ---: |")
     for name, sec in seconds.items():
-        x_today = f"{base / sec:.2f}" if base else "-"
+        x_base = f"{base / sec:.2f}" if base else "-"
         frac = f"{bound / sec:.3f}" if bound else "-"
-        print(f"| {name} | {1.0 / sec:.1f} | {x_today} | {1e3 * sec:.2f} | {frac} |")
+        print(f"| {name} | {1.0 / sec:.1f} | {x_base} | {1e3 * sec:.2f} | {frac} |")
     flops = sum(op.flops for op in recipe.bound_ops)
     fwd = sum(op.forward_flops for op in recipe.bound_ops)
     if bound:
@@ -1246,7 +1151,7 @@ def profile(recipe: Recipe, name: str, updates: int, top: int) -> None:
     print(tp.key_averages().table(sort_by="self_cpu_time_total", row_limit=top))
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None) -> int:
     """Command line entry point."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--recipes", nargs="+", choices=RECIPES, default=list(RECIPES))
@@ -1256,12 +1161,21 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--episodes", type=int, default=0, help="0: the recipe's 200")
-    parser.add_argument("--check", action="store_true", help="check plain vs today, no timing")
+    parser.add_argument("--check", action="store_true", help="check plain vs recipe, no timing")
     parser.add_argument("--check-steps", type=int, default=3)
     parser.add_argument("--profile", type=int, default=0, help="profile N updates (no timing)")
-    parser.add_argument("--profile-variants", nargs="+", default=["today"])
+    parser.add_argument("--profile-variants", nargs="+", default=[BASELINE])
     parser.add_argument("--profile-top", type=int, default=25)
+    parser.add_argument("--no-compile", action="store_true", help="skip MBOLD's compiled variant")
+    parser.add_argument(
+        "--smoke",
+        action="store_true",
+        help="seconds: 20 episodes, --check of 2 updates, then 2 timed updates, no compile",
+    )
     args = parser.parse_args(argv)
+    if args.smoke:
+        args.episodes, args.updates, args.repeats, args.warmup = 20, 2, 1, 1
+        args.check_steps, args.no_compile = 2, True
     torch.set_num_threads(args.threads)
     print(f"CPU: {cpu_model()} ({os.cpu_count()} logical cores)")
     print(
@@ -1275,21 +1189,23 @@ def main(argv: list[str] | None = None) -> None:
     for name in args.recipes:
         recipe = BUILDERS[name](args)
         print(f"\n## {recipe.name}\n\n{recipe.settings}\n")
-        if args.check:
+        if args.check or args.smoke:
             for line in recipe.check(args.check_steps):
                 print("  " + line)
             print(
-                f"check passed: plain torch computes today's losses (rtol {LOSS_RTOL}) at "
+                f"check passed: plain torch computes the recipe's losses (rtol {LOSS_RTOL}) at "
                 f"{args.check_steps} consecutive updates from the same parameters and batches"
             )
-            continue
+            if args.check:
+                continue
         if args.profile:
             for variant in args.profile_variants:
                 profile(recipe, variant, args.profile, args.profile_top)
             continue
         seconds = time_variants(recipe.variants, args.updates, args.repeats, args.warmup)
         print_table(recipe, seconds)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -34,6 +34,7 @@ Run: ``.venv/bin/python benchmarks/bench_cem.py`` (``--repeats``, ``--calls``, `
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import torch
@@ -132,7 +133,7 @@ def best_times(fns: dict, calls: int, repeats: int) -> dict:
     return best
 
 
-def main():
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--calls", type=int, default=5)
@@ -141,7 +142,10 @@ def main():
     parser.add_argument("--compile", action="store_true", help="also time torch.compile (inductor)")
     parser.add_argument("--skip-torchrl", action="store_true")
     parser.add_argument("--bf16", action="store_true", help="run the bfloat16 variants anyway")
-    args = parser.parse_args()
+    parser.add_argument("--smoke", action="store_true", help="tiny: 1 env, 1 call, 1 repeat")
+    args = parser.parse_args(argv)
+    if args.smoke:
+        args.repeats, args.calls, args.batches, args.compile = 1, 1, [1], False
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
@@ -260,6 +264,8 @@ def main():
                 f"({16 / ratio:.1f}x more env decisions per second)"
             )
 
+    return 0
+
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -26,6 +26,7 @@ import argparse
 import functools
 import os
 import platform
+import sys
 import tempfile
 import time
 
@@ -120,7 +121,7 @@ def bench_collect(name, pixels, num_envs, batching, episodes, episode_steps, ima
     return res.env_steps / res.seconds, res.num_frames
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--envs", nargs="+", default=["FetchReach-v4", "reach-v3"])
     p.add_argument("--num-envs", nargs="+", type=int, default=[1, 4])
@@ -131,7 +132,15 @@ def main() -> None:
     p.add_argument("--no-parallel", action="store_true")
     p.add_argument("--policy", default="correlated_noise", help="behaviour policy name")
     p.add_argument("--video", action="store_true", help="also time image_mode='video'")
-    args = p.parse_args()
+    p.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny: FetchReach-v4 states, 1 env, 20 steps, 2 episodes of 10 steps",
+    )
+    args = p.parse_args(argv)
+    if args.smoke:
+        args.envs, args.num_envs, args.steps, args.episodes = ["FetchReach-v4"], [1], 20, 2
+        args.episode_steps, args.no_pixels, args.no_parallel, args.video = 10, True, True, False
 
     print(
         f"# torch {torch.__version__}, torchrl {torchrl.__version__}, {os.cpu_count()} CPUs, "
@@ -168,6 +177,8 @@ def main() -> None:
                             flush=True,
                         )
 
+    return 0
+
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -9,6 +9,7 @@ Run: ``python benchmarks/bench_goal_sampling.py [--size 1000000] [--batch 4096] 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import torch
@@ -66,13 +67,20 @@ def bench(rb, batch: int, iters: int) -> float:
     return batch * iters / (time.perf_counter() - t0)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--size", type=int, default=1_000_000)
     parser.add_argument("--batch", type=int, default=4096)
     parser.add_argument("--iters", type=int, default=20, help="batches per timing")
     parser.add_argument("--repeats", type=int, default=5, help="interleaved repeats (best kept)")
-    args = parser.parse_args()
+    parser.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny: 2,000 transitions, batch 64, 2 batches, 1 repeat",
+    )
+    args = parser.parse_args(argv)
+    if args.smoke:
+        args.size, args.batch, args.iters, args.repeats = 2000, 64, 2, 1
     torch.manual_seed(0)
     data = make_data(args.size)
     success = ThresholdSuccess(0.05)
@@ -126,6 +134,8 @@ def main() -> None:
     for name, rate, build in rows:
         print(f"| {name} | {rate:,.0f} | {rate / her_rate:.1f} | {build:.2f} |")
 
+    return 0
+
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import time
 
 import torch
@@ -161,7 +162,7 @@ def best_times(fns, repeats, min_time=0.2):
     return best
 
 
-def main():
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--envs", type=int, nargs="+", default=[1, 16])
     parser.add_argument(
@@ -176,7 +177,13 @@ def main():
     parser.add_argument("--copies", type=int, default=10)
     parser.add_argument("--horizon", type=int, default=20)
     parser.add_argument("--threads", type=int, default=None)
-    args = parser.parse_args()
+    parser.add_argument(
+        "--smoke", action="store_true", help="tiny: 1 env, C=4, 2 copies, K=3, 1 round, float32"
+    )
+    args = parser.parse_args(argv)
+    if args.smoke:
+        args.envs, args.repeats, args.dtypes = [1], 1, ["float32"]
+        args.candidates, args.copies, args.horizon = 4, 2, 3
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -239,6 +246,8 @@ def main():
             f"{b / tr:.1f} | {f / tp / 1e9:.1f} | {f / tr / 1e9:.1f} | {tp / tr:.2f} | {rel:.2f}x |"
         )
 
+    return 0
+
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

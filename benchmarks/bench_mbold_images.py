@@ -76,7 +76,7 @@ def side_by_side(before: Callable[[], None], after: Callable[[], None], repeats:
     return tuple(best)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--filters", type=int, nargs="+", default=[32, 64, 128])
@@ -92,7 +92,15 @@ def main() -> None:
         default=[],
         choices=["distance", "layout", "compile", "predictor", "cem"],
     )
-    args = parser.parse_args()
+    parser.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny: 48 px, small filters, batch 4, 8 candidates, h = 2, no compile",
+    )
+    args = parser.parse_args(argv)
+    if args.smoke:
+        args.image_size, args.filters, args.batch, args.candidates = 48, [8, 8, 8], 4, 8
+        args.horizon, args.repeats, args.skip = 2, 1, [*args.skip, "compile"]
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
     torch.manual_seed(0)
@@ -258,6 +266,8 @@ def main() -> None:
         before, after = side_by_side(decide(planners[0]), decide(planners[1]), args.repeats)
         row(f"CEM decision ({args.candidates} x 3, {args.envs} env(s))", before, after)
 
+    return 0
+
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

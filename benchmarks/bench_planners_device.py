@@ -161,7 +161,7 @@ def machine() -> str:
     )
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     """Times every planner on every device and env count; prints the markdown table."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--devices", nargs="+", default=["cpu", "cuda"])
@@ -172,7 +172,14 @@ def main() -> None:
     parser.add_argument("--bf16", action="store_true", help="also bfloat16 autocast on CUDA")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--out", type=str, default="", help="also write the table here")
-    args = parser.parse_args()
+    parser.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny: 1 env, 1 repeat (CUDA rows only where CUDA is present)",
+    )
+    args = parser.parse_args(argv)
+    if args.smoke:
+        args.envs, args.repeats, args.cpu_max_envs = [1], 1, 1
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
@@ -211,6 +218,8 @@ def main() -> None:
     if args.out:
         Path(args.out).write_text(table + "\n")
 
+    return 0
+
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

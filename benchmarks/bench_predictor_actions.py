@@ -25,7 +25,10 @@ Run: ``python benchmarks/bench_predictor_actions.py --dataset-root data/reach_50
 from __future__ import annotations
 
 import argparse
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import torch
 from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
@@ -63,9 +66,9 @@ def measure(loss: MultiStepPredictionLoss, batches: list) -> dict[str, float]:
     return {k: v / len(batches) for k, v in out.items()}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset-root", required=True)
+    parser.add_argument("--dataset-root", help="required unless --smoke")
     parser.add_argument("--episodes", type=int, default=500, help="collected if missing")
     parser.add_argument("--variants", default=DEFAULT_VARIANTS)
     parser.add_argument("--updates", type=int, default=400)
@@ -74,7 +77,22 @@ def main() -> None:
     parser.add_argument("--image-size", type=int, default=48)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--threads", type=int, default=1)
-    args = parser.parse_args()
+    parser.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny: 2 collected episodes (in a temporary folder unless --dataset-root), "
+        "2 updates of one variant",
+    )
+    args = parser.parse_args(argv)
+    tmp = None
+    if args.smoke:
+        args.episodes, args.variants, args.updates, args.batch_size = 2, "norm=1", 2, 2
+        args.horizon = 4
+        if args.dataset_root is None:
+            tmp = tempfile.TemporaryDirectory(prefix="bench_predictor_actions_")
+            args.dataset_root = str(Path(tmp.name) / "reach")
+    if args.dataset_root is None:
+        parser.error("--dataset-root is required (unless --smoke)")
     variants = [(v, parse_variant(v)) for v in args.variants.split(",")]
     torch.set_num_threads(args.threads)
     data = load_or_collect(
@@ -124,7 +142,10 @@ def main() -> None:
                     f"| {m['static']:.2f} | {per:.2f} |",
                     flush=True,
                 )
+    if tmp is not None:
+        tmp.cleanup()
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -20,6 +20,7 @@ Run: ``python benchmarks/bench_state_predictor.py [--threads 1] [--repeats 30] [
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import torch
@@ -28,14 +29,19 @@ from torchrl_goalplan.modules import ResidualStatePredictor
 from torchrl_goalplan.planners.common import cpu_has_native_bfloat16
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--candidates", type=int, default=200)
     parser.add_argument("--horizon", type=int, default=13)
     parser.add_argument("--bf16", action="store_true", help="time bfloat16 even where emulated")
-    args = parser.parse_args()
+    parser.add_argument(
+        "--smoke", action="store_true", help="tiny: 20 candidates, h = 3, 2 repeats"
+    )
+    args = parser.parse_args(argv)
+    if args.smoke:
+        args.repeats, args.candidates, args.horizon = 2, 20, 3
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     n, h, d, a = args.candidates, args.horizon, 36, 4
@@ -84,6 +90,8 @@ def main() -> None:
                 print(f"| {label} | {name} | {med[name]:.2f} | {med[name] / med['bare']:.2f}x |")
     print(f"max |step - folded| in float32: {err:.2e}")
 
+    return 0
+
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

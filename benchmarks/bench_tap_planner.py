@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import copy
 import os
+import sys
 import time
 
 import torch
@@ -52,7 +53,7 @@ def bare_matmuls(
     return run
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     """Runs the benchmark and prints the table."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--threads", type=int, default=1)
@@ -61,7 +62,12 @@ def main() -> None:
     parser.add_argument("--old-repeats", type=int, default=2, help="repeats of the slow variant")
     parser.add_argument("--skip-old-above", type=int, default=16, help="old variant up to N envs")
     parser.add_argument("--bf16", action="store_true", help="run the bfloat16 variants anyway")
-    args = parser.parse_args()
+    parser.add_argument(
+        "--smoke", action="store_true", help="tiny: 1 env, 1 repeat (the paper-size models)"
+    )
+    args = parser.parse_args(argv)
+    if args.smoke:
+        args.envs, args.repeats, args.old_repeats = [1], 1, 1
     native_bf16 = cpu_has_native_bfloat16()
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)  # as the trainers: denormal floats are ~100x slower on CPU
@@ -138,6 +144,8 @@ def main() -> None:
             f"the bare float32 matmuls ({1.0 / bound:.1f} decisions/s at most)"
         )
 
+    return 0
+
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -14,6 +14,7 @@ import argparse
 import importlib.metadata
 import json
 import statistics
+import sys
 import tempfile
 import time
 from operator import itemgetter
@@ -135,7 +136,7 @@ def build_lazy(root: Path, batch: int):
     return ref, buffer
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--episodes", type=int, default=40)
     parser.add_argument("--steps", type=int, default=50, help="steps per episode")
@@ -144,7 +145,15 @@ def main() -> None:
     parser.add_argument("--slice-len", type=int, default=32)
     parser.add_argument("--iters", type=int, default=50, help="eager draws timed (median)")
     parser.add_argument("--lazy-iters", type=int, default=20, help="lazy draws timed (median)")
-    args = parser.parse_args()
+    parser.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny: 2 episodes x 10 steps of 32x32, batch 8, 2 draws",
+    )
+    args = parser.parse_args(argv)
+    if args.smoke:
+        args.episodes, args.steps, args.size, args.batch = 2, 10, 32, 8
+        args.slice_len, args.iters, args.lazy_iters = 4, 2, 2
     torch.manual_seed(0)
     cpu = next(
         (ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if "model name" in ln), "?"
@@ -219,6 +228,8 @@ def main() -> None:
         print(f"| {name} | {load:.2f} | {mem} | {uniform:.2f} | {sliced:.2f} |")
     tmp.cleanup()
 
+    return 0
+
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

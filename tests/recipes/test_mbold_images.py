@@ -204,7 +204,7 @@ def test_planning_diagnosis_replays_the_candidates_from_where_it_placed_the_hand
 ):
     import importlib.util
 
-    path = Path(__file__).parents[2] / "benchmarks" / "diagnose_image_planning.py"
+    path = Path(__file__).parents[2] / "diagnostics" / "diagnose_image_planning.py"
     spec = importlib.util.spec_from_file_location("diagnose_image_planning", path)
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)

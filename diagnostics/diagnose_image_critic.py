@@ -34,7 +34,7 @@ state's episode (each episode's scene differs a little: the critic may tell them
 
 Run from the folder the run was trained from (its ``dataset_root`` may be relative)::
 
-    python benchmarks/diagnose_image_critic.py outputs/mbi/reach_cpu2_s0 --pairs 1024
+    python diagnostics/diagnose_image_critic.py outputs/mbi/reach_cpu2_s0 --pairs 1024
 """
 
 from __future__ import annotations

@@ -41,7 +41,7 @@ after the plan and the fraction of plans that end within the task's success thre
 
 Run from the folder the run was trained from::
 
-    python benchmarks/diagnose_image_planning.py outputs/mbi/reach-v3_cpu2_s1 --goals 20 --near 4
+    python diagnostics/diagnose_image_planning.py outputs/mbi/reach-v3_cpu2_s1 --goals 20 --near 4
 """
 
 from __future__ import annotations

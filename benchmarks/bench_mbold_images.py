@@ -95,12 +95,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--smoke",
         action="store_true",
-        help="tiny: 48 px, small filters, batch 4, 8 candidates, h = 2, no compile",
+        help="tiny: 48 px, small filters, batch 4, 12 candidates, h = 6, no compile",
     )
     args = parser.parse_args(argv)
     if args.smoke:
-        args.image_size, args.filters, args.batch, args.candidates = 48, [8, 8, 8], 4, 8
-        args.horizon, args.repeats, args.skip = 2, 1, [*args.skip, "compile"]
+        args.image_size, args.filters, args.batch, args.candidates = 48, [8, 8, 8], 4, 12
+        args.horizon, args.repeats, args.skip = 6, 1, [*args.skip, "compile"]
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
     torch.manual_seed(0)

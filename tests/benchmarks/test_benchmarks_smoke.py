@@ -5,7 +5,7 @@ is imported once for all of them); a script listed in ``SUBPROCESS`` runs in a p
 own instead. ``soak_resume.py``, ``bench_peers.py`` and ``bench_waypoints.py`` have their own
 tests and are left out of the runs, not out of the rule: every ``benchmarks/*.py`` must accept
 ``--smoke`` (``test_every_benchmark_has_a_smoke_flag``), so a new one fails here until it has one.
-Run alone with ``pytest tests/benchmarks/test_benchmarks_smoke.py -p no:xdist --durations=0``.
+Run alone with ``pytest tests/benchmarks/test_benchmarks_smoke.py -n 0 --durations=0``.
 """
 
 from __future__ import annotations

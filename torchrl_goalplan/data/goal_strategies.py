@@ -192,6 +192,16 @@ class FutureGeometricGoals(GoalStrategy):
 class FutureUniformGoals(GoalStrategy):
     """A state drawn uniformly from ``s_{t+1} ... s_T`` of the same episode (GOPlan, WGCSL).
 
+    With ``max_offset = H``, from ``s_{t+1} ... s_{min(t+H, T)}``: goals at most ``H`` steps
+    ahead, for controllers and distances that only need to be right at short range (the
+    waypoint planner hands them near goals; SoRB, Eysenbach et al. 2019).
+
+    Args:
+        max_offset: the farthest goal, in steps (``None``: the episode's end).
+
+    Raises:
+        ValueError: if ``max_offset < 1``.
+
     Example:
         >>> import torch
         >>> from torchrl_goalplan.data import EpisodeBounds, FutureUniformGoals
@@ -200,16 +210,27 @@ class FutureUniformGoals(GoalStrategy):
         >>> j, _ = FutureUniformGoals().sample(torch.tensor([4, 4]), bounds)
         >>> j.tolist()
         [4, 4]
+        >>> j, _ = FutureUniformGoals(max_offset=1).sample(torch.tensor([0, 1, 2]), bounds)
+        >>> j.tolist()   # the next state only
+        [0, 1, 2]
     """
+
+    def __init__(self, max_offset: int | None = None) -> None:
+        if max_offset is not None and max_offset < 1:
+            raise ValueError(f"max_offset must be >= 1 or None, got {max_offset}")
+        self.max_offset = max_offset
 
     def sample(self, idx, bounds, generator=None):  # noqa: D102
         span = bounds.end.index_select(0, idx) - idx + 1  # number of future states
+        if self.max_offset is not None:
+            span = span.clamp_max(self.max_offset)
         u = draw(torch.rand, idx.shape, device=idx.device, generator=generator)
         j = idx + (u * span).long().clamp_max(span - 1)
         return j, torch.ones_like(idx, dtype=torch.bool)
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}()"
+        arg = "" if self.max_offset is None else f"max_offset={self.max_offset}"
+        return f"{type(self).__name__}({arg})"
 
 
 class FinalGoals(GoalStrategy):

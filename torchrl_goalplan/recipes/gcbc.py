@@ -79,6 +79,8 @@ class GCBCConfig(TrainConfig):
     "Variance scale of the output layer's Xavier init (OGBench's actors: 0.01)."
     normalize_inputs: bool = True
     "Standardise observations and goals by the dataset's statistics (OGBench feeds them raw)."
+    goal_max_offset: int = 0
+    "Hindsight goals at most this many steps ahead (0: up to the episode's end); for waypoints."
     batch_size: int = 512
     "Relabelled transitions per update."
     lr: float = 5e-4
@@ -131,6 +133,8 @@ class GCBCConfig(TrainConfig):
         )
         if self.lr <= 0:
             raise ConfigError(f"lr must be > 0, got {self.lr}")
+        if self.goal_max_offset < 0:
+            raise ConfigError(f"goal_max_offset must be >= 0, got {self.goal_max_offset}")
         self.check_choices("activation", tuple(ACTIVATIONS))
         self.check_choices("init", INITS)
         if self.final_init_scale <= 0:
@@ -174,7 +178,7 @@ class GCBCRecipe(Recipe):
         self.actor = self.actor.to(cfg.device)
         self.loss = GCSLLoss(self.actor).to(cfg.device)
         self.buffer = GoalRelabelReplayBuffer(
-            {FutureUniformGoals(): 1.0},
+            {FutureUniformGoals(max_offset=cfg.goal_max_offset or None): 1.0},
             storage=LazyTensorStorage(data.shape[0]),
             batch_size=cfg.batch_size,
         )

@@ -22,6 +22,7 @@ from typing import Any
 
 import torch
 from torch import nn
+from torch.autograd.function import once_differentiable
 from torchrl.data import LazyTensorStorage
 
 from torchrl_goalplan.modules.gc_actor import INITS
@@ -49,7 +50,7 @@ class _SigmoidTanhGELU(torch.autograd.Function):
     without a fast vectorised ``tanh`` (measured on an AVX2 AMD EPYC, torch 2.15: ``tanh`` of a
     1024 x 512 tensor 1.8 ms, ``sigmoid`` 0.5 ms) ATen's tanh-GELU costs 1.9 ms forward and
     1.9 ms backward there, this one about 1 ms each. The backward reuses the forward's sigmoid.
-    Results agree with ATen's to float rounding (not bit for bit).
+    Results agree with ATen's to float rounding (not bit for bit); first derivatives only.
     """
 
     @staticmethod
@@ -60,6 +61,7 @@ class _SigmoidTanhGELU(torch.autograd.Function):
         return x * s
 
     @staticmethod
+    @once_differentiable
     def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:
         x, s = ctx.saved_tensors
         # d/dx [x s(2u)] = s + x s (1 - s) d(2u)/dx, d(2u)/dx = 2 sqrt(2/pi) (1 + 3 c x^2)

@@ -21,7 +21,7 @@ The data are maze-like episodes synthesised here (2-d positions, 2-d actions in 
 sides are pinned to ``--core`` with one thread (one torch thread; single-threaded XLA) and
 timed interleaved (ours, theirs, ours, ...), best of ``--repeats``. Each cell gives updates/s by
 process CPU time (robust to other jobs on the core) and by wall time. The reference side runs
-with ``--jax-python`` in a subprocess (``ogbench_peer.py``) on OGBench's ``impls/`` at
+with ``--jax-python`` in a subprocess (``reference/ogbench_peer.py``) on OGBench's ``impls/`` at
 ``--ogbench-impls``; without both, its rows are skipped with a message.
 
 ``python benchmarks/bench_peers.py --ogbench-impls PATH/impls --jax-python PATH/bin/python``;
@@ -241,14 +241,14 @@ def ours_bound(hidden: Sequence[int], batch: int, obs_dim: int = 2, act_dim: int
 
 # ------------------------------------------------------------------------------------ theirs
 class Reference:
-    """OGBench's agents in a JAX subprocess (``ogbench_peer.py``), timed on request."""
+    """OGBench's agents in a JAX subprocess (``reference/ogbench_peer.py``), timed on request."""
 
     def __init__(self, python: str, impls: str, data: Path, agents: list[str], args) -> None:
         env = dict(os.environ)
         env["XLA_FLAGS"] = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
         env.update(OMP_NUM_THREADS="1", JAX_PLATFORMS="cpu")
         cmd = [
-            python, str(Path(__file__).with_name("ogbench_peer.py")), "--impls", impls,
+            python, str(Path(__file__).parent / "reference" / "ogbench_peer.py"), "--impls", impls,
             "--data", str(data), "--agents", *agents, "--hidden", *map(str, args.hidden),
             "--batch", str(args.batch), "--core", str(args.core),
         ]  # fmt: skip

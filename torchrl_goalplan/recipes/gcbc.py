@@ -46,11 +46,11 @@ _GELU_C = 0.044715
 class _SigmoidTanhGELU(torch.autograd.Function):
     """``0.5 x (1 + tanh(u)) = x * sigmoid(2 u)``, ``u = sqrt(2/pi) (x + 0.044715 x^3)``.
 
-    The same function as ``gelu(x, approximate="tanh")``, written with ``sigmoid``: on CPUs
-    without a fast vectorised ``tanh`` (measured on an AVX2 AMD EPYC, torch 2.15: ``tanh`` of a
-    1024 x 512 tensor 1.8 ms, ``sigmoid`` 0.5 ms) ATen's tanh-GELU costs 1.9 ms forward and
-    1.9 ms backward there, this one about 1 ms each. The backward reuses the forward's sigmoid.
-    Results agree with ATen's to float rounding (not bit for bit); first derivatives only.
+    The same function as ``gelu(x, approximate="tanh")``, written with ``sigmoid``, which CPUs
+    without a fast vectorised ``tanh`` compute several times faster (measured in
+    ``docs/benchmarks.md``, "Against the reference implementations"). The backward reuses the
+    forward's sigmoid. Results agree with ATen's to float rounding (not bit for bit); first
+    derivatives only.
     """
 
     @staticmethod
@@ -73,8 +73,8 @@ class _SigmoidTanhGELU(torch.autograd.Function):
 class TanhGELU(nn.GELU):
     """GELU with the tanh approximation: Flax's ``nn.gelu`` default, which OGBench's MLPs use.
 
-    Computed as ``x * sigmoid(2u)`` (:class:`_SigmoidTanhGELU`, the same function, 2x faster
-    than ATen's on AVX2 CPUs) for float32 / float64 CPU tensors; ATen's
+    Computed as ``x * sigmoid(2u)`` (:class:`_SigmoidTanhGELU`, the same function, faster than
+    ATen's on CPUs without a fast vectorised ``tanh``) for float32 / float64 CPU tensors; ATen's
     ``gelu(approximate="tanh")`` otherwise (other devices, low precision, ``torch.compile``
     traces, where it fuses anyway).
 

@@ -123,8 +123,9 @@ def _distance(recipe: Any, options: WaypointOptions) -> torch.nn.Module:
         from torchrl_goalplan.data.maze_expert import MazeGeometry
 
         env = make_env(task)
+        read = MazeGeometry.from_ogbench_env if spec.family == "ogbench" else MazeGeometry.from_env
         try:
-            geometry = MazeGeometry.from_env(env)
+            geometry = read(env)
         except (TypeError, ValueError, AttributeError) as err:
             raise ConfigError(f"--waypoints oracle needs a maze task; {task} is not one") from err
         finally:

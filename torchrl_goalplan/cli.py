@@ -172,6 +172,9 @@ def _train(argv: list[str]) -> int:
 def _eval_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="torchrl-goalplan eval",
+        usage="torchrl-goalplan eval RUN_DIR [--step N] [--waypoints {oracle,euclidean,run}] "
+        "[--graph-nodes N] [--graph-distance-run RUN] [--reach R] [--max-edge L] "
+        "[--replan-every K] [--graph-method M]",
         description="Evaluate a run's newest (or a kept) checkpoint again; with --waypoints, "
         "every method with its goals rewritten by waypoints on a graph of the run's dataset.",
     )
@@ -194,7 +197,10 @@ def _eval_parser() -> argparse.ArgumentParser:
 
 
 def _eval(argv: list[str]) -> int:
-    args = _eval_parser().parse_args(argv)
+    try:
+        args = _eval_parser().parse_args(argv)
+    except SystemExit as stop:  # argparse's --help (0) or a usage error (2, message printed)
+        return int(stop.code or 0)
     run_dir = args.run_dir
     if not (Path(run_dir) / "config.yaml").is_file():
         load_run(run_dir, args.step)  # raises the reader's error, before any lock file is made

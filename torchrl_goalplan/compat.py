@@ -232,8 +232,9 @@ def load_dataset(dataset_id: str, **kwargs: Any) -> Any:
 
     Examples:
         >>> import torchrl_goalplan.data  # registers "ogbench"
+        >>> from torchrl_goalplan import compat
         >>> try:
-        ...     load_dataset("ogbench:no-such-dataset-v0", root="/nonexistent")
+        ...     compat.load_dataset("ogbench:no-such-dataset-v0", root="/nonexistent")
         ... except FileNotFoundError as err:
         ...     print(str(err)[:60])
         OGBench dataset 'no-such-dataset-v0': /nonexistent/no-such-d

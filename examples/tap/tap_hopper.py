@@ -58,7 +58,7 @@ TASK, DISCOUNT, HORIZON = "Hopper-v5", 0.99, 24
 root = Path(args.root) / f"data_sac{args.sac_steps}_random{args.random_episodes}_s{args.seed}"
 if not root.exists():
     subprocess.run(
-        [sys.executable, "-m", "torchrl_goalplan.data.reward_tasks", "--env", TASK, "--root",
+        [sys.executable, "-m", "torchrl_goalplan.cli", "reward-data", "--env", TASK, "--root",
          str(root), "--sac-steps", str(args.sac_steps), "--init-random-steps",
          str(min(1000, args.sac_steps)), "--random-episodes", str(args.random_episodes),
          "--seed", str(args.seed)],

@@ -321,7 +321,9 @@ def test_entry_points_print_no_runpy_warning(argv):
 def test_the_collection_subprocess_uses_the_command_line_entry_point():
     import re
 
-    source = (Path(__file__).parents[2] / "torchrl_goalplan").rglob("*.py")
+    root = Path(__file__).parents[2]
+    folders = ("torchrl_goalplan", "examples", "benchmarks", "diagnostics", "tests")
+    source = [p for f in folders for p in (root / f).rglob("*.py")]
     pattern = re.compile(r'"-m",\s*"torchrl_goalplan\.(data|recipes|envs)\.')
     spawned = [p for p in source if pattern.search(p.read_text())]
     assert spawned == []  # `-m torchrl_goalplan.data.X` would import X twice (runpy warns)

@@ -28,7 +28,9 @@ from torchrl_goalplan.modules.image_predictor import (
     ConvActionConditionedPredictor,
     ConvLatentActionPredictor,
 )
+from torchrl_goalplan.modules.input_norm import StandardizedInputs
 from torchrl_goalplan.modules.latent_prior import LatentPrior
+from torchrl_goalplan.modules.pair_mlp import PairMLP
 from torchrl_goalplan.modules.state_predictor import ResidualStatePredictor
 from torchrl_goalplan.modules.trajectory_vqvae import (
     CausalSelfAttention,
@@ -64,8 +66,10 @@ __all__ = [
     "GoalValue",
     "GoalValueNet",
     "LatentPrior",
+    "PairMLP",
     "ResidualStatePredictor",
     "Standardize",
+    "StandardizedInputs",
     "StateVAE",
     "TrajectoryVQVAE",
     "VAELatentDistance",

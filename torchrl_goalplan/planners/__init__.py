@@ -38,6 +38,7 @@ from torchrl_goalplan.planners.goplan import (
     as_policy_fn,
 )
 from torchrl_goalplan.planners.latent_beam import DiscountedReturnScore, LatentBeamPlanner
+from torchrl_goalplan.planners.policies import QShootingPolicy, actor_policy, random_policy
 from torchrl_goalplan.planners.waypoints import (
     EuclideanDistance,
     GoalValueStepDistance,
@@ -79,6 +80,9 @@ __all__ = [
     "MBOLD_INIT_STD",
     "CEMResult",
     "GoalConditionedCEMPlanner",
+    "QShootingPolicy",
+    "actor_policy",
+    "random_policy",
     "CallableCost",
     "CorrelatedNoiseSampler",
     "LastStateMSECost",

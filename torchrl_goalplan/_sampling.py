@@ -15,7 +15,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-__all__ = ["draw"]
+__all__ = ["draw", "make_generator"]
 
 
 def _same_device(a: torch.device, b: torch.device) -> bool:
@@ -53,3 +53,28 @@ def draw(
     if generator is None or device is None or _same_device(generator.device, torch.device(device)):
         return fn(*args, generator=generator, device=device, **kwargs)
     return fn(*args, generator=generator, device=generator.device, **kwargs).to(device)
+
+
+def make_generator(seed: int | None) -> torch.Generator:
+    """A CPU random generator seeded with ``seed`` (``None``: a non-deterministic seed).
+
+    The behaviour policies draw their noise with it on the CPU and move it to the data's
+    device, so that a seed gives the same actions whatever the device.
+
+    Args:
+        seed: the seed, or ``None``.
+
+    Returns:
+        The generator.
+
+    Examples:
+        >>> torch.equal(torch.rand(2, generator=make_generator(0)),
+        ...             torch.rand(2, generator=make_generator(0)))
+        True
+    """
+    gen = torch.Generator()
+    if seed is None:
+        gen.seed()
+    else:
+        gen.manual_seed(int(seed))
+    return gen

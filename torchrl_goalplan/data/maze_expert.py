@@ -28,7 +28,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from torchrl_goalplan.data.policies import _make_generator
+from torchrl_goalplan._sampling import make_generator
 
 __all__ = ["MazeGeometry", "MazeWaypointPolicy", "OGBenchOraclePolicy"]
 
@@ -278,7 +278,7 @@ class MazeWaypointPolicy(TensorDictModuleBase):
         )
         self.in_keys = [observation_key] + ([init_key] if init_key is not None else [])
         self.out_keys = [action_key]
-        self.generator = _make_generator(seed)
+        self.generator = make_generator(seed)
         self.target: torch.Tensor | None = None  # (B,) target cell per env
         self.targets_reached = 0  # counter, for diagnostics
 
@@ -376,7 +376,7 @@ class OGBenchOraclePolicy(TensorDictModuleBase):
         self.observation_key, self.goal_key, self.action_key = observation_key, goal_key, action_key
         self.in_keys = [observation_key, goal_key]
         self.out_keys = [action_key]
-        self.generator = _make_generator(seed)
+        self.generator = make_generator(seed)
 
     def set_seed(self, seed: int) -> None:
         """Reseeds the policy's generator."""

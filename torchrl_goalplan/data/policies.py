@@ -23,6 +23,11 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Composite, TensorSpec
 
+from torchrl_goalplan._sampling import make_generator
+from torchrl_goalplan.data.maze_expert import MazeGeometry, MazeWaypointPolicy, OGBenchOraclePolicy
+from torchrl_goalplan.data.scripted import FetchScriptedExpert
+from torchrl_goalplan.envs import get_task, make_env
+
 __all__ = [
     "CorrelatedNoisePolicy",
     "UniformRandomPolicy",
@@ -60,15 +65,6 @@ def _action_bounds(spec: TensorSpec, action_key: NestedKey) -> tuple[torch.Tenso
     return low.detach().clone().float(), high.detach().clone().float()
 
 
-def _make_generator(seed: int | None) -> torch.Generator:
-    gen = torch.Generator()  # CPU: noise is drawn on the CPU and then moved to the data device
-    if seed is None:
-        gen.seed()
-    else:
-        gen.manual_seed(int(seed))
-    return gen
-
-
 class _RandomPolicyBase(TensorDictModuleBase):
     """Shared plumbing: bounds, generator, action shape and the output write."""
 
@@ -84,7 +80,7 @@ class _RandomPolicyBase(TensorDictModuleBase):
         self.register_buffer("low", low)
         self.register_buffer("high", high)
         self.action_key = action_key
-        self.generator = _make_generator(seed)
+        self.generator = make_generator(seed)
 
     @property
     def action_dim(self) -> int:
@@ -276,8 +272,8 @@ def make_policy(name: str, env: Any, **kwargs: Any) -> TensorDictModuleBase:
     Args:
         name: one of :data:`POLICY_NAMES`: ``"correlated_noise"`` (:class:`CorrelatedNoisePolicy`),
             ``"uniform"`` (:class:`UniformRandomPolicy`) or ``"scripted"`` (the noisy scripted
-            Fetch expert :class:`~torchrl_goalplan.data.scripted.FetchScriptedExpert`, imported
-            lazily; needs ``task=<Fetch task name>``; ``std`` becomes its ``noise_std`` and
+            Fetch expert :class:`~torchrl_goalplan.data.scripted.FetchScriptedExpert`; needs
+            ``task=<Fetch task name>``; ``std`` becomes its ``noise_std`` and
             ``seed`` seeds its generator) or ``"maze_waypoint"`` (the noisy PointMaze
             waypoint controller :class:`~torchrl_goalplan.data.maze_expert.MazeWaypointPolicy`
             on the maze of ``task=<PointMaze task name>``; ``std`` becomes its ``noise_std``)
@@ -311,9 +307,6 @@ def make_policy(name: str, env: Any, **kwargs: Any) -> TensorDictModuleBase:
         kwargs.pop("beta", None)
         return UniformRandomPolicy(env.full_action_spec, action_key=action_key, **kwargs)
     if name == "scripted":
-        # lazy import: the scripted expert lives next to the envs it knows
-        from torchrl_goalplan.data.scripted import FetchScriptedExpert
-
         task = kwargs.pop("task", None)
         if task is None:
             raise ValueError("make_policy('scripted', ...) needs task=<Fetch task name>.")
@@ -323,16 +316,9 @@ def make_policy(name: str, env: Any, **kwargs: Any) -> TensorDictModuleBase:
         kwargs.pop("beta", None)
         seed = kwargs.pop("seed", None)
         if seed is not None:
-            kwargs["generator"] = _make_generator(seed)
+            kwargs["generator"] = make_generator(seed)
         return FetchScriptedExpert(task, **kwargs)
     if name in ("maze_waypoint", "ogbench_oracle"):
-        from torchrl_goalplan.data.maze_expert import (
-            MazeGeometry,
-            MazeWaypointPolicy,
-            OGBenchOraclePolicy,
-        )
-        from torchrl_goalplan.envs import get_task, make_env
-
         task = kwargs.pop("task", None)
         if name == "maze_waypoint" and task is None:
             raise ValueError("make_policy('maze_waypoint', ...) needs task=<PointMaze task name>.")

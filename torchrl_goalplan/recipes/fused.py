@@ -42,6 +42,9 @@ import torch
 from tensordict import TensorDictBase
 from torch import Tensor, nn
 
+from torchrl_goalplan.modules.input_norm import StandardizedInputs
+from torchrl_goalplan.objectives.awcgan import exponential_advantage_weight
+
 __all__ = [
     "FusedDistanceUpdate",
     "distance_step",
@@ -118,14 +121,12 @@ def mlp_forward(
 
 
 class _GoalInputs:
-    """The inputs :class:`~torchrl_goalplan.recipes.mbold.StandardizedInputs` feeds its net.
+    """The inputs :class:`~torchrl_goalplan.modules.StandardizedInputs` feeds its net.
 
     ``[(s - mu_s) / sd_s, (g - s[slice]) / 1 cm (relative only), (g - mu_g) / sd_g]``.
     """
 
     def __init__(self, module: nn.Module) -> None:
-        from torchrl_goalplan.recipes.mbold import StandardizedInputs
-
         if not isinstance(module, StandardizedInputs):
             raise UnsupportedModuleError(
                 f"the fused path needs StandardizedInputs networks, got {type(module).__name__}"
@@ -147,7 +148,7 @@ class FusedDistanceUpdate:
     Computes :class:`~torchrl_goalplan.objectives.GCDistanceLoss`'s ``loss_actor``,
     ``loss_qvalue``, ``loss_cql`` and ``loss_alpha`` (Tian et al., ICLR 2021, appendix A.1; the
     module's docstring has the equations) for the networks the MBOLD recipe builds
-    (:class:`~torchrl_goalplan.recipes.mbold.StandardizedInputs` around
+    (:class:`~torchrl_goalplan.modules.StandardizedInputs` around
     :class:`~torchrl_goalplan.modules.GCStateActor` / ``GCStateQValue``), then steps the
     optimisers and moves the targets like ``SoftUpdate``.
 
@@ -432,8 +433,6 @@ class FusedGOPlanPretrain:
 
     def __call__(self, step: int, batch: TensorDictBase) -> dict[str, Tensor]:
         """One pretraining step on a relabelled batch; returns detached metrics."""
-        from torchrl_goalplan.objectives.awcgan import exponential_advantage_weight
-
         r = self.r
         opts = r.optimizers
         nxt = batch.get("next")

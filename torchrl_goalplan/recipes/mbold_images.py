@@ -65,20 +65,41 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
+from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
+from torchrl.objectives import SoftUpdate
 
-from torchrl_goalplan.modules.image_predictor import COMPOSITES
-from torchrl_goalplan.recipes.config import ConfigError
-from torchrl_goalplan.recipes.engine import Recipe, TrainConfig
-from torchrl_goalplan.recipes.mbold import (
+from torchrl_goalplan.data import ExactMatchSuccess, FutureUniformGoals, GoalRelabelReplayBuffer
+from torchrl_goalplan.envs import get_task
+from torchrl_goalplan.envs.adapters import make_goal_env
+from torchrl_goalplan.modules import (
+    GCConvEncoder,
+    GCImageActor,
+    GCImageQValue,
+    make_gc_actor,
+    make_gc_qvalue,
+)
+from torchrl_goalplan.modules.image_predictor import (
+    COMPOSITES,
+    ConvActionConditionedPredictor,
+    ConvLatentActionPredictor,
+)
+from torchrl_goalplan.objectives import GCDistanceLoss
+from torchrl_goalplan.objectives.gcsl import GCSLLoss
+from torchrl_goalplan.objectives.prediction import MultiStepPredictionLoss
+from torchrl_goalplan.planners import (
+    CallableCost,
+    LastStateMSECost,
     QShootingPolicy,
     actor_policy,
-    distance_update,
-    goal_strategies,
-    make_cem_planner,
-    make_test_goals,
-    prediction_update,
     random_policy,
 )
+from torchrl_goalplan.recipes.common import adam, evaluate_on_goals, recipe_dataset, success_row
+from torchrl_goalplan.recipes.config import ConfigError
+from torchrl_goalplan.recipes.engine import Recipe, TrainConfig
+from torchrl_goalplan.recipes.mbold.goals import achieved_slice, goal_strategies, make_test_goals
+from torchrl_goalplan.recipes.mbold.plots import save_heatmaps
+from torchrl_goalplan.recipes.mbold.policies import make_cem_planner
+from torchrl_goalplan.recipes.mbold.updates import distance_update, prediction_update
 
 __all__ = ["ImageQShootingPolicy", "MBOLDImagesConfig", "MBOLDImagesRecipe"]
 
@@ -90,7 +111,7 @@ PIXELS, GOAL_PIXELS = "pixels", "goal_pixels"
 
 
 class ImageQShootingPolicy(QShootingPolicy):
-    """:class:`~torchrl_goalplan.recipes.mbold.QShootingPolicy` on image observations.
+    """:class:`~torchrl_goalplan.planners.QShootingPolicy` on image observations.
 
     At every step: ``argmax_a min_i Q_i(pixels, a, goal_pixels)`` over ``num_actions`` uniform
     actions, one batched critic call: the image critic encodes each of the ``B`` image pairs
@@ -352,8 +373,6 @@ class MBOLDImagesRecipe(Recipe):
     # ------------------------------------------------------------------ build
     def build(self) -> None:
         """Data (collected with renders if missing), buffers, networks, losses, optimisers."""
-        from torchrl_goalplan.recipes.common import recipe_dataset
-
         cfg = self.cfg
         data = recipe_dataset(
             self, policy="correlated_noise", from_pixels=True, image_size=cfg.image_size
@@ -382,10 +401,6 @@ class MBOLDImagesRecipe(Recipe):
         self._build_models()
 
     def _build_buffers(self, data: TensorDict) -> None:
-        from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
-
-        from torchrl_goalplan.data import ExactMatchSuccess, GoalRelabelReplayBuffer
-
         cfg, n = self.cfg, data.shape[0]
         self.distance_rb = GoalRelabelReplayBuffer(
             goal_strategies(cfg.geometric_p, cfg.negative_fraction),
@@ -405,8 +420,6 @@ class MBOLDImagesRecipe(Recipe):
         self.predictor_rb.extend(data.select(PIXELS, "action", "episode"))
         self.pairs_rb = None
         if "gcbc" in cfg.methods:  # GCBC's hindsight pairs: goal frames uniform in the future
-            from torchrl_goalplan.data import FutureUniformGoals
-
             self.pairs_rb = GoalRelabelReplayBuffer(
                 {FutureUniformGoals(): 1.0},
                 goal_keys={"desired_goal": "achieved_goal", GOAL_PIXELS: PIXELS},
@@ -418,24 +431,6 @@ class MBOLDImagesRecipe(Recipe):
             self.pairs_rb.extend(data.select(*keys, *next_keys, "action", "episode"))
 
     def _build_models(self) -> None:
-        from torchrl.objectives import SoftUpdate
-
-        from torchrl_goalplan.envs import get_task
-        from torchrl_goalplan.modules import (
-            GCConvEncoder,
-            GCImageActor,
-            GCImageQValue,
-            make_gc_actor,
-            make_gc_qvalue,
-        )
-        from torchrl_goalplan.modules.image_predictor import (
-            ConvActionConditionedPredictor,
-            ConvLatentActionPredictor,
-        )
-        from torchrl_goalplan.objectives import GCDistanceLoss
-        from torchrl_goalplan.objectives.prediction import MultiStepPredictionLoss
-        from torchrl_goalplan.recipes.common import adam
-
         cfg = self.cfg
         act_dim = get_task(cfg.task).action_dim
         actor = GCImageActor(
@@ -489,8 +484,6 @@ class MBOLDImagesRecipe(Recipe):
         self.modules = {"distance_loss": dl, "predictor": self.predictor}
         self.gcbc_loss = None
         if self.pairs_rb is not None:
-            from torchrl_goalplan.objectives.gcsl import GCSLLoss
-
             net = GCImageActor(
                 act_dim,
                 encoder=GCConvEncoder(cfg.image_size),
@@ -614,8 +607,6 @@ class MBOLDImagesRecipe(Recipe):
         Raises:
             ValueError: for ``gcbc`` when it was not trained (not in ``methods``).
         """
-        from torchrl_goalplan.planners import CallableCost, LastStateMSECost
-
         cfg = self.cfg
         if method == "actor":
             return actor_policy(distance_loss)
@@ -649,8 +640,6 @@ class MBOLDImagesRecipe(Recipe):
 
     def evaluate(self) -> list[dict[str, Any]]:
         """Success of every method in ``methods`` on the run's fixed test goals (pixel envs)."""
-        from torchrl_goalplan.recipes.common import evaluate_on_goals, success_row
-
         cfg = self.cfg
         goals = self.test_goals()
         on_cpu = torch.device(cfg.device).type == "cpu"
@@ -708,11 +697,6 @@ class MBOLDImagesRecipe(Recipe):
         Returns:
             The maps, name -> ``(grid, grid)`` (rows: y, columns: x).
         """
-        from torchrl_goalplan.envs import get_task
-        from torchrl_goalplan.envs.adapters import make_goal_env
-        from torchrl_goalplan.planners import LastStateMSECost
-        from torchrl_goalplan.recipes.mbold import achieved_slice, save_heatmaps
-
         cfg = self.cfg
         dl = self.distance_loss if distance_loss is None else distance_loss
         spec = get_task(cfg.task)

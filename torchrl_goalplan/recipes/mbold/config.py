@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from torchrl_goalplan.envs.adapters import default_metaworld_reset_config
+from torchrl_goalplan.objectives.gc_distance import _check_reward_scheme
 from torchrl_goalplan.recipes.config import ConfigError
 from torchrl_goalplan.recipes.engine import TrainConfig
 
@@ -174,8 +176,6 @@ class MBOLDConfig(TrainConfig):
                 f"{self.cem_init_std}"
             )
         self.check_choices("methods", METHODS, allow_empty=True)
-        from torchrl_goalplan.objectives.gc_distance import _check_reward_scheme
-
         try:  # the loss's own check, as a ConfigError before anything is built
             _check_reward_scheme(self.gamma, tuple(self.reward_scheme))
         except ValueError as err:
@@ -218,8 +218,6 @@ class MBOLDConfig(TrainConfig):
     @property
     def env_kwargs(self) -> dict[str, Any]:
         """Reset overrides passed to ``make_env`` and the test-goal generator ({}: defaults)."""
-        from torchrl_goalplan.envs.adapters import default_metaworld_reset_config
-
         kwargs: dict[str, Any] = {}
         if self.reset_hand_z is not None:
             base = default_metaworld_reset_config(self.task)

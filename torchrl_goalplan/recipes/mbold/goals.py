@@ -7,6 +7,10 @@ from typing import Any
 
 from tensordict import TensorDict, TensorDictBase
 
+from torchrl_goalplan.data import FutureGeometricGoals, ProprioNeighborGoals, RandomGoals
+from torchrl_goalplan.envs import generate_test_goals, get_task, load_test_goals, save_test_goals
+from torchrl_goalplan.recipes.common import evaluate_on_goals, fixed_test_goals
+
 __all__ = ["achieved_slice", "goal_strategies", "make_test_goals"]
 
 
@@ -22,8 +26,6 @@ def achieved_slice(task: str) -> slice:
         >>> achieved_slice("AntMaze_UMaze-v5")
         slice(0, 2, None)
     """
-    from torchrl_goalplan.envs import get_task
-
     idx = get_task(task).achieved_indices
     if list(idx) != list(range(idx[0], idx[0] + len(idx))):
         raise ValueError(f"{task}: achieved_indices {idx} are not contiguous")
@@ -48,8 +50,6 @@ def goal_strategies(
         >>> sorted(type(s).__name__ for s in goal_strategies(0.3, 0.5, 0.2))
         ['FutureGeometricGoals', 'ProprioNeighborGoals', 'RandomGoals']
     """
-    from torchrl_goalplan.data import FutureGeometricGoals, ProprioNeighborGoals, RandomGoals
-
     strategies: dict[Any, float] = {FutureGeometricGoals(geometric_p): 1.0 - negative_fraction}
     if negative_fraction - random_fraction > 0:
         strategies[ProprioNeighborGoals(1)] = negative_fraction - random_fraction
@@ -97,14 +97,6 @@ def make_test_goals(
         The goals, with the simulator states they were taken from (``goal_qpos`` /
         ``goal_qvel``), which pixel envs render as goal images.
     """
-    from torchrl_goalplan.envs import (
-        generate_test_goals,
-        get_task,
-        load_test_goals,
-        save_test_goals,
-    )
-    from torchrl_goalplan.recipes.common import evaluate_on_goals, fixed_test_goals
-
     spec = get_task(task)
     if spec.test_goal_method != "random_rollout":  # the env's own goals (Fetch, mazes, ...)
         return fixed_test_goals(run_dir, task, num_goals, goal_seed)

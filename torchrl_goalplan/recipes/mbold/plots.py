@@ -28,6 +28,8 @@ def save_heatmaps(
         what: what moves over the grid (``"hand"``, ``"object"``), for the axis labels.
         path: the files' path without suffix.
     """
+    # local: start-up time (pyplot loads only when a heatmap is drawn), and the Agg backend
+    # must be chosen before pyplot is imported
     import matplotlib
 
     matplotlib.use("Agg")

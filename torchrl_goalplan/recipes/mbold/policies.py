@@ -6,6 +6,8 @@ from typing import Any
 
 from torch import nn
 
+from torchrl_goalplan.planners import MBOLD_INIT_STD, GoalConditionedCEMPlanner
+
 __all__ = ["make_cem_planner"]
 
 
@@ -25,13 +27,9 @@ def make_cem_planner(predictor: nn.Module, cost: Any, env: Any, cfg: Any, **kwar
     Returns:
         The planner, a TorchRL policy.
     """
-    from torchrl_goalplan.planners import GoalConditionedCEMPlanner
-
     for name, key in (("cem_beta", "beta"), ("cem_warm_start", "warm_start")):
         if hasattr(cfg, name):
             kwargs.setdefault(key, getattr(cfg, name))
-    from torchrl_goalplan.planners import MBOLD_INIT_STD
-
     init_std = getattr(cfg, "cem_init_std", None)
     if init_std is None:  # MBOLD's std is for the Sawyer's 4-d actions; 0.6 is its xy value
         init_std = MBOLD_INIT_STD if env.action_spec.shape[-1] == len(MBOLD_INIT_STD) else (0.6,)

@@ -7,11 +7,41 @@ from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
 from torch import nn
+from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
+from torchrl.objectives import SoftUpdate
 
-from torchrl_goalplan.modules import PairMLP, StandardizedInputs
-from torchrl_goalplan.planners import QShootingPolicy, actor_policy, random_policy
+from torchrl_goalplan.data import (
+    ExactMatchSuccess,
+    FutureUniformGoals,
+    GoalRelabelReplayBuffer,
+    ThresholdSuccess,
+)
+from torchrl_goalplan.envs import get_task
+from torchrl_goalplan.modules import (
+    GCStateActor,
+    GCStateQValue,
+    PairMLP,
+    StandardizedInputs,
+    make_gc_actor,
+    make_gc_qvalue,
+)
+from torchrl_goalplan.modules.state_predictor import ResidualStatePredictor
+from torchrl_goalplan.objectives import GCDistanceLoss
+from torchrl_goalplan.objectives.gcsl import GCSLLoss
+from torchrl_goalplan.objectives.prediction import MultiStepPredictionLoss
+from torchrl_goalplan.objectives.temporal_distance import TemporalDistanceLoss
+from torchrl_goalplan.planners import (
+    CallableCost,
+    LastStateMSECost,
+    QShootingPolicy,
+    actor_policy,
+    random_policy,
+)
+from torchrl_goalplan.recipes.common import adam, evaluate_on_goals, recipe_dataset, success_row
 from torchrl_goalplan.recipes.engine import Recipe
+from torchrl_goalplan.recipes.fused import FusedDistanceUpdate, FusedPredictionUpdate
 from torchrl_goalplan.recipes.mbold.config import MBOLDConfig
 from torchrl_goalplan.recipes.mbold.goals import achieved_slice, goal_strategies, make_test_goals
 from torchrl_goalplan.recipes.mbold.plots import save_heatmaps
@@ -35,7 +65,6 @@ class MBOLDRecipe(Recipe):
     def build(self) -> None:
         """Data, buffers, networks, losses, optimisers and the update path."""
         cfg = self.cfg
-        from torchrl_goalplan.recipes.common import recipe_dataset
 
         std = None
         if cfg.noise_std is not None:
@@ -62,14 +91,6 @@ class MBOLDRecipe(Recipe):
         self._build_baselines(data)
 
     def _build_buffers(self, data: TensorDict) -> None:
-        from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
-
-        from torchrl_goalplan.data import (
-            ExactMatchSuccess,
-            GoalRelabelReplayBuffer,
-            ThresholdSuccess,
-        )
-
         cfg, n = self.cfg, data.shape[0]
         exact = cfg.train_success == "exact"
         self.distance_rb = GoalRelabelReplayBuffer(
@@ -89,20 +110,6 @@ class MBOLDRecipe(Recipe):
         self.predictor_rb.extend(data.select("observation", "action", "episode"))
 
     def _build_models(self, data: TensorDict) -> None:
-        from torchrl.objectives import SoftUpdate
-
-        from torchrl_goalplan.envs import get_task
-        from torchrl_goalplan.modules import (
-            GCStateActor,
-            GCStateQValue,
-            make_gc_actor,
-            make_gc_qvalue,
-        )
-        from torchrl_goalplan.modules.state_predictor import ResidualStatePredictor
-        from torchrl_goalplan.objectives import GCDistanceLoss
-        from torchrl_goalplan.objectives.prediction import MultiStepPredictionLoss
-        from torchrl_goalplan.recipes.fused import FusedDistanceUpdate, FusedPredictionUpdate
-
         cfg = self.cfg
         spec = get_task(cfg.task)
         obs_dim, goal_dim, act_dim = spec.obs_dim, spec.goal_dim, spec.action_dim
@@ -135,14 +142,12 @@ class MBOLDRecipe(Recipe):
         self.prediction_loss = MultiStepPredictionLoss(
             self.predictor, horizon=cfg.cem_horizon, error_scale=self.predictor.delta_scale.clone()
         ).to(cfg.device)
-        from torchrl_goalplan.recipes.common import adam as _adam
-
         dl = self.distance_loss
         self.optimizers = {
-            "critic": _adam(dl.qvalue_network_params.values(True, True), cfg.distance_lr),
-            "actor": _adam(dl.actor_network_params.values(True, True), cfg.distance_lr),
-            "alpha": _adam([dl.log_alpha], cfg.alpha_lr),
-            "predictor": _adam(self.predictor.parameters(), cfg.predictor_lr),
+            "critic": adam(dl.qvalue_network_params.values(True, True), cfg.distance_lr),
+            "actor": adam(dl.actor_network_params.values(True, True), cfg.distance_lr),
+            "alpha": adam([dl.log_alpha], cfg.alpha_lr),
+            "predictor": adam(self.predictor.parameters(), cfg.predictor_lr),
         }
         self.modules = {"distance_loss": dl, "predictor": self.predictor}
         self.distance_loss.train()
@@ -176,16 +181,6 @@ class MBOLDRecipe(Recipe):
         Both train on pairs ``(s_t, g = achieved goal of s_t')`` with ``t'`` uniform after ``t``
         (``FutureUniformGoals``), one batch per step beside the distance and the predictor.
         """
-        from tensordict.nn import TensorDictModule
-        from torchrl.data import LazyTensorStorage
-
-        from torchrl_goalplan.data import FutureUniformGoals, GoalRelabelReplayBuffer
-        from torchrl_goalplan.envs import get_task
-        from torchrl_goalplan.modules import GCStateActor, make_gc_actor
-        from torchrl_goalplan.objectives.gcsl import GCSLLoss
-        from torchrl_goalplan.objectives.temporal_distance import TemporalDistanceLoss
-        from torchrl_goalplan.recipes.common import adam
-
         cfg, spec = self.cfg, get_task(self.cfg.task)
         self.temporal_loss = self.gcbc_loss = self.pairs_rb = None
         if "cem_temporal" not in cfg.methods and "gcbc" not in cfg.methods:
@@ -281,14 +276,10 @@ class MBOLDRecipe(Recipe):
     @property
     def spec(self) -> Any:
         """The task's spec (dimensions, success threshold)."""
-        from torchrl_goalplan.envs import get_task
-
         return get_task(self.cfg.task)
 
     def make_policy(self, method: str, env: Any) -> Any:
         """The controller of one evaluated method, for the batched ``env``."""
-        from torchrl_goalplan.planners import CallableCost, LastStateMSECost
-
         cfg, dl = self.cfg, self.distance_loss
         if method in ("actor", "gcbc"):
             return actor_policy(dl if method == "actor" else self.gcbc_loss)
@@ -319,8 +310,6 @@ class MBOLDRecipe(Recipe):
 
     def evaluate(self) -> list[dict[str, Any]]:
         """Success of every method in ``methods`` on the run's fixed test goals."""
-        from torchrl_goalplan.recipes.common import evaluate_on_goals, success_row
-
         cfg = self.cfg
         goals = self.test_goals()
         nets = [self.distance_loss, self.predictor, self.temporal_loss, self.gcbc_loss]

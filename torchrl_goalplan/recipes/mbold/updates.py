@@ -8,6 +8,8 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
+from torchrl_goalplan.recipes.fused import distance_step
+
 __all__ = ["distance_update", "prediction_update"]
 
 
@@ -31,8 +33,6 @@ def distance_update(
     Returns:
         The four losses, the CQL penalty, alpha and the mean Q of the data actions (detached).
     """
-    from torchrl_goalplan.recipes.fused import distance_step
-
     out = loss(batch)
     distance_step(optimizers, out, update_actor=update_actor)
     updater.step()

@@ -138,7 +138,11 @@ def crossbreed_policies(
             "TAP", score=DecodedCostScore(distance, tap.stats)
         )
     methods["CEM+ensemble+value"] = lambda env: make_cem_planner(
-        goplan.dynamics, GoalValueCost(goplan.value), env, mbold.cfg
+        goplan.dynamics,
+        GoalValueCost(goplan.value),
+        env,
+        mbold.cfg,
+        init_std=mbold.cfg.cem_init_std,
     )
     return methods
 

@@ -95,7 +95,8 @@ from torchrl_goalplan.planners import (
 )
 from torchrl_goalplan.recipes.common import adam, evaluate_on_goals, recipe_dataset, success_row
 from torchrl_goalplan.recipes.config import ConfigError
-from torchrl_goalplan.recipes.engine import Recipe, TrainConfig
+from torchrl_goalplan.recipes.engine import Recipe
+from torchrl_goalplan.recipes.mbold.config import CEMConfig, MBOLDBaseConfig
 from torchrl_goalplan.recipes.mbold.goals import achieved_slice, goal_strategies, make_test_goals
 from torchrl_goalplan.recipes.mbold.plots import save_heatmaps
 from torchrl_goalplan.recipes.mbold.policies import make_cem_planner
@@ -141,19 +142,15 @@ class ImageQShootingPolicy(QShootingPolicy):
 
 
 @dataclass
-class MBOLDImagesConfig(TrainConfig):
+class MBOLDImagesConfig(CEMConfig, MBOLDBaseConfig):
     """MBOLD on 64x64 Meta-World renders; defaults are MBOLD's where it has one."""
 
     task: str = "reach-v3"
     "Task id of torchrl_goalplan.envs.make_env (a Meta-World task)."
     dataset_root: str = ""
     "LeRobot dataset folder with renders; collected there if missing ('' -> <run_dir>/dataset)."
-    num_episodes: int = 2000
-    "Random episodes collected when the dataset does not exist (MBOLD: 10,000)."
     episode_steps: int = 30
     "Steps per collected episode (MBOLD: 30); the last frame of each is dropped on loading."
-    collect_envs: int = 1
-    "Envs stepped together while collecting."
     image_size: int = 64
     "Side of the renders (MBOLD: 64); a multiple of 2**len(predictor_filters)."
     q_layers: int = 6
@@ -164,34 +161,16 @@ class MBOLDImagesConfig(TrainConfig):
     "Width of the Q and actor heads (MBOLD: 128)."
     distance_batch_size: int = 32
     "Relabelled transitions per distance update (MBOLD: 32-64)."
-    distance_lr: float = 3e-4
-    "Adam lr of critics and actor (MBOLD: 3e-4)."
-    alpha_lr: float = 1e-3
-    "Adam lr of the CQL log-alpha (MBOLD: 1e-3)."
-    gamma: float = 0.8
-    "Discount (MBOLD: 0.8); below 0.9 for the (1, 10) rewards to encode distances."
-    cql_tau: float = 3.0
-    "Lagrangian CQL slack (MBOLD: 3.0)."
     cql_actions: int = 10
     "Uniform actions per state in the CQL penalty (MBOLD's code: 10)."
-    polyak: float = 0.995
-    "SoftUpdate eps of the target networks (MBOLD: 0.995)."
     vmap_critics: bool = True
     "Twin critics in one vmap call (TorchRL's default); False calls them in turn (faster on CPU)."
-    policy_delay: int = 1
-    "Actor update every N critic updates (MBOLD's code: 1)."
-    geometric_p: float = 0.3
-    "p of the geometric future offset of positive goal frames (MBOLD: 0.3)."
-    negative_fraction: float = 0.5
-    "Fraction of proprio nearest-neighbour negative goals per batch (MBOLD: 0.5)."
     predictor: str = "frame"
     "Frame predictor: 'frame' (fed its own frames, SAVP-like) or 'latent' (decodes what is read)."
     predictor_filters: tuple[int, ...] = (32, 64, 128)
     "Encoder widths of the frame predictor (one stride-2 conv each)."
     predictor_batch_size: int = 16
     "Windows of cem_horizon + 1 frames per predictor update."
-    predictor_lr: float = 1e-3
-    "Adam lr of the frame predictor."
     predictor_bottleneck_norm: bool = True
     "Layer-normalise the predictor's bottleneck before adding the action (False: the former model)."
     predictor_composite: str = "mask"
@@ -200,38 +179,12 @@ class MBOLDImagesConfig(TrainConfig):
     "Predictor updates per training step (each on fresh windows)."
     predictor_change_weight: float = 0.0
     "Extra weight of the pixels that changed since a window's first frame (0: MBOLD's Eq. 1)."
-    num_goals: int = 100
-    "Fixed test goals (MBOLD: 100)."
-    goal_seed: int = 1234
-    "Seed of the test goals (held out: not the collection seed)."
-    eval_envs: int = 10
-    "Envs stepped together during evaluation."
-    eval_steps: int = 30
-    "Steps per test episode (MBOLD: 30)."
     methods: tuple[str, ...] = ("cem_distance", "cem_pixel_mse", "actor")
     "Evaluated methods: cem_distance, cem_pixel_mse, actor, q_shooting, gcbc, random."
-    cem_candidates: int = 200
-    "CEM samples per iteration (MBOLD: 200)."
-    cem_iterations: int = 3
-    "CEM iterations (MBOLD: 3)."
-    cem_elites: int = 10
-    "CEM elites (MBOLD: 10)."
-    cem_horizon: int = 13
-    "Planned actions = predictor horizon (MBOLD: 13)."
-    cem_replan_every: int = 6
-    "Actions executed per plan (MBOLD: 6)."
-    cem_beta: float = 0.5
-    "Correlated-noise coefficient of the CEM samples."
-    cem_bf16: bool = False
-    "Run the predictor's and the cost's matmuls in bfloat16 during CEM."
-    shooting_actions: int = 100
-    "Uniform actions per step of q_shooting (MBOLD C.3: 100)."
     heatmap: bool = True
     "Write the learned image distance over hand / object positions around test goal 0."
     heatmap_grid: int = 15
     "Points per side of the heatmap's x-y grid (one render each)."
-    heatmap_half_width: float = 0.1
-    "Half width (m) of the heatmap's x-y grid."
 
     presets = {
         "quick": {  # the former train_images.py --tiny: every stage at toy size

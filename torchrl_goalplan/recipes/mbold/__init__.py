@@ -45,7 +45,13 @@ Examples:
 
 from torchrl_goalplan.modules import PairMLP, StandardizedInputs
 from torchrl_goalplan.planners import QShootingPolicy, actor_policy, random_policy
-from torchrl_goalplan.recipes.mbold.config import FAMILIES, METHODS, MBOLDConfig
+from torchrl_goalplan.recipes.mbold.config import (
+    FAMILIES,
+    METHODS,
+    CEMConfig,
+    MBOLDBaseConfig,
+    MBOLDConfig,
+)
 from torchrl_goalplan.recipes.mbold.goals import _zero_actions as _zero_actions  # tests use it
 from torchrl_goalplan.recipes.mbold.goals import (
     achieved_slice,
@@ -58,6 +64,8 @@ from torchrl_goalplan.recipes.mbold.recipe import MBOLDRecipe
 from torchrl_goalplan.recipes.mbold.updates import distance_update, prediction_update
 
 __all__ = [
+    "CEMConfig",
+    "MBOLDBaseConfig",
     "FAMILIES",
     "METHODS",
     "MBOLDConfig",

@@ -1,4 +1,4 @@
-"""The config of MBOLD on flat states (:class:`MBOLDConfig`) and its choices."""
+"""The configs of MBOLD: the shared fields, the CEM section and the state recipe's config."""
 
 from __future__ import annotations
 
@@ -7,10 +7,10 @@ from typing import Any, Literal
 
 from torchrl_goalplan.envs.adapters import default_metaworld_reset_config
 from torchrl_goalplan.objectives.gc_distance import _check_reward_scheme
-from torchrl_goalplan.recipes.config import ConfigError
+from torchrl_goalplan.recipes.config import ConfigError, RecipeConfig
 from torchrl_goalplan.recipes.engine import TrainConfig
 
-__all__ = ["FAMILIES", "METHODS", "MBOLDConfig"]
+__all__ = ["CEMConfig", "FAMILIES", "METHODS", "MBOLDBaseConfig", "MBOLDConfig"]
 
 METHODS = (
     "cem_distance", "cem_state_mse", "cem_temporal", "actor", "q_shooting", "gcbc", "random",
@@ -21,28 +21,24 @@ FAMILIES = ("metaworld", "fetch", "pointmaze", "antmaze", "robotics", "ogbench")
 
 
 @dataclass
-class MBOLDConfig(TrainConfig):
-    """MBOLD on flat states of any goal task; defaults are MBOLD's where it has one."""
+class MBOLDBaseConfig(TrainConfig):
+    """The fields MBOLD's recipes share (states and images): data, distance, predictor, tests.
+
+    The recipes' configs (:class:`MBOLDConfig`,
+    :class:`~torchrl_goalplan.recipes.mbold_images.MBOLDImagesConfig`) add their own fields and
+    checks; a recipe that gives a field another default or doc declares it again.
+    """
 
     task: str = "reach-v3"
-    "Task id of torchrl_goalplan.envs.make_env (any state task; MBOLD's are Meta-World's)."
+    "Task id of torchrl_goalplan.envs.make_env."
     dataset_root: str = ""
-    "LeRobot dataset folder; collected there if missing ('' -> <run_dir>/dataset). A path "
-    "ending in .npz is an OGBench dataset file (read, never collected)."
+    "LeRobot dataset folder; collected there if missing ('' -> <run_dir>/dataset)."
     num_episodes: int = 2000
     "Random episodes collected when the dataset does not exist (MBOLD: 10,000)."
     episode_steps: int = 30
     "Steps per collected episode (MBOLD: 30)."
     collect_envs: int = 1
     "Envs stepped together while collecting."
-    noise_std: tuple[float, ...] | None = None
-    "Std of the correlated-noise collection policy, 1 or action_dim values (None: its default)."
-    reset_hand_z: float | None = None
-    "Meta-World initial hand height (m) of collection, test goals and evaluation (None: default)."
-    reset_obj_offset: float | None = None
-    "push: the puck resets within +-this (m) of the hand's initial xy (None: the env default)."
-    distance_cells: tuple[int, ...] = (256, 256)
-    "Hidden widths of the critics and the actor."
     distance_batch_size: int = 64
     "Relabelled transitions per distance update (MBOLD: 64)."
     distance_lr: float = 3e-4
@@ -50,11 +46,9 @@ class MBOLDConfig(TrainConfig):
     alpha_lr: float = 1e-3
     "Adam lr of the CQL log-alpha (MBOLD: 1e-3)."
     gamma: float = 0.8
-    "Discount (MBOLD: 0.8)."
+    "Discount (MBOLD: 0.8); below 0.9 for the (1, 10) rewards to encode distances."
     cql_tau: float = 3.0
     "Lagrangian CQL slack (MBOLD: 3.0, tuned with the (1, 10) rewards)."
-    reward_scheme: tuple[float, float] = (1.0, 10.0)
-    "(r_step, r_goal) of the distance's MDP: (1, 10) MBOLD's code, (0, 1) the paper's."
     polyak: float = 0.995
     "SoftUpdate eps of the target networks (MBOLD: 0.995)."
     policy_delay: int = 1
@@ -63,6 +57,65 @@ class MBOLDConfig(TrainConfig):
     "p of the geometric future offset of positive goals (MBOLD: 0.3)."
     negative_fraction: float = 0.5
     "Fraction of proprio nearest-neighbour negative goals per batch (MBOLD: 0.5)."
+    predictor_batch_size: int = 64
+    "Windows of horizon + 1 steps per predictor update."
+    predictor_lr: float = 1e-3
+    "Adam lr of the predictor."
+    num_goals: int = 100
+    "Fixed test goals (MBOLD: 100)."
+    goal_seed: int = 1234
+    "Seed of the test goals (held out: not the collection seed)."
+    eval_envs: int = 10
+    "Envs stepped together during evaluation."
+    eval_steps: int = 30
+    "Steps per test episode (MBOLD: 30)."
+    shooting_actions: int = 100
+    "Uniform actions per step of q_shooting (MBOLD C.3: 100)."
+    heatmap: bool = True
+    "Write MBOLD's figure-6 heatmap of the distances around test goal 0 (distance_heatmap.png)."
+    heatmap_half_width: float = 0.1
+    "Half width (m) of the heatmap's x-y grid."
+
+
+@dataclass
+class CEMConfig(RecipeConfig):
+    """The CEM planner's section of a config, read by :func:`~.policies.make_cem_planner`."""
+
+    cem_candidates: int = 200
+    "CEM samples per iteration (MBOLD: 200)."
+    cem_iterations: int = 3
+    "CEM iterations (MBOLD: 3)."
+    cem_elites: int = 10
+    "CEM elites (MBOLD: 10)."
+    cem_horizon: int = 13
+    "Planned actions = predictor horizon (MBOLD: 13)."
+    cem_replan_every: int = 6
+    "Actions executed per plan (MBOLD: 6)."
+    cem_beta: float = 0.5
+    "Correlated-noise coefficient of the CEM samples."
+    cem_bf16: bool = False
+    "Plan under bfloat16 autocast (faster only with native bfloat16 matmuls: GPUs, AMX CPUs)."
+
+
+@dataclass
+class MBOLDConfig(CEMConfig, MBOLDBaseConfig):
+    """MBOLD on flat states of any goal task; defaults are MBOLD's where it has one."""
+
+    task: str = "reach-v3"
+    "Task id of torchrl_goalplan.envs.make_env (any state task; MBOLD's are Meta-World's)."
+    dataset_root: str = ""
+    "LeRobot dataset folder; collected there if missing ('' -> <run_dir>/dataset). A path "
+    "ending in .npz is an OGBench dataset file (read, never collected)."
+    noise_std: tuple[float, ...] | None = None
+    "Std of the correlated-noise collection policy, 1 or action_dim values (None: its default)."
+    reset_hand_z: float | None = None
+    "Meta-World initial hand height (m) of collection, test goals and evaluation (None: default)."
+    reset_obj_offset: float | None = None
+    "push: the puck resets within +-this (m) of the hand's initial xy (None: the env default)."
+    distance_cells: tuple[int, ...] = (256, 256)
+    "Hidden widths of the critics and the actor."
+    reward_scheme: tuple[float, float] = (1.0, 10.0)
+    "(r_step, r_goal) of the distance's MDP: (1, 10) MBOLD's code, (0, 1) the paper's."
     random_goal_fraction: float = 0.0
     "Part of negative_fraction drawn uniformly from the whole dataset instead (not MBOLD's: 0)."
     train_success: Literal["exact", "threshold"] = "exact"
@@ -73,52 +126,20 @@ class MBOLDConfig(TrainConfig):
     "Standardise state and goal with the dataset's statistics before the MLPs (not MBOLD's)."
     predictor_cells: tuple[int, ...] = (256, 256)
     "Hidden widths of the residual state predictor."
-    predictor_batch_size: int = 64
-    "Windows of horizon + 1 steps per predictor update."
-    predictor_lr: float = 1e-3
-    "Adam lr of the predictor."
     impl: Literal["fused", "modules"] = "fused"
     "Update path: fused (plain tensors on the loss modules' parameters) or modules (reference)."
     compile: bool = False
     "torch.compile the fused distance losses (needs impl fused)."
-    num_goals: int = 100
-    "Fixed test goals (MBOLD: 100)."
-    goal_seed: int = 1234
-    "Seed of the test goals (held out: not the collection seed)."
-    eval_envs: int = 10
-    "Envs stepped together during evaluation."
-    eval_steps: int = 30
-    "Steps per test episode (MBOLD: 30)."
     methods: tuple[str, ...] = ("cem_distance", "cem_state_mse", "actor", "q_shooting")
     "Evaluated: cem_distance, cem_state_mse, cem_temporal, actor, q_shooting, gcbc, random."
-    cem_candidates: int = 200
-    "CEM samples per iteration."
-    cem_iterations: int = 3
-    "CEM iterations."
-    cem_elites: int = 10
-    "CEM elites."
-    cem_horizon: int = 13
-    "Planned actions = predictor horizon (MBOLD: 13)."
-    cem_replan_every: int = 6
-    "Actions executed per plan."
     cem_init_std: tuple[float, ...] | None = None
     "CEM's initial std per action dim (None: MBOLD's 0.6, 0.6, 0.3, 0.3 for 4-d actions, else 0.6)."
-    cem_beta: float = 0.5
-    "Correlated-noise coefficient of the CEM samples."
-    cem_bf16: bool = False
-    "Plan under bfloat16 autocast (faster only with native bfloat16 matmuls: GPUs, AMX CPUs)."
-    shooting_actions: int = 100
-    "Uniform actions per step of q_shooting (MBOLD C.3: 100)."
     temporal_maxdist: float = 10.0
     "cem_temporal: clip of the regressed step count (MBOLD C.2: 10)."
     temporal_cells: tuple[int, ...] = (256,) * 5
     "cem_temporal: hidden widths of the regression MLP (MBOLD C.2: 5 x 256, batch norm)."
     test_goal_horizon: int | None = None
     "Steps of the random rollouts that make test goals (None: episode length; object tasks 60)."
-    heatmap: bool = True
-    "Write MBOLD's figure-6 heatmap of the distances around test goal 0 (distance_heatmap.png)."
-    heatmap_half_width: float = 0.1
-    "Half width (m) of the heatmap's x-y grid."
 
     presets = {
         "quick": {"num_episodes": 200, "steps": 3000, "checkpoint_every": 1000, "num_goals": 20},

@@ -306,7 +306,9 @@ class MBOLDRecipe(Recipe):
             sl = achieved_slice(cfg.task)
             cost = LastStateMSECost(indices=list(range(sl.start, sl.stop)))
         dtype = torch.bfloat16 if cfg.cem_bf16 else None
-        return make_cem_planner(self.predictor, cost, env, cfg, autocast_dtype=dtype)
+        return make_cem_planner(
+            self.predictor, cost, env, cfg, init_std=cfg.cem_init_std, autocast_dtype=dtype
+        )
 
     def evaluate(self) -> list[dict[str, Any]]:
         """Success of every method in ``methods`` on the run's fixed test goals."""

@@ -82,15 +82,9 @@ from tensordict import TensorDict, TensorDictBase
 
 from torchrl_goalplan.recipes.config import ConfigError
 from torchrl_goalplan.recipes.engine import Recipe
-from torchrl_goalplan.recipes.tap import (
-    NormalizedPlanner,
-    TAPModelConfig,
-    _clipped_step,
-    build_tap_models,
-    return_score,
-    tap_beam_planner,
-    transformer_adamw,
-)
+from torchrl_goalplan.recipes.tap.config import TAPModelConfig
+from torchrl_goalplan.recipes.tap.models import _clipped_step, build_tap_models, transformer_adamw
+from torchrl_goalplan.recipes.tap.planning import NormalizedPlanner, return_score, tap_beam_planner
 
 __all__ = [
     "DecodedDistanceScore",

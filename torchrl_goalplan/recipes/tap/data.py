@@ -1,0 +1,111 @@
+"""TAP's training data: chunks of trajectories and their return tokens."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from torchrl_goalplan.objectives.vqvae import compute_returns_to_go
+
+__all__ = ["ChunkSampler", "add_return_tokens"]
+
+
+class ChunkSampler:
+    """Samples standardised ``[B, T]`` trajectory chunks from a flat transition dataset.
+
+    A chunk starts at any step whose next ``T - 1`` steps are in the same episode; in an episode
+    that ended by termination it may also run past the last step, into an absorbing padding
+    (terminal next state repeated, zero action, reward and return-to-go), which shows the model
+    what termination looks like, as the original code's padded sequences do. Episodes cut by
+    the time limit are never padded (their future is unknown). One gather per batch.
+
+    Args:
+        data: flat transitions with ``observation``, ``action``, ``reward_tok``,
+            ``return_to_go``, ``episode`` and ``("next", "observation" / "terminated")``.
+        horizon: chunk length ``T``.
+        stats: ``{obs, act, rew, rtg}_{mean, std}`` of the standardisation.
+
+    Raises:
+        ValueError: if no chunk of ``horizon`` steps fits in the data.
+
+    Examples:
+        >>> n = 10
+        >>> data = TensorDict({"observation": torch.randn(n, 3), "action": torch.randn(n, 2),
+        ...     "reward_tok": torch.randn(n, 1), "return_to_go": torch.randn(n, 1),
+        ...     "episode": torch.zeros(n, dtype=torch.long),
+        ...     "next": {"observation": torch.randn(n, 3),
+        ...              "terminated": torch.zeros(n, 1, dtype=torch.bool)}}, [n])
+        >>> stats = {f"{k}_{s}": torch.zeros(1) if s == "mean" else torch.ones(1)
+        ...          for k in ("obs", "act", "rew", "rtg") for s in ("mean", "std")}
+        >>> ChunkSampler(data, 4, stats).sample(5).shape
+        torch.Size([5, 4])
+    """
+
+    def __init__(self, data: TensorDictBase, horizon: int, stats: dict[str, torch.Tensor]):
+        n = data.shape[0]
+        episode = data["episode"]
+        idx = torch.arange(n)
+        new = torch.ones(n, dtype=torch.bool)
+        new[1:] = episode[1:] != episode[:-1]
+        seg = new.long().cumsum(0) - 1
+        ends = torch.zeros(int(seg[-1]) + 1, dtype=torch.long).scatter_reduce_(
+            0, seg, idx, reduce="amax", include_self=False
+        )
+        self.end = ends[seg]  # (N,) last index of each step's episode
+        terminal = data["next", "terminated"].reshape(-1)[self.end]  # episode ended terminally
+        self.starts = idx[(idx + horizon - 1 <= self.end) | terminal]
+        if self.starts.numel() == 0:
+            raise ValueError(f"no chunk of {horizon} steps fits in the dataset")
+        self.horizon = horizon
+
+        def norm(x: torch.Tensor, key: str) -> torch.Tensor:
+            return (x - stats[key + "_mean"]) / stats[key + "_std"]
+
+        self.obs = norm(data["observation"], "obs")
+        self.act = norm(data["action"], "act")
+        self.rew = norm(data["reward_tok"], "rew")
+        self.rtg = norm(data["return_to_go"], "rtg")
+        self.pad_obs = norm(data["next", "observation"], "obs")[self.end]  # (N, S)
+        self.pad_act = norm(torch.zeros_like(data["action"][:1]), "act")
+        self.pad_rew = norm(torch.zeros(1, 1), "rew")
+        self.pad_rtg = norm(torch.zeros(1, 1), "rtg")
+
+    def sample(self, batch_size: int) -> TensorDict:
+        """Standardised ``[B, T]`` chunks: ``observation``, ``action``, reward, return-to-go."""
+        s = self.starts[torch.randint(0, self.starts.numel(), (batch_size,))]
+        idx = s[:, None] + torch.arange(self.horizon)  # (B, T)
+        end = self.end[s][:, None]
+        pad = (idx > end)[..., None]  # (B, T, 1)
+        idx = torch.minimum(idx, end)
+        return TensorDict(
+            {
+                "observation": torch.where(pad, self.pad_obs[idx], self.obs[idx]),
+                "action": torch.where(pad, self.pad_act, self.act[idx]),
+                ("next", "reward"): torch.where(pad, self.pad_rew, self.rew[idx]),
+                "return_to_go": torch.where(pad, self.pad_rtg, self.rtg[idx]),
+            },
+            batch_size=[batch_size, self.horizon],
+        )
+
+
+def add_return_tokens(data: TensorDictBase, discount: float, termination_penalty: float) -> None:
+    """Write TAP's reward and return tokens into ``data`` (in place).
+
+    ``return_to_go``: the discounted return of every step, with ``termination_penalty`` added
+    to terminal rewards (TAP's locomotion configs: -100); ``reward_tok``: the reward with that
+    penalty.
+
+    Args:
+        data: flat transitions (``episode``, ``("next", "reward" / "terminated")``).
+        discount: the discount of the returns.
+        termination_penalty: added to the reward of terminal transitions.
+    """
+    terminated, reward = data["next", "terminated"], data["next", "reward"]
+    data["return_to_go"] = compute_returns_to_go(
+        reward,
+        data["episode"],
+        discount,
+        terminated=terminated,
+        termination_penalty=termination_penalty,
+    )
+    data["reward_tok"] = reward + termination_penalty * terminated.to(reward.dtype)

@@ -65,20 +65,42 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
+from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
+from torchrl.objectives import SoftUpdate
 
-from torchrl_goalplan.modules.image_predictor import COMPOSITES
-from torchrl_goalplan.recipes.config import ConfigError
-from torchrl_goalplan.recipes.engine import Recipe, TrainConfig
-from torchrl_goalplan.recipes.mbold import (
+from torchrl_goalplan.data import ExactMatchSuccess, FutureUniformGoals, GoalRelabelReplayBuffer
+from torchrl_goalplan.envs import get_task
+from torchrl_goalplan.envs.adapters import make_goal_env
+from torchrl_goalplan.modules import (
+    GCConvEncoder,
+    GCImageActor,
+    GCImageQValue,
+    make_gc_actor,
+    make_gc_qvalue,
+)
+from torchrl_goalplan.modules.image_predictor import (
+    COMPOSITES,
+    ConvActionConditionedPredictor,
+    ConvLatentActionPredictor,
+)
+from torchrl_goalplan.objectives import GCDistanceLoss
+from torchrl_goalplan.objectives.gcsl import GCSLLoss
+from torchrl_goalplan.objectives.prediction import MultiStepPredictionLoss
+from torchrl_goalplan.planners import (
+    CallableCost,
+    LastStateMSECost,
     QShootingPolicy,
     actor_policy,
-    distance_update,
-    goal_strategies,
-    make_cem_planner,
-    make_test_goals,
-    prediction_update,
     random_policy,
 )
+from torchrl_goalplan.recipes.common import adam, evaluate_on_goals, recipe_dataset, success_row
+from torchrl_goalplan.recipes.config import ConfigError
+from torchrl_goalplan.recipes.engine import Recipe
+from torchrl_goalplan.recipes.mbold.config import CEMConfig, MBOLDBaseConfig
+from torchrl_goalplan.recipes.mbold.goals import achieved_slice, goal_strategies, make_test_goals
+from torchrl_goalplan.recipes.mbold.plots import save_heatmaps
+from torchrl_goalplan.recipes.mbold.policies import make_cem_planner
+from torchrl_goalplan.recipes.mbold.updates import distance_update, prediction_update
 
 __all__ = ["ImageQShootingPolicy", "MBOLDImagesConfig", "MBOLDImagesRecipe"]
 
@@ -90,7 +112,7 @@ PIXELS, GOAL_PIXELS = "pixels", "goal_pixels"
 
 
 class ImageQShootingPolicy(QShootingPolicy):
-    """:class:`~torchrl_goalplan.recipes.mbold.QShootingPolicy` on image observations.
+    """:class:`~torchrl_goalplan.planners.QShootingPolicy` on image observations.
 
     At every step: ``argmax_a min_i Q_i(pixels, a, goal_pixels)`` over ``num_actions`` uniform
     actions, one batched critic call: the image critic encodes each of the ``B`` image pairs
@@ -120,19 +142,15 @@ class ImageQShootingPolicy(QShootingPolicy):
 
 
 @dataclass
-class MBOLDImagesConfig(TrainConfig):
+class MBOLDImagesConfig(CEMConfig, MBOLDBaseConfig):
     """MBOLD on 64x64 Meta-World renders; defaults are MBOLD's where it has one."""
 
     task: str = "reach-v3"
     "Task id of torchrl_goalplan.envs.make_env (a Meta-World task)."
     dataset_root: str = ""
     "LeRobot dataset folder with renders; collected there if missing ('' -> <run_dir>/dataset)."
-    num_episodes: int = 2000
-    "Random episodes collected when the dataset does not exist (MBOLD: 10,000)."
     episode_steps: int = 30
     "Steps per collected episode (MBOLD: 30); the last frame of each is dropped on loading."
-    collect_envs: int = 1
-    "Envs stepped together while collecting."
     image_size: int = 64
     "Side of the renders (MBOLD: 64); a multiple of 2**len(predictor_filters)."
     q_layers: int = 6
@@ -143,34 +161,16 @@ class MBOLDImagesConfig(TrainConfig):
     "Width of the Q and actor heads (MBOLD: 128)."
     distance_batch_size: int = 32
     "Relabelled transitions per distance update (MBOLD: 32-64)."
-    distance_lr: float = 3e-4
-    "Adam lr of critics and actor (MBOLD: 3e-4)."
-    alpha_lr: float = 1e-3
-    "Adam lr of the CQL log-alpha (MBOLD: 1e-3)."
-    gamma: float = 0.8
-    "Discount (MBOLD: 0.8); below 0.9 for the (1, 10) rewards to encode distances."
-    cql_tau: float = 3.0
-    "Lagrangian CQL slack (MBOLD: 3.0)."
     cql_actions: int = 10
     "Uniform actions per state in the CQL penalty (MBOLD's code: 10)."
-    polyak: float = 0.995
-    "SoftUpdate eps of the target networks (MBOLD: 0.995)."
     vmap_critics: bool = True
     "Twin critics in one vmap call (TorchRL's default); False calls them in turn (faster on CPU)."
-    policy_delay: int = 1
-    "Actor update every N critic updates (MBOLD's code: 1)."
-    geometric_p: float = 0.3
-    "p of the geometric future offset of positive goal frames (MBOLD: 0.3)."
-    negative_fraction: float = 0.5
-    "Fraction of proprio nearest-neighbour negative goals per batch (MBOLD: 0.5)."
     predictor: str = "frame"
     "Frame predictor: 'frame' (fed its own frames, SAVP-like) or 'latent' (decodes what is read)."
     predictor_filters: tuple[int, ...] = (32, 64, 128)
     "Encoder widths of the frame predictor (one stride-2 conv each)."
     predictor_batch_size: int = 16
     "Windows of cem_horizon + 1 frames per predictor update."
-    predictor_lr: float = 1e-3
-    "Adam lr of the frame predictor."
     predictor_bottleneck_norm: bool = True
     "Layer-normalise the predictor's bottleneck before adding the action (False: the former model)."
     predictor_composite: str = "mask"
@@ -179,38 +179,12 @@ class MBOLDImagesConfig(TrainConfig):
     "Predictor updates per training step (each on fresh windows)."
     predictor_change_weight: float = 0.0
     "Extra weight of the pixels that changed since a window's first frame (0: MBOLD's Eq. 1)."
-    num_goals: int = 100
-    "Fixed test goals (MBOLD: 100)."
-    goal_seed: int = 1234
-    "Seed of the test goals (held out: not the collection seed)."
-    eval_envs: int = 10
-    "Envs stepped together during evaluation."
-    eval_steps: int = 30
-    "Steps per test episode (MBOLD: 30)."
     methods: tuple[str, ...] = ("cem_distance", "cem_pixel_mse", "actor")
     "Evaluated methods: cem_distance, cem_pixel_mse, actor, q_shooting, gcbc, random."
-    cem_candidates: int = 200
-    "CEM samples per iteration (MBOLD: 200)."
-    cem_iterations: int = 3
-    "CEM iterations (MBOLD: 3)."
-    cem_elites: int = 10
-    "CEM elites (MBOLD: 10)."
-    cem_horizon: int = 13
-    "Planned actions = predictor horizon (MBOLD: 13)."
-    cem_replan_every: int = 6
-    "Actions executed per plan (MBOLD: 6)."
-    cem_beta: float = 0.5
-    "Correlated-noise coefficient of the CEM samples."
-    cem_bf16: bool = False
-    "Run the predictor's and the cost's matmuls in bfloat16 during CEM."
-    shooting_actions: int = 100
-    "Uniform actions per step of q_shooting (MBOLD C.3: 100)."
     heatmap: bool = True
     "Write the learned image distance over hand / object positions around test goal 0."
     heatmap_grid: int = 15
     "Points per side of the heatmap's x-y grid (one render each)."
-    heatmap_half_width: float = 0.1
-    "Half width (m) of the heatmap's x-y grid."
 
     presets = {
         "quick": {  # the former train_images.py --tiny: every stage at toy size
@@ -352,8 +326,6 @@ class MBOLDImagesRecipe(Recipe):
     # ------------------------------------------------------------------ build
     def build(self) -> None:
         """Data (collected with renders if missing), buffers, networks, losses, optimisers."""
-        from torchrl_goalplan.recipes.common import recipe_dataset
-
         cfg = self.cfg
         data = recipe_dataset(
             self, policy="correlated_noise", from_pixels=True, image_size=cfg.image_size
@@ -382,10 +354,6 @@ class MBOLDImagesRecipe(Recipe):
         self._build_models()
 
     def _build_buffers(self, data: TensorDict) -> None:
-        from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
-
-        from torchrl_goalplan.data import ExactMatchSuccess, GoalRelabelReplayBuffer
-
         cfg, n = self.cfg, data.shape[0]
         self.distance_rb = GoalRelabelReplayBuffer(
             goal_strategies(cfg.geometric_p, cfg.negative_fraction),
@@ -405,8 +373,6 @@ class MBOLDImagesRecipe(Recipe):
         self.predictor_rb.extend(data.select(PIXELS, "action", "episode"))
         self.pairs_rb = None
         if "gcbc" in cfg.methods:  # GCBC's hindsight pairs: goal frames uniform in the future
-            from torchrl_goalplan.data import FutureUniformGoals
-
             self.pairs_rb = GoalRelabelReplayBuffer(
                 {FutureUniformGoals(): 1.0},
                 goal_keys={"desired_goal": "achieved_goal", GOAL_PIXELS: PIXELS},
@@ -418,24 +384,6 @@ class MBOLDImagesRecipe(Recipe):
             self.pairs_rb.extend(data.select(*keys, *next_keys, "action", "episode"))
 
     def _build_models(self) -> None:
-        from torchrl.objectives import SoftUpdate
-
-        from torchrl_goalplan.envs import get_task
-        from torchrl_goalplan.modules import (
-            GCConvEncoder,
-            GCImageActor,
-            GCImageQValue,
-            make_gc_actor,
-            make_gc_qvalue,
-        )
-        from torchrl_goalplan.modules.image_predictor import (
-            ConvActionConditionedPredictor,
-            ConvLatentActionPredictor,
-        )
-        from torchrl_goalplan.objectives import GCDistanceLoss
-        from torchrl_goalplan.objectives.prediction import MultiStepPredictionLoss
-        from torchrl_goalplan.recipes.common import adam
-
         cfg = self.cfg
         act_dim = get_task(cfg.task).action_dim
         actor = GCImageActor(
@@ -489,8 +437,6 @@ class MBOLDImagesRecipe(Recipe):
         self.modules = {"distance_loss": dl, "predictor": self.predictor}
         self.gcbc_loss = None
         if self.pairs_rb is not None:
-            from torchrl_goalplan.objectives.gcsl import GCSLLoss
-
             net = GCImageActor(
                 act_dim,
                 encoder=GCConvEncoder(cfg.image_size),
@@ -614,8 +560,6 @@ class MBOLDImagesRecipe(Recipe):
         Raises:
             ValueError: for ``gcbc`` when it was not trained (not in ``methods``).
         """
-        from torchrl_goalplan.planners import CallableCost, LastStateMSECost
-
         cfg = self.cfg
         if method == "actor":
             return actor_policy(distance_loss)
@@ -649,8 +593,6 @@ class MBOLDImagesRecipe(Recipe):
 
     def evaluate(self) -> list[dict[str, Any]]:
         """Success of every method in ``methods`` on the run's fixed test goals (pixel envs)."""
-        from torchrl_goalplan.recipes.common import evaluate_on_goals, success_row
-
         cfg = self.cfg
         goals = self.test_goals()
         on_cpu = torch.device(cfg.device).type == "cpu"
@@ -708,11 +650,6 @@ class MBOLDImagesRecipe(Recipe):
         Returns:
             The maps, name -> ``(grid, grid)`` (rows: y, columns: x).
         """
-        from torchrl_goalplan.envs import get_task
-        from torchrl_goalplan.envs.adapters import make_goal_env
-        from torchrl_goalplan.planners import LastStateMSECost
-        from torchrl_goalplan.recipes.mbold import achieved_slice, save_heatmaps
-
         cfg = self.cfg
         dl = self.distance_loss if distance_loss is None else distance_loss
         spec = get_task(cfg.task)

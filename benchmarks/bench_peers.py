@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -44,24 +43,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_training import cpu_model  # noqa: E402
+
 ROWS = ("gcbc", "gcbc_before", "distance", "value", "sampling", "bound")
 THEIR_AGENT = {"gcbc": "gcbc", "gcbc_before": "gcbc", "distance": "gciql", "value": "gcivl"}
-
-
-def cpu_model() -> str:
-    """``model name`` of /proc/cpuinfo with its family and model numbers."""
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-    except OSError:
-        return platform.processor() or "unknown"
-    fields: dict[str, str] = {}
-    for line in lines:
-        key, _, value = line.partition(":")
-        fields.setdefault(key.strip(), value.strip())
-    name = fields.get("model name", platform.processor() or "unknown")
-    if "cpu family" in fields:
-        name += f" (family {fields['cpu family']}, model {fields.get('model', '?')})"
-    return name
 
 
 def load_average() -> str:

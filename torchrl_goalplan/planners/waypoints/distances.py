@@ -1,0 +1,302 @@
+"""Step distances for waypoint graphs: the protocol and its adapters (SoRB's edge weights).
+
+See :mod:`torchrl_goalplan.planners.waypoints`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol, runtime_checkable
+
+import torch
+from tensordict.nn import TensorDictModuleBase
+from torch import Tensor, nn
+
+from torchrl_goalplan.planners.common import as_tensor_callable
+from torchrl_goalplan.planners.compose import LearnedDistanceCost
+
+__all__ = [
+    "StepDistance",
+    "EuclideanDistance",
+    "MazeOracleDistance",
+    "LearnedStepDistance",
+    "GoalValueStepDistance",
+    "VAEStepDistance",
+]
+
+_INF = float("inf")
+
+
+# ============================================================================ distances
+@runtime_checkable
+class StepDistance(Protocol):
+    """Protocol of step distances: ``distance(source (M, D_s), target (M, G)) -> (M,)``.
+
+    ``source`` holds states (usually observations), ``target`` goals (usually achieved goals, in
+    the space of ``desired_goal``); row ``m`` of the output estimates the number of environment
+    steps from ``source[m]`` to a state achieving ``target[m]`` (``inf``: unreachable). Rows are
+    independent. A distance may also define ``pairwise(source (P, D_s), target (Q, G)) -> (P,
+    Q)``, an equivalent fast path for all pairs, which :func:`pairwise_distances` uses.
+
+    Examples:
+        >>> isinstance(EuclideanDistance(), StepDistance)
+        True
+    """
+
+    def __call__(self, source: Tensor, target: Tensor) -> Tensor:  # noqa: D102
+        ...
+
+
+def _select(x: Tensor, indices: Sequence[int] | None) -> Tensor:
+    return x if indices is None else x[..., list(indices)]
+
+
+class EuclideanDistance(nn.Module):
+    """``||source[..., goal_indices] - target|| / step_size``: straight-line steps.
+
+    Args:
+        goal_indices: entries of the source that the target is about (e.g. ``(0, 1)``, the
+            ball's position in a PointMaze observation); ``None``: the whole source.
+        step_size: length covered per step (the result counts steps of this length).
+
+    Raises:
+        ValueError: for ``step_size <= 0``.
+
+    Examples:
+        >>> d = EuclideanDistance(goal_indices=(0, 1), step_size=0.5)
+        >>> d(torch.tensor([[0.0, 0.0, 9.0]]), torch.tensor([[3.0, 4.0]]))
+        tensor([10.])
+    """
+
+    def __init__(self, goal_indices: Sequence[int] | None = None, step_size: float = 1.0) -> None:
+        super().__init__()
+        if step_size <= 0:
+            raise ValueError(f"step_size must be > 0, got {step_size}")
+        self.goal_indices = None if goal_indices is None else tuple(int(i) for i in goal_indices)
+        self.step_size = float(step_size)
+
+    def forward(self, source: Tensor, target: Tensor) -> Tensor:
+        """``(M, D_s), (M, G) -> (M,)``."""
+        diff = _select(source, self.goal_indices).float() - target.float()
+        return diff.norm(dim=-1) / self.step_size
+
+    def pairwise(self, source: Tensor, target: Tensor) -> Tensor:
+        """``(P, D_s), (Q, G) -> (P, Q)``, with :func:`torch.cdist`."""
+        src = _select(source, self.goal_indices).float()
+        return torch.cdist(src, target.float()) / self.step_size
+
+
+class MazeOracleDistance(nn.Module):
+    """The true shortest-path distance over a maze's free cells (breadth-first search).
+
+    ``steps_per_cell`` times the number of 4-connected cell moves between the cells of the
+    source's position and of the target (``inf`` when no path joins them); inside one cell, the
+    straight-line distance in cell units times ``steps_per_cell``. The cell table comes from
+    :class:`~torchrl_goalplan.data.maze_expert.MazeGeometry` (gymnasium-robotics PointMaze /
+    AntMaze, or OGBench's layout), whose distances are a breadth-first search from every cell.
+    An oracle: for upper bounds ("how good are waypoints with a perfect distance?") and tests.
+
+    Args:
+        geometry: the maze, e.g. ``MazeGeometry.from_env(env)``.
+
+    Keyword Args:
+        goal_indices: entries of the source holding its ``(x, y)`` position (PointMaze: 0, 1).
+        steps_per_cell: steps counted per cell move.
+
+    Examples:
+        >>> from torchrl_goalplan.data.maze_expert import MazeGeometry
+        >>> geo = MazeGeometry([[1, 1, 1, 1, 1], [1, 0, 1, 0, 1], [1, 0, 0, 0, 1],
+        ...                     [1, 1, 1, 1, 1]])
+        >>> d = MazeOracleDistance(geo)
+        >>> a, b = geo.centers[0], geo.centers[1]      # the tops of the two arms of the U
+        >>> d(a[None], b[None])                         # around the wall: 4 cells
+        tensor([4.])
+    """
+
+    def __init__(
+        self,
+        geometry: Any,
+        *,
+        goal_indices: Sequence[int] = (0, 1),
+        steps_per_cell: float = 1.0,
+    ) -> None:
+        super().__init__()
+        if steps_per_cell <= 0:
+            raise ValueError(f"steps_per_cell must be > 0, got {steps_per_cell}")
+        self.geometry = geometry
+        self.goal_indices = tuple(int(i) for i in goal_indices)
+        self.steps_per_cell = float(steps_per_cell)
+        cells = geometry.distance.T.float()  # distance[t, c]: from c to t; cells[c, t]
+        self.register_buffer("cell_distance", torch.where(cells < 0, _INF, cells), persistent=False)
+
+    def _cells(self, xy: Tensor) -> Tensor:
+        return self.geometry.cell_index(xy.cpu().float()).to(xy.device)
+
+    def forward(self, source: Tensor, target: Tensor) -> Tensor:
+        """``(M, D_s), (M, 2) -> (M,)``."""
+        src = _select(source, self.goal_indices).float()
+        tgt = target.float()
+        cs, ct = self._cells(src), self._cells(tgt)
+        table = self.cell_distance.to(src.device)
+        within = (src - tgt).norm(dim=-1) / self.geometry.cell_size
+        out = torch.where(cs == ct, within, table[cs, ct])
+        return out * self.steps_per_cell
+
+    def pairwise(self, source: Tensor, target: Tensor) -> Tensor:
+        """``(P, D_s), (Q, 2) -> (P, Q)``, a table lookup."""
+        src = _select(source, self.goal_indices).float()
+        tgt = target.float()
+        cs, ct = self._cells(src), self._cells(tgt)
+        table = self.cell_distance.to(src.device)
+        within = torch.cdist(src, tgt) / self.geometry.cell_size
+        out = torch.where(cs[:, None] == ct[None, :], within, table[cs][:, ct])
+        return out * self.steps_per_cell
+
+
+def _squeeze_rows(out: Tensor, m: int) -> Tensor:
+    if out.dim() == 2 and out.shape[-1] == 1:
+        out = out.squeeze(-1)
+    if out.shape != (m,):
+        raise ValueError(
+            f"a step distance must return (M,) = ({m},) values, got {tuple(out.shape)}"
+        )
+    return out
+
+
+class LearnedStepDistance(LearnedDistanceCost):
+    """A loss's learned distance in steps: ``loss.distance(td)`` on ``(source, target)`` pairs.
+
+    For :class:`~torchrl_goalplan.objectives.GCDistanceLoss` (MBOLD: the TD3 + CQL critic's
+    ``Q(s, pi(s, g), g)`` turned into steps by its ``qvalue_to_distance``, ``>= 1`` for an
+    optimal critic) and :class:`~torchrl_goalplan.objectives.TemporalDistanceLoss` (a regressed
+    offset in steps, clipped at its ``maxdist`` during training: edges longer than ``maxdist``
+    cannot be told apart, so prune at ``max_edge_length < maxdist``). Negative outputs are
+    clamped to 0. Called without gradients. It is the planning cost
+    :class:`~torchrl_goalplan.planners.LearnedDistanceCost` read on one state instead of a
+    predicted trajectory's last.
+
+    Args:
+        loss: any object with ``distance(tensordict) -> (M,)`` (or ``(M, 1)``).
+
+    Keyword Args:
+        observation_key: where the source goes in the loss's networks.
+        goal_key: where the target goes.
+
+    Raises:
+        TypeError: if ``loss`` has no ``distance`` method.
+
+    Examples:
+        >>> class Toy:
+        ...     def distance(self, td):
+        ...         return (td["observation"][:, :2] - td["desired_goal"]).abs().sum(-1)
+        >>> LearnedStepDistance(Toy())(torch.zeros(2, 4), torch.ones(2, 2))
+        tensor([2., 2.])
+    """
+
+    @torch.no_grad()
+    def forward(self, source: Tensor, target: Tensor) -> Tensor:
+        """``(M, D_s), (M, G) -> (M,)`` steps."""
+        return super().forward(source.unsqueeze(1), target).clamp_min(0.0)
+
+
+class GoalValueStepDistance(nn.Module):
+    r"""GOPlan's goal value ``V(s, g)`` inverted into steps.
+
+    :class:`~torchrl_goalplan.objectives.GoalValueLoss` fits ``V`` to
+    ``y = r + (1 - r) gamma V(s', g)`` with 0/1 rewards (``r = 1`` on the transition that
+    reaches the goal). An optimal ``V`` of a state ``d >= 1`` transitions from the goal is then
+    :math:`\gamma^{d-1}`, so
+
+    .. math:: d = 1 + \log V / \log \gamma.
+
+    With ``stop_bootstrap_on_success=False`` (the paper's ``y = r + gamma V'``) a policy that
+    stays at the goal collects :math:`\gamma^{d-1} / (1 - \gamma)`, so ``V (1 - gamma)`` is
+    inverted instead. Values are clipped to ``[min_value, 1]`` first (values at or below 0,
+    "never", map to the longest distance, ``1 + log(min_value) / log(gamma)``).
+
+    Args:
+        value: ``value(observation (M, D), goal (M, G)) -> (M,)`` or ``(M, 1)``, e.g. the
+            :class:`~torchrl_goalplan.modules.GoalValue` TensorDict module (in-keys
+            ``[observation, desired_goal]``) or a ``GoalValueNet``.
+
+    Keyword Args:
+        gamma: the value's discount (GOPlan: 0.98).
+        stop_bootstrap_on_success: the loss's setting (default ``True``, as GOPlan's code).
+        min_value: lower clip of the (rescaled) value.
+
+    Raises:
+        ValueError: ``gamma`` outside ``(0, 1)`` or ``min_value`` outside ``(0, 1)``.
+
+    Examples:
+        >>> d = GoalValueStepDistance(lambda s, g: torch.full((s.shape[0], 1), 0.5**4),
+        ...                           gamma=0.5)
+        >>> d(torch.zeros(2, 3), torch.zeros(2, 2))
+        tensor([5., 5.])
+    """
+
+    def __init__(
+        self,
+        value: Callable[[Tensor, Tensor], Tensor] | TensorDictModuleBase,
+        *,
+        gamma: float = 0.98,
+        stop_bootstrap_on_success: bool = True,
+        min_value: float = 1e-6,
+    ) -> None:
+        super().__init__()
+        if not 0.0 < gamma < 1.0:
+            raise ValueError(f"gamma must be in (0, 1), got {gamma}")
+        if not 0.0 < min_value < 1.0:
+            raise ValueError(f"min_value must be in (0, 1), got {min_value}")
+        self.value = as_tensor_callable(value)
+        self.gamma = float(gamma)
+        self.stop_bootstrap_on_success = bool(stop_bootstrap_on_success)
+        self.min_value = float(min_value)
+
+    @torch.no_grad()
+    def forward(self, source: Tensor, target: Tensor) -> Tensor:
+        """``(M, D), (M, G) -> (M,)`` steps (``>= 1``)."""
+        v = _squeeze_rows(self.value(source, target), source.shape[0]).float()
+        if not self.stop_bootstrap_on_success:
+            v = v * (1.0 - self.gamma)
+        v = v.clamp(self.min_value, 1.0)
+        return 1.0 + v.log() / math.log(self.gamma)
+
+
+class VAEStepDistance(nn.Module):
+    """The VAE latent distance ``||mu(source) - mu(target)||`` scaled into steps.
+
+    MBOLD's RIG baseline (:class:`~torchrl_goalplan.modules.VAELatentDistance`). The target is
+    encoded like an observation, so build the graph with ``target_key="observation"`` and give
+    the planner goal observations (see :class:`WaypointGraph`). The latent distance has no
+    unit: ``steps_per_unit`` converts it (calibrate it on dataset pairs a known number of steps
+    apart).
+
+    Args:
+        vae: a ``StateVAE`` / ``ConvVAE`` (anything with ``encode``) or a
+            ``VAELatentDistance``.
+
+    Keyword Args:
+        steps_per_unit: steps per unit of latent distance.
+
+    Examples:
+        >>> from torchrl_goalplan.modules import StateVAE
+        >>> d = VAEStepDistance(StateVAE(4, 2, num_cells=(8,)))
+        >>> x = torch.randn(3, 4)
+        >>> d(x, x)
+        tensor([0., 0., 0.])
+    """
+
+    def __init__(self, vae: nn.Module, *, steps_per_unit: float = 1.0) -> None:
+        super().__init__()
+        from torchrl_goalplan.modules.vae import VAELatentDistance
+
+        if steps_per_unit <= 0:
+            raise ValueError(f"steps_per_unit must be > 0, got {steps_per_unit}")
+        self.cost = vae if isinstance(vae, VAELatentDistance) else VAELatentDistance(vae)
+        self.steps_per_unit = float(steps_per_unit)
+
+    @torch.no_grad()
+    def forward(self, source: Tensor, target: Tensor) -> Tensor:
+        """``(M, *obs_shape), (M, *obs_shape) -> (M,)``."""
+        return self.cost(source.unsqueeze(1), target) * self.steps_per_unit

@@ -164,6 +164,17 @@ def test_a_signal_checkpoints_the_current_step_and_the_resume_is_bit_for_bit(
     assert _csv_rows(run) == _csv_rows(reference)
 
 
+def test_a_kill_before_the_first_checkpoint_leaves_no_logged_row_twice(tmp_path, reference):
+    run = tmp_path / "run"
+    proc = _train_until_logged(run, 3, signal.SIGKILL)  # rows of steps 7-21, no checkpoint yet
+    if proc.returncode == 0:
+        pytest.skip("the run finished before the kill")
+    assert not checkpoints(run / "checkpoints")
+    assert (run / "logs" / "scalars" / "loss_actor.csv").read_text().count("\n") >= 3
+    subprocess.run([sys.executable, str(TOY), str(run), "300", "7", "70"], check=True)
+    assert _csv_rows(run) == _csv_rows(reference)
+
+
 def test_ranks_stop_when_the_torchrun_agent_is_killed(tmp_path):
     run = tmp_path / "ddp"
     cmd = [

@@ -623,7 +623,7 @@ def _train(recipe: Recipe, progress: bool, stop_after: int | None) -> Recipe:
         return recipe
     world = recipe.world
     saved = recipe._engine_state
-    if world.is_main and start > 0 and cfg.logger == "csv":
+    if world.is_main and cfg.logger == "csv":  # also at 0: a run killed before its first checkpoint
         _truncate_csv_logs(run_dir, start)
     logger = make_logger(cfg.logger, run_dir) if world.is_main else None
     # gloo reduces host tensors, nccl device ones

@@ -14,7 +14,7 @@ had no path to the goal.
 Distances (``WaypointOptions.distance``):
 
 * ``"oracle"``: the maze's true shortest path over its cells
-  (:class:`~torchrl_goalplan.planners.MazeOracleDistance`, in cells), the upper bound;
+  (:class:`~torchrl_goalplan.planners.MazeOracleDistance`, in cells);
 * ``"euclidean"``: the straight line between achieved goals, in goal units;
 * ``"run"``: the learned distance of another run (``distance_run``, an MBOLD run's
   ``GCDistanceLoss.distance``, in steps).

@@ -230,6 +230,11 @@ def _eval(argv: list[str]) -> int:
         if not rows:
             print(f"recipe {recipe.name} has nothing to evaluate")
             return 0
+        if not planners:  # its evaluation has a loop of its own (tap-goal's), not wrapped yet
+            raise ConfigError(
+                f"recipe {recipe.name} does not evaluate through recipes.common."
+                "evaluate_on_goals: --waypoints cannot wrap its methods yet"
+            )
         rows = waypoints.waypoint_rows(rows, options, planners)
         print(_write_results(recipe, rows, newest=args.step is None,
                              stem=waypoints.results_stem(options)))  # fmt: skip

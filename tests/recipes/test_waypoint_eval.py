@@ -54,3 +54,14 @@ def test_eval_waypoint_refusals(gcbc_run, capsys, argv, message):
     argv = [a.replace("{run}", str(gcbc_run)) for a in argv]
     assert main(["eval", str(gcbc_run), *argv]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_eval_waypoints_refuses_a_recipe_whose_evaluation_it_cannot_wrap(
+    gcbc_run, capsys, monkeypatch
+):
+    """No row is labelled "+ waypoints" unless a waypoint planner really ran."""
+    rows = [{"method": "own loop", "successes": 1, "episodes": 1}]
+    monkeypatch.setattr(GCBCRecipe, "evaluate", lambda self: rows)
+    argv = ["eval", str(gcbc_run), "--waypoints", "oracle", "--graph-nodes", "40"]
+    assert main(argv) == 2
+    assert "cannot wrap its methods" in capsys.readouterr().err

@@ -280,12 +280,15 @@ class VectorQuantizerEMA(nn.Module):
         dead_code_patience: re-initialise codes unused for this many updates; ``None`` disables.
 
     Examples:
+        >>> _ = torch.manual_seed(0)
         >>> vq = VectorQuantizerEMA(num_codes=4, code_dim=2)
         >>> x = torch.randn(5, 3, 2)
         >>> z_st, idx, z_q = vq(x)
         >>> z_st.shape, idx.shape, idx.dtype
         (torch.Size([5, 3, 2]), torch.Size([5, 3]), torch.int64)
-        >>> torch.allclose(z_st, vq.codebook[idx])
+        >>> torch.equal(z_q, vq.codebook[idx])  # the straight-through value is the code, up to rounding
+        True
+        >>> bool((z_st - z_q).abs().max() < 1e-6)
         True
     """
 

@@ -1,4 +1,4 @@
-"""Pytest configuration shared by the doctests in ``torchrl_goalplan/`` and the tests in ``tests/``."""
+"""Pytest configuration shared by the doctests in torchrl_goalplan/ and the tests in tests/."""
 
 import numpy as np
 import pytest

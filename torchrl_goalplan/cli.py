@@ -230,10 +230,10 @@ def _eval(argv: list[str]) -> int:
         if not rows:
             print(f"recipe {recipe.name} has nothing to evaluate")
             return 0
-        if not planners:  # its evaluation has a loop of its own (tap-goal's), not wrapped yet
+        if not planners:  # an evaluation of its own, outside the engine's runner
             raise ConfigError(
-                f"recipe {recipe.name} does not evaluate through recipes.common."
-                "evaluate_on_goals: --waypoints cannot wrap its methods yet"
+                f"recipe {recipe.name} does not evaluate through the engine's runner "
+                "(recipes.evaluation.evaluate_methods): --waypoints cannot wrap its methods"
             )
         rows = waypoints.waypoint_rows(rows, options, planners)
         print(_write_results(recipe, rows, newest=args.step is None,

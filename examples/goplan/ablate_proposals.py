@@ -31,7 +31,7 @@ from torchrl_goalplan.modules.gc_actor import GCCVAEActor, GCGaussianActor
 from torchrl_goalplan.objectives.awcgan import AdvantageWeightedCGANLoss
 from torchrl_goalplan.objectives.gcsl import GCSLLoss
 from torchrl_goalplan.recipes import load_run
-from torchrl_goalplan.recipes.common import evaluate_on_goals, fixed_test_goals, success_row
+from torchrl_goalplan.recipes.evaluation import evaluate_on_goals, run_test_goals, success_row
 from torchrl_goalplan.training import atomic_write_text, progress_bar
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -91,7 +91,7 @@ for name, weighted in (
     proposals[name] = actor
 
 # Each proposal alone (deterministic) and as the planner's proposal (stochastic), same goals.
-goals = fixed_test_goals(recipe.run_dir, cfg.task, cfg.num_goals, cfg.goal_seed)
+goals = run_test_goals(recipe.run_dir, cfg.task, cfg.num_goals, cfg.goal_seed)
 recipe.dynamics.eval()
 rows = []
 for name, policy in proposals.items():

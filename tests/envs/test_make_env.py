@@ -17,7 +17,7 @@ from torchrl_goalplan.envs import (
     register_task,
     success_fn,
 )
-from torchrl_goalplan.envs.test_goals import _correlated_noise
+from torchrl_goalplan.envs.goal_sets import _correlated_noise
 
 OGBENCH_MISSING = ogbench_error()
 #: every task of the table; the OGBench ones are skipped where ogbench does not import (3.13)

@@ -175,7 +175,7 @@ def test_navigate_dataset_follows_the_recipe(tmp_path):
 def test_gcbc_recipe_follows_ogbench_protocol(tmp_path):
     """Test goals cycle OGBench's 5 tasks; success is "reached at any step", as OGBench counts."""
     from torchrl_goalplan.recipes import GCBCConfig, GCBCRecipe, train
-    from torchrl_goalplan.recipes.common import evaluate_on_goals, fixed_test_goals
+    from torchrl_goalplan.recipes.evaluation import evaluate_on_goals, run_test_goals
 
     root = tmp_path / "data"
     collect_dataset(
@@ -190,7 +190,7 @@ def test_gcbc_recipe_follows_ogbench_protocol(tmp_path):
         ),
     )  # fmt: skip
     recipe = train(GCBCRecipe(cfg), progress=False)
-    goals = fixed_test_goals(recipe.run_dir, cfg.task, cfg.num_goals, cfg.goal_seed)
+    goals = run_test_goals(recipe.run_dir, cfg.task, cfg.num_goals, cfg.goal_seed)
     assert goals["task_id"].tolist() == [1, 2, 3, 4, 5] * 2
     (row,) = recipe.evaluate()
     result = evaluate_on_goals(

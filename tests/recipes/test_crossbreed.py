@@ -66,7 +66,7 @@ def test_every_crossbreed_runs_on_the_same_goals(runs):
         assert r["episodes"] == 3
         assert 0 <= r["successes"] <= r["reached"] <= 3  # success at the end implies a hit
     # the goals are saved once and shared by all methods
-    assert len(list((tmp / "x").glob("test_goals_*_maze2-4.pt"))) == 1
+    assert len(list((tmp / "x").glob("test_goals_*_cells2-4.pt"))) == 1
     table = results_table(rows)
     assert table.count("\n") == len(rows) + 1 and "| TAP+distance |" in table
 

@@ -275,13 +275,14 @@ def test_open_loop_planner_executes_replan_every_actions_of_each_plan():
 
 def test_replan_every_in_the_recipe_and_its_evaluation(ref_run):
     """An open-loop TAP planner runs the maze evaluation (every env, in order, each step)."""
-    from torchrl_goalplan.recipes.tap_goal import evaluate_reach
+    from torchrl_goalplan.recipes.evaluation import evaluate_on_goals
 
     ref_run.cfg = replace(ref_run.cfg, replan_every=3)
     try:
         policy = ref_run.make_planner("TAP")
         assert policy.replan_every == 3
-        result = evaluate_reach(policy, TASK, ref_run.test_goals(), 8)
+        settings = replace(ref_run.eval_settings(), steps=8)
+        result = evaluate_on_goals(TASK, ref_run.test_goals(), policy, settings=settings)
         assert result["success"].shape == (2,)
         assert policy._calls == 8 or bool(result["success"].all())  # it stops once all reach
     finally:

@@ -6,7 +6,7 @@ import pytest
 
 from torchrl_goalplan.cli import main
 from torchrl_goalplan.recipes import train
-from torchrl_goalplan.recipes.common import _POLICY_WRAPPERS
+from torchrl_goalplan.recipes.evaluation import _POLICY_WRAPPERS
 from torchrl_goalplan.recipes.gcbc import GCBCConfig, GCBCRecipe
 
 TASK = "PointMaze_UMaze-v3"

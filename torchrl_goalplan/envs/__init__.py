@@ -21,6 +21,11 @@ from torchrl_goalplan.envs.adapters import (
     make_goal_env,
 )
 from torchrl_goalplan.envs.factory import SuccessInfoReader, make_env
+from torchrl_goalplan.envs.goal_sets import (
+    generate_test_goals,
+    load_test_goals,
+    save_test_goals,
+)
 from torchrl_goalplan.envs.tasks import (
     TASKS,
     TaskSpec,
@@ -29,11 +34,6 @@ from torchrl_goalplan.envs.tasks import (
     list_tasks,
     register_task,
     success_fn,
-)
-from torchrl_goalplan.envs.test_goals import (
-    generate_test_goals,
-    load_test_goals,
-    save_test_goals,
 )
 
 __all__ = [

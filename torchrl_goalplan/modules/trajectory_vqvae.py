@@ -286,7 +286,7 @@ class VectorQuantizerEMA(nn.Module):
         >>> z_st, idx, z_q = vq(x)
         >>> z_st.shape, idx.shape, idx.dtype
         (torch.Size([5, 3, 2]), torch.Size([5, 3]), torch.int64)
-        >>> torch.equal(z_q, vq.codebook[idx])  # the straight-through value is the code, up to rounding
+        >>> torch.equal(z_q, vq.codebook[idx])  # z_st is the code, up to rounding
         True
         >>> bool((z_st - z_q).abs().max() < 1e-6)
         True

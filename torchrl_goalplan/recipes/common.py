@@ -4,33 +4,37 @@
   time (in a subprocess: training in the process that stepped MuJoCo ran much slower on our
   CPUs, see docs/goplan_example.md), loaded with
   :func:`~torchrl_goalplan.data.load_lerobot_dataset` after that;
-* :func:`fixed_test_goals`: the run's held-out goals, generated once and saved in the run folder;
-* :func:`evaluate_on_goals`: one episode per test goal in batched envs, with per-goal success,
-  final distance and return;
-* :func:`success_row`: a result row with its Wilson 95% interval.
+* the evaluation contract (:func:`evaluate_on_goals`, :func:`success_row`,
+  :func:`markdown_table`, the run's test goals) lives in
+  :mod:`torchrl_goalplan.recipes.evaluation` and is re-exported here.
 """
 
 from __future__ import annotations
 
-import functools
 import json
 import subprocess
 import sys
-import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict
 
-from torchrl_goalplan.training import mean_confidence_interval, wilson_interval
+from torchrl_goalplan._deprecation import renamed
+from torchrl_goalplan.recipes.evaluation import (  # noqa: F401 (_POLICY_WRAPPERS: the same list)
+    _POLICY_WRAPPERS,
+    evaluate_on_goals,
+    markdown_table,
+    run_test_goals,
+    success_row,
+)
 
 __all__ = [
     "adam",
     "evaluate_on_goals",
-    "fixed_test_goals",
     "load_or_collect",
+    "markdown_table",
     "recipe_dataset",
     "success_row",
 ]
@@ -193,248 +197,5 @@ def recipe_dataset(
     )
 
 
-def cached_test_goals(
-    path: str | Path, task: str, generate: Callable[[], TensorDict]
-) -> TensorDict:
-    """Test goals kept in one file: loaded from ``path``, generated and saved the first time.
-
-    Every recipe that draws its own kind of goals (env goals, maze goals) keeps them this way,
-    so a resumed run, ``torchrl-goalplan eval`` and the cross-breeds see the same goals.
-
-    Args:
-        path: the goals file.
-        task: task id (checked against the file's).
-        generate: draws the goals when the file does not exist yet.
-
-    Returns:
-        The goals.
-    """
-    from torchrl_goalplan.envs import load_test_goals, save_test_goals
-
-    path = Path(path)
-    if path.exists():
-        return load_test_goals(path, task=task)
-    goals = generate()
-    save_test_goals(goals, path, task=task)
-    return goals
-
-
-def fixed_test_goals(run_dir: str | Path, task: str, num_goals: int, seed: int) -> TensorDict:
-    """The run's test goals: loaded from the run folder, generated and saved the first time.
-
-    Args:
-        run_dir: the run folder.
-        task: task id.
-        num_goals: how many goals.
-        seed: seed of :func:`~torchrl_goalplan.envs.generate_test_goals`.
-
-    Returns:
-        The goals (batch size ``[num_goals]``).
-    """
-    from torchrl_goalplan.envs import generate_test_goals
-
-    path = Path(run_dir) / f"test_goals_{task}_n{num_goals}_seed{seed}.pt"
-    return cached_test_goals(path, task, lambda: generate_test_goals(task, num_goals, seed=seed))
-
-
-#: Wrappers applied to every policy :func:`evaluate_on_goals` runs, innermost first; set for a
-#: ``with`` block by :func:`torchrl_goalplan.recipes.waypoints.waypoint_evaluation`.
-_POLICY_WRAPPERS: list[Callable[[Any], Any]] = []
-
-
-def evaluate_on_goals(
-    task: str,
-    goals: TensorDictBase,
-    policy: Callable[[TensorDictBase], TensorDictBase],
-    *,
-    num_envs: int,
-    steps: int,
-    seed: int = 0,
-    policy_needs_env: bool = False,
-    env_kwargs: Mapping[str, Any] | None = None,
-    parallel: bool = False,
-) -> dict[str, torch.Tensor | float]:
-    """Run one episode per test goal, ``num_envs`` episodes at a time.
-
-    Env ``i`` of the batch runs goals ``i, i + num_envs, ...`` (the env factory's
-    ``test_goal_offset`` / ``test_goal_stride``), so every goal runs exactly once; the goal
-    order is checked.
-
-    Args:
-        task: task id.
-        goals: from :func:`fixed_test_goals`.
-        policy: a TensorDict policy (reads the env's keys, writes ``"action"``).
-        num_envs: envs stepped together (a divisor of the goal count is used).
-        steps: steps per episode.
-        seed: seed of the envs.
-        policy_needs_env: ``policy`` is a factory ``policy(env) -> policy`` (a planner built
-            on the batched env's specs).
-        env_kwargs: more keyword arguments of :func:`~torchrl_goalplan.envs.make_env`
-            (``from_pixels=True, image_size=64`` for image policies).
-        parallel: step the envs in worker processes (:class:`~torchrl.envs.ParallelEnv`)
-            instead of in this one (one batched :func:`~torchrl_goalplan.envs.make_env`, a
-            vector env with the episodes of a :class:`~torchrl.envs.SerialEnv`); the episodes
-            are the same, the policy still runs here, batched over the envs. A policy that keeps its
-            state in the TensorDict would lose it between steps there (``ParallelEnv`` returns
-            only the env's keys); the package's actors and planners keep theirs in the module.
-
-    Returns:
-        ``success`` (bool, per goal, at the last step; for OGBench's tasks, whose test goals
-        are its evaluation tasks, OGBench's success: ``reached``, since its evaluation ends an
-        episode at the goal), ``reached`` (bool, per goal, at any step),
-        ``final_distance`` (per goal), ``return`` (sum of rewards, per goal) and ``seconds``;
-        with goals that name their task (OGBench's, ``task_id``), ``task_id`` too.
-    """
-    from torchrl.envs import ParallelEnv
-
-    from torchrl_goalplan.envs import get_task, make_env
-
-    n = goals.shape[0]
-    m = max(d for d in range(1, min(num_envs, n) + 1) if n % d == 0)
-    if parallel and m > 1:
-        env = ParallelEnv(
-            m,
-            [  # partials, not lambdas: ParallelEnv pickles them without building an env here
-                functools.partial(
-                    make_env,
-                    task,
-                    seed=seed + i,
-                    max_episode_steps=steps,
-                    test_goals=goals,
-                    test_goal_offset=i,
-                    test_goal_stride=m,
-                    **(env_kwargs or {}),
-                )
-                for i in range(m)
-            ],
-        )
-    else:  # one vector env: the same episodes as a SerialEnv of those envs (tested), faster
-        env = make_env(
-            task,
-            seed=seed,
-            num_envs=m,
-            max_episode_steps=steps,
-            test_goals=goals,
-            **(env_kwargs or {}),
-        )
-    spec = get_task(task)
-    if policy_needs_env:
-        policy = policy(env)
-    for wrap in _POLICY_WRAPPERS:  # e.g. waypoints (recipes.waypoints.waypoint_evaluation)
-        policy = wrap(policy)
-    success, reached, distance, returns = [], [], [], []
-    t0 = time.perf_counter()
-    try:
-        with torch.no_grad():
-            for k in range(n // m):
-                td = env.rollout(steps, policy, break_when_any_done=False)
-                expected = goals["desired_goal"][k * m : (k + 1) * m]
-                if not torch.allclose(td["desired_goal"][:, 0], expected):
-                    raise RuntimeError(
-                        f"the envs did not run the test goals in order: batch {k} started at "
-                        f"{td['desired_goal'][:, 0].tolist()}, expected {expected.tolist()}"
-                    )
-                final = (td["next", "achieved_goal"][:, -1] - expected).norm(dim=-1)
-                distance.append(final)
-                success.append(final <= spec.success_threshold)
-                reached.append(td["next", "success"].any(1).squeeze(-1))
-                returns.append(td["next", "reward"].sum((1, 2)))
-    finally:
-        env.close()
-    reached_any = torch.cat(reached)
-    result = {
-        # OGBench's evaluation ends an episode at the goal: its success is "reached"
-        "success": reached_any if spec.test_goal_method == "tasks" else torch.cat(success),
-        "reached": reached_any,
-        "final_distance": torch.cat(distance),
-        "return": torch.cat(returns),
-        "seconds": time.perf_counter() - t0,
-    }
-    if "task_id" in goals.keys():
-        result["task_id"] = goals["task_id"].reshape(n)
-    return result
-
-
-def success_row(method: str, result: Mapping[str, Any], **extra: Any) -> dict[str, Any]:
-    """A result row: successes, episodes, rate with its Wilson 95% interval, means.
-
-    Args:
-        method: the method's name.
-        result: from :func:`evaluate_on_goals`.
-        **extra: more columns.
-
-    Returns:
-        The row (plain Python values); with ``per_task`` (``{task: [successes, episodes]}``)
-        when the result has ``task_id`` (OGBench's 5 evaluation tasks).
-
-    Examples:
-        >>> import torch
-        >>> result = {"success": torch.tensor([True, False, True, True]),
-        ...           "final_distance": torch.zeros(4), "return": torch.ones(4),
-        ...           "seconds": 1.0, "task_id": torch.tensor([1, 2, 1, 2])}
-        >>> row = success_row("gcbc", result)
-        >>> row["successes"], row["per_task"]
-        (3, {'1': [2, 2], '2': [1, 2]})
-    """
-    succ = int(result["success"].sum())
-    n = int(result["success"].numel())
-    lo, hi = wilson_interval(succ, n)
-    reached = result.get("reached")
-    returns = result["return"].double()
-    ret_mean, ret_lo, ret_hi = mean_confidence_interval(returns.tolist())
-    return {
-        "method": method,
-        "successes": succ,
-        "episodes": n,
-        "success_rate": succ / max(n, 1),
-        "ci95_low": lo,
-        "ci95_high": hi,
-        "mean_final_distance": float(result["final_distance"].mean()),
-        "mean_return": ret_mean,
-        "return_std": float(returns.std()) if n > 1 else 0.0,
-        "return_ci95_low": ret_lo,
-        "return_ci95_high": ret_hi,
-        "eval_seconds": float(result["seconds"]),
-        **({} if reached is None else {"reached": int(reached.sum())}),
-        **_per_task(result),
-        **extra,
-    }
-
-
-def _per_task(result: Mapping[str, Any]) -> dict[str, Any]:
-    """``{"per_task": {task: [successes, episodes]}}`` when the goals name their task."""
-    task_id = result.get("task_id")
-    if task_id is None:
-        return {}
-    success = result["success"].reshape(-1)
-    tasks = torch.unique(task_id).tolist()
-    return {
-        "per_task": {
-            str(t): [int(success[task_id == t].sum()), int((task_id == t).sum())] for t in tasks
-        }
-    }
-
-
-def markdown_table(rows: Sequence[Mapping[str, Any]]) -> str:
-    """Rows of :func:`success_row` as a markdown table (rates in %).
-
-    Rows with ``per_task`` successes (OGBench's tasks) get a last column ``per task``:
-    successes per task, in task order.
-    """
-    per_task = any("per_task" in r for r in rows)
-    extra = (" per task |", "---|") if per_task else ("", "")
-    lines = [
-        "| method | success | 95% interval | mean final distance | return (std) "
-        "| return 95% interval |" + extra[0],
-        "|---|---|---|---|---|---|" + extra[1],
-    ]
-    for r in rows:
-        tasks = r.get("per_task", {})
-        cell = f" {', '.join(f'{s}/{n}' for s, n in tasks.values()) or '-'} |" if per_task else ""
-        lines.append(
-            f"| {r['method']} | {100 * r['success_rate']:.1f}% ({r['successes']}/{r['episodes']})"
-            f" | [{100 * r['ci95_low']:.1f}, {100 * r['ci95_high']:.1f}] | "
-            f"{r['mean_final_distance']:.4f} | {r['mean_return']:.2f} ({r['return_std']:.2f}) | "
-            f"[{r['return_ci95_low']:.2f}, {r['return_ci95_high']:.2f}] |" + cell
-        )
-    return "\n".join(lines)
+#: Former names, kept for one release (see :mod:`torchrl_goalplan.recipes.evaluation`).
+fixed_test_goals = renamed("torchrl_goalplan.recipes.common.fixed_test_goals", run_test_goals)

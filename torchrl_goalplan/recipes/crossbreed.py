@@ -2,7 +2,8 @@
 
 Given runs of the ``mbold``, ``goplan`` and (optionally) ``tap-goal`` recipes trained on one
 dataset of one task, :func:`evaluate_crossbreeds` evaluates, on one set of fixed test goals and
-with one evaluation loop (:func:`~torchrl_goalplan.recipes.common.evaluate_on_goals`):
+through the engine's one runner (methods taken from several runs:
+:func:`~torchrl_goalplan.recipes.evaluation.evaluate_methods`):
 
 * the originals: ``MBOLD`` (CEM through MBOLD's state predictor, scored by its learned
   distance), ``GOPlan`` (GOPlan's planner with the finetuned prior and the ensemble, 0/1
@@ -33,6 +34,8 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from torch import nn
+
+from torchrl_goalplan.recipes.evaluation import EvalSettings, evaluate_methods, run_test_goals
 
 __all__ = [
     "DecodedCostScore",
@@ -177,19 +180,17 @@ def evaluate_crossbreeds(
         out_dir: where the test goals and the results are written.
         methods: a subset of the methods (default: all available).
         goals_kind: ``"env"``: the env's own seeded goals
-            (:func:`~torchrl_goalplan.recipes.common.fixed_test_goals`); ``"maze"``: PointMaze
+            (:func:`~torchrl_goalplan.recipes.evaluation.run_test_goals`); ``"maze"``: PointMaze
             goals 2-4 cells along the maze from the start (the ``tap-goal`` recipe's).
 
     Returns:
-        One :func:`~torchrl_goalplan.recipes.common.success_row` per method (success at the
-        last step), with ``reached`` (episodes that reached the goal at any step, the
+        One :func:`~torchrl_goalplan.recipes.evaluation.success_row` per method (success at
+        the last step), with ``reached`` (episodes that reached the goal at any step, the
         ``tap-goal`` recipe's measure) and the wall time ``eval_seconds``.
 
     Raises:
         ValueError: if the runs are on different tasks or datasets, or a method is unknown.
     """
-    from torchrl_goalplan.recipes.common import evaluate_on_goals, success_row
-
     runs = {"mbold": mbold, "goplan": goplan, **({"tap": tap} if tap is not None else {})}
     task = _check_same_task(runs)
     available = crossbreed_policies(mbold, goplan, tap)
@@ -197,27 +198,21 @@ def evaluate_crossbreeds(
     unknown = [m for m in chosen if m not in available]
     if unknown:
         raise ValueError(f"unknown or unavailable methods {unknown}; available: {list(available)}")
+    if goals_kind not in ("env", "maze"):
+        raise ValueError(f"goals_kind must be 'env' or 'maze', got {goals_kind!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    goals = _test_goals(out, task, num_goals, goal_seed, goals_kind)
+    goals = run_test_goals(
+        out, task, num_goals, goal_seed, kind="maze" if goals_kind == "maze" else "auto"
+    )
     modules = [mbold.distance_loss, mbold.predictor, goplan.finetuned, goplan.dynamics]
     modules += [goplan.value] + (list(tap.modules.values()) if tap is not None else [])
-    for m in modules:
-        m.eval()
-    steps = int(eval_steps or goplan.cfg.episode_steps)
-    rows = []
-    for name in chosen:
-        torch.manual_seed(seed)
-        with torch.no_grad():
-            result = evaluate_on_goals(
-                task, goals, available[name], num_envs=eval_envs, steps=steps, seed=seed,
-                policy_needs_env=True,
-            )  # fmt: skip
-        reached = int((result["return"] > 0).sum())  # the 0/1 reward summed: any-step hits
-        rows.append(
-            success_row(name, result, reached=reached, eval_seconds=float(result["seconds"]))
-        )
-    return rows
+    settings = EvalSettings(
+        steps=int(eval_steps or goplan.cfg.episode_steps), num_envs=eval_envs, seed=seed
+    )
+    return evaluate_methods(
+        {name: available[name] for name in chosen}, task, goals, settings, modules=modules
+    )
 
 
 def results_table(rows: Sequence[dict[str, Any]]) -> str:
@@ -246,21 +241,6 @@ def results_table(rows: Sequence[dict[str, Any]]) -> str:
             f"{r['mean_final_distance']:.3f} | {r['eval_seconds']:.0f} |"
         )
     return "\n".join(lines)
-
-
-def _test_goals(out: Path, task: str, num_goals: int, seed: int, kind: str) -> TensorDictBase:
-    from torchrl_goalplan.recipes.common import cached_test_goals, fixed_test_goals
-
-    if kind == "env":
-        return fixed_test_goals(out, task, num_goals, seed)
-    if kind != "maze":
-        raise ValueError(f"goals_kind must be 'env' or 'maze', got {kind!r}")
-    from torchrl_goalplan.recipes.tap_goal import maze_test_goals
-
-    path = out / f"test_goals_{task}_n{num_goals}_seed{seed}_maze2-4.pt"
-    return cached_test_goals(
-        path, task, lambda: maze_test_goals(task, num_goals, seed=seed, min_cells=2, max_cells=4)
-    )
 
 
 def run_command(argv: Sequence[str] | None = None) -> str:

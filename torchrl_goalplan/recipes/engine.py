@@ -73,6 +73,13 @@ from torchrl_goalplan.distributed import (
     launched_by_torchrun,
 )
 from torchrl_goalplan.recipes.config import ConfigError, RecipeConfig
+from torchrl_goalplan.recipes.evaluation import (
+    EvalSettings,
+    evaluate_recipe,
+    markdown_table,
+    run_test_goals,
+    success_row,
+)
 from torchrl_goalplan.runs import (
     LOCK_NAME,
     Preempted,
@@ -214,7 +221,15 @@ class Recipe:
     checkpoints hold) and :meth:`update` (one training step; return the step's metrics as
     detached tensors, never Python floats, so that nothing waits on the device). A recipe with
     more state than modules and optimisers (e.g. a schedule) extends :meth:`state_dict` and
-    :meth:`load_state_dict`; one that evaluates implements :meth:`evaluate`.
+    :meth:`load_state_dict`.
+
+    A recipe that evaluates follows the evaluation contract
+    (:mod:`torchrl_goalplan.recipes.evaluation`): it lists its :attr:`methods`, says how its
+    episodes run (:meth:`eval_settings`) and builds one policy per method
+    (:meth:`make_policy`); the engine's runner does the rest (:meth:`evaluate`): the run's
+    :meth:`test_goals`, the networks of :meth:`eval_modules` in eval mode, one row per method
+    (:meth:`result_row`). A recipe evaluated otherwise (returns on a reward task) overrides
+    :meth:`evaluate` itself.
 
     Args:
         cfg: the recipe's config (an instance of ``config_cls``).
@@ -263,14 +278,58 @@ class Recipe:
         """
         return self.sharder.draw(sample)
 
+    # ------------------------------------------------------------ the evaluation contract
+    @property
+    def methods(self) -> tuple[str, ...]:
+        """The evaluated methods (default: none; recipes read them from their config)."""
+        return ()
+
+    def test_goals(self) -> Any:
+        """The run's fixed test goals.
+
+        Returns:
+            By default the task's own (:func:`~.evaluation.run_test_goals` of the config's
+            ``task``, ``num_goals`` and ``goal_seed``).
+        """
+        cfg: Any = self.cfg
+        return run_test_goals(self.run_dir, cfg.task, cfg.num_goals, cfg.goal_seed)
+
+    def eval_settings(self) -> EvalSettings:
+        """How the test episodes run (steps, envs, seed, success definition)."""
+        raise NotImplementedError(f"{type(self).__name__} does not say how it evaluates")
+
+    def make_policy(self, method: str, env: Any) -> Any:
+        """The TensorDict policy of one method for the batched test ``env``.
+
+        Args:
+            method: one of :attr:`methods`.
+            env: the batched env the policy will act in (its specs size planners).
+
+        Returns:
+            The policy (reads the env's keys, writes ``"action"``).
+        """
+        raise NotImplementedError(f"{type(self).__name__} has no evaluated methods")
+
+    def eval_modules(self) -> list[torch.nn.Module]:
+        """The networks put in eval mode while evaluating (default: :attr:`modules`)."""
+        return list(self.modules.values())
+
+    def result_row(self, method: str, result: Mapping[str, Any]) -> dict[str, Any]:
+        """One method's result row (default :func:`~.evaluation.success_row`)."""
+        return success_row(method, result)
+
     def evaluate(self) -> list[dict[str, Any]] | None:
-        """Evaluate the trained models (``None``: nothing to evaluate)."""
-        return None
+        """Every method of :attr:`methods` on the run's test goals (``None``: no methods).
+
+        Returns:
+            One row per method (:meth:`result_row`), or ``None``.
+        """
+        if not self.methods:
+            return None
+        return evaluate_recipe(self)
 
     def results_table(self, rows: Sequence[Mapping[str, Any]]) -> str:
         """:meth:`evaluate`'s rows as a markdown table (success rates by default)."""
-        from torchrl_goalplan.recipes.common import markdown_table
-
         return markdown_table(rows)
 
     def state_dict(self) -> dict[str, Any]:

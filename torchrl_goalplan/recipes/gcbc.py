@@ -26,15 +26,10 @@ from torch.autograd.function import once_differentiable
 from torchrl.data import LazyTensorStorage
 
 from torchrl_goalplan.modules.gc_actor import INITS
-from torchrl_goalplan.recipes.common import (
-    adam,
-    evaluate_on_goals,
-    fixed_test_goals,
-    recipe_dataset,
-    success_row,
-)
+from torchrl_goalplan.recipes.common import adam, recipe_dataset
 from torchrl_goalplan.recipes.config import ConfigError
 from torchrl_goalplan.recipes.engine import Recipe, TrainConfig
+from torchrl_goalplan.recipes.evaluation import EvalSettings
 
 __all__ = ["GCBCConfig", "GCBCRecipe"]
 
@@ -252,15 +247,21 @@ class GCBCRecipe(Recipe):
         opt.step()
         return {"loss_actor": loss.detach()}
 
-    def evaluate(self) -> list[dict[str, Any]]:
-        """Success of the actor on the run's fixed test goals."""
+    # ------------------------------------------------------------------ evaluation
+    methods = ("gcbc",)
+
+    def eval_settings(self) -> EvalSettings:
+        """One episode per test goal, ``eval_envs`` at a time (OGBench: reached at any step)."""
         cfg = self.cfg
-        goals = fixed_test_goals(self.run_dir, cfg.task, cfg.num_goals, cfg.goal_seed)
-        self.actor.eval()
-        actor = self.actor.cpu()
-        result = evaluate_on_goals(
-            cfg.task, goals, actor, num_envs=cfg.eval_envs, steps=cfg.episode_steps,
-            seed=cfg.seed, parallel=cfg.env_workers,
+        return EvalSettings(
+            steps=cfg.episode_steps, num_envs=cfg.eval_envs, seed=cfg.seed,
+            parallel=cfg.env_workers, device=cfg.device,
         )  # fmt: skip
-        self.actor.to(cfg.device).train()  # an unsquashed actor clamps its actions in eval mode
-        return [success_row("gcbc", result)]  # OGBench's tasks: success = reached at any step
+
+    def make_policy(self, method: str, env: Any) -> Any:
+        """The actor (in eval mode an unsquashed actor clamps its actions to the spec)."""
+        return self.actor
+
+    def eval_modules(self) -> list[nn.Module]:
+        """The actor."""
+        return [self.actor]

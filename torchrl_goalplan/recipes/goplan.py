@@ -45,6 +45,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from torchrl_goalplan.recipes.config import ConfigError
 from torchrl_goalplan.recipes.engine import Recipe, TrainConfig
+from torchrl_goalplan.recipes.evaluation import EvalSettings
 
 __all__ = ["GOPlanConfig", "GOPlanRecipe"]
 
@@ -625,38 +626,45 @@ class GOPlanRecipe(Recipe):
         }
 
     # ------------------------------------------------------------------ evaluation
-    def evaluate(self) -> list[dict[str, Any]]:
-        """Return and success of every method on the run's fixed test goals."""
-        from torchrl_goalplan.recipes.common import evaluate_on_goals, fixed_test_goals, success_row
+    @property
+    def methods(self) -> tuple[str, ...]:
+        """The config's ``methods``."""
+        return tuple(self.cfg.methods)
 
+    def eval_settings(self) -> EvalSettings:
+        """One episode of ``episode_steps`` per test goal, ``eval_envs`` at a time."""
         cfg = self.cfg
-        goals = fixed_test_goals(self.run_dir, cfg.task, cfg.num_goals, cfg.goal_seed)
-        nets = (self.generator, self.finetuned, self.dynamics, self.gcsl_actor, self.wgcsl_actor)
-        for m in nets:
-            m.eval()
-        rows = []
-        for method in cfg.methods:
-            torch.manual_seed(cfg.seed)
-            if method == "GCSL":
-                policy = self.gcsl_actor
-            elif method == "WGCSL":
-                policy = self.wgcsl_actor
-            elif method == "GOPlan2":
-                self.finetuned.deterministic = False  # stochastic proposals for the planner
-                policy = self.make_planner(self.finetuned)
-            else:
-                policy = self.generator if method == "prior" else self.finetuned
-                policy.deterministic = cfg.eval_deterministic
-            result = evaluate_on_goals(
-                cfg.task,
-                goals,
-                policy,
-                num_envs=cfg.eval_envs,
-                parallel=cfg.env_workers,
-                steps=cfg.episode_steps,
-                seed=cfg.seed,
-            )
-            rows.append(success_row(method, result))
-        self.finetuned.deterministic = False
-        self.generator.deterministic = False
-        return rows
+        return EvalSettings(
+            steps=cfg.episode_steps, num_envs=cfg.eval_envs, seed=cfg.seed,
+            parallel=cfg.env_workers,
+        )  # fmt: skip
+
+    def make_policy(self, method: str, env: Any) -> Any:
+        """The policy of one method.
+
+        ``GCSL`` / ``WGCSL``: the baselines' actors; ``GOPlan2``: the planner over the finetuned
+        prior's stochastic proposals; ``prior`` / ``GOPlan``: the pretrained / finetuned prior
+        alone (deterministic with ``eval_deterministic``).
+        """
+        if method == "GCSL":
+            return self.gcsl_actor
+        if method == "WGCSL":
+            return self.wgcsl_actor
+        if method == "GOPlan2":
+            self.finetuned.deterministic = False  # stochastic proposals for the planner
+            return self.make_planner(self.finetuned)
+        policy = self.generator if method == "prior" else self.finetuned
+        policy.deterministic = self.cfg.eval_deterministic
+        return policy
+
+    def eval_modules(self) -> list[torch.nn.Module]:
+        """The priors, the ensemble and the baselines' actors."""
+        return [self.generator, self.finetuned, self.dynamics, self.gcsl_actor, self.wgcsl_actor]
+
+    def evaluate(self) -> list[dict[str, Any]] | None:
+        """Every method on the run's test goals; the priors are stochastic again after."""
+        try:
+            return super().evaluate()
+        finally:
+            self.finetuned.deterministic = False
+            self.generator.deterministic = False

@@ -42,7 +42,7 @@ from the shifted previous plan; the default budget (2,000 episodes, 20k steps) i
 10,000 episodes and 300 epochs (the ``paper`` preset has those sizes: GPU work). Deviations from
 the old script: Adam is :func:`~torchrl_goalplan.recipes.common.adam` (fused, same algorithm);
 the data are collected in a subprocess; the test goals are the state recipe's
-(:func:`~torchrl_goalplan.recipes.mbold.make_test_goals`: on object tasks such as push-v3,
+(:func:`~torchrl_goalplan.recipes.mbold.mbold_goal_kind`: on object tasks such as push-v3,
 only goals that zero actions do not reach);
 ``q_shooting`` and ``random`` are new; the evaluation runs on the CPU (on copies of the
 networks when they train on another device).
@@ -59,7 +59,6 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
-from functools import partial
 from typing import Any
 
 import torch
@@ -93,11 +92,12 @@ from torchrl_goalplan.planners import (
     actor_policy,
     random_policy,
 )
-from torchrl_goalplan.recipes.common import adam, evaluate_on_goals, recipe_dataset, success_row
+from torchrl_goalplan.recipes.common import adam, recipe_dataset
 from torchrl_goalplan.recipes.config import ConfigError
 from torchrl_goalplan.recipes.engine import Recipe
+from torchrl_goalplan.recipes.evaluation import EvalSettings, eval_mode, run_test_goals
 from torchrl_goalplan.recipes.mbold.config import CEMConfig, MBOLDBaseConfig
-from torchrl_goalplan.recipes.mbold.goals import achieved_slice, goal_strategies, make_test_goals
+from torchrl_goalplan.recipes.mbold.goals import achieved_slice, goal_strategies, mbold_goal_kind
 from torchrl_goalplan.recipes.mbold.plots import save_heatmaps
 from torchrl_goalplan.recipes.mbold.policies import make_cem_planner
 from torchrl_goalplan.recipes.mbold.updates import distance_update, prediction_update
@@ -324,6 +324,8 @@ class MBOLDImagesRecipe(Recipe):
     config_cls = MBOLDImagesConfig
 
     # ------------------------------------------------------------------ build
+    _cpu_copies: tuple[nn.Module, nn.Module, nn.Module | None] | None = None
+
     def build(self) -> None:
         """Data (collected with renders if missing), buffers, networks, losses, optimisers."""
         cfg = self.cfg
@@ -528,21 +530,64 @@ class MBOLDImagesRecipe(Recipe):
 
         Each goal holds the simulator state it was taken from (``goal_qpos`` /
         ``goal_qvel``), from which the evaluation envs render its goal image. They are the
-        state recipe's (:func:`~torchrl_goalplan.recipes.mbold.make_test_goals`): on object tasks,
-        only goals that zero actions do not reach.
+        state recipe's (:func:`~torchrl_goalplan.recipes.mbold.mbold_goal_kind`): on object
+        tasks, only goals that zero actions do not reach.
         """
         cfg = self.cfg
-        return make_test_goals(
-            self.run_dir, cfg.task, cfg.num_goals, cfg.goal_seed, eval_steps=cfg.eval_steps,
-            eval_envs=cfg.eval_envs, seed=cfg.seed,
+        return run_test_goals(
+            self.run_dir, cfg.task, cfg.num_goals, cfg.goal_seed, kind=mbold_goal_kind(cfg.task),
+            check=EvalSettings(steps=cfg.eval_steps, num_envs=cfg.eval_envs, seed=cfg.seed),
         )  # fmt: skip
+
+    @property
+    def methods(self) -> tuple[str, ...]:
+        """The config's ``methods``."""
+        return tuple(self.cfg.methods)
+
+    def eval_settings(self) -> EvalSettings:
+        """One episode of ``eval_steps`` per test goal in pixel envs, ``eval_envs`` at a time."""
+        cfg = self.cfg
+        return EvalSettings(
+            steps=cfg.eval_steps, num_envs=cfg.eval_envs, seed=cfg.seed,
+            parallel=cfg.env_workers,
+            env_kwargs={"from_pixels": True, "image_size": cfg.image_size},
+        )  # fmt: skip
+
+    def _eval_nets(self) -> tuple[nn.Module, nn.Module, nn.Module | None]:
+        """The distance, predictor and GCBC the policies use: CPU copies off the CPU.
+
+        The envs give CPU tensors, so a run trained elsewhere is evaluated on copies, leaving
+        the trained modules as they are; the copies live for one :meth:`evaluate`.
+        """
+        if self._cpu_copies is not None:
+            return self._cpu_copies
+        nets = (self.distance_loss, self.predictor, self.gcbc_loss)
+        if torch.device(self.cfg.device).type != "cpu":
+            nets = tuple(None if m is None else copy.deepcopy(m).cpu() for m in nets)
+        return nets  # type: ignore[return-value]
+
+    def eval_modules(self) -> list[nn.Module]:
+        """The networks the policies use (:meth:`_eval_nets`)."""
+        return [m for m in self._eval_nets() if m is not None]
+
+    def evaluate(self) -> list[dict[str, Any]] | None:
+        """Every method on the run's test goals (pixel envs), then the distance heatmap."""
+        self._cpu_copies = self._eval_nets()
+        try:
+            rows = super().evaluate()
+            if self.cfg.heatmap:
+                with eval_mode(self.eval_modules()):
+                    self.distance_heatmap(self.test_goals(), self._cpu_copies[0])
+        finally:
+            self._cpu_copies = None
+        return rows
 
     def make_policy(
         self,
         method: str,
         env: Any,
-        distance_loss: nn.Module,
-        predictor: nn.Module,
+        distance_loss: nn.Module | None = None,
+        predictor: nn.Module | None = None,
         gcbc_loss: nn.Module | None = None,
     ) -> Any:
         """The controller of one evaluated method, for the batched pixel ``env``.
@@ -550,8 +595,9 @@ class MBOLDImagesRecipe(Recipe):
         Args:
             method: one of ``methods``.
             env: the batched evaluation env (its specs).
-            distance_loss: the trained distance loss (eval mode).
-            predictor: the trained frame predictor (eval mode).
+            distance_loss: the trained distance loss (eval mode); default the recipe's own
+                (its CPU copy during :meth:`evaluate`).
+            predictor: the trained frame predictor (eval mode); default the recipe's own.
             gcbc_loss: the trained GCBC loss (eval mode); default the recipe's own.
 
         Returns:
@@ -561,10 +607,13 @@ class MBOLDImagesRecipe(Recipe):
             ValueError: for ``gcbc`` when it was not trained (not in ``methods``).
         """
         cfg = self.cfg
+        own = self._eval_nets()
+        distance_loss = own[0] if distance_loss is None else distance_loss
+        predictor = own[1] if predictor is None else predictor
         if method == "actor":
             return actor_policy(distance_loss)
         if method == "gcbc":
-            gcbc_loss = self.gcbc_loss if gcbc_loss is None else gcbc_loss
+            gcbc_loss = own[2] if gcbc_loss is None else gcbc_loss
             if gcbc_loss is None:
                 raise ValueError("gcbc was not trained: it trains when 'gcbc' is in methods")
             return actor_policy(gcbc_loss)
@@ -590,44 +639,6 @@ class MBOLDImagesRecipe(Recipe):
             goal_key=GOAL_PIXELS,
             autocast_dtype=torch.bfloat16 if cfg.cem_bf16 else None,
         )
-
-    def evaluate(self) -> list[dict[str, Any]]:
-        """Success of every method in ``methods`` on the run's fixed test goals (pixel envs)."""
-        cfg = self.cfg
-        goals = self.test_goals()
-        on_cpu = torch.device(cfg.device).type == "cpu"
-        # the envs give CPU tensors: evaluate CPU copies, leaving the trained modules as they are
-        dl = self.distance_loss if on_cpu else copy.deepcopy(self.distance_loss).cpu()
-        predictor = self.predictor if on_cpu else copy.deepcopy(self.predictor).cpu()
-        gcbc = self.gcbc_loss
-        if gcbc is not None and not on_cpu:
-            gcbc = copy.deepcopy(gcbc).cpu()
-        trained = [m for m in (dl, predictor, gcbc) if m is not None]
-        for module in trained:
-            module.eval()
-        rows = []
-        try:
-            for method in cfg.methods:
-                torch.manual_seed(cfg.seed)
-                result = evaluate_on_goals(
-                    cfg.task,
-                    goals,
-                    partial(self._policy_factory, method, dl, predictor, gcbc),
-                    num_envs=cfg.eval_envs,
-                    parallel=cfg.env_workers,
-                    steps=cfg.eval_steps,
-                    seed=cfg.seed,
-                    policy_needs_env=True,
-                    env_kwargs={"from_pixels": True, "image_size": cfg.image_size},
-                )
-                rows.append(success_row(method, result))
-            if cfg.heatmap:
-                self.distance_heatmap(goals, dl)
-        finally:
-            for module in (self.distance_loss, self.predictor, self.gcbc_loss):
-                if module is not None:
-                    module.train()
-        return rows
 
     @torch.no_grad()
     def distance_heatmap(
@@ -687,13 +698,3 @@ class MBOLDImagesRecipe(Recipe):
         what = "hand" if achieved_slice(cfg.task).start == 0 else "object"
         save_heatmaps(maps, xs, ys, goal, what, self.run_dir / "distance_heatmap")
         return maps
-
-    def _policy_factory(
-        self,
-        method: str,
-        distance_loss: nn.Module,
-        predictor: nn.Module,
-        gcbc_loss: nn.Module | None,
-        env: Any,
-    ) -> Any:
-        return self.make_policy(method, env, distance_loss, predictor, gcbc_loss)

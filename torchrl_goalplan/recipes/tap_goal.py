@@ -3,8 +3,7 @@
 The Trajectory Autoencoding Planner (Jiang et al. 2022, "Efficient Planning in a Compact Latent
 Action Space", ICLR 2023, arXiv 2208.10291) on a goal-reaching task, set up like the original
 code's AntMaze variant: the goal is appended to the state, and plans are scored by the predicted
-return of the sparse 0/1 goal reward. It replaces the former ``examples/tap/train_goal.py``
-(last at commit ``c903167``), with the same algorithm, defaults and ``quick`` preset.
+return of the sparse 0/1 goal reward.
 
 Data: a LeRobot dataset of long episodes driven by a noisy waypoint controller
 (:class:`~torchrl_goalplan.data.maze_expert.MazeWaypointPolicy`, D4RL maze2d-style: shortest cell
@@ -33,33 +32,24 @@ gradient-norm clipping at 1, as the original code.
 
 Other goal tasks of the task table (e.g. ``FetchPush-v4``) run on a given ``dataset_root``
 (a scripted-expert dataset of ``torchrl-goalplan collect``); their test goals are the env's own
-(:func:`~torchrl_goalplan.recipes.common.fixed_test_goals`) and ``TAP-distance`` reads the
+(:func:`~torchrl_goalplan.recipes.evaluation.run_test_goals`) and ``TAP-distance`` reads the
 task's achieved-goal entries of the decoded states.
 
-Evaluation (``methods``) on fixed test goals (saved in the run folder; PointMaze: for each seeded
-reset, the centre of a free cell ``goal_min_cells`` to ``goal_max_cells`` cells along the maze
-from the start cell, :func:`maze_test_goals`): ``TAP`` (latent beam search with ``goal_key``, TAP's
-return score on the decoded relabelled rewards and returns), ``GCBC``, and the optional variant
-``TAP-distance`` (the score replaced by minus the decoded final position's distance to the goal,
-:class:`DecodedDistanceScore`; **not TAP's** score). Every goal runs once, all in one batch of
-envs; success = the goal reached at any step within ``eval_max_steps``
-(:func:`evaluate_reach`). Rows: success rate with its Wilson 95% interval, mean steps to
-success, planner decisions per second.
+Evaluation (``methods``) on fixed test goals, through the engine's evaluation contract
+(:mod:`torchrl_goalplan.recipes.evaluation`). PointMaze goals: for each seeded reset, the centre
+of a free cell ``goal_min_cells`` to ``goal_max_cells`` cells along the maze from the start cell
+(:func:`~torchrl_goalplan.recipes.evaluation.maze_goals`). Methods: ``TAP`` (latent beam search
+with ``goal_key``, TAP's return score on the decoded relabelled rewards and returns), ``GCBC``,
+and the optional variant ``TAP-distance`` (the score replaced by minus the decoded final
+position's distance to the goal, :class:`DecodedDistanceScore`; **not TAP's** score). Every goal
+runs once, all in one batch of envs; success = the goal reached at any step within
+``eval_max_steps`` (``stop_at_success``: envs at their goal stop asking the planner). Rows:
+success rate with its Wilson 95% interval, mean steps to success, planner decisions per second.
 
 Deviations from TAP, all inherited from the old script: model sizes are smaller than TAP's
 AntMaze ones (K 512 instead of 8192, 2 layers, beam 32) to fit a 2-core CPU; the chunk is 15
 steps (AntMaze: a 16-step sequence); the ``quick`` preset uses discount 0.99 instead of TAP's
 0.998 (measured better on this task, docs/tap.md).
-
-Differences from the old script: with the same seed and dataset, the statistics, the VQ-VAE and
-the prior come out bit for bit the same, so do TAP's results; GCBC's Adam is the fused
-implementation (the same algorithm; it rounds differently, so GCBC's weights differ slightly).
-Losses are logged as means over ``log_every`` steps, not single steps; the old flags
-``env_name``, ``threads``, ``num_test_goals`` and ``test_goal_*`` are ``task``, ``num_threads``,
-``num_goals``, ``goal_seed``, ``goal_min_cells`` and ``goal_max_cells``; there is no
-``training.png`` (the logger's scalars hold the curves); re-evaluating a run evaluates every
-method again; runs are pooled by ``torchrl-goalplan aggregate``, without the old paired counts
-against GCBC (the rows keep ``success_per_goal`` for them).
 
 Examples:
     >>> cfg = TAPGoalConfig.from_sources(preset="quick")
@@ -71,7 +61,6 @@ Examples:
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -80,93 +69,32 @@ from typing import Any, Literal
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from torchrl_goalplan._deprecation import renamed
+from torchrl_goalplan.envs import get_task
 from torchrl_goalplan.recipes.config import ConfigError
 from torchrl_goalplan.recipes.engine import Recipe
+from torchrl_goalplan.recipes.evaluation import (
+    EvalSettings,
+    evaluate_on_goals,
+    maze_goals,
+    run_test_goals,
+)
 from torchrl_goalplan.recipes.tap.config import TAPModelConfig
 from torchrl_goalplan.recipes.tap.models import _clipped_step, build_tap_models, transformer_adamw
 from torchrl_goalplan.recipes.tap.planning import NormalizedPlanner, return_score, tap_beam_planner
 
-__all__ = [
-    "DecodedDistanceScore",
-    "TAPGoalConfig",
-    "TAPGoalRecipe",
-    "evaluate_reach",
-    "maze_test_goals",
-    "reach_row",
-]
+__all__ = ["DecodedDistanceScore", "TAPGoalConfig", "TAPGoalRecipe"]
 
 METHODS = ("TAP", "TAP-distance", "GCBC")
 GOAL_STRATEGIES = ("future_uniform", "future_geometric")
 RETURN_MODES = ("first_hit", "cumulative")
 
 
-# ----------------------------------------------------------------------------------- test goals
-def maze_test_goals(
-    task: str, num_goals: int, *, seed: int, min_cells: int, max_cells: int
-) -> TensorDict:
-    """Seeded resets, each with a goal at the centre of a free cell a few cells from the start.
-
-    The start is the env's own seeded reset; the goal cell is drawn (with a generator seeded by
-    the reset seed) among the free cells whose shortest path from the start cell is between
-    ``min_cells`` and ``max_cells`` cells long. Resets without such a cell are skipped.
-
-    Args:
-        task: a PointMaze task id.
-        num_goals: how many goals.
-        seed: seed of the reset seeds.
-        min_cells: shortest allowed path, in cells.
-        max_cells: longest allowed path, in cells.
-
-    Returns:
-        The goals (batch size ``[num_goals]``): ``reset_seed``, ``desired_goal``,
-        ``start_achieved_goal``, as :func:`~torchrl_goalplan.envs.generate_test_goals`.
-
-    Raises:
-        RuntimeError: if fewer than ``num_goals`` of ``20 * num_goals`` resets had such a cell.
-    """
-    import numpy as np
-
-    from torchrl_goalplan.data.maze_expert import MazeGeometry
-    from torchrl_goalplan.envs import get_task
-    from torchrl_goalplan.envs.adapters import make_goal_env
-
-    env = make_goal_env(get_task(task))
-    try:
-        geometry = MazeGeometry.from_env(env)
-        seeds = np.random.SeedSequence(seed).generate_state(num_goals * 20, dtype=np.uint32)
-        rows: dict[str, list] = {"reset_seed": [], "desired_goal": [], "start_achieved_goal": []}
-        for s in seeds:
-            obs, _ = env.reset(seed=int(s))
-            start = torch.as_tensor(obs["achieved_goal"], dtype=torch.float32)
-            dist = geometry.distance[:, int(geometry.cell_index(start))]
-            ok = ((dist >= min_cells) & (dist <= max_cells)).nonzero()
-            if ok.numel() == 0:
-                continue
-            pick = int(ok[np.random.default_rng(int(s)).integers(ok.shape[0]), 0])
-            rows["reset_seed"].append(int(s))
-            rows["desired_goal"].append(geometry.centers[pick])
-            rows["start_achieved_goal"].append(start)
-            if len(rows["reset_seed"]) == num_goals:
-                break
-    finally:
-        env.close()
-    if len(rows["reset_seed"]) < num_goals:
-        raise RuntimeError(
-            f"only {len(rows['reset_seed'])} of {num_goals * 20} resets of {task} have a free cell "
-            f"{min_cells}-{max_cells} cells away"
-        )
-    return TensorDict(
-        {
-            "reset_seed": torch.tensor(rows["reset_seed"], dtype=torch.int64),
-            "desired_goal": torch.stack(rows["desired_goal"]),
-            "start_achieved_goal": torch.stack(rows["start_achieved_goal"]),
-        },
-        batch_size=[num_goals],
-    )
+# ----------------------------------------------------------------------------------- former names
+maze_test_goals = renamed("torchrl_goalplan.recipes.tap_goal.maze_test_goals", maze_goals)
 
 
-# ----------------------------------------------------------------------------------- evaluation
-def evaluate_reach(
+def _evaluate_reach(
     policy: Callable[[TensorDictBase], TensorDictBase],
     task: str,
     goals: TensorDictBase,
@@ -174,112 +102,12 @@ def evaluate_reach(
     *,
     device: str | torch.device = "cpu",
 ) -> dict[str, Any]:
-    """Run every test goal once, in one batch of envs; success = reached at any step.
-
-    Envs that have reached their goal stop asking the policy for actions (they get zero actions
-    until the batch ends), and the batch stops when every env has succeeded. A policy with
-    ``replan_every > 1`` (an open-loop :class:`~torchrl_goalplan.recipes.tap.NormalizedPlanner`)
-    sees every env at every step, in order, and is reset first.
-
-    Args:
-        policy: a TensorDict policy (reads the env's keys, writes ``"action"``).
-        task: task id.
-        goals: the test goals (:func:`maze_test_goals`).
-        max_steps: steps per episode.
-        device: where the policy runs (the envs' tensors are moved there and back).
-
-    Returns:
-        ``success`` (bool, per goal), ``steps_to_success`` (per goal, ``-1``: not reached),
-        ``decisions_per_s`` (policy decisions per second of policy time) and ``wall_s``.
-
-    Raises:
-        RuntimeError: if the envs did not run the goals in order.
-    """
-    from torchrl.envs.utils import step_mdp
-
-    from torchrl_goalplan.envs import make_env
-
-    n = goals.shape[0]
-    # one vector env of n sub-envs, sub-env i on goal i (a SerialEnv's episodes, faster)
-    env = make_env(task, num_envs=n, test_goals=goals, max_episode_steps=max_steps)
-    success = torch.zeros(n, dtype=torch.bool)
-    first = torch.full((n,), -1, dtype=torch.long)
-    open_loop = getattr(policy, "replan_every", 1) > 1
-    if open_loop:
-        policy.reset()
-    decisions, t_policy = 0, 0.0
-    t0 = time.perf_counter()
-    try:
-        with torch.no_grad():
-            td = env.reset()
-            if not torch.allclose(td["desired_goal"], goals["desired_goal"].to(td.device)):
-                raise RuntimeError("the envs did not run the test goals in order")
-            for t in range(max_steps):
-                active = ~success
-                action = torch.zeros(n, *env.action_spec.shape[1:])
-                t1 = time.perf_counter()
-                # an open-loop planner keeps one plan per env: it needs every env, in order
-                rows = slice(None) if open_loop else active
-                sub = policy(td[rows].clone().to(device))
-                t_policy += time.perf_counter() - t1
-                decisions += int(active.sum())
-                action[active] = sub["action"].to(action.device, action.dtype)[active[rows]]
-                td["action"] = action
-                td = env.step(td)
-                hit = td["next", "success"].reshape(n).bool() & ~success
-                first[hit] = t + 1
-                success |= hit
-                td = step_mdp(td)
-                if bool(success.all()):
-                    break
-    finally:
-        env.close()
-    return {
-        "success": success,
-        "steps_to_success": first,
-        "decisions_per_s": decisions / max(t_policy, 1e-9),
-        "wall_s": time.perf_counter() - t0,
-    }
+    """The former ``evaluate_reach``: :func:`evaluate_on_goals` with the recipe's settings."""
+    settings = EvalSettings(steps=max_steps, success="any", stop_at_success=True, device=device)
+    return evaluate_on_goals(task, goals, policy, settings=settings)
 
 
-def reach_row(method: str, result: dict[str, Any]) -> dict[str, Any]:
-    """A result row of :func:`evaluate_reach`: successes with their Wilson 95% interval.
-
-    Args:
-        method: the method's name.
-        result: from :func:`evaluate_reach`.
-
-    Returns:
-        ``method``, ``successes``, ``episodes``, ``success_rate``, ``ci95_low``,
-        ``ci95_high``, ``mean_steps_to_success`` (``None`` without a success),
-        ``decisions_per_s``, ``eval_seconds`` and ``success_per_goal`` (0/1 per goal).
-
-    Examples:
-        >>> res = {"success": torch.tensor([True, False]),
-        ...        "steps_to_success": torch.tensor([7, -1]),
-        ...        "decisions_per_s": 10.0, "wall_s": 1.0}
-        >>> row = reach_row("GCBC", res)
-        >>> row["success_rate"], row["mean_steps_to_success"], row["success_per_goal"]
-        (0.5, 7.0, [1, 0])
-    """
-    from torchrl_goalplan.training import wilson_interval
-
-    success = result["success"]
-    k, n = int(success.sum()), int(success.numel())
-    lo, hi = wilson_interval(k, n)
-    steps = result["steps_to_success"][success]
-    return {
-        "method": method,
-        "successes": k,
-        "episodes": n,
-        "success_rate": k / max(n, 1),
-        "ci95_low": lo,
-        "ci95_high": hi,
-        "mean_steps_to_success": float(steps.float().mean()) if k else None,
-        "decisions_per_s": float(result["decisions_per_s"]),
-        "eval_seconds": float(result["wall_s"]),
-        "success_per_goal": success.int().tolist(),
-    }
+evaluate_reach = renamed("torchrl_goalplan.recipes.tap_goal.evaluate_reach", _evaluate_reach)
 
 
 # ----------------------------------------------------------------------------------- planning
@@ -640,28 +468,17 @@ class TAPGoalRecipe(Recipe):
         return {"gcbc/loss": loss.detach()}
 
     def test_goals(self) -> TensorDict:
-        """The run's test goals: loaded from the run folder, drawn and saved the first time."""
-        from torchrl_goalplan.envs import get_task
-        from torchrl_goalplan.recipes.common import cached_test_goals, fixed_test_goals
+        """The run's test goals, loaded from the run folder, drawn and saved the first time.
 
+        PointMaze: goals ``goal_min_cells``-``goal_max_cells`` cells along the maze
+        (:func:`~torchrl_goalplan.recipes.evaluation.maze_goals`); the task's own elsewhere.
+        """
         cfg = self.cfg
-        if get_task(cfg.task).family != "pointmaze":  # the env's own goals
-            return fixed_test_goals(self.run_dir, cfg.task, cfg.num_goals, cfg.goal_seed)
-        path = self.run_dir / (
-            f"test_goals_{cfg.task}_n{cfg.num_goals}_seed{cfg.goal_seed}"
-            f"_cells{cfg.goal_min_cells}-{cfg.goal_max_cells}.pt"
-        )
-        return cached_test_goals(
-            path,
-            cfg.task,
-            lambda: maze_test_goals(
-                cfg.task,
-                cfg.num_goals,
-                seed=cfg.goal_seed,
-                min_cells=cfg.goal_min_cells,
-                max_cells=cfg.goal_max_cells,
-            ),
-        )
+        maze = get_task(cfg.task).family == "pointmaze"
+        return run_test_goals(
+            self.run_dir, cfg.task, cfg.num_goals, cfg.goal_seed, kind="maze" if maze else "auto",
+            cells=(cfg.goal_min_cells, cfg.goal_max_cells),
+        )  # fmt: skip
 
     def make_planner(self, method: str, score: Any = None) -> NormalizedPlanner:
         """The planner of ``TAP`` or ``TAP-distance``, as a policy on raw observations and goals.
@@ -696,19 +513,26 @@ class TAPGoalRecipe(Recipe):
             replan_every=self.cfg.replan_every,
         )
 
-    def evaluate(self) -> list[dict[str, Any]]:
-        """Success of every method on the run's fixed test goals (one row per method)."""
+    @property
+    def methods(self) -> tuple[str, ...]:
+        """The config's ``methods``."""
+        return tuple(self.cfg.methods)
+
+    def eval_settings(self) -> EvalSettings:
+        """Every goal in one batch of envs, success = reached at any step.
+
+        Envs that reached their goal stop asking the policy (zero actions) and the batch ends
+        when all have.
+        """
         cfg = self.cfg
-        goals = self.test_goals()
-        for module in self.modules.values():
-            module.eval()
-        rows = []
-        for method in cfg.methods:
-            policy = self.gcbc if method == "GCBC" else self.make_planner(method)
-            torch.manual_seed(cfg.seed)
-            result = evaluate_reach(policy, cfg.task, goals, cfg.eval_max_steps, device=cfg.device)
-            rows.append(reach_row(method, result))
-        return rows
+        return EvalSettings(
+            steps=cfg.eval_max_steps, seed=cfg.seed, success="any", stop_at_success=True,
+            device=cfg.device,
+        )  # fmt: skip
+
+    def make_policy(self, method: str, env: Any) -> Any:
+        """``GCBC``: the actor; ``TAP`` / ``TAP-distance``: :meth:`make_planner`."""
+        return self.gcbc if method == "GCBC" else self.make_planner(method)
 
     def results_table(self, rows: Sequence[dict[str, Any]]) -> str:
         """Rows of :meth:`evaluate` as a markdown table, under a line naming the setting."""

@@ -52,11 +52,11 @@ from torchrl_goalplan.recipes.mbold.config import (
     MBOLDBaseConfig,
     MBOLDConfig,
 )
-from torchrl_goalplan.recipes.mbold.goals import _zero_actions as _zero_actions  # tests use it
 from torchrl_goalplan.recipes.mbold.goals import (
     achieved_slice,
     goal_strategies,
     make_test_goals,
+    mbold_goal_kind,
 )
 from torchrl_goalplan.recipes.mbold.plots import save_heatmaps
 from torchrl_goalplan.recipes.mbold.policies import make_cem_planner
@@ -80,6 +80,7 @@ __all__ = [
     "make_cem_planner",
     "make_test_goals",
     "prediction_update",
+    "mbold_goal_kind",
     "random_policy",
     "save_heatmaps",
 ]

@@ -1,17 +1,18 @@
-"""MBOLD's goals: the goal mix of a distance batch and the run's fixed test goals."""
+"""MBOLD's goals: the goal mix of a distance batch and which test goals a run uses."""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Any
 
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict
 
+from torchrl_goalplan._deprecation import renamed
 from torchrl_goalplan.data import FutureGeometricGoals, ProprioNeighborGoals, RandomGoals
-from torchrl_goalplan.envs import generate_test_goals, get_task, load_test_goals, save_test_goals
-from torchrl_goalplan.recipes.common import evaluate_on_goals, fixed_test_goals
+from torchrl_goalplan.envs import get_task
+from torchrl_goalplan.recipes.evaluation import EvalSettings, GoalKind, run_test_goals
 
-__all__ = ["achieved_slice", "goal_strategies", "make_test_goals"]
+__all__ = ["achieved_slice", "goal_strategies", "make_test_goals", "mbold_goal_kind"]
 
 
 def achieved_slice(task: str) -> slice:
@@ -58,7 +59,42 @@ def goal_strategies(
     return strategies
 
 
-def make_test_goals(
+def mbold_goal_kind(
+    task: str,
+    *,
+    horizon: int | None = None,
+    noise_std: tuple[float, ...] | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+) -> GoalKind:
+    """Which of :func:`~torchrl_goalplan.recipes.evaluation.run_test_goals`' kinds MBOLD uses.
+
+    Reach: the task's own goals (held-out random rollouts), or ``"rollout"`` when the rollouts'
+    ``horizon``, ``noise_std`` or reset parameters are overridden. Object tasks (push):
+    ``"active"``, the goals zero actions do not reach. Tasks without random-rollout goals
+    (Fetch, mazes): ``"auto"``.
+
+    Args:
+        task: task id.
+        horizon: the goal-making rollouts' length, when overridden.
+        noise_std: their noise, when overridden.
+        env_kwargs: reset overrides.
+
+    Returns:
+        The kind.
+
+    Examples:
+        >>> [mbold_goal_kind(task) for task in ("reach-v3", "push-v3", "FetchReach-v4")]
+        ['auto', 'active', 'auto']
+    """
+    if get_task(task).test_goal_method != "random_rollout":
+        return "auto"
+    if achieved_slice(task).start != 0:
+        return "active"
+    overridden = horizon is not None or bool(env_kwargs) or noise_std is not None
+    return "rollout" if overridden else "auto"
+
+
+def _make_test_goals(
     run_dir: str | Path,
     task: str,
     num_goals: int,
@@ -71,62 +107,12 @@ def make_test_goals(
     noise_std: tuple[float, ...] | None = None,
     env_kwargs: dict[str, Any] | None = None,
 ) -> TensorDict:
-    """MBOLD's fixed test goals of a run: loaded from ``run_dir``, made and saved the first time.
-
-    Reach: the final achieved goals of held-out random rollouts
-    (:func:`~torchrl_goalplan.recipes.common.fixed_test_goals` when nothing is overridden).
-    Object tasks (push): after some resets the object slides several cm on its own, so a goal
-    could be reached with zero actions; 3x the goals are generated (60-step rollouts unless
-    ``horizon`` says otherwise) and the first ``num_goals`` that zero actions (over
-    ``eval_steps``) do *not* reach are kept, so fewer may come back.
-
-    Args:
-        run_dir: the run folder.
-        task: a Meta-World task id.
-        num_goals: how many goals.
-        goal_seed: seed of the generator (held out from the data's seed).
-        eval_steps: steps of the zero-action check (the test episodes' length).
-        eval_envs: envs stepped together for that check.
-        seed: seed of those envs.
-        horizon: steps of the goal-making rollouts (``None``: the episode length; object
-            tasks 60).
-        noise_std: std of the rollouts' correlated noise (``None``: the generator's default).
-        env_kwargs: reset overrides of :func:`~torchrl_goalplan.envs.make_env`.
-
-    Returns:
-        The goals, with the simulator states they were taken from (``goal_qpos`` /
-        ``goal_qvel``), which pixel envs render as goal images.
-    """
-    spec = get_task(task)
-    if spec.test_goal_method != "random_rollout":  # the env's own goals (Fetch, mazes, ...)
-        return fixed_test_goals(run_dir, task, num_goals, goal_seed)
-    obj = achieved_slice(task).start != 0
-    if not obj and horizon is None and not env_kwargs and noise_std is None:
-        return fixed_test_goals(run_dir, task, num_goals, goal_seed)
-    suffix = "_active" if obj else ""
-    path = Path(run_dir) / f"test_goals_{task}_n{num_goals}_seed{goal_seed}{suffix}.pt"
-    if path.exists():
-        return load_test_goals(path, task=task)
-    kwargs = dict(seed=goal_seed, noise_std=noise_std, **(env_kwargs or {}))
-    if not obj:
-        goals = generate_test_goals(task, num_goals, horizon=horizon, **kwargs)
-    else:
-        pool = generate_test_goals(task, 3 * num_goals, horizon=horizon or 60, **kwargs)
-        passive = evaluate_on_goals(
-            task, pool, _zero_actions, num_envs=eval_envs, steps=eval_steps, seed=seed,
-            policy_needs_env=True, env_kwargs=env_kwargs,
-        )["final_distance"]  # fmt: skip
-        goals = pool[passive > get_task(task).success_threshold][:num_goals]
-    save_test_goals(goals, path, task=task)
-    return goals
+    """The former ``make_test_goals``: :func:`run_test_goals` with :func:`mbold_goal_kind`."""
+    kind = mbold_goal_kind(task, horizon=horizon, noise_std=noise_std, env_kwargs=env_kwargs)
+    return run_test_goals(
+        run_dir, task, num_goals, goal_seed, kind=kind, horizon=horizon, noise_std=noise_std,
+        env_kwargs=env_kwargs, check=EvalSettings(steps=eval_steps, num_envs=eval_envs, seed=seed),
+    )  # fmt: skip
 
 
-def _zero_actions(env: Any) -> Any:
-    """A policy doing nothing (zero actions) in the batched ``env``."""
-    zeros = env.action_spec.zero()
-
-    def policy(td: TensorDictBase) -> TensorDictBase:
-        td["action"] = zeros.clone()
-        return td
-
-    return policy
+make_test_goals = renamed("torchrl_goalplan.recipes.mbold.make_test_goals", _make_test_goals)

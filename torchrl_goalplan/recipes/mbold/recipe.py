@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from functools import partial
 from typing import Any
 
 import torch
@@ -39,11 +38,12 @@ from torchrl_goalplan.planners import (
     actor_policy,
     random_policy,
 )
-from torchrl_goalplan.recipes.common import adam, evaluate_on_goals, recipe_dataset, success_row
+from torchrl_goalplan.recipes.common import adam, recipe_dataset
 from torchrl_goalplan.recipes.engine import Recipe
+from torchrl_goalplan.recipes.evaluation import EvalSettings, eval_mode, run_test_goals
 from torchrl_goalplan.recipes.fused import FusedDistanceUpdate, FusedPredictionUpdate
 from torchrl_goalplan.recipes.mbold.config import MBOLDConfig
-from torchrl_goalplan.recipes.mbold.goals import achieved_slice, goal_strategies, make_test_goals
+from torchrl_goalplan.recipes.mbold.goals import achieved_slice, goal_strategies, mbold_goal_kind
 from torchrl_goalplan.recipes.mbold.plots import save_heatmaps
 from torchrl_goalplan.recipes.mbold.policies import make_cem_planner
 from torchrl_goalplan.recipes.mbold.updates import distance_update, prediction_update
@@ -262,15 +262,18 @@ class MBOLDRecipe(Recipe):
 
     # ------------------------------------------------------------------ evaluation
     def test_goals(self) -> TensorDict:
-        """The run's test goals (made once, saved in the run folder; :func:`make_test_goals`)."""
+        """The run's test goals (made once, saved in the run folder; :func:`mbold_goal_kind`)."""
         cfg = self.cfg
         noise = None
         if cfg.noise_std is not None:  # the data's random policy (MBOLD: held-out rollouts)
             noise = tuple(cfg.noise_std) * (self.spec.action_dim if len(cfg.noise_std) == 1 else 1)
-        return make_test_goals(
-            self.run_dir, cfg.task, cfg.num_goals, cfg.goal_seed, eval_steps=cfg.eval_steps,
-            eval_envs=cfg.eval_envs, seed=cfg.seed, horizon=cfg.test_goal_horizon,
-            noise_std=noise, env_kwargs=cfg.env_kwargs,
+        kind = mbold_goal_kind(
+            cfg.task, horizon=cfg.test_goal_horizon, noise_std=noise, env_kwargs=cfg.env_kwargs
+        )
+        return run_test_goals(
+            self.run_dir, cfg.task, cfg.num_goals, cfg.goal_seed, kind=kind,
+            horizon=cfg.test_goal_horizon, noise_std=noise, env_kwargs=cfg.env_kwargs,
+            check=self.eval_settings(),
         )  # fmt: skip
 
     @property
@@ -310,35 +313,30 @@ class MBOLDRecipe(Recipe):
             self.predictor, cost, env, cfg, init_std=cfg.cem_init_std, autocast_dtype=dtype
         )
 
-    def evaluate(self) -> list[dict[str, Any]]:
-        """Success of every method in ``methods`` on the run's fixed test goals."""
+    @property
+    def methods(self) -> tuple[str, ...]:
+        """The config's ``methods``."""
+        return tuple(self.cfg.methods)
+
+    def eval_settings(self) -> EvalSettings:
+        """One episode of ``eval_steps`` per test goal, ``eval_envs`` at a time."""
         cfg = self.cfg
-        goals = self.test_goals()
+        return EvalSettings(
+            steps=cfg.eval_steps, num_envs=cfg.eval_envs, seed=cfg.seed,
+            parallel=cfg.env_workers, env_kwargs=cfg.env_kwargs,
+        )  # fmt: skip
+
+    def eval_modules(self) -> list[nn.Module]:
+        """The distance, the predictor, and the temporal regression and GCBC when trained."""
         nets = [self.distance_loss, self.predictor, self.temporal_loss, self.gcbc_loss]
-        nets = [n for n in nets if n is not None]
-        for net in nets:
-            net.eval()
-        rows = []
-        try:
-            for method in cfg.methods:
-                torch.manual_seed(cfg.seed)
-                result = evaluate_on_goals(
-                    cfg.task,
-                    goals,
-                    partial(self.make_policy, method),
-                    num_envs=cfg.eval_envs,
-                    parallel=cfg.env_workers,
-                    steps=cfg.eval_steps,
-                    seed=cfg.seed,
-                    policy_needs_env=True,
-                    env_kwargs=cfg.env_kwargs,
-                )
-                rows.append(success_row(method, result))
-            if cfg.heatmap and self.spec.family == "metaworld":
-                self.distance_heatmap(goals)
-        finally:
-            for net in nets:
-                net.train()
+        return [n for n in nets if n is not None]
+
+    def evaluate(self) -> list[dict[str, Any]] | None:
+        """Every method on the run's test goals; MBOLD's distance heatmap on Meta-World."""
+        rows = super().evaluate()
+        if self.cfg.heatmap and self.spec.family == "metaworld":
+            with eval_mode(self.eval_modules()):
+                self.distance_heatmap(self.test_goals())
         return rows
 
     @torch.no_grad()

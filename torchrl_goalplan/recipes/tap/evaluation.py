@@ -1,4 +1,4 @@
-"""TAP's evaluation on a reward task: batched rollouts and their returns."""
+"""TAP's evaluation on a reward task: batched episodes and their returns."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import torch
 from torchrl.envs import SerialEnv
 
 from torchrl_goalplan.data.reward_tasks import make_reward_env
+from torchrl_goalplan.recipes.evaluation import run_episodes
 from torchrl_goalplan.training import mean_confidence_interval
 
 __all__ = ["rollout_returns"]
@@ -18,6 +19,10 @@ def rollout_returns(
     policy: Any, task: str, episodes: int, max_steps: int, seed: int
 ) -> dict[str, Any]:
     """Run ``episodes`` episodes of a reward task as one batch of envs.
+
+    The episodes go through the evaluation's one step loop
+    (:func:`~torchrl_goalplan.recipes.evaluation.run_episodes`), which ends once every env has
+    been done once.
 
     Args:
         policy: a TorchRL policy.
@@ -29,24 +34,27 @@ def rollout_returns(
 
     Returns:
         ``returns`` and ``lengths`` per episode (each counted up to its first ``done``),
-        ``decisions_per_s`` (batched env steps per second) and ``wall_s``.
+        ``decisions_per_s`` (policy decisions per second of policy time) and ``wall_s``.
+
+    Examples:
+        >>> still = lambda td: td.set("action", torch.zeros(*td.batch_size, 3))  # Hopper: 3-d
+        >>> out = rollout_returns(still, "Hopper-v5", 2, 5, seed=0)
+        >>> len(out["returns"]), max(out["lengths"]) <= 5
+        (2, True)
     """
     env = SerialEnv(episodes, lambda: make_reward_env(task))
     env.set_seed(seed)
     t0 = time.perf_counter()
     try:
         with torch.no_grad():
-            ro = env.rollout(max_steps, policy, break_when_any_done=False, break_when_all_done=True)
+            out = run_episodes(env, policy, max_steps, stop_when_all_done=True)
     finally:
         env.close()
-    wall = time.perf_counter() - t0
-    done = ro["next", "done"][..., 0]  # (n, T)
-    alive = (done.long().cumsum(1) - done.long()) == 0  # every step up to the first done
     return {
-        "returns": (ro["next", "reward"][..., 0] * alive).sum(1).tolist(),
-        "lengths": alive.sum(1).tolist(),
-        "decisions_per_s": int(ro.shape[1]) / wall,
-        "wall_s": wall,
+        "returns": out["return"].tolist(),
+        "lengths": out["length"].tolist(),
+        "decisions_per_s": out["decisions"] / max(out["policy_seconds"], 1e-9),
+        "wall_s": time.perf_counter() - t0,
     }
 
 

@@ -32,7 +32,7 @@ class NormalizedPlanner(TensorDictModuleBase):
             ``k > 1`` plans at every ``k``-th call and executes the plan's next actions in
             between (open loop, for long episodes where a beam search per step is too dear).
             The envs must then come in the same order at every call (one synchronous batch,
-            as :func:`~torchrl_goalplan.recipes.tap_goal.evaluate_reach` steps them); an
+            as the ``tap-goal`` recipe's evaluation steps them); an
             ``"is_init"`` entry that is true anywhere (a reset) or :meth:`reset` starts new
             plans.
     """

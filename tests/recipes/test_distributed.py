@@ -196,7 +196,7 @@ def test_torchrun_two_processes_equal_one_process_and_resume_on_another_world_si
 def test_evaluation_in_worker_processes_runs_the_same_episodes():
     from torchrl_goalplan.data import make_policy
     from torchrl_goalplan.envs import generate_test_goals
-    from torchrl_goalplan.recipes.common import evaluate_on_goals
+    from torchrl_goalplan.recipes.evaluation import evaluate_on_goals
 
     goals = generate_test_goals("FetchReach-v4", 4, seed=3)
     out = {

@@ -30,14 +30,8 @@ from torchrl_goalplan.recipes.evaluation import (  # noqa: F401 (_POLICY_WRAPPER
     success_row,
 )
 
-__all__ = [
-    "adam",
-    "evaluate_on_goals",
-    "load_or_collect",
-    "markdown_table",
-    "recipe_dataset",
-    "success_row",
-]
+# evaluate_on_goals, success_row and markdown_table stay importable from here
+__all__ = ["adam", "load_or_collect", "recipe_dataset"]
 
 
 def adam(params: Iterable[torch.Tensor], lr: float, **kwargs: Any) -> torch.optim.Adam:

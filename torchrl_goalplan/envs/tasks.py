@@ -132,6 +132,22 @@ class TaskSpec:
         """Number of proprioceptive entries."""
         return len(self.proprio_indices)
 
+    @property
+    def achieved_slice(self) -> slice:
+        """:attr:`achieved_indices` as a slice of ``"observation"``.
+
+        Raises:
+            ValueError: if the indices are not one contiguous run.
+
+        Examples:
+            >>> get_task("push-v3").achieved_slice, get_task("AntMaze_UMaze-v5").achieved_slice
+            (slice(4, 7, None), slice(0, 2, None))
+        """
+        idx = self.achieved_indices
+        if list(idx) != list(range(idx[0], idx[0] + len(idx))):
+            raise ValueError(f"{self.name}: achieved_indices {idx} are not contiguous")
+        return slice(idx[0], idx[0] + len(idx))
+
 
 def _fetch(name: str, has_object: bool) -> TaskSpec:
     return TaskSpec(

@@ -16,7 +16,9 @@ __all__ = ["achieved_slice", "goal_strategies", "make_test_goals", "mbold_goal_k
 
 
 def achieved_slice(task: str) -> slice:
-    """Indices of the achieved goal inside the flat state of ``task`` (the task table's).
+    """Indices of the achieved goal inside the flat state of ``task``.
+
+    The task spec's :attr:`~torchrl_goalplan.envs.TaskSpec.achieved_slice`.
 
     Raises:
         ValueError: if the task's ``achieved_indices`` are not one contiguous run.
@@ -24,13 +26,8 @@ def achieved_slice(task: str) -> slice:
     Examples:
         >>> achieved_slice("push-v3")
         slice(4, 7, None)
-        >>> achieved_slice("AntMaze_UMaze-v5")
-        slice(0, 2, None)
     """
-    idx = get_task(task).achieved_indices
-    if list(idx) != list(range(idx[0], idx[0] + len(idx))):
-        raise ValueError(f"{task}: achieved_indices {idx} are not contiguous")
-    return slice(idx[0], idx[0] + len(idx))
+    return get_task(task).achieved_slice
 
 
 def goal_strategies(

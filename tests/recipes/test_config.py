@@ -130,3 +130,21 @@ def test_mapping_fields_from_pairs_yaml_and_files(tmp_path):
     assert WithMapping.from_sources(yaml_path=path).kwargs == {"epsilon": 0.25}
     with pytest.raises(ConfigError, match="is not key=value"):
         WithMapping.from_sources(overrides=["--kwargs", "epsilon"])
+
+
+def test_a_renamed_field_loads_under_its_former_name_with_a_warning():
+    """Saved runs, YAML files and command lines that use a former field name keep working."""
+
+    @dataclass
+    class Renamed(RecipeConfig):
+        value_lr: float = 1e-3
+        "Learning rate of the value."
+        renamed = {"lr_value": "value_lr"}
+
+    with pytest.warns(DeprecationWarning, match="'lr_value' is now 'value_lr'"):
+        cfg = Renamed.from_sources(overrides=["--lr-value", "0.5"])
+    assert cfg.value_lr == 0.5
+    with pytest.warns(DeprecationWarning):
+        assert Renamed.from_dict({"lr_value": 0.25}).value_lr == 0.25
+    with pytest.raises(ConfigError, match="has no field 'lr_valeu'"):
+        Renamed.from_dict({"lr_valeu": 0.25})

@@ -45,6 +45,7 @@ import inspect
 import textwrap
 import types
 import typing
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, ClassVar, Literal, get_args, get_origin
@@ -214,10 +215,13 @@ class RecipeConfig:
     """Base of the recipes' configs: loading, overrides, validation hooks and ``--help`` text.
 
     Subclasses are dataclasses whose fields have attribute docstrings; they may define
-    ``presets`` (name -> field values) and a :meth:`validate` that raises :class:`ConfigError`.
+    ``presets`` (name -> field values), ``renamed`` (former field name -> its name now: a
+    config file, a saved run or a command line with the former name still loads, with a
+    :class:`DeprecationWarning`) and a :meth:`validate` that raises :class:`ConfigError`.
     """
 
     presets: ClassVar[dict[str, dict[str, Any]]] = {}
+    renamed: ClassVar[dict[str, str]] = {}
 
     def __post_init__(self) -> None:
         self.validate()
@@ -337,6 +341,14 @@ class RecipeConfig:
 
     # ------------------------------------------------------------------ construction
     @classmethod
+    def renamed_fields(cls) -> dict[str, str]:
+        """Former field name -> its name now, over the class and its bases."""
+        out: dict[str, str] = {}
+        for klass in reversed(cls.__mro__):
+            out.update(vars(klass).get("renamed", {}))
+        return out
+
+    @classmethod
     def from_dict(cls, values: Mapping[str, Any], *, source: str = "config") -> RecipeConfig:
         """Build from a mapping of field values (YAML-like: lists for tuples).
 
@@ -361,9 +373,18 @@ class RecipeConfig:
     @classmethod
     def _convert_all(cls, values: Mapping[str, Any], source: str) -> dict[str, Any]:
         types_ = cls.field_types()
+        renamed = cls.renamed_fields()
         out = {}
         for raw_key, value in values.items():
             key = str(raw_key).replace("-", "_")
+            if key in renamed and key not in types_:
+                warnings.warn(
+                    f"{source}: {cls.__name__}'s field {key!r} is now {renamed[key]!r}; the "
+                    "former name will be refused in the next release",
+                    DeprecationWarning,
+                    stacklevel=3,
+                )
+                key = renamed[key]
             if key not in types_:
                 close = difflib.get_close_matches(key, list(types_), n=3)
                 hint = f" (did you mean {close}?)" if close else ""

@@ -481,7 +481,7 @@ def test_metaworld_env_with_cached_task_variations_equals_gymnasium_make():
     import gymnasium as gym
     import metaworld  # noqa: F401  (registers Meta-World/MT1)
 
-    from torchrl_goalplan.envs.adapters import _make_metaworld, _metaworld_tasks
+    from torchrl_goalplan.envs.adapters.metaworld import _make_metaworld, _metaworld_tasks
 
     ref = gym.make("Meta-World/MT1", env_name="push-wall-v3", seed=5, disable_env_checker=True)
     hits = _metaworld_tasks.cache_info().hits

@@ -612,77 +612,59 @@ def train(recipe: Recipe, *, progress: bool = True, stop_after: int | None = Non
             lock.release()
 
 
-def _train(recipe: Recipe, progress: bool, stop_after: int | None) -> Recipe:
-    cfg = recipe.cfg
-    run_dir = recipe.run_dir
-    start = restore(recipe)
-    end = cfg.steps
-    if stop_after is not None:  # stop on a log boundary, so a resumed run logs the same windows
-        end = min(cfg.steps, -(-(start + stop_after) // cfg.log_every) * cfg.log_every)
-    if start >= end:
-        return recipe
-    world = recipe.world
-    saved = recipe._engine_state
-    if world.is_main and cfg.logger == "csv":  # also at 0: a run killed before its first checkpoint
-        _truncate_csv_logs(run_dir, start)
-    logger = make_logger(cfg.logger, run_dir) if world.is_main else None
-    # gloo reduces host tensors, nccl device ones
-    comm_device = (
-        torch.device(cfg.device)
-        if dist.is_initialized() and (dist.get_backend() == "nccl")
-        else torch.device("cpu")
-    )
-    skip = cfg.nonfinite == "skip"
-    skipper = (
-        _NonFiniteSkipper(recipe.optimizers, int(saved.get("nonfinite_skipped", 0)))
-        if skip
-        else None
-    )
-    # a checkpoint taken inside a log window (a stop on a signal) holds the window so far
-    window: dict[str, list[torch.Tensor]] = {
-        k: list(v.unbind(0)) for k, v in (saved.get("log_window") or {}).items()
-    }
-    window_steps: dict[str, list[int]] = dict(saved.get("log_window_steps") or {})
+class _LogWindow:
+    """The metrics of the current log window: one detached value per update, and its step.
 
-    def checkpoint(step: int) -> Path | None:
-        rank_states = None
-        if world.distributed:
-            average_buffers(recipe.modules)
-            rank_states = [None] * world.world_size
-            dist.all_gather_object(rank_states, rng_state())
-        path = None
-        if world.is_main:
-            engine_state: dict[str, Any] = {
-                "log_window": {k: torch.stack(v) for k, v in window.items()},
-                "log_window_steps": window_steps,
-            }
-            if skipper is not None:
-                engine_state["nonfinite_skipped"] = skipper.skipped
-            payload = {
-                "format": CHECKPOINT_FORMAT,
-                "recipe_name": recipe.name,
-                "step": step,
-                "config": cfg.to_dict(),
-                "recipe": recipe.state_dict(),
-                "rng": recipe.sharder.state(),
-                "rank_rng": rank_states,
-                "world_size": world.world_size,
-                "engine": engine_state,
-            }
-            path = save_checkpoint(run_dir / "checkpoints", step, payload, cfg.keep_checkpoints)
-        if world.distributed:
-            dist.barrier()  # no rank runs ahead of a checkpoint being written
-        return path
+    Args:
+        saved: the engine state of the checkpoint resumed from (``{}`` for a fresh run); a
+            checkpoint taken inside a log window (a stop on a signal) holds the window so far.
+        skip: ``nonfinite == "skip"``: non-finite values are left out of the means, never
+            refused.
+    """
 
-    def refuse_nonfinite(names: list[str], values: list[torch.Tensor]) -> None:
-        if skip:
+    def __init__(self, saved: Mapping[str, Any], skip: bool) -> None:
+        self.values: dict[str, list[torch.Tensor]] = {
+            k: list(v.unbind(0)) for k, v in (saved.get("log_window") or {}).items()
+        }
+        self.steps: dict[str, list[int]] = dict(saved.get("log_window_steps") or {})
+        self.skip = skip
+
+    def add(self, metrics: Mapping[str, torch.Tensor], step: int) -> None:
+        """Append the metrics of update ``step`` (detached, left on their device)."""
+        for key, value in metrics.items():
+            self.values.setdefault(key, []).append(value.detach())
+            self.steps.setdefault(key, []).append(step)
+
+    def means(self) -> tuple[list[str], list[torch.Tensor], torch.Tensor]:
+        """:func:`_window_means` of the window."""
+        return _window_means(self.values, self.skip)
+
+    def clear(self) -> None:
+        """Start the next window."""
+        self.values.clear()
+        self.steps.clear()
+
+    def state(self) -> dict[str, Any]:
+        """The window as checkpointed in the engine state."""
+        return {
+            "log_window": {k: torch.stack(v) for k, v in self.values.items()},
+            "log_window_steps": self.steps,
+        }
+
+    def refuse_nonfinite(self, names: list[str], values: list[torch.Tensor], run_dir: Path) -> None:
+        """Raise :class:`NonFiniteLossError` for the earliest non-finite value (unless skipping).
+
+        Raises:
+            NonFiniteLossError: naming the step, the metric and the last checkpoint.
+        """
+        if self.skip:
             return
         found = []  # (step, metric, value) of each metric's first non-finite value
         for name, v in zip(names, values, strict=True):
             bad = (~v.isfinite()).nonzero()
             if len(bad):
                 i = int(bad[0])
-                found.append((window_steps[name][i], name, v[i].item()))
+                found.append((self.steps[name][i], name, v[i].item()))
         if not found:
             return
         first, name, value = min(found)  # 0-based steps, as Recipe.update(step) counts
@@ -693,6 +675,137 @@ def _train(recipe: Recipe, progress: bool, stop_after: int | None) -> Recipe:
             "before it. Set nonfinite='skip' to skip updates with non-finite gradients instead"
         )
 
+
+def _train_end(cfg: TrainConfig, start: int, stop_after: int | None) -> int:
+    """The step this call trains to: ``cfg.steps``, or ``stop_after`` on a log boundary."""
+    end = cfg.steps
+    if stop_after is not None:  # stop on a log boundary, so a resumed run logs the same windows
+        end = min(cfg.steps, -(-(start + stop_after) // cfg.log_every) * cfg.log_every)
+    return end
+
+
+def _comm_device(cfg: TrainConfig) -> torch.device:
+    """Where the ranks' reductions run: gloo reduces host tensors, nccl device ones."""
+    if dist.is_initialized() and (dist.get_backend() == "nccl"):
+        return torch.device(cfg.device)
+    return torch.device("cpu")
+
+
+def _autocast(cfg: TrainConfig) -> contextlib.AbstractContextManager[Any]:
+    """The context every update runs in: bf16 autocast or nothing."""
+    if cfg.autocast == "bf16":
+        return torch.autocast(torch.device(cfg.device).type, dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+def _checkpoint(
+    recipe: Recipe, step: int, window: _LogWindow, skipper: _NonFiniteSkipper | None
+) -> Path | None:
+    """Write the checkpoint of ``step`` (rank 0) once every rank is there; its path or ``None``."""
+    world = recipe.world
+    rank_states = None
+    if world.distributed:
+        average_buffers(recipe.modules)
+        rank_states = [None] * world.world_size
+        dist.all_gather_object(rank_states, rng_state())
+    path = None
+    if world.is_main:
+        engine_state: dict[str, Any] = window.state()
+        if skipper is not None:
+            engine_state["nonfinite_skipped"] = skipper.skipped
+        payload = {
+            "format": CHECKPOINT_FORMAT,
+            "recipe_name": recipe.name,
+            "step": step,
+            "config": recipe.cfg.to_dict(),
+            "recipe": recipe.state_dict(),
+            "rng": recipe.sharder.state(),
+            "rank_rng": rank_states,
+            "world_size": world.world_size,
+            "engine": engine_state,
+        }
+        path = save_checkpoint(
+            recipe.run_dir / "checkpoints", step, payload, recipe.cfg.keep_checkpoints
+        )
+    if world.distributed:
+        dist.barrier()  # no rank runs ahead of a checkpoint being written
+    return path
+
+
+def _log_window(
+    recipe: Recipe,
+    window: _LogWindow,
+    logger: Any,
+    skipper: _NonFiniteSkipper | None,
+    comm_device: torch.device,
+    done: int,
+    since: tuple[float, int],
+) -> float:
+    """Log the window's means at step ``done`` (ranks averaged), then clear it.
+
+    Args:
+        recipe: the recipe being trained.
+        window: the log window.
+        logger: rank 0's logger (``None`` on the other ranks).
+        skipper: the non-finite skipper (``nonfinite="skip"``), whose count is logged.
+        comm_device: where the ranks' mean is reduced.
+        done: the number of updates done.
+        since: ``(time, updates done)`` at the previous log, for ``updates_per_second``.
+
+    Returns:
+        The time of this log (``time.perf_counter()``).
+
+    Raises:
+        NonFiniteLossError: a mean is not finite and ``nonfinite="raise"``.
+    """
+    names, values, means = window.means()
+    if recipe.world.distributed:  # the ranks' mean
+        means = means.to(comm_device)
+        dist.all_reduce(means)
+        means = means / recipe.world.world_size
+    host = means.tolist()  # the one host sync of a window
+    if not all(math.isfinite(v) for v in host):
+        window.refuse_nonfinite(names, values, recipe.run_dir)
+    now = time.perf_counter()
+    if logger is not None:
+        t0, last = since
+        for key, value in zip(names, host, strict=True):
+            logger.log_scalar(key, value, step=done)
+        logger.log_scalar("updates_per_second", (done - last) / (now - t0), done)
+        if skipper is not None:
+            logger.log_scalar("nonfinite_skipped", skipper.skipped, step=done)
+    window.clear()
+    return now
+
+
+def _preempted(signum: int, done: int, path: Path | None) -> Preempted:
+    """The exception of a stop on signal ``signum`` after ``done`` updates."""
+    why = _SIGNAL_NAMES.get(signum, f"signal {signum}")
+    if _PARENT_DIED:
+        why += " (the torchrun agent died)"
+    return Preempted(signum, done, path, why)
+
+
+def _train(recipe: Recipe, progress: bool, stop_after: int | None) -> Recipe:
+    """:func:`train` once the process group is up and the run folder locked."""
+    cfg = recipe.cfg
+    start = restore(recipe)
+    end = _train_end(cfg, start, stop_after)
+    if start >= end:
+        return recipe
+    world = recipe.world
+    if world.is_main and cfg.logger == "csv":  # also at 0: a run killed before its first checkpoint
+        _truncate_csv_logs(recipe.run_dir, start)
+    logger = make_logger(cfg.logger, recipe.run_dir) if world.is_main else None
+    comm_device = _comm_device(cfg)
+    skip = cfg.nonfinite == "skip"
+    saved = recipe._engine_state
+    skipper = (
+        _NonFiniteSkipper(recipe.optimizers, int(saved.get("nonfinite_skipped", 0)))
+        if skip
+        else None
+    )
+    window = _LogWindow(saved, skip)
     bar = progress_bar(
         range(start, end),
         desc=recipe.name,
@@ -701,52 +814,27 @@ def _train(recipe: Recipe, progress: bool, stop_after: int | None) -> Recipe:
         disable=not (progress and world.is_main),
     )
     t0, last = time.perf_counter(), start
-    amp = (
-        torch.autocast(torch.device(cfg.device).type, dtype=torch.bfloat16)
-        if cfg.autocast == "bf16"
-        else contextlib.nullcontext()
-    )
+    amp = _autocast(cfg)
     try:
         with StopRequest() as stop:
             for step in bar:
                 with amp:
                     metrics = recipe.update(step)
-                for key, value in metrics.items():
-                    window.setdefault(key, []).append(value.detach())
-                    window_steps.setdefault(key, []).append(step)
+                window.add(metrics, step)
                 done = step + 1
                 if done % cfg.log_every == 0 or done == end:
-                    names, values, means = _window_means(window, skip)
-                    if world.distributed:  # the ranks' mean
-                        means = means.to(comm_device)
-                        dist.all_reduce(means)
-                        means = means / world.world_size
-                    host = means.tolist()  # the one host sync of a window
-                    if not all(math.isfinite(v) for v in host):
-                        refuse_nonfinite(names, values)
-                    now = time.perf_counter()
-                    if logger is not None:
-                        for key, value in zip(names, host, strict=True):
-                            logger.log_scalar(key, value, step=done)
-                        logger.log_scalar("updates_per_second", (done - last) / (now - t0), done)
-                        if skipper is not None:
-                            logger.log_scalar("nonfinite_skipped", skipper.skipped, step=done)
-                    t0, last = now, done
-                    window.clear()
-                    window_steps.clear()
+                    t0 = _log_window(recipe, window, logger, skipper, comm_device, done, (t0, last))
+                    last = done
                 signum = _agree_to_stop(stop, world, comm_device)
-                if signum and window:  # a stop inside a window: its values go in the checkpoint
-                    names, values, _ = _window_means(window, skip)
-                    refuse_nonfinite(names, values)
+                if signum and window.values:  # a stop inside a window: its values are checkpointed
+                    names, values, _ = window.means()
+                    window.refuse_nonfinite(names, values, recipe.run_dir)
                 path = None
                 if done % cfg.checkpoint_every == 0 or done == end or signum:
-                    path = checkpoint(done)
+                    path = _checkpoint(recipe, done, window, skipper)
                 recipe.step = done
                 if signum:
-                    why = _SIGNAL_NAMES.get(signum, f"signal {signum}")
-                    if _PARENT_DIED:
-                        why += " (the torchrun agent died)"
-                    raise Preempted(signum, done, path, why)
+                    raise _preempted(signum, done, path)
     finally:
         bar.close()
         if skipper is not None:

@@ -335,45 +335,73 @@ class GOPlanRecipe(Recipe):
             ValueError: for episodes of unequal length, or an achieved goal that is not a
                 slice of the observation.
         """
+        from torchrl_goalplan.envs import get_task
+        from torchrl_goalplan.planners.goplan import AchievedGoalThresholdReward
+        from torchrl_goalplan.reanalysis import make_reanalysis_buffer
+
+        cfg = self.cfg
+        spec = get_task(cfg.task)
+        goal_indices = self._setup_buffer(data, spec.success_threshold)
+        # in this order: the networks draw their initial weights in turn (seeded runs repeat)
+        self._setup_networks(data)
+        self._setup_losses()
+        self._setup_optimizers()
+        self.reward_fn = AchievedGoalThresholdReward(goal_indices, spec.success_threshold)
+        self.reanalysis_buffer = make_reanalysis_buffer(
+            cfg.reanalysis_capacity, batch_size=cfg.batch_size
+        )
+        self._reanalysis = None
+        self.fused_pretrain = None
+        if cfg.impl == "fused":
+            from torchrl_goalplan.recipes.fused import FusedGOPlanPretrain
+
+            self.fused_pretrain = FusedGOPlanPretrain(self)
+
+    def _setup_buffer(self, data: TensorDict, success_threshold: float) -> slice:
+        """The episodes ``[episodes, T]`` and the relabelling buffer of the transitions.
+
+        Returns:
+            The slice of the observation that is the achieved goal.
+
+        Raises:
+            ValueError: for episodes of unequal length, or an achieved goal that is not a
+                slice of the observation.
+        """
         from torchrl.data import LazyTensorStorage
-        from torchrl.objectives import SoftUpdate
 
         from torchrl_goalplan.data import (
             FutureUniformGoals,
             GoalRelabelReplayBuffer,
             ThresholdSuccess,
         )
-        from torchrl_goalplan.envs import get_task
-        from torchrl_goalplan.modules.cgan import CGANDiscriminator, CGANGenerator
-        from torchrl_goalplan.modules.dynamics_ensemble import DynamicsEnsemble
-        from torchrl_goalplan.modules.gc_actor import GCActor
-        from torchrl_goalplan.modules.goal_value import GoalValue
-        from torchrl_goalplan.objectives.awcgan import AdvantageWeightedCGANLoss
-        from torchrl_goalplan.objectives.dynamics import DynamicsEnsembleLoss
-        from torchrl_goalplan.objectives.gcsl import GCSLLoss, WGCSLLoss
-        from torchrl_goalplan.objectives.goal_value import GoalValueLoss
-        from torchrl_goalplan.planners.goplan import AchievedGoalThresholdReward
-        from torchrl_goalplan.reanalysis import make_reanalysis_buffer
 
-        cfg = self.cfg
-        spec = get_task(cfg.task)
         lengths = torch.bincount(data["episode"] - data["episode"].min())
         lengths = lengths[lengths > 0]
         if not bool((lengths == lengths[0]).all()):
             raise ValueError("reanalysis needs episodes of equal length; collect a fixed length")
         self.trajectories = data.reshape(-1, int(lengths[0]))  # [episodes, T]
-        obs, ag = data["observation"], data["achieved_goal"]
-        obs_dim, goal_dim, act_dim = obs.shape[-1], ag.shape[-1], data["action"].shape[-1]
-        goal_indices = achieved_goal_slice(obs, ag)
+        goal_indices = achieved_goal_slice(data["observation"], data["achieved_goal"])
         if goal_indices is None:
             raise ValueError("GOPlan needs the achieved goal to be a slice of the observation")
         self.rb = GoalRelabelReplayBuffer(
             {FutureUniformGoals(): 1.0},
-            success_fn=ThresholdSuccess(spec.success_threshold),
+            success_fn=ThresholdSuccess(success_threshold),
             storage=LazyTensorStorage(data.shape[0]),
-            batch_size=cfg.batch_size,
+            batch_size=self.cfg.batch_size,
         )
         self.rb.extend(data)
+        return goal_indices
+
+    def _setup_networks(self, data: TensorDict) -> None:
+        """The networks, normalised on ``data`` and moved to the device; the fine-tuned copy."""
+        from torchrl_goalplan.modules.cgan import CGANDiscriminator, CGANGenerator
+        from torchrl_goalplan.modules.dynamics_ensemble import DynamicsEnsemble
+        from torchrl_goalplan.modules.gc_actor import GCActor
+        from torchrl_goalplan.modules.goal_value import GoalValue
+
+        cfg = self.cfg
+        obs, ag = data["observation"], data["achieved_goal"]
+        obs_dim, goal_dim, act_dim = obs.shape[-1], ag.shape[-1], data["action"].shape[-1]
         gan = (cfg.gan_cells,) * 2
         self.generator = CGANGenerator(
             obs_dim, goal_dim, act_dim, noise_dim=cfg.noise_dim, num_cells=gan
@@ -402,6 +430,17 @@ class GOPlanRecipe(Recipe):
         ):  # fmt: skip
             net.to(cfg.device)
         self.finetuned = copy.deepcopy(self.generator)  # overwritten when pretraining ends
+
+    def _setup_losses(self) -> None:
+        """The loss modules of the networks (on the device) and the value's target updater."""
+        from torchrl.objectives import SoftUpdate
+
+        from torchrl_goalplan.objectives.awcgan import AdvantageWeightedCGANLoss
+        from torchrl_goalplan.objectives.dynamics import DynamicsEnsembleLoss
+        from torchrl_goalplan.objectives.gcsl import GCSLLoss, WGCSLLoss
+        from torchrl_goalplan.objectives.goal_value import GoalValueLoss
+
+        cfg = self.cfg
         self.value_loss = GoalValueLoss(self.value, gamma=cfg.gamma)
         self.target_updater = SoftUpdate(self.value_loss, tau=cfg.tau)
         gan_kwargs = dict(
@@ -427,7 +466,11 @@ class GOPlanRecipe(Recipe):
         ):  # fmt: skip
             module.to(cfg.device)
 
+    def _setup_optimizers(self) -> None:
+        """One Adam per trained network, and the modules a checkpoint holds."""
         from torchrl_goalplan.recipes.common import adam as _adam
+
+        cfg = self.cfg
 
         def adam(module: torch.nn.Module, lr: float) -> torch.optim.Adam:
             return _adam(module.parameters(), lr)
@@ -450,16 +493,6 @@ class GOPlanRecipe(Recipe):
             "wgcsl_loss": self.wgcsl_loss,  # the WGCSL actor and its filter schedule
             "value_loss": self.value_loss,  # V and its target network
         }
-        self.reward_fn = AchievedGoalThresholdReward(goal_indices, spec.success_threshold)
-        self.reanalysis_buffer = make_reanalysis_buffer(
-            cfg.reanalysis_capacity, batch_size=cfg.batch_size
-        )
-        self._reanalysis = None
-        self.fused_pretrain = None
-        if cfg.impl == "fused":
-            from torchrl_goalplan.recipes.fused import FusedGOPlanPretrain
-
-            self.fused_pretrain = FusedGOPlanPretrain(self)
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:

@@ -613,13 +613,9 @@ def train(recipe: Recipe, *, progress: bool = True, stop_after: int | None = Non
 
 
 class _LogWindow:
-    """The metrics of the current log window: one detached value per update, and its step.
+    """The log window's metrics (one detached value per update) and their steps.
 
-    Args:
-        saved: the engine state of the checkpoint resumed from (``{}`` for a fresh run); a
-            checkpoint taken inside a log window (a stop on a signal) holds the window so far.
-        skip: ``nonfinite == "skip"``: non-finite values are left out of the means, never
-            refused.
+    A checkpoint taken inside a window (a stop on a signal) holds it in its engine state.
     """
 
     def __init__(self, saved: Mapping[str, Any], skip: bool) -> None:
@@ -635,15 +631,6 @@ class _LogWindow:
             self.values.setdefault(key, []).append(value.detach())
             self.steps.setdefault(key, []).append(step)
 
-    def means(self) -> tuple[list[str], list[torch.Tensor], torch.Tensor]:
-        """:func:`_window_means` of the window."""
-        return _window_means(self.values, self.skip)
-
-    def clear(self) -> None:
-        """Start the next window."""
-        self.values.clear()
-        self.steps.clear()
-
     def state(self) -> dict[str, Any]:
         """The window as checkpointed in the engine state."""
         return {
@@ -652,11 +639,7 @@ class _LogWindow:
         }
 
     def refuse_nonfinite(self, names: list[str], values: list[torch.Tensor], run_dir: Path) -> None:
-        """Raise :class:`NonFiniteLossError` for the earliest non-finite value (unless skipping).
-
-        Raises:
-            NonFiniteLossError: naming the step, the metric and the last checkpoint.
-        """
+        """Raise :class:`NonFiniteLossError` for the earliest non-finite value (unless skipping)."""
         if self.skip:
             return
         found = []  # (step, metric, value) of each metric's first non-finite value
@@ -674,28 +657,6 @@ class _LogWindow:
             f"stopped, the last checkpoint ({last or 'none: none was written yet'}) was written "
             "before it. Set nonfinite='skip' to skip updates with non-finite gradients instead"
         )
-
-
-def _train_end(cfg: TrainConfig, start: int, stop_after: int | None) -> int:
-    """The step this call trains to: ``cfg.steps``, or ``stop_after`` on a log boundary."""
-    end = cfg.steps
-    if stop_after is not None:  # stop on a log boundary, so a resumed run logs the same windows
-        end = min(cfg.steps, -(-(start + stop_after) // cfg.log_every) * cfg.log_every)
-    return end
-
-
-def _comm_device(cfg: TrainConfig) -> torch.device:
-    """Where the ranks' reductions run: gloo reduces host tensors, nccl device ones."""
-    if dist.is_initialized() and (dist.get_backend() == "nccl"):
-        return torch.device(cfg.device)
-    return torch.device("cpu")
-
-
-def _autocast(cfg: TrainConfig) -> contextlib.AbstractContextManager[Any]:
-    """The context every update runs in: bf16 autocast or nothing."""
-    if cfg.autocast == "bf16":
-        return torch.autocast(torch.device(cfg.device).type, dtype=torch.bfloat16)
-    return contextlib.nullcontext()
 
 
 def _checkpoint(
@@ -741,24 +702,11 @@ def _log_window(
     done: int,
     since: tuple[float, int],
 ) -> float:
-    """Log the window's means at step ``done`` (ranks averaged), then clear it.
+    """Log the ranks' mean of the window after ``done`` updates and clear it; return the time.
 
-    Args:
-        recipe: the recipe being trained.
-        window: the log window.
-        logger: rank 0's logger (``None`` on the other ranks).
-        skipper: the non-finite skipper (``nonfinite="skip"``), whose count is logged.
-        comm_device: where the ranks' mean is reduced.
-        done: the number of updates done.
-        since: ``(time, updates done)`` at the previous log, for ``updates_per_second``.
-
-    Returns:
-        The time of this log (``time.perf_counter()``).
-
-    Raises:
-        NonFiniteLossError: a mean is not finite and ``nonfinite="raise"``.
+    ``since``: ``(time, updates done)`` of the previous log. ``logger``: ``None`` off rank 0.
     """
-    names, values, means = window.means()
+    names, values, means = _window_means(window.values, window.skip)
     if recipe.world.distributed:  # the ranks' mean
         means = means.to(comm_device)
         dist.all_reduce(means)
@@ -774,30 +722,30 @@ def _log_window(
         logger.log_scalar("updates_per_second", (done - last) / (now - t0), done)
         if skipper is not None:
             logger.log_scalar("nonfinite_skipped", skipper.skipped, step=done)
-    window.clear()
+    window.values.clear()
+    window.steps.clear()
     return now
-
-
-def _preempted(signum: int, done: int, path: Path | None) -> Preempted:
-    """The exception of a stop on signal ``signum`` after ``done`` updates."""
-    why = _SIGNAL_NAMES.get(signum, f"signal {signum}")
-    if _PARENT_DIED:
-        why += " (the torchrun agent died)"
-    return Preempted(signum, done, path, why)
 
 
 def _train(recipe: Recipe, progress: bool, stop_after: int | None) -> Recipe:
     """:func:`train` once the process group is up and the run folder locked."""
     cfg = recipe.cfg
     start = restore(recipe)
-    end = _train_end(cfg, start, stop_after)
+    end = cfg.steps
+    if stop_after is not None:  # stop on a log boundary, so a resumed run logs the same windows
+        end = min(cfg.steps, -(-(start + stop_after) // cfg.log_every) * cfg.log_every)
     if start >= end:
         return recipe
     world = recipe.world
     if world.is_main and cfg.logger == "csv":  # also at 0: a run killed before its first checkpoint
         _truncate_csv_logs(recipe.run_dir, start)
     logger = make_logger(cfg.logger, recipe.run_dir) if world.is_main else None
-    comm_device = _comm_device(cfg)
+    # gloo reduces host tensors, nccl device ones
+    comm_device = (
+        torch.device(cfg.device)
+        if dist.is_initialized() and (dist.get_backend() == "nccl")
+        else torch.device("cpu")
+    )
     skip = cfg.nonfinite == "skip"
     saved = recipe._engine_state
     skipper = (
@@ -814,7 +762,11 @@ def _train(recipe: Recipe, progress: bool, stop_after: int | None) -> Recipe:
         disable=not (progress and world.is_main),
     )
     t0, last = time.perf_counter(), start
-    amp = _autocast(cfg)
+    amp = (
+        torch.autocast(torch.device(cfg.device).type, dtype=torch.bfloat16)
+        if cfg.autocast == "bf16"
+        else contextlib.nullcontext()
+    )
     try:
         with StopRequest() as stop:
             for step in bar:
@@ -827,14 +779,17 @@ def _train(recipe: Recipe, progress: bool, stop_after: int | None) -> Recipe:
                     last = done
                 signum = _agree_to_stop(stop, world, comm_device)
                 if signum and window.values:  # a stop inside a window: its values are checkpointed
-                    names, values, _ = window.means()
+                    names, values, _ = _window_means(window.values, skip)
                     window.refuse_nonfinite(names, values, recipe.run_dir)
                 path = None
                 if done % cfg.checkpoint_every == 0 or done == end or signum:
                     path = _checkpoint(recipe, done, window, skipper)
                 recipe.step = done
                 if signum:
-                    raise _preempted(signum, done, path)
+                    why = _SIGNAL_NAMES.get(signum, f"signal {signum}")
+                    if _PARENT_DIED:
+                        why += " (the torchrun agent died)"
+                    raise Preempted(signum, done, path, why)
     finally:
         bar.close()
         if skipper is not None:

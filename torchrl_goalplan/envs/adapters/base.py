@@ -51,6 +51,17 @@ class GoalEnvAdapter(gym.Wrapper):
         seed: seed of the first reset (later resets continue the random stream).
         hide_goal_marker: make the simulator's goal marker site invisible in images, so that
             ``pixels`` do not show the goal (it is in ``goal_pixels``).
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchrl_goalplan.envs import get_task, make_goal_env
+        >>> env = make_goal_env(get_task("PointMaze_UMaze-v3"), seed=0)
+        >>> obs, info = env.reset(options={"desired_goal": np.array([1.0, 1.0])})
+        >>> obs["desired_goal"], obs["observation"].dtype
+        (array([1., 1.], dtype=float32), dtype('float32'))
+        >>> env.place_achieved_goal(np.array([1.0, 1.0]))
+        >>> bool(np.allclose(env.achieved_goal(), [1.0, 1.0]))
+        True
     """
 
     def __init__(

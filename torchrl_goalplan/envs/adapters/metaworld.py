@@ -69,7 +69,23 @@ class MetaWorldResetConfig:
     def from_kwargs(
         cls, base: MetaWorldResetConfig, kwargs: dict[str, Any]
     ) -> MetaWorldResetConfig:
-        """Copy of ``base`` with the fields in ``kwargs`` replaced (unknown names raise)."""
+        """Copy of ``base`` with the fields in ``kwargs`` replaced.
+
+        Args:
+            base: the configuration to start from.
+            kwargs: field names and their new values.
+
+        Returns:
+            The new configuration (``base`` is unchanged).
+
+        Raises:
+            ValueError: for names that are not fields.
+
+        Examples:
+            >>> cfg = MetaWorldResetConfig.from_kwargs(MetaWorldResetConfig(), {"obj_offset": 0.08})
+            >>> cfg.obj_offset, MetaWorldResetConfig().obj_offset
+            (0.08, 0.05)
+        """
         names = {f.name for f in fields(cls)}
         unknown = set(kwargs) - names
         if unknown:

@@ -49,12 +49,10 @@ Examples:
 from __future__ import annotations
 
 import contextlib
-import importlib.util
 import math
 import os
 import signal
 import time
-import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -80,8 +78,17 @@ from torchrl_goalplan.recipes.evaluation import (
     run_test_goals,
     success_row,
 )
+from torchrl_goalplan.recipes.run_folder import (
+    CHECKPOINT_FORMAT,
+    RunDirError,
+    checkpoint_at,
+    make_logger,
+    newest_readable,
+    prepare_run_dir,
+    read_checkpoint,
+    truncate_csv_logs,
+)
 from torchrl_goalplan.runs import (
-    LOCK_NAME,
     Preempted,
     RunInUseError,
     RunLock,
@@ -90,10 +97,7 @@ from torchrl_goalplan.runs import (
 )
 from torchrl_goalplan.training import (
     CheckpointError,
-    atomic_write_text,
-    checkpoints,
     latest_checkpoint,
-    load_checkpoint,
     progress_bar,
     rng_state,
     save_checkpoint,
@@ -102,24 +106,14 @@ from torchrl_goalplan.training import (
 )
 
 __all__ = [
-    "CHECKPOINT_FORMAT",
     "NonFiniteLossError",
     "Recipe",
-    "RunDirError",
     "TrainConfig",
-    "make_logger",
     "restore",
     "train",
 ]
 
 T = TypeVar("T")
-
-#: Stored in every checkpoint; a file without it is not one of ours and is never loaded.
-CHECKPOINT_FORMAT = "torchrl_goalplan.recipes checkpoint v1"
-
-
-class RunDirError(RuntimeError):
-    """The run folder belongs to something else (another recipe, or files that are not a run)."""
 
 
 class NonFiniteLossError(RuntimeError):
@@ -355,110 +349,6 @@ class Recipe:
                 obj.load_state_dict(saved[key])
 
 
-def make_logger(kind: str, run_dir: str | Path, exp_name: str = "logs") -> Any:
-    """A TorchRL logger writing under ``run_dir``.
-
-    Args:
-        kind: ``"csv"`` (:class:`~torchrl.record.loggers.CSVLogger`), ``"tensorboard"`` or
-            ``"wandb"`` (offline mode: nothing is sent anywhere).
-        run_dir: the run folder.
-        exp_name: the experiment's sub-folder name.
-
-    Returns:
-        The logger.
-
-    Raises:
-        ConfigError: for an unknown kind, or one whose package is not installed (the message
-            says what to install).
-    """
-    from torchrl.record import loggers
-
-    run_dir = Path(run_dir)
-    if kind == "csv":
-        return loggers.CSVLogger(exp_name=exp_name, log_dir=str(run_dir))
-    needs = {"tensorboard": "tensorboard", "wandb": "wandb"}
-    if kind not in needs:
-        raise ConfigError(f"unknown logger {kind!r}; choose from ['csv', 'tensorboard', 'wandb']")
-    if importlib.util.find_spec(needs[kind]) is None:
-        raise ConfigError(f"logger {kind!r} needs `pip install {needs[kind]}`")
-    if kind == "tensorboard":
-        return loggers.TensorboardLogger(exp_name=exp_name, log_dir=str(run_dir))
-    return loggers.WandbLogger(exp_name=exp_name, offline=True, save_dir=str(run_dir))
-
-
-def _prepare_run_dir(recipe: Recipe, run_dir: Path, write: bool = True) -> None:
-    """Check the run folder is ours and (``write``) write its config.yaml."""
-    config_path = run_dir / "config.yaml"
-    if (
-        not checkpoints(run_dir / "checkpoints")
-        and run_dir.exists()
-        and any(p.name != LOCK_NAME for p in run_dir.iterdir())
-        and not config_path.exists()
-    ):
-        raise RunDirError(f"{run_dir} holds files but no run of a recipe; choose another run_dir")
-    if config_path.exists():
-        import yaml
-
-        saved = yaml.safe_load(config_path.read_text()) or {}
-        if saved.get("recipe") != recipe.name:
-            raise RunDirError(
-                f"{run_dir} is a run of recipe {saved.get('recipe')!r}, not {recipe.name!r}"
-            )
-    if write:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        text = f"recipe: {recipe.name}\n" + recipe.cfg.to_yaml()
-        atomic_write_text(text, config_path)
-
-
-def _read_checkpoint(path: Path) -> dict[str, Any]:
-    """A checkpoint's payload; CheckpointError if unreadable, RunDirError if not ours."""
-    state = load_checkpoint(path)
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise RunDirError(f"{path} is not a checkpoint of torchrl_goalplan.recipes")
-    return state
-
-
-def _newest_readable(run_dir: Path, write: bool) -> tuple[Path | None, dict[str, Any] | None]:
-    """The newest checkpoint that loads, and its payload; broken newer ones are set aside.
-
-    A truncated or corrupt file is skipped with a warning naming it and the one used instead;
-    when ``write``, it is renamed ``*.pt.corrupt`` (kept for a look, and never taken again for
-    a checkpoint nor overwritten by the resumed run's own write of that step).
-    """
-    broken: list[str] = []
-    for path in reversed(checkpoints(run_dir / "checkpoints")):
-        try:
-            state = _read_checkpoint(path)
-        except CheckpointError as err:
-            broken.append(str(err))
-            if write:
-                path.rename(path.with_name(path.name + ".corrupt"))
-            continue
-        if broken:
-            aside = " (renamed *.pt.corrupt)" if write else ""
-            warnings.warn(
-                f"{run_dir}: skipped broken checkpoint(s){aside}: {'; '.join(broken)}; "
-                f"resuming from {path}",
-                stacklevel=3,
-            )
-        return path, state
-    if broken:
-        raise RunDirError(f"{run_dir} has no readable checkpoint: {'; '.join(broken)}")
-    return None, None
-
-
-def _checkpoint_at(run_dir: Path, step: int) -> Path:
-    """The kept checkpoint of ``step``; RunDirError naming the kept steps if there is none."""
-    path = run_dir / "checkpoints" / f"step_{step:09d}.pt"
-    if not path.is_file():
-        kept = sorted(int(p.stem.split("_")[1]) for p in checkpoints(run_dir / "checkpoints"))
-        raise RunDirError(
-            f"{run_dir} has no checkpoint of step {step}; kept steps: {kept or 'none'} "
-            "(keep_checkpoints sets how many are kept)"
-        )
-    return path
-
-
 def restore(recipe: Recipe, step: int | None = None, *, write: bool = True) -> int:
     """Seed and build ``recipe`` in its run folder, and load its newest checkpoint if any.
 
@@ -485,21 +375,21 @@ def restore(recipe: Recipe, step: int | None = None, *, write: bool = True) -> i
     ckpt: Path | None = None
     state: dict[str, Any] | None = None
     if info.is_main:
-        _prepare_run_dir(recipe, recipe.run_dir, write)
+        prepare_run_dir(recipe.name, recipe.cfg, recipe.run_dir, write)
         if step is not None:
-            ckpt = _checkpoint_at(recipe.run_dir, step)
+            ckpt = checkpoint_at(recipe.run_dir, step)
             try:
-                state = _read_checkpoint(ckpt)
+                state = read_checkpoint(ckpt)
             except CheckpointError as err:
                 raise RunDirError(str(err)) from err
         else:
-            ckpt, state = _newest_readable(recipe.run_dir, write)
+            ckpt, state = newest_readable(recipe.run_dir, write)
     if info.distributed:  # rank 0 has checked the folder and chosen the checkpoint
         chosen = [None if ckpt is None else str(ckpt)]
         dist.broadcast_object_list(chosen, src=0)
         if not info.is_main and chosen[0] is not None:
             ckpt = Path(chosen[0])
-            state = _read_checkpoint(ckpt)
+            state = read_checkpoint(ckpt)
     torch.set_num_threads(cfg.num_threads)
     if cfg.deterministic:
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
@@ -560,15 +450,6 @@ class _NonFiniteSkipper:
         """Remove the hooks."""
         for handle in self._handles:
             handle.remove()
-
-
-def _truncate_csv_logs(run_dir: Path, step: int) -> None:
-    """Drop the CSV logger's rows after ``step``: the resumed run logs those steps again."""
-    for path in (run_dir / "logs" / "scalars").glob("*.csv"):
-        lines = path.read_text().splitlines(keepends=True)
-        kept = [ln for ln in lines if ln.strip() and int(float(ln.split(",", 1)[0])) <= step]
-        if len(kept) != len(lines):
-            atomic_write_text("".join(kept), path)
 
 
 def _window_means(
@@ -797,7 +678,7 @@ def _train(recipe: Recipe, progress: bool, stop_after: int | None) -> Recipe:
         return recipe
     world = recipe.world
     if world.is_main and cfg.logger == "csv":  # also at 0: a run killed before its first checkpoint
-        _truncate_csv_logs(recipe.run_dir, start)
+        truncate_csv_logs(recipe.run_dir, start)
     logger = make_logger(cfg.logger, recipe.run_dir) if world.is_main else None
     # gloo reduces host tensors, nccl device ones
     comm_device = (

@@ -89,7 +89,7 @@ import torch.nn.functional as F  # noqa: E402
 import torchrl  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
-from torchrl_goalplan.data.knn import cross_episode_neighbors  # noqa: E402
+from torchrl_goalplan.data.relabel.knn import cross_episode_neighbors  # noqa: E402
 from torchrl_goalplan.envs.tasks import get_task  # noqa: E402
 
 RECIPES = ("mbold", "goplan")

@@ -245,7 +245,7 @@ CONVERT_USAGE = "usage: torchrl-goalplan convert SRC DST [--task NAME] [--fps N]
 
 
 def _convert(argv: list[str]) -> int:
-    from torchrl_goalplan.data.ogbench_files import convert_dataset
+    from torchrl_goalplan.data.ogbench import convert_dataset
 
     if "--help" in argv or "-h" in argv:
         print(CONVERT_USAGE)
@@ -371,11 +371,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(aggregate(rest))
             return 0
         if command == "collect":
-            from torchrl_goalplan.data.collect import main as collect_main
+            from torchrl_goalplan.data.collection.collect import main as collect_main
 
             return collect_main(rest)
         if command == "reward-data":
-            from torchrl_goalplan.data.reward_tasks import main as reward_data_main
+            from torchrl_goalplan.data.collection.reward_tasks import main as reward_data_main
 
             return reward_data_main(rest)
         if command == "convert":

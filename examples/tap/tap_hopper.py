@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 
 from torchrl_goalplan.data import load_lerobot_dataset
-from torchrl_goalplan.data.reward_tasks import make_reward_env
+from torchrl_goalplan.data.collection.reward_tasks import make_reward_env
 from torchrl_goalplan.modules.latent_prior import LatentPrior
 from torchrl_goalplan.modules.trajectory_vqvae import TrajectoryVQVAE
 from torchrl_goalplan.objectives.latent_prior import LatentPriorLoss

@@ -13,7 +13,7 @@ from torchrl_goalplan.data import (
     make_policy,
     read_sidecar,
 )
-from torchrl_goalplan.data.collect import main
+from torchrl_goalplan.data.collection.collect import main
 
 
 def _assert_equal_to(data, episodes):

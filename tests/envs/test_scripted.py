@@ -2,7 +2,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_goalplan.data.scripted import FetchScriptedExpert
+from torchrl_goalplan.data.collection.scripted import FetchScriptedExpert
 from torchrl_goalplan.envs import make_env
 
 

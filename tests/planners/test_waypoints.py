@@ -11,7 +11,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
-from torchrl_goalplan.data.maze_expert import MazeGeometry
+from torchrl_goalplan.data.collection.maze_expert import MazeGeometry
 from torchrl_goalplan.planners import (
     EuclideanDistance,
     GoalValueStepDistance,
@@ -321,7 +321,7 @@ def test_learned_adapters_give_steps():
 # ------------------------------------------------------------------ PointMaze UMaze, oracle
 @pytest.fixture(scope="module")
 def umaze():
-    from torchrl_goalplan.data.maze_expert import MazeWaypointPolicy
+    from torchrl_goalplan.data.collection.maze_expert import MazeWaypointPolicy
     from torchrl_goalplan.envs import make_env
 
     env = make_env("PointMaze_UMaze-v3", seed=0)

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from torchrl_goalplan.data import make_policy
-from torchrl_goalplan.data.maze_expert import MazeGeometry, MazeWaypointPolicy
+from torchrl_goalplan.data.collection.maze_expert import MazeGeometry, MazeWaypointPolicy
 from torchrl_goalplan.envs import make_env
 from torchrl_goalplan.recipes import ConfigError, common, train
 from torchrl_goalplan.recipes.tap_goal import TAPGoalConfig, TAPGoalRecipe

@@ -7,17 +7,17 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_goalplan.data.goal_chunks import (
+from torchrl_goalplan.data.collection.maze_expert import MazeGeometry, MazeWaypointPolicy
+from torchrl_goalplan.data.relabel.chunks import (
     GoalChunkSampler,
     first_hit_returns_to_go,
     relabelled_returns_to_go,
 )
-from torchrl_goalplan.data.goal_strategies import (
+from torchrl_goalplan.data.relabel.strategies import (
     FutureGeometricGoals,
     FutureUniformGoals,
     RandomGoals,
 )
-from torchrl_goalplan.data.maze_expert import MazeGeometry, MazeWaypointPolicy
 
 
 # ----------------------------------------------------------------------------- helpers

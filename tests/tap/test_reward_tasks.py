@@ -3,14 +3,13 @@
 import pytest
 import torch
 
-from torchrl_goalplan.data.lerobot_reader import load_lerobot_dataset, read_sidecar
-from torchrl_goalplan.data.reward_tasks import (
-    SACConfig,
+from torchrl_goalplan.agents import SACConfig, train_sac
+from torchrl_goalplan.data.collection.reward_tasks import (
     collect_random_episodes,
     make_mixed_reward_dataset,
     make_reward_env,
-    train_sac,
 )
+from torchrl_goalplan.data.lerobot import load_lerobot_dataset, read_sidecar
 
 
 def test_mixed_dataset_round_trip(tmp_path):

@@ -1,29 +1,40 @@
-"""Offline data: behaviour policies, LeRobot writer and loader, collection, goal samplers.
+"""Offline data: LeRobot and OGBench files, collection, goal relabelling.
 
-Everything public is re-exported here, flat (``from torchrl_goalplan.data import ...``).
+Everything public is re-exported here, flat (``from torchrl_goalplan.data import ...``); the
+subpackages hold one concern each:
+
+* :mod:`torchrl_goalplan.data.lerobot`: LeRobot v3.0 datasets, the schema, writer and reader.
+* :mod:`torchrl_goalplan.data.ogbench`: OGBench's ``.npz`` files, read, written, converted.
+* :mod:`torchrl_goalplan.data.collection`: behaviour policies and the collector.
+* :mod:`torchrl_goalplan.data.relabel`: the goal-relabelling buffer, strategies and chunks.
+
+:class:`SACConfig`, :func:`make_sac_actor` and :func:`train_sac` live in
+:mod:`torchrl_goalplan.agents` and are re-exported here.
+
+Example:
+    >>> from torchrl_goalplan import data
+    >>> data.load_lerobot_dataset is data.lerobot.load_lerobot_dataset
+    True
 """
 
+from torchrl_goalplan.agents import SACConfig, make_sac_actor, train_sac
 from torchrl_goalplan.compat import register_dataset as _compat_register
-from torchrl_goalplan.data.collect import CollectionResult, collect_dataset
-from torchrl_goalplan.data.goal_chunks import (
-    GoalChunkSampler,
-    first_hit_returns_to_go,
-    relabelled_returns_to_go,
+from torchrl_goalplan.data.collection import (
+    POLICY_NAMES,
+    CollectionResult,
+    CorrelatedNoisePolicy,
+    MazeGeometry,
+    MazeWaypointPolicy,
+    MixedDatasetResult,
+    OGBenchOraclePolicy,
+    UniformRandomPolicy,
+    collect_dataset,
+    collect_random_episodes,
+    make_mixed_reward_dataset,
+    make_policy,
+    make_reward_env,
 )
-from torchrl_goalplan.data.goal_strategies import (
-    EpisodeBounds,
-    EpisodeGoals,
-    FinalGoals,
-    FutureGeometricGoals,
-    FutureUniformGoals,
-    GoalStrategy,
-    ProprioNeighborGoals,
-    RandomGoals,
-)
-from torchrl_goalplan.data.goal_success import ExactMatchSuccess, ThresholdSuccess
-from torchrl_goalplan.data.goals import GoalRelabeler, GoalRelabelReplayBuffer
-from torchrl_goalplan.data.knn import cross_episode_neighbors
-from torchrl_goalplan.data.lerobot_io import (
+from torchrl_goalplan.data.lerobot import (
     DEFAULT_KEY_MAP,
     SIDECAR_PATH,
     LeRobotDatasetError,
@@ -34,8 +45,7 @@ from torchrl_goalplan.data.lerobot_io import (
     normalize_key_map,
     read_sidecar,
 )
-from torchrl_goalplan.data.maze_expert import MazeGeometry, MazeWaypointPolicy, OGBenchOraclePolicy
-from torchrl_goalplan.data.ogbench_files import (
+from torchrl_goalplan.data.ogbench import (
     OGBenchDatasetError,
     convert_dataset,
     export_ogbench_dataset,
@@ -43,20 +53,23 @@ from torchrl_goalplan.data.ogbench_files import (
     ogbench_achieved_goal,
     ogbench_experience_replay,
 )
-from torchrl_goalplan.data.policies import (
-    POLICY_NAMES,
-    CorrelatedNoisePolicy,
-    UniformRandomPolicy,
-    make_policy,
-)
-from torchrl_goalplan.data.reward_tasks import (
-    MixedDatasetResult,
-    SACConfig,
-    collect_random_episodes,
-    make_mixed_reward_dataset,
-    make_reward_env,
-    make_sac_actor,
-    train_sac,
+from torchrl_goalplan.data.relabel import (
+    EpisodeBounds,
+    EpisodeGoals,
+    ExactMatchSuccess,
+    FinalGoals,
+    FutureGeometricGoals,
+    FutureUniformGoals,
+    GoalChunkSampler,
+    GoalRelabeler,
+    GoalRelabelReplayBuffer,
+    GoalStrategy,
+    ProprioNeighborGoals,
+    RandomGoals,
+    ThresholdSuccess,
+    cross_episode_neighbors,
+    first_hit_returns_to_go,
+    relabelled_returns_to_go,
 )
 
 __all__ = [
@@ -111,4 +124,4 @@ __all__ = [
 
 # torchrl.data.datasets.load_dataset("ogbench:NAME", root=DIR) (compat.load_dataset without
 # torchrl's registry) reads DIR/NAME.npz
-_compat_register("ogbench", "torchrl_goalplan.data.ogbench_files:ogbench_experience_replay")
+_compat_register("ogbench", "torchrl_goalplan.data.ogbench:ogbench_experience_replay")

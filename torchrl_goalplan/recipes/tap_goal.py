@@ -7,12 +7,12 @@ return of the sparse 0/1 goal reward. It replaces the former ``examples/tap/trai
 (last at commit ``c903167``), with the same algorithm, defaults and ``quick`` preset.
 
 Data: a LeRobot dataset of long episodes driven by a noisy waypoint controller
-(:class:`~torchrl_goalplan.data.maze_expert.MazeWaypointPolicy`, D4RL maze2d-style: shortest cell
+(:class:`~torchrl_goalplan.data.MazeWaypointPolicy`, D4RL maze2d-style: shortest cell
 path to a random target cell, PD control, Gaussian action noise, a new target once reached),
 collected by the package's collector (behaviour policy ``maze_waypoint``) in a subprocess when
 its folder is missing (:func:`~torchrl_goalplan.recipes.common.load_or_collect`). Chunks of
 ``horizon`` steps get one hindsight goal each
-(:class:`~torchrl_goalplan.data.goal_chunks.GoalChunkSampler`: an achieved goal of the chunk's own
+(:class:`~torchrl_goalplan.data.GoalChunkSampler`: an achieved goal of the chunk's own
 future, drawn by ``goal_strategy``; reward 1 when the next achieved goal
 is within the task's 0.45 m of it; discounted returns-to-go on that reward); the tokens
 ``(s ++ g, a, r, R)`` are standardised (states and actions with the data's statistics, rewards
@@ -126,7 +126,7 @@ def maze_test_goals(
     """
     import numpy as np
 
-    from torchrl_goalplan.data.maze_expert import MazeGeometry
+    from torchrl_goalplan.data.collection.maze_expert import MazeGeometry
     from torchrl_goalplan.envs import get_task
     from torchrl_goalplan.envs.adapters import make_goal_env
 
@@ -515,8 +515,8 @@ class TAPGoalRecipe(Recipe):
             data: flat transitions of a goal task (``observation``, ``achieved_goal``,
                 ``action``, ``episode``, ``("next", "achieved_goal")``).
         """
-        from torchrl_goalplan.data.goal_chunks import GoalChunkSampler
-        from torchrl_goalplan.data.goal_strategies import FutureGeometricGoals, FutureUniformGoals
+        from torchrl_goalplan.data.relabel import FutureGeometricGoals, FutureUniformGoals
+        from torchrl_goalplan.data.relabel.chunks import GoalChunkSampler
         from torchrl_goalplan.envs import get_task
         from torchrl_goalplan.modules.gc_actor import GCActor
         from torchrl_goalplan.objectives.gcsl import GCSLLoss

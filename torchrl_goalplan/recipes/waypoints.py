@@ -120,7 +120,7 @@ def _distance(recipe: Any, options: WaypointOptions) -> torch.nn.Module:
     task = recipe.cfg.task
     spec = get_task(task)
     if options.distance == "oracle":
-        from torchrl_goalplan.data.maze_expert import MazeGeometry
+        from torchrl_goalplan.data.collection.maze_expert import MazeGeometry
 
         env = make_env(task)
         read = MazeGeometry.from_ogbench_env if spec.family == "ogbench" else MazeGeometry.from_env
@@ -244,7 +244,7 @@ def run_dataset(recipe: Any) -> TensorDictBase:
         ConfigError: if it is not there.
     """
     from torchrl_goalplan.data import load_lerobot_dataset
-    from torchrl_goalplan.data.ogbench_files import load_ogbench_dataset
+    from torchrl_goalplan.data.ogbench import load_ogbench_dataset
 
     root = getattr(recipe.cfg, "dataset_root", "") or str(recipe.run_dir / "dataset")
     path = Path(root)

@@ -14,6 +14,7 @@ import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
@@ -23,9 +24,11 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase, InitTracker, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
 
-from torchrl_goalplan.data.lerobot_schema import DEFAULT_KEY_MAP, normalize_key_map
-from torchrl_goalplan.data.lerobot_writer import LeRobotWriter
-from torchrl_goalplan.data.policies import POLICY_NAMES, make_policy
+from torchrl_goalplan.data.collection.policies import POLICY_NAMES, make_policy
+from torchrl_goalplan.data.lerobot.schema import DEFAULT_KEY_MAP, normalize_key_map
+from torchrl_goalplan.data.lerobot.writer import LeRobotWriter
+from torchrl_goalplan.envs import make_env
+from torchrl_goalplan.training import progress_bar
 
 __all__ = ["CollectionResult", "collect_dataset", "main"]
 
@@ -98,8 +101,6 @@ def _infer_fps(env: EnvBase) -> int | None:
 def _env_factory(
     name: str, *, from_pixels: bool, image_size: int, episode_steps: int | None, env_kwargs: dict
 ) -> Callable[[int | None], EnvBase]:
-    from torchrl_goalplan.envs import make_env  # lazy: keeps this module importable alone
-
     def factory(seed: int | None, num_envs: int | None = None) -> EnvBase:
         return make_env(
             name,
@@ -257,92 +258,174 @@ def collect_dataset(
         >>> res.num_episodes, res.num_frames
         (2, 10)
     """
-    from torchrl_goalplan.training import progress_bar
+    job = _CollectionJob(**locals())  # every argument by name: no other local exists yet
+    return job.run()
 
-    if num_episodes < 1:
-        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}.")
-    if num_envs < 1:
-        raise ValueError(f"num_envs must be >= 1, got {num_envs}.")
-    if episode_steps is not None and episode_steps < 1:
-        raise ValueError(f"episode_steps must be >= 1, got {episode_steps}.")
-    root = Path(root)
-    if root.exists() and not overwrite:
-        raise FileExistsError(
-            f"{root} already exists; pass overwrite=True (CLI: --overwrite) to replace it."
+
+@dataclass
+class _CollectionJob:
+    """The arguments of one :func:`collect_dataset` call, checked, and the collection itself."""
+
+    env: str | EnvBase | Callable[[], EnvBase]
+    policy: str | TensorDictModuleBase
+    root: str | Path
+    num_episodes: int
+    episode_steps: int | None
+    num_envs: int
+    parallel: bool
+    repo_id: str
+    seed: int | None
+    from_pixels: bool
+    image_size: int
+    image_mode: str
+    next_images: bool
+    fps: int | None
+    task: str | None
+    overwrite: bool
+    policy_kwargs: Mapping[str, Any] | None
+    env_kwargs: Mapping[str, Any] | None
+    key_map: Mapping[str, NestedKey] | None
+    progress: bool
+    keep_episodes: bool
+    image_writer_threads: int
+
+    def __post_init__(self) -> None:
+        """Refuses bad counts and an existing ``root`` (unless ``overwrite``)."""
+        if self.num_episodes < 1:
+            raise ValueError(f"num_episodes must be >= 1, got {self.num_episodes}.")
+        if self.num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {self.num_envs}.")
+        if self.episode_steps is not None and self.episode_steps < 1:
+            raise ValueError(f"episode_steps must be >= 1, got {self.episode_steps}.")
+        self.root = Path(self.root)
+        if self.root.exists() and not self.overwrite:
+            raise FileExistsError(
+                f"{self.root} already exists; pass overwrite=True (CLI: --overwrite) to replace it."
+            )
+
+    def run(self) -> CollectionResult:
+        """Builds the env, the policy and the writer, collects, and always finalizes."""
+        env_kwargs = dict(self.env_kwargs or {})
+        policy_kwargs = dict(self.policy_kwargs or {})
+        if self.policy == "ogbench_oracle":  # OGBench's navigate data: a new goal when one is hit
+            env_kwargs.setdefault("dataset_type", "navigate")
+        benv, env_name, owned, probe = _build_env(
+            self.env,
+            num_envs=self.num_envs,
+            parallel=self.parallel,
+            seed=self.seed,
+            from_pixels=self.from_pixels,
+            image_size=self.image_size,
+            episode_steps=self.episode_steps,
+            env_kwargs=env_kwargs,
         )
-    env_kwargs = dict(env_kwargs or {})
-    policy_kwargs = dict(policy_kwargs or {})
-    if policy == "ogbench_oracle":  # OGBench's navigate data: a new goal each time one is reached
-        env_kwargs.setdefault("dataset_type", "navigate")
-    benv, env_name, owned, probe = _build_env(
-        env,
-        num_envs=num_envs,
-        parallel=parallel,
-        seed=seed,
-        from_pixels=from_pixels,
-        image_size=image_size,
-        episode_steps=episode_steps,
-        env_kwargs=env_kwargs,
-    )
-    writer = None
-    interrupted = True
-    saved: list[TensorDictBase] = []
-    steps_taken = 0
-    t0 = t_loop = time.perf_counter()
-    try:
-        if isinstance(env, EnvBase) and seed is not None:
-            benv.set_seed(seed)
-        if isinstance(policy, str):
-            policy_name = policy
-            policy_kwargs.setdefault("seed", seed)
-            if policy in ("scripted", "maze_waypoint", "ogbench_oracle"):  # task experts
-                policy_kwargs.setdefault("task", env_name)
-            policy_mod = make_policy(policy, benv, **policy_kwargs)
-        else:
-            policy_name = type(policy).__name__
-            policy_mod = policy
-        batch_shape = benv.batch_size
-        num_workers = max(1, math.prod(batch_shape))
-        if len(batch_shape) > 1:
-            raise ValueError(f"Envs with batch size {list(batch_shape)} are not supported.")
+        writer = None
+        interrupted = True
+        saved: list[TensorDictBase] = []
+        steps_taken = 0
+        t0 = t_loop = time.perf_counter()
+        try:
+            if isinstance(self.env, EnvBase) and self.seed is not None:
+                benv.set_seed(self.seed)
+            policy_name, policy_mod = self._policy(benv, env_name, policy_kwargs)
+            if len(benv.batch_size) > 1:
+                raise ValueError(f"Envs with batch size {list(benv.batch_size)} are not supported.")
+            metadata = {
+                "env": env_name,
+                "env_kwargs": env_kwargs,
+                "from_pixels": self.from_pixels,
+                "image_size": self.image_size if self.from_pixels else None,
+                "policy": policy_name,
+                "policy_kwargs": {k: v for k, v in policy_kwargs.items()},
+                "seed": self.seed,
+                "num_envs": self.num_envs,
+                "episode_steps": self.episode_steps,
+                "torchrl_goalplan_version": _package_version(),
+            }
+            writer = self._writer(benv, probe, env_name, metadata)
+            steps_taken, t_loop = self._collect(benv, policy_mod, writer, env_name, saved)
+            interrupted = False
+        finally:
+            if writer is not None:
+                writer.finalize(complete=not interrupted)
+            seconds = time.perf_counter() - t_loop
+            if owned and not getattr(benv, "is_closed", False):
+                benv.close()
+        return CollectionResult(
+            root=self.root,
+            repo_id=self.repo_id,
+            num_episodes=writer.num_episodes,
+            num_frames=writer.num_frames,
+            env_steps=steps_taken,
+            seconds=seconds,
+            setup_seconds=t_loop - t0,
+            interrupted=False,
+            episodes=saved,
+        )
+
+    def _policy(
+        self, benv: EnvBase, env_name: str, policy_kwargs: dict[str, Any]
+    ) -> tuple[str, TensorDictModuleBase]:
+        """``(name, module)`` of the behaviour policy; fills ``policy_kwargs``' defaults in."""
+        if not isinstance(self.policy, str):
+            return type(self.policy).__name__, self.policy
+        policy_kwargs.setdefault("seed", self.seed)
+        if self.policy in ("scripted", "maze_waypoint", "ogbench_oracle"):  # task experts
+            policy_kwargs.setdefault("task", env_name)
+        return self.policy, make_policy(self.policy, benv, **policy_kwargs)
+
+    def _writer(
+        self,
+        benv: EnvBase,
+        probe: Callable[[], EnvBase] | None,
+        env_name: str,
+        metadata: dict[str, Any],
+    ) -> LeRobotWriter:
+        """The dataset's writer; its fps is ``fps``, else the env's (or ``probe``'s), else 10."""
         example = benv.fake_tensordict()
-        if batch_shape:
+        if benv.batch_size:
             example = example[0]
-        kmap = normalize_key_map(DEFAULT_KEY_MAP if key_map is None else key_map)
-        fps = fps or _infer_fps(benv)
+        kmap = normalize_key_map(DEFAULT_KEY_MAP if self.key_map is None else self.key_map)
+        fps = self.fps or _infer_fps(benv)
         if fps is None and probe is not None:
             probe_env = probe()
             fps = _infer_fps(probe_env)
             probe_env.close()
-        fps = fps or 10
-        metadata = {
-            "env": env_name,
-            "env_kwargs": env_kwargs,
-            "from_pixels": from_pixels,
-            "image_size": image_size if from_pixels else None,
-            "policy": policy_name,
-            "policy_kwargs": {k: v for k, v in policy_kwargs.items()},
-            "seed": seed,
-            "num_envs": num_envs,
-            "episode_steps": episode_steps,
-            "torchrl_goalplan_version": _package_version(),
-        }
-        writer = LeRobotWriter(
-            root,
+        return LeRobotWriter(
+            self.root,
             example,
-            repo_id=repo_id,
-            fps=fps,
-            task=task or env_name,
+            repo_id=self.repo_id,
+            fps=fps or 10,
+            task=self.task or env_name,
             key_map=kmap,
-            image_mode=image_mode,
-            next_images=next_images,
+            image_mode=self.image_mode,
+            next_images=self.next_images,
             metadata=metadata,
-            overwrite=overwrite,
-            image_writer_threads=image_writer_threads,
+            overwrite=self.overwrite,
+            image_writer_threads=self.image_writer_threads,
         )
+
+    def _collect(
+        self,
+        benv: EnvBase,
+        policy_mod: TensorDictModuleBase,
+        writer: LeRobotWriter,
+        env_name: str,
+        saved: list[TensorDictBase],
+    ) -> tuple[int, float]:
+        """Steps ``benv`` until ``num_episodes`` episodes are written.
+
+        Returns ``(env steps taken, time of the first reset's end)``; with ``keep_episodes``
+        the written episodes are appended to ``saved``.
+        """
+        batch_shape = benv.batch_size
+        num_workers = max(1, math.prod(batch_shape))
         keys = list(writer.key_map.values())
         bar = progress_bar(
-            total=num_episodes, desc=f"collect {env_name}", unit="ep", disable=not progress
+            total=self.num_episodes,
+            desc=f"collect {env_name}",
+            unit="ep",
+            disable=not self.progress,
         )
         history: list[TensorDictBase] = []  # one [B] transition TensorDict per step
         offset = 0  # global step index of history[0]
@@ -351,10 +434,11 @@ def collect_dataset(
         # ParallelEnv returns only the env's keys, so the collector carries the rest
         action_key = getattr(policy_mod, "action_key", "action")
         carry = [k for k in getattr(policy_mod, "out_keys", []) if k != action_key]
+        steps_taken = 0
         td = benv.reset()
         t_loop = time.perf_counter()
         with bar, torch.no_grad():
-            while writer.num_episodes < num_episodes:
+            while writer.num_episodes < self.num_episodes:
                 td = policy_mod(td)
                 transition, td = benv.step_and_maybe_reset(td)
                 for key in carry:
@@ -373,40 +457,21 @@ def collect_dataset(
                         stacked[start] = torch.stack(history[start - offset :], dim=-1)
                     block = stacked[start]
                     episode = block[i] if batch_shape else block
-                    if writer.num_episodes < num_episodes:
+                    if writer.num_episodes < self.num_episodes:
                         writer.add_episode(episode)
                         bar.update(1)
-                        if keep_episodes:
+                        if self.keep_episodes:
                             saved.append(episode)
                     starts[i] = step + 1
                 cut = min(starts) - offset
                 if cut > 0:
                     del history[:cut]
                     offset += cut
-        interrupted = False
-    finally:
-        if writer is not None:
-            writer.finalize(complete=not interrupted)
-        seconds = time.perf_counter() - t_loop
-        if owned and not getattr(benv, "is_closed", False):
-            benv.close()
-    return CollectionResult(
-        root=root,
-        repo_id=repo_id,
-        num_episodes=writer.num_episodes,
-        num_frames=writer.num_frames,
-        env_steps=steps_taken,
-        seconds=seconds,
-        setup_seconds=t_loop - t0,
-        interrupted=False,
-        episodes=saved,
-    )
+        return steps_taken, t_loop
 
 
 def _package_version() -> str | None:
     try:
-        from importlib.metadata import version
-
         return version("torchrl-goalplan")
     except Exception:  # noqa: BLE001 - not installed
         return None
@@ -485,7 +550,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     args = build_parser().parse_args(argv)
     try:  # lerobot's per-episode `datasets` maps print progress bars; keep the output short
-        import datasets
+        import datasets  # lazy: seconds of start-up, only the command line needs it
 
         datasets.disable_progress_bars()
     except ImportError:  # pragma: no cover

@@ -8,7 +8,7 @@ number of leading batch dimensions and writes an action into it, so it can be pa
   first-order filter of Nagabandi et al. (2020), ``u_t = beta * n_t + (1 - beta) * u_{t-1}``.
 * :class:`UniformRandomPolicy`: actions drawn uniformly in the box of the action spec.
 * :func:`make_policy`: builds one of the above (or the scripted Fetch expert of
-  :mod:`torchrl_goalplan.data.scripted`) by name for a given env.
+  :mod:`torchrl_goalplan.data.collection.scripted`) by name for a given env.
 """
 
 from __future__ import annotations
@@ -24,8 +24,12 @@ from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Composite, TensorSpec
 
 from torchrl_goalplan._sampling import make_generator
-from torchrl_goalplan.data.maze_expert import MazeGeometry, MazeWaypointPolicy, OGBenchOraclePolicy
-from torchrl_goalplan.data.scripted import FetchScriptedExpert
+from torchrl_goalplan.data.collection.maze_expert import (
+    MazeGeometry,
+    MazeWaypointPolicy,
+    OGBenchOraclePolicy,
+)
+from torchrl_goalplan.data.collection.scripted import FetchScriptedExpert
 from torchrl_goalplan.envs import get_task, make_env
 
 __all__ = [
@@ -272,13 +276,13 @@ def make_policy(name: str, env: Any, **kwargs: Any) -> TensorDictModuleBase:
     Args:
         name: one of :data:`POLICY_NAMES`: ``"correlated_noise"`` (:class:`CorrelatedNoisePolicy`),
             ``"uniform"`` (:class:`UniformRandomPolicy`) or ``"scripted"`` (the noisy scripted
-            Fetch expert :class:`~torchrl_goalplan.data.scripted.FetchScriptedExpert`; needs
+            Fetch expert :class:`~torchrl_goalplan.data.collection.FetchScriptedExpert`; needs
             ``task=<Fetch task name>``; ``std`` becomes its ``noise_std`` and
             ``seed`` seeds its generator) or ``"maze_waypoint"`` (the noisy PointMaze
-            waypoint controller :class:`~torchrl_goalplan.data.maze_expert.MazeWaypointPolicy`
+            waypoint controller :class:`~torchrl_goalplan.data.MazeWaypointPolicy`
             on the maze of ``task=<PointMaze task name>``; ``std`` becomes its ``noise_std``)
             or ``"ogbench_oracle"`` (OGBench's noisy BFS oracle
-            :class:`~torchrl_goalplan.data.maze_expert.OGBenchOraclePolicy` for
+            :class:`~torchrl_goalplan.data.OGBenchOraclePolicy` for
             ``task=<OGBench pointmaze task>``; ``std`` becomes its ``noise_std``, default 0.5).
         env: the TorchRL env (batched or not) the policy will act in; its action spec and
             ``action_key`` are used.

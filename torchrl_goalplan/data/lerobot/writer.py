@@ -23,7 +23,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from torchrl_goalplan import compat
-from torchrl_goalplan.data.lerobot_schema import (
+from torchrl_goalplan.data.lerobot.schema import (
     DEFAULT_KEY_MAP,
     SIDECAR_PATH,
     LeRobotDatasetError,

@@ -41,13 +41,13 @@ from torchrl.data import TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import RandomSampler, Sampler
 
 from torchrl_goalplan import compat
-from torchrl_goalplan.data.goal_strategies import (
+from torchrl_goalplan.data.relabel.strategies import (
     EpisodeBounds,
     GoalStrategy,
     _data_device,
     _next,
 )
-from torchrl_goalplan.data.goal_success import ThresholdSuccess
+from torchrl_goalplan.data.relabel.success import ThresholdSuccess
 
 __all__ = ["GoalRelabeler", "GoalRelabelReplayBuffer"]
 

@@ -4,8 +4,8 @@ TAP (Jiang et al. 2022, "Efficient Planning in a Compact Latent Action Space",
 https://arxiv.org/abs/2208.10291) plans on goal-reaching tasks (AntMaze) by appending the goal to
 the state and scoring plans by the return of the task's sparse reward. Offline data have no goal
 of their own here, so every chunk gets a *hindsight* goal: an achieved goal of the same episode,
-drawn by one of our goal strategies (:mod:`torchrl_goalplan.data.goal_strategies`) from the chunk's
-first step, and the rewards and returns-to-go of the chunk are recomputed for that goal:
+drawn by one of our goal strategies (:mod:`~torchrl_goalplan.data.relabel.strategies`) from the
+chunk's first step, and the rewards and returns-to-go of the chunk are recomputed for that goal:
 
 .. math::
 
@@ -33,7 +33,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
 from torchrl_goalplan._sampling import draw
-from torchrl_goalplan.data.goal_strategies import EpisodeBounds, GoalStrategy
+from torchrl_goalplan.data.relabel.strategies import EpisodeBounds, GoalStrategy
 
 __all__ = ["GoalChunkSampler", "first_hit_returns_to_go", "relabelled_returns_to_go"]
 

@@ -18,7 +18,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from torchrl_goalplan._sampling import draw
-from torchrl_goalplan.data.knn import cross_episode_neighbors
+from torchrl_goalplan.data.relabel.knn import cross_episode_neighbors
 
 __all__ = [
     "EpisodeBounds",
@@ -277,7 +277,7 @@ class ProprioNeighborGoals(GoalStrategy):
 
     The neighbour table (``num_neighbors`` nearest rows of other episodes for every stored
     row, the row's own episode excluded, so never the state itself) is built once per change
-    of the stored data with :func:`~torchrl_goalplan.data.knn.cross_episode_neighbors`: exact
+    of the stored data with :func:`~torchrl_goalplan.data.cross_episode_neighbors`: exact
     chunked search in torch, or FAISS ``IndexIVFFlat`` for large datasets (MBOLD's choice; its
     code takes the 2nd nearest neighbour to skip the state itself, which ``num_neighbors=1``
     with own-episode exclusion matches). A sample picks one of the ``num_neighbors`` uniformly.

@@ -93,7 +93,7 @@ class MazeOracleDistance(nn.Module):
     ``steps_per_cell`` times the number of 4-connected cell moves between the cells of the
     source's position and of the target (``inf`` when no path joins them); inside one cell, the
     straight-line distance in cell units times ``steps_per_cell``. The cell table comes from
-    :class:`~torchrl_goalplan.data.maze_expert.MazeGeometry` (gymnasium-robotics PointMaze /
+    :class:`~torchrl_goalplan.data.MazeGeometry` (gymnasium-robotics PointMaze /
     AntMaze, or OGBench's layout), whose distances are a breadth-first search from every cell.
     An oracle: for upper bounds ("how good are waypoints with a perfect distance?") and tests.
 
@@ -105,7 +105,7 @@ class MazeOracleDistance(nn.Module):
         steps_per_cell: steps counted per cell move.
 
     Examples:
-        >>> from torchrl_goalplan.data.maze_expert import MazeGeometry
+        >>> from torchrl_goalplan.data.collection.maze_expert import MazeGeometry
         >>> geo = MazeGeometry([[1, 1, 1, 1, 1], [1, 0, 1, 0, 1], [1, 0, 0, 0, 1],
         ...                     [1, 1, 1, 1, 1]])
         >>> d = MazeOracleDistance(geo)

@@ -14,9 +14,9 @@ Action Space", ICLR 2023, arXiv 2208.10291). The run is one schedule of training
 Both transformers use AdamW (betas 0.9 / 0.95, weight decay 0.1 on weight matrices only) and
 gradient-norm clipping at 1, as the original code. The data is a LeRobot dataset of mixed
 quality: the replay of a short TorchRL SAC run plus random episodes
-(:mod:`torchrl_goalplan.data.reward_tasks`, made in a subprocess when missing); returns-to-go
-use the termination penalty -100 of the original locomotion configs, and chunks may run past a
-terminal step into an absorbing padding (:class:`ChunkSampler`).
+(:mod:`torchrl_goalplan.data.collection.reward_tasks`, made in a subprocess when missing);
+returns-to-go use the termination penalty -100 of the original locomotion configs, and chunks may
+run past a terminal step into an absorbing padding (:class:`ChunkSampler`).
 
 Evaluation (``methods``): ``TAP`` (latent beam search, beam 64 x expansion 4, horizon 15,
 probability threshold 0.05 with weight 500), the ablations ``TAP-prior-shooting``,

@@ -117,7 +117,7 @@ class TAPConfig(TAPModelConfig):
     """TAP on a gymnasium MuJoCo reward task; defaults are the original code's where it has one."""
 
     task: str = "Hopper-v5"
-    "Gymnasium MuJoCo reward task (torchrl_goalplan.data.reward_tasks)."
+    "Gymnasium MuJoCo reward task (torchrl_goalplan.data.collection.reward_tasks)."
     sac_steps: int = 30_000
     "Env steps of the SAC run whose whole replay is kept."
     sac_init_random_steps: int = 5_000

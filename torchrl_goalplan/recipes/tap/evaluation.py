@@ -8,7 +8,7 @@ from typing import Any
 import torch
 from torchrl.envs import SerialEnv
 
-from torchrl_goalplan.data.reward_tasks import make_reward_env
+from torchrl_goalplan.data.collection.reward_tasks import make_reward_env
 from torchrl_goalplan.training import mean_confidence_interval
 
 __all__ = ["rollout_returns"]
@@ -22,7 +22,7 @@ def rollout_returns(
     Args:
         policy: a TorchRL policy.
         task: the gymnasium MuJoCo task
-            (:func:`~torchrl_goalplan.data.reward_tasks.make_reward_env`).
+            (:func:`~torchrl_goalplan.data.collection.reward_tasks.make_reward_env`).
         episodes: envs, one episode each.
         max_steps: cap on the episode length.
         seed: seed of the envs.

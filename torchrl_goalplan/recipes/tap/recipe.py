@@ -11,7 +11,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_goalplan.data import load_lerobot_dataset, read_sidecar
-from torchrl_goalplan.data.reward_tasks import make_reward_env
+from torchrl_goalplan.data.collection.reward_tasks import make_reward_env
 from torchrl_goalplan.modules.gc_actor import GCActor
 from torchrl_goalplan.objectives.gcsl import GCSLLoss
 from torchrl_goalplan.objectives.latent_prior import LatentPriorLoss

@@ -100,7 +100,7 @@ def _hwc_shape(ft: dict) -> tuple[int, int, int]:
 def _decode_images(
     column, n: int, ft: dict, name: str, root: Path, path: Path, where: Callable[[int], str]
 ) -> torch.Tensor:
-    from torchvision.io import ImageReadMode, decode_image
+    from torchvision.io import ImageReadMode, decode_image  # lazy: start-up time
 
     h, w, c = _hwc_shape(ft)
     mode = {1: ImageReadMode.GRAY, 3: ImageReadMode.RGB}.get(c, ImageReadMode.UNCHANGED)
@@ -152,7 +152,7 @@ class _VideoCache:
         self._cache: dict[str, tuple[Path, torch.Tensor, np.ndarray]] = {}
 
     def _decode_file(self, path: Path) -> tuple[torch.Tensor, np.ndarray]:
-        import av
+        import av  # lazy: optional, only video features need PyAV
 
         try:
             with av.open(str(path)) as container:
@@ -186,7 +186,8 @@ class _VideoCache:
             )
         from_ts = float(episode[f"videos/{key}/from_timestamp"])
         if self.backend != "pyav":
-            from lerobot.datasets.video_utils import decode_video_frames  # same API in 0.4-0.7
+            # lazy: seconds of start-up, only this backend needs it (same API in lerobot 0.4-0.7)
+            from lerobot.datasets.video_utils import decode_video_frames
 
             ts = [from_ts + k / self.fps for k in range(length)]
             out = decode_video_frames(path, ts, 1e-4, self.backend)

@@ -173,16 +173,16 @@ def load_lerobot_dataset(
 
     Raises:
         FileNotFoundError: ``root`` does not exist.
-        LeRobotDatasetError: (a :class:`ValueError`) the dataset is not one this function can
-            load faithfully; the message starts with the offending file's path, then says: not a LeRobot v3 dataset or a malformed ``info.json``; a missing file
-            (``meta/tasks.parquet``, ``meta/episodes/*``, a data or video file); a truncated or
-            corrupt parquet, PNG or video file; an episode with 0 frames or whose index appears
-            twice (in ``meta/episodes`` or in a data file); totals that disagree with
-            ``info.json``; a ``frame_index`` that does not run 0, 1, ... in file order (frames
-            missing or out of order); an episode with more or fewer rows than
-            ``meta/episodes`` says, or rows of an episode it does not list; a feature whose
-            shape (ragged lists included) or dtype differs from ``info.json``; a video holding
-            fewer frames for an episode than the episode has; NaN/inf values
+        LeRobotDatasetError: (a :class:`ValueError`) the dataset is not one this function can load
+            faithfully; the message starts with the offending file's path, then says: not a LeRobot
+            v3 dataset or a malformed ``info.json``; a missing file (``meta/tasks.parquet``,
+            ``meta/episodes/*``, a data or video file); a truncated or corrupt parquet, PNG or video
+            file; an episode with 0 frames or whose index appears twice (in ``meta/episodes`` or in
+            a data file); totals that disagree with ``info.json``; a ``frame_index`` that does not
+            run 0, 1, ... in file order (frames missing or out of order); an episode with more or
+            fewer rows than ``meta/episodes`` says, or rows of an episode it does not list; a
+            feature whose shape (ragged lists included) or dtype differs from ``info.json``; a video
+            holding fewer frames for an episode than the episode has; NaN/inf values
             (``check_finite``); an empty selection; one-frame episodes only, with shifted next
             observations.
         KeyError: ``key_map`` names a feature the dataset lacks (the message lists the available

@@ -134,7 +134,7 @@ def features_from_tensordict(
 @contextlib.contextmanager
 def _quiet_datasets_progress():
     """Hide the ``datasets`` library's per-episode "Map" progress bars (ours shows episodes)."""
-    from datasets.utils import logging as ds_logging
+    from datasets.utils import logging as ds_logging  # lazy: seconds of start-up time
 
     was_enabled = ds_logging.is_progress_bar_enabled()
     ds_logging.disable_progress_bar()

@@ -14,6 +14,7 @@ from __future__ import annotations
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -23,6 +24,7 @@ from torchrl_goalplan.data.ogbench.conventions import (
     OGBENCH_INFO_KEYS,
     OGBenchDatasetError,
     _achieved,
+    _Convention,
     _convention,
     _dataset_name,
 )
@@ -205,21 +207,69 @@ def load_ogbench_dataset(
         >>> data["achieved_goal"][2].tolist()  # the maze's x-y
         [6.0, 7.0]
     """
+    arrays, where, task = _source(path, task)
+    layout = _check_arrays(arrays, where)
+    conv = _convention(task, where)
+    visual = _check_task(arrays, conv, task, where)
+    obs_key = "pixels" if visual else "observation"
+    infos = [k for k in OGBENCH_INFO_KEYS if info_keys and k in arrays]
+    achieved = _achieved(arrays, conv, where)
+    rows = _transition_rows(arrays, layout, conv, achieved, visual, where)
+    n = rows.cur.shape[0]
+    episode = np.cumsum(rows.start) - 1
+    first = np.flatnonzero(rows.start)
+    step = np.arange(n) - first[episode]
+    last_t = torch.from_numpy(np.ascontiguousarray(rows.last)).reshape(n, 1)
+    obs_dtype = None if visual else np.float32
+    td = TensorDict(
+        {
+            obs_key: _tensor(arrays["observations"][rows.cur], obs_dtype),
+            "achieved_goal": _tensor(achieved[rows.cur]),
+            "action": _tensor(arrays["actions"][rows.cur], np.float32),
+            "episode": _tensor(episode, np.int64),
+            "step": _tensor(step, np.int64),
+            "next": {
+                obs_key: _tensor(rows.next_obs, obs_dtype),
+                "achieved_goal": _tensor(rows.next_achieved),
+                "done": last_t.clone(),
+                "terminated": torch.zeros(n, 1, dtype=torch.bool),
+                "truncated": last_t,
+            },
+        },
+        batch_size=[n],
+    )
+    if conv.proprio_indices and not visual:
+        idx = list(conv.proprio_indices)
+        td.set("proprio", td.get("observation")[:, idx].contiguous())
+        td.set(("next", "proprio"), td.get(("next", "observation"))[:, idx].contiguous())
+    for key in infos:
+        td.set(key, _tensor(arrays[key][rows.cur]))
+        if rows.next_rows is not None:
+            td.set(("next", key), _tensor(arrays[key][rows.next_rows]))
+    return td if device is None else td.to(device)
+
+
+def _source(
+    path: str | Path | Mapping[str, np.ndarray], task: str | None
+) -> tuple[dict[str, np.ndarray], str, str]:
+    """``(arrays, where, task)`` of a file or a mapping; ``where`` names it in messages."""
     if isinstance(path, Mapping):
         arrays, where = {k: np.asarray(v) for k, v in path.items()}, "the arrays"
         if task is None:
             raise OGBenchDatasetError("Loading arrays (not a file) needs task=... (the dataset).")
-    else:
-        path = Path(path).expanduser()
-        where = str(path)
-        if path.suffix != ".npz":
-            if not path.exists():
-                raise FileNotFoundError(f"OGBench dataset file {path} does not exist.")
-            raise OGBenchDatasetError(f"{where} is not an .npz file (an OGBench dataset).")
-        arrays = _read_npz(path)
-        task = task or _dataset_name(path)
-    layout = _check_arrays(arrays, where)
-    conv = _convention(task, where)
+        return arrays, where, task
+    path = Path(path).expanduser()
+    where = str(path)
+    if path.suffix != ".npz":
+        if not path.exists():
+            raise FileNotFoundError(f"OGBench dataset file {path} does not exist.")
+        raise OGBenchDatasetError(f"{where} is not an .npz file (an OGBench dataset).")
+    arrays = _read_npz(path)
+    return arrays, where, task or _dataset_name(path)
+
+
+def _check_task(arrays: Mapping[str, np.ndarray], conv: _Convention, task: str, where: str) -> bool:
+    """Refuse observations / actions that are not ``task``'s; returns whether they are frames."""
     obs = arrays["observations"]
     visual = obs.ndim == 4
     if conv.visual and not visual:
@@ -238,9 +288,36 @@ def load_ogbench_dataset(
             f"{where}: key 'actions' has {act_dim}-d actions, the {task} env has "
             f"{conv.action_dim}-d ones: the file is not a {task} dataset (pass the right task=)."
         )
-    obs_key = "pixels" if visual else "observation"
-    infos = [k for k in OGBENCH_INFO_KEYS if info_keys and k in arrays]
-    achieved = _achieved(arrays, conv, where)
+    return visual
+
+
+class _Rows(NamedTuple):
+    """Where the transitions are in the file's rows.
+
+    ``cur``: the row of each transition's state; ``next_rows``: the row of its next state
+    (``None`` in the regular layout, whose next states are ``next_observations``); ``last``: it
+    ends its trajectory; ``start``: it starts one; ``next_obs`` / ``next_achieved``: the next
+    observations and achieved goals.
+    """
+
+    cur: np.ndarray
+    next_rows: np.ndarray | None
+    last: np.ndarray
+    start: np.ndarray
+    next_obs: np.ndarray
+    next_achieved: np.ndarray
+
+
+def _transition_rows(
+    arrays: Mapping[str, np.ndarray],
+    layout: str,
+    conv: _Convention,
+    achieved: np.ndarray,
+    visual: bool,
+    where: str,
+) -> _Rows:
+    """The transitions of a file in the ``layout`` :func:`_check_arrays` found."""
+    obs = arrays["observations"]
     if layout == "regular":
         if visual:
             raise OGBenchDatasetError(
@@ -249,51 +326,25 @@ def load_ogbench_dataset(
                 "compact layout) instead."
             )
         last = _ends(arrays, "raw", where)
-        cur = np.arange(obs.shape[0])
-        start = np.concatenate([[True], last[:-1]])
         nxt_obs = arrays["next_observations"]
-        nxt_achieved = _achieved({**arrays, "observations": nxt_obs}, conv, where)
-        next_rows = None
-    else:
-        ends = _ends(arrays, layout, where)
-        cur = np.flatnonzero(~ends)
-        if cur.size == 0:
-            raise OGBenchDatasetError(
-                f"{where}: every trajectory is a single state: no transition."
-            )
-        next_rows = cur + 1
-        last = ends[next_rows]
-        start = np.concatenate([[True], ends[:-1]])[cur]
-        nxt_obs = obs[next_rows]
-        nxt_achieved = achieved[next_rows]
-    n = cur.shape[0]
-    episode = np.cumsum(start) - 1
-    first = np.flatnonzero(start)
-    step = np.arange(n) - first[episode]
-    last_t = torch.from_numpy(np.ascontiguousarray(last)).reshape(n, 1)
-    td = TensorDict(
-        {
-            obs_key: _tensor(obs[cur], None if visual else np.float32),
-            "achieved_goal": _tensor(achieved[cur]),
-            "action": _tensor(arrays["actions"][cur], np.float32),
-            "episode": _tensor(episode, np.int64),
-            "step": _tensor(step, np.int64),
-            "next": {
-                obs_key: _tensor(nxt_obs, None if visual else np.float32),
-                "achieved_goal": _tensor(nxt_achieved),
-                "done": last_t.clone(),
-                "terminated": torch.zeros(n, 1, dtype=torch.bool),
-                "truncated": last_t,
-            },
-        },
-        batch_size=[n],
+        return _Rows(
+            cur=np.arange(obs.shape[0]),
+            next_rows=None,
+            last=last,
+            start=np.concatenate([[True], last[:-1]]),
+            next_obs=nxt_obs,
+            next_achieved=_achieved({**arrays, "observations": nxt_obs}, conv, where),
+        )
+    ends = _ends(arrays, layout, where)
+    cur = np.flatnonzero(~ends)
+    if cur.size == 0:
+        raise OGBenchDatasetError(f"{where}: every trajectory is a single state: no transition.")
+    next_rows = cur + 1
+    return _Rows(
+        cur=cur,
+        next_rows=next_rows,
+        last=ends[next_rows],
+        start=np.concatenate([[True], ends[:-1]])[cur],
+        next_obs=obs[next_rows],
+        next_achieved=achieved[next_rows],
     )
-    if conv.proprio_indices and not visual:
-        idx = list(conv.proprio_indices)
-        td.set("proprio", td.get("observation")[:, idx].contiguous())
-        td.set(("next", "proprio"), td.get(("next", "observation"))[:, idx].contiguous())
-    for key in infos:
-        td.set(key, _tensor(arrays[key][cur]))
-        if next_rows is not None:
-            td.set(("next", key), _tensor(arrays[key][next_rows]))
-    return td if device is None else td.to(device)

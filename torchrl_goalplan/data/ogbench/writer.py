@@ -158,6 +158,14 @@ def export_ogbench_dataset(
         if key in keys and ("next", key) in keys:
             cur = _as_numpy(data.get(key))
             arrays[key] = rows_of(cur, _as_numpy(data.get(("next", key))), cur.dtype)
+    _save_npz(path, arrays, overwrite=overwrite, compress=compress)
+    return path
+
+
+def _save_npz(
+    path: Path, arrays: dict[str, np.ndarray], *, overwrite: bool, compress: bool
+) -> None:
+    """Write ``arrays`` to a temporary file beside ``path``, then rename it to ``path``."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
@@ -169,4 +177,3 @@ def export_ogbench_dataset(
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    return path

@@ -10,7 +10,8 @@
 * :mod:`~torchrl_goalplan.data.relabel.knn`: :func:`cross_episode_neighbors`.
 
 Works on loaded TensorDicts only: imports nothing of :mod:`torchrl_goalplan.data` outside this
-package (:mod:`torchrl_goalplan.envs` only lazily, for a task's success threshold).
+package (and of the rest of the package only :mod:`torchrl_goalplan.envs`, for a task's success
+threshold, and :mod:`torchrl_goalplan.compat`).
 
 Example:
     >>> from torchrl_goalplan.data.relabel import ThresholdSuccess

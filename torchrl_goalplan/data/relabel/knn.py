@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from typing import Literal
 
+import numpy as np
 import torch
 
 __all__ = ["cross_episode_neighbors"]
@@ -135,8 +136,7 @@ def _exact(
 def _faiss(
     keys: torch.Tensor, episode: torch.Tensor, k: int, nlist: int | None, nprobe: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    import faiss
-    import numpy as np
+    import faiss  # lazy: start-up time, only the FAISS search needs it
 
     faiss.omp_set_num_threads(torch.get_num_threads())
 

@@ -6,6 +6,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
+from torchrl_goalplan.envs.tasks import get_task
+
 __all__ = ["ThresholdSuccess", "ExactMatchSuccess"]
 
 
@@ -51,8 +53,6 @@ class ThresholdSuccess:
             >>> ThresholdSuccess.for_task("drawer-open-v3").threshold
             0.075
         """
-        from torchrl_goalplan.envs.tasks import get_task
-
         return cls(get_task(name).success_threshold, **kwargs)
 
     def __call__(self, td: TensorDictBase) -> torch.Tensor:

@@ -7,10 +7,8 @@ random warm-up to the last policy, are the "replay" part of
 :func:`torchrl_goalplan.data.make_mixed_reward_dataset`.
 
 Example:
-    >>> from torchrl.envs import DoubleToFloat, GymEnv, TransformedEnv
-    >>> env = TransformedEnv(GymEnv("InvertedPendulum-v5"), DoubleToFloat())
-    >>> make_sac_actor(env, hidden=8)(env.reset())["action"].shape
-    torch.Size([1])
+    >>> EPISODE_KEYS[:2]  # what every recorded transition keeps
+    ('observation', 'action')
 """
 
 from __future__ import annotations
@@ -56,6 +54,17 @@ class SACConfig:
         gamma: discount.
         tau: polyak rate of the target critics.
         updates_per_step: gradient steps per environment step.
+
+    Raises:
+        ValueError: a count below 1 (``init_random_steps`` below 0).
+
+    Example:
+        >>> SACConfig(total_steps=1_000, init_random_steps=100).batch_size
+        256
+        >>> SACConfig(batch_size=0)
+        Traceback (most recent call last):
+        ...
+        ValueError: batch_size must be >= 1, got 0
     """
 
     total_steps: int = 30_000
@@ -85,6 +94,13 @@ def make_sac_actor(env: EnvBase, hidden: int = 256) -> ProbabilisticActor:
 
     Returns:
         a :class:`~torchrl.modules.ProbabilisticActor`.
+
+    Example:
+        >>> from torchrl.envs import DoubleToFloat, GymEnv, TransformedEnv
+        >>> env = TransformedEnv(GymEnv("InvertedPendulum-v5"), DoubleToFloat())
+        >>> actor = make_sac_actor(env, hidden=8)
+        >>> bool(env.action_spec.is_in(actor(env.reset())["action"]))
+        True
     """
     obs_dim = env.observation_spec["observation"].shape[-1]
     act_dim = env.action_spec.shape[-1]

@@ -16,7 +16,7 @@ May import :mod:`torchrl_goalplan.data.lerobot`, :mod:`torchrl_goalplan.envs` an
 
 Example:
     >>> from torchrl_goalplan.data.collection import POLICY_NAMES
-    >>> "random" in POLICY_NAMES
+    >>> "uniform" in POLICY_NAMES
     True
 """
 

@@ -5,7 +5,8 @@ add_oracle_reps``), which ``make_env``'s OGBench adapters also use.
 
 Example:
     >>> import numpy as np
-    >>> ogbench_achieved_goal(np.zeros((3, 2), np.float32), "pointmaze-medium-navigate-v0").shape
+    >>> obs = np.zeros((3, 2), np.float32)
+    >>> ogbench_achieved_goal({"observations": obs}, "pointmaze-medium-navigate-v0").shape
     (3, 2)
 """
 

@@ -10,8 +10,9 @@
 * :mod:`~torchrl_goalplan.data.collection.reward_tasks`: SAC replay + random episodes of a
   gymnasium reward task (TAP's data).
 
-May import :mod:`torchrl_goalplan.data.lerobot`, :mod:`torchrl_goalplan.envs` and
-:mod:`torchrl_goalplan.agents`; never :mod:`~torchrl_goalplan.data.relabel` or
+May import :mod:`torchrl_goalplan.data.lerobot`, :mod:`torchrl_goalplan.envs`,
+:mod:`torchrl_goalplan.agents` and the helpers (:mod:`torchrl_goalplan.training`,
+``torchrl_goalplan._sampling``); never :mod:`~torchrl_goalplan.data.relabel` or
 :mod:`~torchrl_goalplan.data.ogbench`.
 
 Example:

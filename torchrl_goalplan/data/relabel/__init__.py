@@ -11,7 +11,7 @@
 
 Works on loaded TensorDicts only: imports nothing of :mod:`torchrl_goalplan.data` outside this
 package (and of the rest of the package only :mod:`torchrl_goalplan.envs`, for a task's success
-threshold, and :mod:`torchrl_goalplan.compat`).
+threshold, and the helpers :mod:`torchrl_goalplan.compat` and ``torchrl_goalplan._sampling``).
 
 Example:
     >>> from torchrl_goalplan.data.relabel import ThresholdSuccess

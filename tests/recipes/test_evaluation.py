@@ -156,7 +156,7 @@ def test_run_test_goals_are_made_once_and_kept(tmp_path):
 
 
 def test_maze_goals_lie_the_asked_number_of_cells_away(tmp_path):
-    from torchrl_goalplan.data.maze_expert import MazeGeometry
+    from torchrl_goalplan.data.collection.maze_expert import MazeGeometry
     from torchrl_goalplan.envs.adapters import make_goal_env
 
     goals = run_test_goals(tmp_path, "PointMaze_Medium-v3", 4, seed=1, kind="maze", cells=(2, 3))

@@ -42,7 +42,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import EnvBase, ParallelEnv
 
-from torchrl_goalplan.data.maze_expert import MazeGeometry
+from torchrl_goalplan.data.collection.maze_expert import MazeGeometry
 from torchrl_goalplan.envs import (
     generate_test_goals,
     get_task,

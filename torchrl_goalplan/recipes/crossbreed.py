@@ -35,7 +35,10 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
+from torchrl_goalplan.planners import GoalValueCost, GOPlanPlanner, LearnedDistanceCost
 from torchrl_goalplan.recipes.evaluation import EvalSettings, evaluate_methods, run_test_goals
+from torchrl_goalplan.recipes.mbold import make_cem_planner
+from torchrl_goalplan.training import atomic_write_text, wilson_interval
 
 __all__ = [
     "DecodedCostScore",
@@ -110,17 +113,12 @@ def crossbreed_policies(
     Returns:
         Method name -> factory, in the order of the results table.
     """
-    from torchrl_goalplan.planners import GoalValueCost, LearnedDistanceCost
-    from torchrl_goalplan.recipes.mbold import make_cem_planner
-
     distance = LearnedDistanceCost(mbold.distance_loss)
     goplan.finetuned.deterministic = False  # stochastic proposals for the planner
 
     def goplan_with(**kw: Any) -> Any:
         planner = goplan.make_planner(goplan.finetuned)
         if kw:
-            from torchrl_goalplan.planners import GOPlanPlanner
-
             cfg = goplan.cfg
             planner = GOPlanPlanner(
                 goplan.finetuned, goplan.dynamics, action_spec=planner.action_spec,
@@ -224,8 +222,6 @@ def results_table(rows: Sequence[dict[str, Any]]) -> str:
     Returns:
         The table: goal reached at any step, success at the last step, wall time.
     """
-    from torchrl_goalplan.training import wilson_interval
-
     lines = [
         "| method | reached (any step) | 95% interval | success (last step) | 95% interval "
         "| mean final distance | eval s |",
@@ -256,7 +252,6 @@ def run_command(argv: Sequence[str] | None = None) -> str:
         ValueError: if a run is of the wrong recipe, or the runs do not share task and data.
     """
     from torchrl_goalplan.recipes import load_run
-    from torchrl_goalplan.training import atomic_write_text
 
     parser = argparse.ArgumentParser(
         prog="torchrl-goalplan crossbreed", description=__doc__.splitlines()[0]

@@ -25,7 +25,9 @@ from torch import nn
 from torch.autograd.function import once_differentiable
 from torchrl.data import LazyTensorStorage
 
-from torchrl_goalplan.modules.gc_actor import INITS
+from torchrl_goalplan.data import FutureUniformGoals, GoalRelabelReplayBuffer
+from torchrl_goalplan.modules.gc_actor import INITS, GCActor
+from torchrl_goalplan.objectives import GCSLLoss
 from torchrl_goalplan.recipes.common import adam, recipe_dataset
 from torchrl_goalplan.recipes.config import ConfigError
 from torchrl_goalplan.recipes.engine import Recipe, TrainConfig
@@ -207,10 +209,6 @@ class GCBCRecipe(Recipe):
 
     def build(self) -> None:
         """Data, actor, loss and optimiser."""
-        from torchrl_goalplan.data import FutureUniformGoals, GoalRelabelReplayBuffer
-        from torchrl_goalplan.modules.gc_actor import GCActor
-        from torchrl_goalplan.objectives import GCSLLoss
-
         cfg = self.cfg
         data = recipe_dataset(self, policy=cfg.policy, policy_kwargs=cfg.policy_kwargs)
         obs_dim, goal_dim = data["observation"].shape[-1], data["achieved_goal"].shape[-1]

@@ -42,10 +42,31 @@ from typing import Any, Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from torchrl.data import LazyTensorStorage
+from torchrl.objectives import SoftUpdate
 
+from torchrl_goalplan.data import (
+    FutureUniformGoals,
+    GoalRelabelReplayBuffer,
+    ThresholdSuccess,
+)
+from torchrl_goalplan.envs import get_task, make_env
+from torchrl_goalplan.modules.cgan import CGANDiscriminator, CGANGenerator
+from torchrl_goalplan.modules.dynamics_ensemble import DynamicsEnsemble
+from torchrl_goalplan.modules.gc_actor import GCActor
+from torchrl_goalplan.modules.goal_value import GoalValue
+from torchrl_goalplan.objectives.awcgan import AdvantageWeightedCGANLoss
+from torchrl_goalplan.objectives.dynamics import DynamicsEnsembleLoss
+from torchrl_goalplan.objectives.gcsl import GCSLLoss, WGCSLLoss
+from torchrl_goalplan.objectives.goal_value import GoalValueLoss
+from torchrl_goalplan.planners.goplan import AchievedGoalThresholdReward, GOPlanPlanner
+from torchrl_goalplan.reanalysis import GOPlanReanalysis, make_reanalysis_buffer
+from torchrl_goalplan.recipes.common import adam as _adam
+from torchrl_goalplan.recipes.common import recipe_dataset
 from torchrl_goalplan.recipes.config import ConfigError
 from torchrl_goalplan.recipes.engine import Recipe, TrainConfig
 from torchrl_goalplan.recipes.evaluation import EvalSettings
+from torchrl_goalplan.recipes.fused import FusedGOPlanPretrain
 
 __all__ = ["GOPlanConfig", "GOPlanRecipe"]
 
@@ -316,8 +337,6 @@ class GOPlanRecipe(Recipe):
     # ------------------------------------------------------------------ build
     def build(self) -> None:
         """Load (or collect) the dataset, then :meth:`setup`."""
-        from torchrl_goalplan.recipes.common import recipe_dataset
-
         cfg = self.cfg
         kwargs = dict(cfg.policy_kwargs)
         if cfg.noise_std is not None:
@@ -336,10 +355,6 @@ class GOPlanRecipe(Recipe):
             ValueError: for episodes of unequal length, or an achieved goal that is not a
                 slice of the observation.
         """
-        from torchrl_goalplan.envs import get_task
-        from torchrl_goalplan.planners.goplan import AchievedGoalThresholdReward
-        from torchrl_goalplan.reanalysis import make_reanalysis_buffer
-
         cfg = self.cfg
         spec = get_task(cfg.task)
         goal_indices = self._setup_buffer(data, spec.success_threshold)
@@ -354,8 +369,6 @@ class GOPlanRecipe(Recipe):
         self._reanalysis = None
         self.fused_pretrain = None
         if cfg.impl == "fused":
-            from torchrl_goalplan.recipes.fused import FusedGOPlanPretrain
-
             self.fused_pretrain = FusedGOPlanPretrain(self)
 
     def _setup_buffer(self, data: TensorDict, success_threshold: float) -> slice:
@@ -368,14 +381,6 @@ class GOPlanRecipe(Recipe):
             ValueError: for episodes of unequal length, or an achieved goal that is not a
                 slice of the observation.
         """
-        from torchrl.data import LazyTensorStorage
-
-        from torchrl_goalplan.data import (
-            FutureUniformGoals,
-            GoalRelabelReplayBuffer,
-            ThresholdSuccess,
-        )
-
         lengths = torch.bincount(data["episode"] - data["episode"].min())
         lengths = lengths[lengths > 0]
         if not bool((lengths == lengths[0]).all()):
@@ -395,11 +400,6 @@ class GOPlanRecipe(Recipe):
 
     def _setup_networks(self, data: TensorDict) -> None:
         """The networks, normalised on ``data`` and moved to the device; the fine-tuned copy."""
-        from torchrl_goalplan.modules.cgan import CGANDiscriminator, CGANGenerator
-        from torchrl_goalplan.modules.dynamics_ensemble import DynamicsEnsemble
-        from torchrl_goalplan.modules.gc_actor import GCActor
-        from torchrl_goalplan.modules.goal_value import GoalValue
-
         cfg = self.cfg
         obs, ag = data["observation"], data["achieved_goal"]
         obs_dim, goal_dim, act_dim = obs.shape[-1], ag.shape[-1], data["action"].shape[-1]
@@ -434,13 +434,6 @@ class GOPlanRecipe(Recipe):
 
     def _setup_losses(self) -> None:
         """The loss modules of the networks (on the device) and the value's target updater."""
-        from torchrl.objectives import SoftUpdate
-
-        from torchrl_goalplan.objectives.awcgan import AdvantageWeightedCGANLoss
-        from torchrl_goalplan.objectives.dynamics import DynamicsEnsembleLoss
-        from torchrl_goalplan.objectives.gcsl import GCSLLoss, WGCSLLoss
-        from torchrl_goalplan.objectives.goal_value import GoalValueLoss
-
         cfg = self.cfg
         self.value_loss = GoalValueLoss(self.value, gamma=cfg.gamma)
         self.target_updater = SoftUpdate(self.value_loss, tau=cfg.tau)
@@ -469,8 +462,6 @@ class GOPlanRecipe(Recipe):
 
     def _setup_optimizers(self) -> None:
         """One Adam per trained network, and the modules a checkpoint holds."""
-        from torchrl_goalplan.recipes.common import adam as _adam
-
         cfg = self.cfg
 
         def adam(module: torch.nn.Module, lr: float) -> torch.optim.Adam:
@@ -579,9 +570,6 @@ class GOPlanRecipe(Recipe):
 
     def make_planner(self, policy: torch.nn.Module) -> Any:
         """GOPlan's planner: ``policy`` proposals rolled through the dynamics ensemble."""
-        from torchrl_goalplan.envs import make_env
-        from torchrl_goalplan.planners.goplan import GOPlanPlanner
-
         cfg = self.cfg
         probe = make_env(cfg.task)
         action_spec = probe.action_spec
@@ -598,7 +586,6 @@ class GOPlanRecipe(Recipe):
         )
 
     def _reanalyse(self) -> dict[str, torch.Tensor]:
-        from torchrl_goalplan.reanalysis import GOPlanReanalysis
 
         cfg = self.cfg
         if self._reanalysis is None:

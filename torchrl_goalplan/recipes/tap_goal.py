@@ -70,7 +70,14 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from torchrl_goalplan._deprecation import renamed
+from torchrl_goalplan.data.relabel import FutureGeometricGoals, FutureUniformGoals
+from torchrl_goalplan.data.relabel.chunks import GoalChunkSampler
 from torchrl_goalplan.envs import get_task
+from torchrl_goalplan.modules.gc_actor import GCActor
+from torchrl_goalplan.objectives.gcsl import GCSLLoss
+from torchrl_goalplan.objectives.latent_prior import LatentPriorLoss
+from torchrl_goalplan.objectives.vqvae import TrajectoryVQVAELoss
+from torchrl_goalplan.recipes.common import adam, load_or_collect
 from torchrl_goalplan.recipes.config import ConfigError
 from torchrl_goalplan.recipes.engine import Recipe
 from torchrl_goalplan.recipes.evaluation import (
@@ -322,8 +329,6 @@ class TAPGoalRecipe(Recipe):
 
     def build(self) -> None:
         """Load (or collect) the dataset, then :meth:`setup`."""
-        from torchrl_goalplan.recipes.common import load_or_collect
-
         cfg = self.cfg
         data = load_or_collect(  # other families need dataset_root (checked by the config)
             cfg.dataset_path,
@@ -343,15 +348,6 @@ class TAPGoalRecipe(Recipe):
             data: flat transitions of a goal task (``observation``, ``achieved_goal``,
                 ``action``, ``episode``, ``("next", "achieved_goal")``).
         """
-        from torchrl_goalplan.data.relabel import FutureGeometricGoals, FutureUniformGoals
-        from torchrl_goalplan.data.relabel.chunks import GoalChunkSampler
-        from torchrl_goalplan.envs import get_task
-        from torchrl_goalplan.modules.gc_actor import GCActor
-        from torchrl_goalplan.objectives.gcsl import GCSLLoss
-        from torchrl_goalplan.objectives.latent_prior import LatentPriorLoss
-        from torchrl_goalplan.objectives.vqvae import TrajectoryVQVAELoss
-        from torchrl_goalplan.recipes.common import adam
-
         cfg = self.cfg
         torch.set_flush_denormal(True)  # the transformers' tiny activations: ~10x slower otherwise
         strategy = (
@@ -496,8 +492,6 @@ class TAPGoalRecipe(Recipe):
         if score is not None:
             pass
         elif method == "TAP-distance":
-            from torchrl_goalplan.envs import get_task
-
             score = DecodedDistanceScore(self.stats, get_task(self.cfg.task).achieved_indices)
         else:
             score = return_score(self.cfg.discount, self.stats)
@@ -536,8 +530,6 @@ class TAPGoalRecipe(Recipe):
 
     def results_table(self, rows: Sequence[dict[str, Any]]) -> str:
         """Rows of :meth:`evaluate` as a markdown table, under a line naming the setting."""
-        from torchrl_goalplan.envs import get_task
-
         cfg = self.cfg
         spec = get_task(cfg.task)
         where = (  # PointMaze goals are drawn by cell distance; other tasks use their own

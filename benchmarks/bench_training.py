@@ -844,10 +844,10 @@ class GoplanPlain:
         self.gamma = ref.value_loss.gamma
         assert pl.stop_bootstrap_on_success and ref.value_loss.stop_bootstrap_on_success
         self.opt = {
-            "generator": torch.optim.Adam(self.gen, lr=cfg.lr_generator),
-            "discriminator": torch.optim.Adam(self.disc, lr=cfg.lr_discriminator),
-            "value": torch.optim.Adam(self.value, lr=cfg.lr_value),
-            "dynamics": torch.optim.Adam(self.dyn, lr=cfg.lr_dynamics),
+            "generator": torch.optim.Adam(self.gen, lr=cfg.generator_lr),
+            "discriminator": torch.optim.Adam(self.disc, lr=cfg.discriminator_lr),
+            "value": torch.optim.Adam(self.value, lr=cfg.value_lr),
+            "dynamics": torch.optim.Adam(self.dyn, lr=cfg.dynamics_lr),
         }
         self.obs, self.next_obs = data["observation"], data["next", "observation"]
         self.next_ag, self.action = data["next", "achieved_goal"], data["action"]

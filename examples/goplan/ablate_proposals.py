@@ -67,8 +67,8 @@ for net in (cgan, disc):
 cgan_loss = AdvantageWeightedCGANLoss(cgan, disc, recipe.value, beta=0.0, gamma=cfg.gamma)
 fit(
     [lambda b: cgan_loss.discriminator_loss(b)[0], lambda b: cgan_loss.generator_loss(b)[0]],
-    [torch.optim.Adam(disc.parameters(), cfg.lr_discriminator),
-     torch.optim.Adam(cgan.parameters(), cfg.lr_generator)],
+    [torch.optim.Adam(disc.parameters(), cfg.discriminator_lr),
+     torch.optim.Adam(cgan.parameters(), cfg.generator_lr)],
     cfg.pretrain_steps if args.gan_steps is None else args.gan_steps,
     "CGAN (w = 1)",
 )  # fmt: skip
@@ -85,7 +85,7 @@ for name, weighted in (
         actor, recipe.value if weighted else None, likelihood="elbo" if cvae else "log_prob",
         advantage_weighting=weighted, beta=cfg.beta, max_weight=cfg.max_weight, gamma=cfg.gamma,
     )  # fmt: skip
-    opt = torch.optim.Adam(actor.parameters(), lr=cfg.lr_bc)
+    opt = torch.optim.Adam(actor.parameters(), lr=cfg.bc_lr)
     mle_steps = cfg.bc_steps if args.mle_steps is None else args.mle_steps
     fit([lambda b, loss=loss: loss(b)["loss_actor"]], [opt], mle_steps, name)
     proposals[name] = actor

@@ -152,15 +152,15 @@ class GOPlanConfig(TrainConfig):
     "Steps of the GCSL and WGCSL baselines."
     batch_size: int = 512
     "Transitions per step (GOPlan: 512)."
-    lr_generator: float = 1e-4
+    generator_lr: float = 1e-4
     "Adam lr of the generator."
-    lr_discriminator: float = 1e-4
+    discriminator_lr: float = 1e-4
     "Adam lr of the discriminator."
-    lr_value: float = 1e-3
+    value_lr: float = 1e-3
     "Adam lr of V(s, g)."
-    lr_dynamics: float = 1e-3
+    dynamics_lr: float = 1e-3
     "Adam lr of the dynamics ensemble."
-    lr_bc: float = 5e-4
+    bc_lr: float = 5e-4
     "Adam lr of the GCSL / WGCSL actors (WGCSL's code: 5e-4)."
     wgcsl_beta: float = 50.0
     "WGCSL advantage scale: our V is in [0, 1], WGCSL's returns ~1 / (1 - gamma) = 50 times larger."
@@ -217,6 +217,13 @@ class GOPlanConfig(TrainConfig):
     impl: Literal["fused", "modules"] = "fused"
     "Pretraining step: fused (plain tensors, 2 backward passes) or modules (the loss modules)."
 
+    renamed = {  # <network>_lr, as every recipe's config
+        "lr_generator": "generator_lr",
+        "lr_discriminator": "discriminator_lr",
+        "lr_value": "value_lr",
+        "lr_dynamics": "dynamics_lr",
+        "lr_bc": "bc_lr",
+    }
     presets = {
         "quick": _QUICK,
         # README command 1: the quick sizes on suboptimal-expert data (half the actions
@@ -468,13 +475,13 @@ class GOPlanRecipe(Recipe):
             return _adam(module.parameters(), lr)
 
         self.optimizers = {
-            "generator": adam(self.generator, cfg.lr_generator),
-            "discriminator": adam(self.discriminator, cfg.lr_discriminator),
-            "value": adam(self.value, cfg.lr_value),
-            "dynamics": adam(self.dynamics, cfg.lr_dynamics),
-            "gcsl": adam(self.gcsl_actor, cfg.lr_bc),
-            "wgcsl": adam(self.wgcsl_actor, cfg.lr_bc),
-            "finetuned": adam(self.finetuned, cfg.lr_generator),
+            "generator": adam(self.generator, cfg.generator_lr),
+            "discriminator": adam(self.discriminator, cfg.discriminator_lr),
+            "value": adam(self.value, cfg.value_lr),
+            "dynamics": adam(self.dynamics, cfg.dynamics_lr),
+            "gcsl": adam(self.gcsl_actor, cfg.bc_lr),
+            "wgcsl": adam(self.wgcsl_actor, cfg.bc_lr),
+            "finetuned": adam(self.finetuned, cfg.generator_lr),
         }
         self.modules = {
             "generator": self.generator,

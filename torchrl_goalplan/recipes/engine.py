@@ -275,8 +275,8 @@ class Recipe:
     # ------------------------------------------------------------ the evaluation contract
     @property
     def methods(self) -> tuple[str, ...]:
-        """The evaluated methods (default: none; recipes read them from their config)."""
-        return ()
+        """The evaluated methods: the config's ``methods`` field (none without one)."""
+        return tuple(getattr(self.cfg, "methods", ()))
 
     def test_goals(self) -> Any:
         """The run's fixed test goals.

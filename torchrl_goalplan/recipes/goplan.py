@@ -653,11 +653,6 @@ class GOPlanRecipe(Recipe):
         }
 
     # ------------------------------------------------------------------ evaluation
-    @property
-    def methods(self) -> tuple[str, ...]:
-        """The config's ``methods``."""
-        return tuple(self.cfg.methods)
-
     def eval_settings(self) -> EvalSettings:
         """One episode of ``episode_steps`` per test goal, ``eval_envs`` at a time."""
         cfg = self.cfg

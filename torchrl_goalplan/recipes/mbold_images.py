@@ -539,11 +539,6 @@ class MBOLDImagesRecipe(Recipe):
             check=EvalSettings(steps=cfg.eval_steps, num_envs=cfg.eval_envs, seed=cfg.seed),
         )  # fmt: skip
 
-    @property
-    def methods(self) -> tuple[str, ...]:
-        """The config's ``methods``."""
-        return tuple(self.cfg.methods)
-
     def eval_settings(self) -> EvalSettings:
         """One episode of ``eval_steps`` per test goal in pixel envs, ``eval_envs`` at a time."""
         cfg = self.cfg

@@ -507,11 +507,6 @@ class TAPGoalRecipe(Recipe):
             replan_every=self.cfg.replan_every,
         )
 
-    @property
-    def methods(self) -> tuple[str, ...]:
-        """The config's ``methods``."""
-        return tuple(self.cfg.methods)
-
     def eval_settings(self) -> EvalSettings:
         """Every goal in one batch of envs, success = reached at any step.
 

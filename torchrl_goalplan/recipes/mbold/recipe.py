@@ -313,11 +313,6 @@ class MBOLDRecipe(Recipe):
             self.predictor, cost, env, cfg, init_std=cfg.cem_init_std, autocast_dtype=dtype
         )
 
-    @property
-    def methods(self) -> tuple[str, ...]:
-        """The config's ``methods``."""
-        return tuple(self.cfg.methods)
-
     def eval_settings(self) -> EvalSettings:
         """One episode of ``eval_steps`` per test goal, ``eval_envs`` at a time."""
         cfg = self.cfg

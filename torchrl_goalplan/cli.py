@@ -93,8 +93,8 @@ def _write_results(
 def _keep_former(run_dir: Path, stem: str, rows: list[dict[str, Any]]) -> None:
     """Renames ``stem.json`` / ``.md`` to the first free ``stem.prevK`` if its outcome differs.
 
-    Timings (keys ending in ``seconds``) are not part of the outcome; other numbers compare to
-    a relative ``1e-6``. A former file that is not valid JSON is kept as well.
+    Timings (keys ending in ``seconds`` or ``_per_s``) are not part of the outcome; other numbers
+    compare to a relative ``1e-6``. A former file that is not valid JSON is kept as well.
     """
     former = run_dir / f"{stem}.json"
     if not former.is_file():
@@ -116,7 +116,7 @@ def _keep_former(run_dir: Path, stem: str, rows: list[dict[str, Any]]) -> None:
 def _same_outcome(a: Any, b: Any) -> bool:
     """``a == b`` for results rows, but for timings and float round-off."""
     if isinstance(a, dict) and isinstance(b, dict):
-        keys = {k for k in a.keys() | b.keys() if not str(k).endswith("seconds")}
+        keys = {k for k in a.keys() | b.keys() if not str(k).endswith(("seconds", "_per_s"))}
         return all(k in a and k in b and _same_outcome(a[k], b[k]) for k in keys)
     if isinstance(a, list) and isinstance(b, list):
         return len(a) == len(b) and all(_same_outcome(x, y) for x, y in zip(a, b, strict=True))

@@ -160,7 +160,7 @@ def test_cli_trains_and_evaluates(tmp_path, reach_root, capsys):
     # a second run of the same command resumes (nothing left to train) and evaluates again
     assert cli_main(args) == 0
     again = json.loads((run / "results.json").read_text())
-    drop = ("eval_seconds",)
+    drop = ("eval_seconds", "decisions_per_s")
     assert [{k: v for k, v in r.items() if k not in drop} for r in again] == [
         {k: v for k, v in r.items() if k not in drop} for r in rows
     ]

@@ -337,8 +337,8 @@ def _embed_images_batched(dataset: Any) -> Any:
     """The ``embed_images`` of lerobot with a batched map (same table, one Arrow call per batch).
 
     lerobot (0.4.4 to 0.7.1) embeds image bytes with ``dataset.map(embed_table_storage,
-    batched=False)``, one Arrow call per frame, even for datasets without images: about 7 ms a
-    frame, most of the cost of writing state data. Tables without image features are returned
+    batched=False)``, one Arrow call per frame, even for datasets without images: most of the
+    cost of writing state data (``docs/datasets.md``). Tables without image features are returned
     as they are.
     """
     import datasets

@@ -107,9 +107,8 @@ def make_env(
             ``test_goal_offset + i * test_goal_stride`` with stride ``num_envs *
             test_goal_stride``: the episodes are those of a :class:`~torchrl.envs.SerialEnv`
             of ``make_env(name, seed=seed + i, test_goal_offset=i, test_goal_stride=num_envs)``
-            (tested), without its per-sub-env TensorDict work (on the OGBench point maze,
-            2.6x the SerialEnv's steps per second with 8 sub-envs and 6x with 32, measured side
-            by side in ``benchmarks/bench_collection.py``, ``docs/ogbench.md``). Gymnasium's
+            (tested), without its per-sub-env TensorDict work (several times the SerialEnv's
+            steps per second: ``benchmarks/bench_collection.py``, ``docs/ogbench.md``). Gymnasium's
             auto-reset is off (``AutoresetMode.DISABLED``): TorchRL resets the finished
             sub-envs, e.g. in :meth:`~torchrl.envs.EnvBase.step_and_maybe_reset`.
         **task_kwargs: Meta-World reset parameters (fields of

@@ -533,10 +533,9 @@ def cpu_has_native_bfloat16() -> bool:
 
     oneDNN's own flag (``torch.ops.mkldnn._is_mkldnn_bf16_supported``) is not enough: it is True
     on AVX-512 CPUs without AVX512-BF16 or AMX (it counts the AVX-512 emulation), where the
-    planners measured bfloat16 2-3x slower than float32 (Intel Xeon: GOPlan 82.8 vs 30.0 ms per
-    decision). So the flag must hold *and* :func:`bfloat16_matmul_speedup` must be >= 1. On
-    AVX2-only CPUs PyTorch emulates bfloat16 at ~1.6 GFLOP/s against ~57 in float32 (one AMD
-    EPYC Zen 3 core): low precision then makes a planner tens of times slower, not faster.
+    planners run bfloat16 slower than float32. So the flag must hold *and*
+    :func:`bfloat16_matmul_speedup` must be >= 1. On AVX2-only CPUs PyTorch emulates bfloat16,
+    which makes a planner many times slower, not faster (``docs/planners.md``).
 
     Examples:
         >>> isinstance(cpu_has_native_bfloat16(), bool)

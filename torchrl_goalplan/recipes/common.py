@@ -37,10 +37,9 @@ __all__ = ["adam", "load_or_collect", "recipe_dataset"]
 def adam(params: Iterable[torch.Tensor], lr: float, **kwargs: Any) -> torch.optim.Adam:
     """Adam with the fused implementation where torch has one, else the multi-tensor one.
 
-    The fused kernel updates every parameter of the optimiser in one pass; measured on 2 AMD EPYC
-    cores with torch 2.15, for the 12 tensors of two 256 x 256 MLPs: 0.46 ms per step fused,
-    1.42 ms foreach, 1.83 ms with the default per-tensor loop. The update is the same
-    algorithm (``torch.optim.Adam``'s defaults otherwise).
+    The fused kernel updates every parameter of the optimiser in one pass (several times faster
+    than the per-tensor loop for the recipes' small MLPs; ``docs/recipes.md``). The update is
+    the same algorithm (``torch.optim.Adam``'s defaults otherwise).
 
     Args:
         params: the parameters (all on one device).

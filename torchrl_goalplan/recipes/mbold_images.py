@@ -2,9 +2,7 @@
 
 Tian et al., "Model-Based Visual Planning with Self-Supervised Functional Distances", ICLR 2021
 (arXiv 2012.15373), in its image setting (table 1), on a Meta-World task rendered at
-``image_size`` (64) pixels. It replaces the former ``examples/mbold/train_images.py`` (last at
-commit ``c903167``), with its algorithm and defaults; its ``--tiny`` settings are the
-``quick`` preset.
+``image_size`` (64) pixels.
 
 Data: a random correlated-noise LeRobot dataset with renders (``pixels``) and goal renders
 (``goal_pixels``), collected once (:func:`~torchrl_goalplan.recipes.common.recipe_dataset`).
@@ -39,12 +37,9 @@ out in its recurrent state from the first frame rather than on its own frames); 
 encoder pads its convolutions (64 -> 32 -> 16 -> 8 -> 4) and the actor counts its output layer
 among its 10 (see :mod:`torchrl_goalplan.modules.gc_networks`); CEM warm-starts each replan
 from the shifted previous plan; the default budget (2,000 episodes, 20k steps) is below MBOLD's
-10,000 episodes and 300 epochs (the ``paper`` preset has those sizes: GPU work). Deviations from
-the old script: Adam is :func:`~torchrl_goalplan.recipes.common.adam` (fused, same algorithm);
-the data are collected in a subprocess; the test goals are the state recipe's
+10,000 episodes and 300 epochs (the ``paper`` preset has those sizes: GPU work). The test goals are the state recipe's
 (:func:`~torchrl_goalplan.recipes.mbold.mbold_goal_kind`: on object tasks such as push-v3,
-only goals that zero actions do not reach);
-``q_shooting`` and ``random`` are new; the evaluation runs on the CPU (on copies of the
+only goals that zero actions do not reach); the evaluation runs on the CPU (on copies of the
 networks when they train on another device).
 
 Examples:

@@ -46,7 +46,7 @@ runs once, all in one batch of envs; success = the goal reached at any step with
 ``eval_max_steps`` (``stop_at_success``: envs at their goal stop asking the planner). Rows:
 success rate with its Wilson 95% interval, mean steps to success, planner decisions per second.
 
-Deviations from TAP, all inherited from the old script: model sizes are smaller than TAP's
+Deviations from TAP: model sizes are smaller than TAP's
 AntMaze ones (K 512 instead of 8192, 2 layers, beam 32) to fit a 2-core CPU; the chunk is 15
 steps (AntMaze: a 16-step sequence); the ``quick`` preset uses discount 0.99 instead of TAP's
 0.998 (measured better on this task, docs/tap.md).

@@ -248,6 +248,15 @@ class Recipe:
         """The run folder (``outputs/<name>`` when the config leaves it empty)."""
         return Path(self.cfg.run_dir or f"outputs/{self.name}")
 
+    @property
+    def dataset_path(self) -> Path:
+        """Where the run's dataset is; readers such as ``eval --waypoints`` load it from there.
+
+        The default: the config's ``dataset_root``, else ``RUN/dataset``.
+        """
+        root = getattr(self.cfg, "dataset_root", "")
+        return Path(root) if root else self.run_dir / "dataset"
+
     def build(self) -> None:
         """Build data, networks, losses and optimisers (called once, after seeding)."""
         raise NotImplementedError

@@ -37,10 +37,10 @@ out in its recurrent state from the first frame rather than on its own frames); 
 encoder pads its convolutions (64 -> 32 -> 16 -> 8 -> 4) and the actor counts its output layer
 among its 10 (see :mod:`torchrl_goalplan.modules.gc_networks`); CEM warm-starts each replan
 from the shifted previous plan; the default budget (2,000 episodes, 20k steps) is below MBOLD's
-10,000 episodes and 300 epochs (the ``paper`` preset has those sizes: GPU work). The test goals are the state recipe's
-(:func:`~torchrl_goalplan.recipes.mbold.mbold_goal_kind`: on object tasks such as push-v3,
-only goals that zero actions do not reach); the evaluation runs on the CPU (on copies of the
-networks when they train on another device).
+10,000 episodes and 300 epochs (the ``paper`` preset has those sizes: GPU work). The test goals
+are the state recipe's (:func:`~torchrl_goalplan.recipes.mbold.mbold_goal_kind`: on object
+tasks such as push-v3, only goals that zero actions do not reach); the evaluation runs on the
+CPU (on copies of the networks when they train on another device).
 
 Examples:
     >>> cfg = MBOLDImagesConfig.from_sources(preset="quick")

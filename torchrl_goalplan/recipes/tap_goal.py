@@ -327,6 +327,11 @@ class TAPGoalRecipe(Recipe):
     name = "tap-goal"
     config_cls = TAPGoalConfig
 
+    @property
+    def dataset_path(self) -> Path:
+        """The config's dataset folder (shared by the runs of one data setting)."""
+        return self.cfg.dataset_path
+
     def build(self) -> None:
         """Load (or collect) the dataset, then :meth:`setup`."""
         cfg = self.cfg

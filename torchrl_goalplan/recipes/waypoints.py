@@ -30,7 +30,6 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Iterator
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Literal
 
 import torch
@@ -246,8 +245,7 @@ def run_dataset(recipe: Any) -> TensorDictBase:
     from torchrl_goalplan.data import load_lerobot_dataset
     from torchrl_goalplan.data.ogbench import load_ogbench_dataset
 
-    root = getattr(recipe.cfg, "dataset_root", "") or str(recipe.run_dir / "dataset")
-    path = Path(root)
+    path = recipe.dataset_path
     if not path.exists():
         raise ConfigError(f"the run's dataset {path} is not there: the graph is built from it")
     if path.suffix == ".npz":

@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -36,6 +37,11 @@ class TAPRecipe(Recipe):
 
     name = "tap"
     config_cls = TAPConfig
+
+    @property
+    def dataset_path(self) -> Path:
+        """The config's dataset folder (shared by the runs of one data setting)."""
+        return self.cfg.dataset_path
 
     def build(self) -> None:
         """Load (or make) the dataset, then :meth:`setup`."""

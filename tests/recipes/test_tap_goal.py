@@ -10,7 +10,7 @@ import torch
 from torchrl_goalplan.data import make_policy
 from torchrl_goalplan.data.collection.maze_expert import MazeGeometry, MazeWaypointPolicy
 from torchrl_goalplan.envs import make_env
-from torchrl_goalplan.recipes import ConfigError, common, train
+from torchrl_goalplan.recipes import ConfigError, tap_goal, train
 from torchrl_goalplan.recipes.tap_goal import TAPGoalConfig, TAPGoalRecipe
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -94,7 +94,7 @@ def test_build_collects_the_waypoint_controller_through_the_collector(tmp_path, 
         calls.append((root, kwargs))
         raise RuntimeError("stop here")
 
-    monkeypatch.setattr(common, "load_or_collect", fake_load_or_collect)
+    monkeypatch.setattr(tap_goal, "load_or_collect", fake_load_or_collect)
     cfg = TAPGoalConfig(run_dir=str(tmp_path / "run"), expert_noise=0.2, data_seed=7, **TINY)
     with pytest.raises(RuntimeError, match="stop here"):
         TAPGoalRecipe(cfg).build()

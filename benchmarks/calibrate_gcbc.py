@@ -1,0 +1,343 @@
+"""Equal-update calibration of our GCBC against OGBench's own JAX GCBC (issue #32).
+
+Both sides train for the same number of updates (``--steps``) on the same data and are
+evaluated by OGBench's protocol (the env's 5 evaluation tasks x ``--eval-episodes`` episodes,
+an episode a success when the agent reaches the goal, 1000 steps at most), one run per seed:
+
+* **ours**: ``torchrl-goalplan train gcbc --preset ogbench --task TASK --dataset-root
+  DATASET --run-dir OUT/ours/seedS --seed S --steps N --num-goals 5E`` in a subprocess (the
+  run's ``results.json`` holds the per-task successes); the LeRobot folder ``--dataset-root``;
+* **theirs**: ``reference/ogbench_calibration.py`` with ``--jax-python`` (a Python with
+  ``jax``, ``flax``, ``optax``, ``distrax``, ``ml_collections`` and ``ogbench``) on OGBench's
+  ``impls/`` at ``--ogbench-impls``: OGBench's ``GCDataset`` + ``GCBCAgent`` with
+  ``agents/gcbc.py``'s ``get_config()`` and ``utils.evaluation.evaluate``, on the same data
+  written as an OGBench ``.npz`` (``export_ogbench_dataset``; ``OUT/TASK.npz`` unless
+  ``--npz``), to ``OUT/theirs/seedS.json``.
+
+Both sides of a seed run at once (``--parallel 2``, the default) or one after the other
+(``--parallel 1``). A side whose result file exists is not run again (``--force`` reruns it),
+so an interrupted calibration continues where it stopped and finished seeds are only read.
+The table (``OUT/calibration.md``, also printed) has per seed and pooled over seeds: the
+successes with Wilson 95% intervals per side, per-task successes, a two-sided two-proportion
+z-test, whether the intervals overlap, and the wall times.
+
+``python benchmarks/calibrate_gcbc.py --dataset-root DATA --out-dir OUT --seeds 0 1 2 --steps
+5000 --jax-python JAXVENV/bin/python --ogbench-impls OGBENCH/impls``; ``--smoke`` trains and
+evaluates our side only, tiny (2 updates of a 16 x 16 MLP on 2 collected episodes, 5 test
+episodes), in seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_training import cpu_model  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+REFERENCE = HERE / "reference" / "ogbench_calibration.py"
+NUM_TASKS = 5  # OGBench's evaluation tasks per env
+
+
+# ------------------------------------------------------------------------------ statistics
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of ``successes / n`` (95% for ``z = 1.96``)."""
+    from torchrl_goalplan.training import wilson_interval
+
+    return wilson_interval(successes, n, z)
+
+
+def two_proportion_p(k1: int, n1: int, k2: int, n2: int) -> float:
+    """Two-sided p-value of the pooled two-proportion z-test of ``k1 / n1`` against ``k2 / n2``.
+
+    Examples:
+        >>> two_proportion_p(10, 100, 10, 100)
+        1.0
+        >>> round(two_proportion_p(30, 100, 10, 100), 4)
+        0.0004
+    """
+    p = (k1 + k2) / (n1 + n2)
+    se = math.sqrt(p * (1 - p) * (1 / n1 + 1 / n2))
+    if se == 0:
+        return 1.0
+    z = (k1 / n1 - k2 / n2) / se
+    return math.erfc(abs(z) / math.sqrt(2))
+
+
+def overlap(a: tuple[float, float], b: tuple[float, float]) -> bool:
+    """Whether two intervals overlap."""
+    return a[0] <= b[1] and b[0] <= a[1]
+
+
+# ------------------------------------------------------------------------------ the sides
+def ours_command(args: argparse.Namespace, seed: int, run_dir: Path) -> list[str]:
+    """The CLI command of our side for ``seed``."""
+    return [
+        sys.executable, "-m", "torchrl_goalplan.cli", "train", "gcbc", "--preset", "ogbench",
+        "--task", args.task, "--dataset-root", str(args.dataset_root), "--run-dir", str(run_dir),
+        "--seed", str(seed), "--steps", str(args.steps),
+        "--num-goals", str(NUM_TASKS * args.eval_episodes),
+    ]  # fmt: skip
+
+
+def theirs_command(args: argparse.Namespace, seed: int, out: Path) -> list[str]:
+    """The reference command of OGBench's side for ``seed``."""
+    return [
+        args.jax_python, str(REFERENCE), "--ogbench-impls", args.ogbench_impls,
+        "--data", str(args.npz), "--env-name", args.task, "--seed", str(seed),
+        "--steps", str(args.steps), "--eval-episodes", str(args.eval_episodes), "--out", str(out),
+    ]  # fmt: skip
+
+
+def read_ours(run_dir: Path) -> dict[str, Any] | None:
+    """Our side's result (successes, per task, times) from its run folder, or ``None``.
+
+    The wall time is the driver's (``wall.json``) or, for a run started by hand with the same
+    command, the time from its ``config.yaml`` (written at the start) to its ``results.json``.
+    """
+    path = run_dir / "results.json"
+    if not path.is_file():
+        return None
+    row = json.loads(path.read_text())[0]
+    wall_file = run_dir / "wall.json"
+    if wall_file.is_file():
+        wall = json.loads(wall_file.read_text())["wall_s"]
+    else:
+        wall = path.stat().st_mtime - (run_dir / "config.yaml").stat().st_mtime
+    return {
+        "successes": row["successes"],
+        "episodes": row["episodes"],
+        "per_task": row.get("per_task", {}),
+        "eval_s": row["eval_seconds"],
+        "train_s": wall - row["eval_seconds"],
+        "wall_s": wall,
+    }
+
+
+def read_theirs(path: Path) -> dict[str, Any] | None:
+    """OGBench's side's result from ``ogbench_calibration.py``'s JSON, or ``None``."""
+    if not path.is_file():
+        return None
+    d = json.loads(path.read_text())
+    return {
+        "successes": d["successes"],
+        "episodes": d["episodes"],
+        "per_task": d["per_task"],
+        "eval_s": d["eval_s"],
+        "train_s": d["train_s"],
+        "wall_s": d["train_s"] + d["eval_s"],
+    }
+
+
+def export_npz(args: argparse.Namespace) -> None:
+    """Write ``--dataset-root`` as the OGBench ``.npz`` the reference trains on (once)."""
+    if Path(args.npz).is_file():
+        return
+    from torchrl_goalplan.data import export_ogbench_dataset, load_lerobot_dataset
+
+    data = load_lerobot_dataset(args.dataset_root)
+    export_ogbench_dataset(data, args.npz)
+    print(f"exported {args.dataset_root} -> {args.npz} ({data.shape[0]} transitions)")
+
+
+def run_seed(args: argparse.Namespace, seed: int) -> None:
+    """Run the missing sides of ``seed`` (both at once with ``--parallel 2``)."""
+    out = Path(args.out_dir)
+    jobs: list[tuple[str, list[str], Path, Path, Path | None]] = []
+    run_dir = out / "ours" / f"seed{seed}"
+    if "ours" in args.sides and (args.force or read_ours(run_dir) is None):
+        jobs.append(("ours", ours_command(args, seed, run_dir), out / "ours" / f"seed{seed}.log",
+                     run_dir, run_dir / "wall.json"))  # fmt: skip
+    theirs = out / "theirs" / f"seed{seed}.json"
+    if "theirs" in args.sides and (args.force or read_theirs(theirs) is None):
+        jobs.append(("theirs", theirs_command(args, seed, theirs),
+                     out / "theirs" / f"seed{seed}.log", theirs, None))  # fmt: skip
+    env = dict(os.environ)
+    env.setdefault("MUJOCO_GL", "egl")
+    env.setdefault("HF_HUB_OFFLINE", "1")
+    env.update(OMP_NUM_THREADS="1", JAX_PLATFORMS="cpu")
+    env["XLA_FLAGS"] = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+    env["PYTHONPATH"] = os.pathsep.join(
+        [str(HERE.parent), *filter(None, [os.environ.get("PYTHONPATH")])]
+    )
+    pending = list(jobs)
+    running: list[tuple[str, subprocess.Popen, float, Path | None, Any]] = []
+    while pending or running:
+        while pending and len(running) < args.parallel:
+            side, cmd, log, _, wall_file = pending.pop(0)
+            log.parent.mkdir(parents=True, exist_ok=True)
+            print(f"seed {seed}, {side}: {' '.join(cmd)}", flush=True)
+            fh = open(log, "w")  # noqa: SIM115 (closed when the job ends)
+            proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env)
+            running.append((side, proc, time.perf_counter(), wall_file, fh))
+        time.sleep(0.2)
+        for job in list(running):
+            side, proc, t0, wall_file, fh = job
+            if proc.poll() is None:
+                continue
+            running.remove(job)
+            fh.close()
+            wall = time.perf_counter() - t0
+            if proc.returncode != 0:
+                raise RuntimeError(f"seed {seed}, {side} failed (exit {proc.returncode}): see log")
+            if wall_file is not None:
+                wall_file.write_text(json.dumps({"wall_s": wall}) + "\n")
+            print(f"seed {seed}, {side}: done in {wall:.0f} s", flush=True)
+
+
+# ------------------------------------------------------------------------------ the table
+def _cell(k: int, n: int) -> str:
+    lo, hi = wilson(k, n)
+    return f"{k}/{n} = {100 * k / n:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+
+def _tasks(r: dict[str, Any]) -> str:
+    return " / ".join(str(r["per_task"].get(str(t), ["-"])[0]) for t in range(1, NUM_TASKS + 1))
+
+
+def _verdict(o: dict[str, Any] | None, t: dict[str, Any] | None) -> tuple[str, str]:
+    if o is None or t is None:
+        return "-", "-"
+    p = two_proportion_p(o["successes"], o["episodes"], t["successes"], t["episodes"])
+    ov = overlap(wilson(o["successes"], o["episodes"]), wilson(t["successes"], t["episodes"]))
+    return f"{p:.3f}", ("yes" if ov else "**no**")
+
+
+def table(results: dict[int, dict[str, dict[str, Any] | None]]) -> str:
+    """The markdown table of the seeds' results (``results[seed][side]``), pooled row last."""
+    head = (
+        "| seed | ours: successes, rate [Wilson 95%] | OGBench: successes, rate [Wilson 95%] "
+        "| ours per task (1-5) | OGBench per task (1-5) | two-proportion p | intervals overlap "
+        "| ours wall: train + eval (s) | OGBench wall: train + eval (s) |\n"
+        "|---|---|---|---|---|---:|---|---:|---:|"
+    )
+    lines = [head]
+    pooled: dict[str, dict[str, Any]] = {}
+    for seed in sorted(results):
+        o, t = results[seed].get("ours"), results[seed].get("theirs")
+        p, ov = _verdict(o, t)
+        cells = [str(seed)]
+        cells += [_cell(r["successes"], r["episodes"]) if r else "not run" for r in (o, t)]
+        cells += [_tasks(r) if r else "-" for r in (o, t)]
+        cells += [p, ov]
+        cells += [f"{r['train_s']:.0f} + {r['eval_s']:.0f}" if r else "-" for r in (o, t)]
+        lines.append("| " + " | ".join(cells) + " |")
+        for side, r in (("ours", o), ("theirs", t)):
+            if r is None:
+                continue
+            acc = pooled.setdefault(side, {"successes": 0, "episodes": 0, "per_task": {},
+                                           "train_s": 0.0, "eval_s": 0.0, "seeds": 0})  # fmt: skip
+            acc["successes"] += r["successes"]
+            acc["episodes"] += r["episodes"]
+            acc["train_s"] += r["train_s"]
+            acc["eval_s"] += r["eval_s"]
+            acc["seeds"] += 1
+            for task, (k, _) in r["per_task"].items():
+                acc["per_task"].setdefault(task, [0, 0])[0] += k
+    if len(results) > 1 and pooled:
+        o, t = pooled.get("ours"), pooled.get("theirs")
+        p, ov = _verdict(o, t)
+        cells = ["pooled"]
+        cells += [_cell(r["successes"], r["episodes"]) if r else "not run" for r in (o, t)]
+        cells += [_tasks(r) if r else "-" for r in (o, t)]
+        cells += [p, ov]
+        cells += [f"{r['train_s']:.0f} + {r['eval_s']:.0f} ({r['seeds']} runs)" if r else "-"
+                  for r in (o, t)]  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------ main
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    """The command line."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--dataset-root", default=None, help="the LeRobot dataset (ours)")
+    p.add_argument("--npz", default=None, help="the same data as an OGBench .npz (theirs)")
+    p.add_argument("--task", default="pointmaze-medium-navigate-v0")
+    p.add_argument("--out-dir", default="calibration")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--steps", type=int, default=5000, help="updates, both sides")
+    p.add_argument("--eval-episodes", type=int, default=50, help="per task, both sides")
+    p.add_argument("--sides", nargs="+", default=["ours", "theirs"], choices=("ours", "theirs"))
+    p.add_argument("--parallel", type=int, default=2, choices=(1, 2))
+    p.add_argument("--force", action="store_true", help="rerun sides whose results exist")
+    p.add_argument("--report-only", action="store_true", help="only read results, run nothing")
+    p.add_argument("--ogbench-impls", default=None, help="OGBench's impls/ folder")
+    p.add_argument("--jax-python", default=None, help="Python of a venv with jax, ogbench, ...")
+    p.add_argument("--smoke", action="store_true", help="ours only, tiny, in seconds")
+    args = p.parse_args(argv)
+    if args.npz is None:
+        args.npz = str(Path(args.out_dir) / f"{args.task}.npz")
+    return args
+
+
+def smoke() -> int:
+    """Our side in this process, tiny: collect 2 episodes, 2 updates, 5 test episodes."""
+    from torchrl_goalplan.cli import main as cli
+
+    tmp = Path(tempfile.mkdtemp(prefix="calibrate_gcbc_"))
+    run_dir = tmp / "ours" / "seed0"
+    t0 = time.perf_counter()
+    status = cli(
+        [
+            "train", "gcbc", "--preset", "ogbench", "--dataset-root", str(tmp / "data"),
+            "--run-dir", str(run_dir), "--seed", "0", "--steps", "2", "--cells", "16", "16",
+            "--batch-size", "32", "--num-episodes", "2", "--episode-steps", "20",
+            "--num-goals", "5", "--eval-envs", "5", "--log-every", "1", "--checkpoint-every", "2",
+        ]
+    )  # fmt: skip
+    if status != 0:
+        return status
+    (run_dir / "wall.json").write_text(json.dumps({"wall_s": time.perf_counter() - t0}))
+    print(f"CPU: {cpu_model()}; smoke: ours only (theirs not run)")
+    print(table({0: {"ours": read_ours(run_dir), "theirs": None}}))
+    shutil.rmtree(tmp, ignore_errors=True)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the calibration (or read it) and print and write the table; the exit status."""
+    args = parse_args(argv)
+    if args.smoke:
+        return smoke()
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if not args.report_only:
+        if "theirs" in args.sides and not (args.jax_python and args.ogbench_impls):
+            print("theirs needs --jax-python and --ogbench-impls", file=sys.stderr)
+            return 2
+        if args.dataset_root is None:
+            print("--dataset-root is needed", file=sys.stderr)
+            return 2
+        if "theirs" in args.sides:
+            export_npz(args)
+    results: dict[int, dict[str, dict[str, Any] | None]] = {}
+    for seed in args.seeds:
+        if not args.report_only:
+            run_seed(args, seed)
+        results[seed] = {
+            "ours": read_ours(out / "ours" / f"seed{seed}"),
+            "theirs": read_theirs(out / "theirs" / f"seed{seed}.json"),
+        }
+        text = table(results)
+        (out / "calibration.md").write_text(
+            f"CPU: {cpu_model()}; {args.task}, {args.steps} updates per side, "
+            f"{NUM_TASKS} tasks x {args.eval_episodes} episodes per run\n\n{text}\n"
+        )
+        print(text, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

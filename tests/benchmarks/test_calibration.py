@@ -1,0 +1,90 @@
+"""``benchmarks/calibrate_gcbc.py``: its statistics and table, on result files written here.
+
+The script's ``--smoke`` run (our side, tiny) is part of ``test_benchmarks_smoke.py``, which
+picks every ``benchmarks/*.py`` up by itself; this file checks what it makes of both sides'
+result files without training anything.
+"""
+
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "calibrate_gcbc.py"
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("calibrate_gcbc", BENCH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _write_ours(run_dir: Path, per_task: list[int], wall: float = 100.0) -> None:
+    run_dir.mkdir(parents=True)
+    (run_dir / "config.yaml").write_text("seed: 0\n")
+    row = {
+        "method": "gcbc",
+        "successes": sum(per_task),
+        "episodes": 50 * len(per_task),
+        "eval_seconds": 30.0,
+        "per_task": {str(i + 1): [k, 50] for i, k in enumerate(per_task)},
+    }
+    (run_dir / "results.json").write_text(json.dumps([row]))
+    (run_dir / "wall.json").write_text(json.dumps({"wall_s": wall}))
+
+
+def _write_theirs(path: Path, per_task: list[int]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    d = {
+        "successes": sum(per_task),
+        "episodes": 50 * len(per_task),
+        "per_task": {str(i + 1): [k, 50] for i, k in enumerate(per_task)},
+        "train_s": 60.0,
+        "eval_s": 40.0,
+    }
+    path.write_text(json.dumps(d))
+
+
+def test_two_proportion_p_matches_the_normal_tail():
+    mod = _load()
+    assert mod.two_proportion_p(0, 250, 0, 250) == 1.0
+    assert mod.two_proportion_p(25, 250, 25, 250) == 1.0
+    # 30/100 against 10/100: pooled p 0.2, se sqrt(0.2 * 0.8 * 0.02) = 0.0566, z = 3.536
+    assert math.isclose(
+        mod.two_proportion_p(30, 100, 10, 100), math.erfc(3.5355 / 2**0.5), rel_tol=1e-3
+    )
+    assert mod.two_proportion_p(30, 100, 10, 100) == mod.two_proportion_p(10, 100, 30, 100)
+
+
+def test_table_reads_both_sides_and_pools_the_seeds(tmp_path):
+    mod = _load()
+    _write_ours(tmp_path / "ours" / "seed0", [10, 5, 0, 0, 1])
+    _write_theirs(tmp_path / "theirs" / "seed0.json", [12, 4, 0, 1, 0])
+    _write_ours(tmp_path / "ours" / "seed1", [50, 50, 50, 50, 50])
+    _write_theirs(tmp_path / "theirs" / "seed1.json", [0, 0, 0, 0, 0])
+    results = {
+        s: {
+            "ours": mod.read_ours(tmp_path / "ours" / f"seed{s}"),
+            "theirs": mod.read_theirs(tmp_path / "theirs" / f"seed{s}.json"),
+        }
+        for s in (0, 1)
+    }
+    assert results[0]["ours"]["train_s"] == 70.0  # wall 100 - eval 30
+    lines = mod.table(results).splitlines()
+    assert len(lines) == 5  # header, rule, 2 seeds, pooled
+    seed0, seed1, pooled = lines[2], lines[3], lines[4]
+    assert "16/250 = 6.4%" in seed0 and "17/250 = 6.8%" in seed0
+    assert "10 / 5 / 0 / 0 / 1" in seed0 and "12 / 4 / 0 / 1 / 0" in seed0
+    assert "| yes |" in seed0
+    assert "| **no** |" in seed1 and "| 0.000 |" in seed1
+    assert pooled.startswith("| pooled") and "266/500" in pooled and "17/500" in pooled
+    assert "60 / 55 / 50 / 50 / 51" in pooled
+
+
+def test_a_missing_side_is_not_run(tmp_path):
+    mod = _load()
+    _write_ours(tmp_path / "ours" / "seed0", [1, 0, 0, 0, 0])
+    assert mod.read_theirs(tmp_path / "theirs" / "seed0.json") is None
+    row = mod.table({0: {"ours": mod.read_ours(tmp_path / "ours" / "seed0"), "theirs": None}})
+    assert "not run" in row.splitlines()[2]

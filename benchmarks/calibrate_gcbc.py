@@ -111,8 +111,10 @@ def read_ours(run_dir: Path) -> dict[str, Any] | None:
         return None
     row = json.loads(path.read_text())[0]
     wall_file = run_dir / "wall.json"
+    cpu = None
     if wall_file.is_file():
-        wall = json.loads(wall_file.read_text())["wall_s"]
+        timing = json.loads(wall_file.read_text())
+        wall, cpu = timing["wall_s"], timing.get("cpu_s")
     else:
         wall = path.stat().st_mtime - (run_dir / "config.yaml").stat().st_mtime
     return {
@@ -122,6 +124,7 @@ def read_ours(run_dir: Path) -> dict[str, Any] | None:
         "eval_s": row["eval_seconds"],
         "train_s": wall - row["eval_seconds"],
         "wall_s": wall,
+        "cpu_s": cpu,
     }
 
 
@@ -137,6 +140,7 @@ def read_theirs(path: Path) -> dict[str, Any] | None:
         "eval_s": d["eval_s"],
         "train_s": d["train_s"],
         "wall_s": d["train_s"] + d["eval_s"],
+        "cpu_s": d.get("train_cpu_s", 0.0) + d.get("eval_cpu_s", 0.0),
     }
 
 
@@ -184,16 +188,19 @@ def run_seed(args: argparse.Namespace, seed: int) -> None:
         time.sleep(0.2)
         for job in list(running):
             side, proc, t0, wall_file, fh = job
-            if proc.poll() is None:
+            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)  # its own CPU time too
+            if pid == 0:
                 continue
+            proc.returncode = os.waitstatus_to_exitcode(status)
             running.remove(job)
             fh.close()
             wall = time.perf_counter() - t0
+            cpu = usage.ru_utime + usage.ru_stime
             if proc.returncode != 0:
                 raise RuntimeError(f"seed {seed}, {side} failed (exit {proc.returncode}): see log")
             if wall_file is not None:
-                wall_file.write_text(json.dumps({"wall_s": wall}) + "\n")
-            print(f"seed {seed}, {side}: done in {wall:.0f} s", flush=True)
+                wall_file.write_text(json.dumps({"wall_s": wall, "cpu_s": cpu}) + "\n")
+            print(f"seed {seed}, {side}: done in {wall:.0f} s ({cpu:.0f} s CPU)", flush=True)
 
 
 # ------------------------------------------------------------------------------ the table
@@ -204,6 +211,13 @@ def _cell(k: int, n: int) -> str:
 
 def _tasks(r: dict[str, Any]) -> str:
     return " / ".join(str(r["per_task"].get(str(t), ["-"])[0]) for t in range(1, NUM_TASKS + 1))
+
+
+def _times(r: dict[str, Any] | None) -> str:
+    if r is None:
+        return "-"
+    cpu = "" if r.get("cpu_s") is None else f" (CPU {r['cpu_s']:.0f})"
+    return f"{r['train_s']:.0f} + {r['eval_s']:.0f}{cpu}"
 
 
 def _verdict(o: dict[str, Any] | None, t: dict[str, Any] | None) -> tuple[str, str]:
@@ -219,7 +233,7 @@ def table(results: dict[int, dict[str, dict[str, Any] | None]]) -> str:
     head = (
         "| seed | ours: successes, rate [Wilson 95%] | OGBench: successes, rate [Wilson 95%] "
         "| ours per task (1-5) | OGBench per task (1-5) | two-proportion p | intervals overlap "
-        "| ours wall: train + eval (s) | OGBench wall: train + eval (s) |\n"
+        "| ours wall: train + eval (process CPU), s | OGBench wall: train + eval (CPU), s |\n"
         "|---|---|---|---|---|---:|---|---:|---:|"
     )
     lines = [head]
@@ -231,7 +245,7 @@ def table(results: dict[int, dict[str, dict[str, Any] | None]]) -> str:
         cells += [_cell(r["successes"], r["episodes"]) if r else "not run" for r in (o, t)]
         cells += [_tasks(r) if r else "-" for r in (o, t)]
         cells += [p, ov]
-        cells += [f"{r['train_s']:.0f} + {r['eval_s']:.0f}" if r else "-" for r in (o, t)]
+        cells += [_times(r) for r in (o, t)]
         lines.append("| " + " | ".join(cells) + " |")
         for side, r in (("ours", o), ("theirs", t)):
             if r is None:
@@ -255,7 +269,24 @@ def table(results: dict[int, dict[str, dict[str, Any] | None]]) -> str:
         cells += [f"{r['train_s']:.0f} + {r['eval_s']:.0f} ({r['seeds']} runs)" if r else "-"
                   for r in (o, t)]  # fmt: skip
         lines.append("| " + " | ".join(cells) + " |")
+        cells = ["mean ± std over seeds"]
+        for side in ("ours", "theirs"):
+            rates = [100 * r["successes"] / r["episodes"] for s in results.values()
+                     if (r := s.get(side)) is not None]  # fmt: skip
+            cells.append(_mean_std(rates))
+        lines.append("| " + " | ".join(cells) + " | | | | | | |")
     return "\n".join(lines)
+
+
+def _mean_std(rates: list[float]) -> str:
+    """``mean ± sample std (n seeds)`` of success rates in %."""
+    if not rates:
+        return "-"
+    mean = sum(rates) / len(rates)
+    if len(rates) == 1:
+        return f"{mean:.1f}% (1 seed)"
+    std = math.sqrt(sum((r - mean) ** 2 for r in rates) / (len(rates) - 1))
+    return f"{mean:.1f} ± {std:.1f}% ({len(rates)} seeds)"
 
 
 # ------------------------------------------------------------------------------ main

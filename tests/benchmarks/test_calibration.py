@@ -72,14 +72,15 @@ def test_table_reads_both_sides_and_pools_the_seeds(tmp_path):
     }
     assert results[0]["ours"]["train_s"] == 70.0  # wall 100 - eval 30
     lines = mod.table(results).splitlines()
-    assert len(lines) == 5  # header, rule, 2 seeds, pooled
-    seed0, seed1, pooled = lines[2], lines[3], lines[4]
+    assert len(lines) == 6  # header, rule, 2 seeds, pooled, mean over seeds
+    seed0, seed1, pooled, means = lines[2], lines[3], lines[4], lines[5]
     assert "16/250 = 6.4%" in seed0 and "17/250 = 6.8%" in seed0
     assert "10 / 5 / 0 / 0 / 1" in seed0 and "12 / 4 / 0 / 1 / 0" in seed0
     assert "| yes |" in seed0
     assert "| **no** |" in seed1 and "| 0.000 |" in seed1
     assert pooled.startswith("| pooled") and "266/500" in pooled and "17/500" in pooled
     assert "60 / 55 / 50 / 50 / 51" in pooled
+    assert "53.2 ± 66.2% (2 seeds)" in means and "3.4 ± 4.8% (2 seeds)" in means
 
 
 def test_a_missing_side_is_not_run(tmp_path):

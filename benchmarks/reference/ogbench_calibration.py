@@ -19,8 +19,10 @@ nothing of it is copied here. What it does, step by step as OGBench's ``impls/ma
    info at its last step (the env ends an episode at the goal, or after 1000 steps).
 
 Writes ``--out`` (JSON): the config, per-task successes, the training loss at the end, and the
-wall / process-CPU seconds of training and evaluation. ``--steps 2 --eval-episodes 1`` is a
-tiny check that the pieces fit.
+wall / process-CPU seconds of training and evaluation. ``--save-params`` also writes the trained
+actor's arrays (Flax's parameter tree flattened, ``/``-joined names) to an ``.npz``, so that
+another evaluation can run the same policy; ``--eval-episodes 0`` skips the evaluation.
+``--steps 2 --eval-episodes 1`` is a tiny check that the pieces fit.
 """
 
 from __future__ import annotations
@@ -47,6 +49,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--log-every", type=int, default=1000)
     p.add_argument("--core", type=int, default=None, help="pin to this CPU")
     p.add_argument("--out", required=True, help="JSON results file")
+    p.add_argument(
+        "--save-params", default=None, help="also write the trained actor's arrays (.npz)"
+    )
     return p.parse_args(argv)
 
 
@@ -93,11 +98,16 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps(row), flush=True)
     jax.block_until_ready(agent)
     train_s, train_cpu = time.perf_counter() - t0, time.process_time() - c0
+    if args.save_params:
+        from flax.traverse_util import flatten_dict
+
+        flat = flatten_dict(jax.device_get(agent.network.params), sep="/")
+        np.savez(args.save_params, **{k: np.asarray(v) for k, v in flat.items()})
 
     t0, c0 = time.perf_counter(), time.process_time()
     env.reset(seed=args.seed)  # the env's own generator; the tasks' noise uses np.random
     task_infos = env.unwrapped.task_infos
-    num_tasks = args.eval_tasks or len(task_infos)
+    num_tasks = 0 if args.eval_episodes == 0 else args.eval_tasks or len(task_infos)
     per_task: dict[str, list[int]] = {}
     for task_id in range(1, num_tasks + 1):
         stats, trajs, _ = evaluate(

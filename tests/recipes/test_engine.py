@@ -154,3 +154,21 @@ def test_autocast_option_runs_updates_in_bfloat16_and_keeps_float32_weights(tmp_
     }
     assert read_scalar(cfg.run_dir, "weight_fp32") == {2: 1.0, 4: 1.0}
     assert torch.isfinite(torch.tensor(list(read_scalar(cfg.run_dir, "loss_actor").values()))).all()
+
+
+def test_a_dataset_folder_outside_the_run_is_pinned_as_an_absolute_path(tmp_path, monkeypatch):
+    """tap-goal's shared data folder is relative to the working directory: the run's config
+    records it absolute, so `eval RUN` from elsewhere finds it; a run-folder dataset is left."""
+    from torchrl_goalplan.recipes.engine import _pin_shared_dataset
+    from torchrl_goalplan.recipes.gcbc import GCBCConfig, GCBCRecipe
+    from torchrl_goalplan.recipes.tap_goal import TAPGoalConfig, TAPGoalRecipe
+
+    monkeypatch.chdir(tmp_path)
+    cfg = TAPGoalConfig.from_sources(preset="quick", overrides=["--run-dir", "run"])
+    tap = TAPGoalRecipe(cfg)
+    _pin_shared_dataset(tap)
+    assert tap.cfg.dataset_root == str(tmp_path / cfg.dataset_path)
+    assert tap.cfg.steps == cfg.steps and tap.cfg.phases == cfg.phases
+    gcbc = GCBCRecipe(GCBCConfig(run_dir="g"))
+    _pin_shared_dataset(gcbc)
+    assert gcbc.cfg.dataset_root == ""  # RUN/dataset moves with the run folder

@@ -49,6 +49,7 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import os
 import signal
@@ -358,6 +359,21 @@ class Recipe:
                 obj.load_state_dict(saved[key])
 
 
+def _pin_shared_dataset(recipe: Recipe) -> None:
+    """Write a dataset folder outside the run folder into the config as an absolute path.
+
+    A default dataset folder relative to the working directory (tap's ``outputs/tap_*``) would
+    send a later ``eval RUN`` started elsewhere to collect the data again; one inside the run
+    folder moves with it and stays as it is.
+    """
+    cfg: Any = recipe.cfg
+    if "dataset_root" not in {f.name for f in dataclasses.fields(cfg)} or cfg.dataset_root:
+        return
+    path, run_dir = recipe.dataset_path.resolve(), recipe.run_dir.resolve()
+    if not path.is_relative_to(run_dir):
+        recipe.cfg = dataclasses.replace(cfg, dataset_root=str(path))
+
+
 def restore(recipe: Recipe, step: int | None = None, *, write: bool = True) -> int:
     """Seed and build ``recipe`` in its run folder, and load its newest checkpoint if any.
 
@@ -378,6 +394,8 @@ def restore(recipe: Recipe, step: int | None = None, *, write: bool = True) -> i
         RunDirError: if the run folder belongs to something else, a checkpoint is not ours,
             ``step`` has no kept checkpoint, or no checkpoint of the folder is readable.
     """
+    if write:
+        _pin_shared_dataset(recipe)
     cfg = recipe.cfg
     info = init_process_group(cfg.device)
     recipe.world, recipe.sharder = info, BatchSharder(info)

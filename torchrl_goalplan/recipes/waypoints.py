@@ -56,6 +56,8 @@ __all__ = [
 
 #: (reach, max_edge_length) by distance, in the distance's units.
 _DEFAULTS = {"oracle": (1.5, 2.0), "euclidean": (1.5, 2.0), "run": (10.0, 15.0)}
+#: state-side candidate nodes by distance (``None``: all nodes, the exact search).
+_CANDIDATES: dict[str, int | None] = {"oracle": None, "euclidean": None, "run": 64}
 
 
 @dataclass
@@ -72,6 +74,10 @@ class WaypointOptions:
         replan_every: steps between replans.
         method: all-pairs shortest paths, ``"dijkstra"`` (SciPy, fast on CPUs for sparse
             graphs) or ``"floyd_warshall"`` (torch, any device).
+        candidates: nodes a state is scored against at a replan, its nearest in achieved-goal
+            space (the planner's ``candidates``; default: all nodes for oracle / euclidean,
+            whose distances are one table lookup or ``cdist``, and 64 for a learned distance,
+            whose every pair is a critic row).
     """
 
     distance: Literal["oracle", "euclidean", "run"] = "oracle"
@@ -81,6 +87,7 @@ class WaypointOptions:
     max_edge_length: float | None = None
     replan_every: int = 1
     method: Literal["dijkstra", "floyd_warshall"] = "dijkstra"
+    candidates: int | None = None
 
     def __post_init__(self) -> None:
         if self.distance not in _DEFAULTS:
@@ -94,6 +101,8 @@ class WaypointOptions:
                 f"need --graph-nodes >= 2 and --replan-every >= 1, got {self.nodes}, "
                 f"{self.replan_every}"
             )
+        if self.candidates is not None and self.candidates < 1:
+            raise ConfigError(f"candidates must be >= 1, got {self.candidates}")
         if self.method not in ("dijkstra", "floyd_warshall"):
             raise ConfigError(f"--graph-method {self.method!r}: dijkstra or floyd_warshall")
 
@@ -106,6 +115,12 @@ class WaypointOptions:
         if self.max_edge_length is not None:
             return self.max_edge_length
         return _DEFAULTS[self.distance][1]
+
+    def resolved_candidates(self) -> int | None:
+        """``candidates``, or its default for the distance (``None``: all nodes)."""
+        if self.candidates is not None:
+            return self.candidates
+        return _CANDIDATES[self.distance]
 
     @property
     def label(self) -> str:
@@ -196,8 +211,14 @@ def waypoint_evaluation(graph: WaypointGraph, options: WaypointOptions) -> Itera
     made: list[WaypointPlanner] = []
 
     def wrap(policy: Any) -> WaypointPlanner:
+        candidates = options.resolved_candidates()
         planner = WaypointPlanner(
-            policy, graph, reach=options.resolved_reach(), replan_every=options.replan_every
+            policy,
+            graph,
+            reach=options.resolved_reach(),
+            replan_every=options.replan_every,
+            candidates=candidates,
+            candidate_key=None if candidates is None else "achieved_goal",
         )
         made.append(planner)
         return planner
@@ -224,7 +245,8 @@ def waypoint_rows(
         which the graph had no path to the goal, summed over the evaluation's planners).
     """
     no_path = sum(int(p.no_path_steps) for p in planners)
-    info = {"distance": options.distance, "nodes": options.nodes, "reach": options.resolved_reach()}
+    info = {"distance": options.distance, "nodes": options.nodes, "reach": options.resolved_reach(),
+            "candidates": options.resolved_candidates()}  # fmt: skip
     return [
         {**row, "method": f"{row['method']} + {options.label}", "waypoints": info,
          "no_path_steps": no_path}

@@ -166,6 +166,9 @@ def main(argv=None) -> None:
     p.add_argument("--fw-limit", type=int, default=5000, help="largest K for Floyd-Warshall")
     p.add_argument("--step-nodes", type=int, default=None, help="K of the per-step benchmark")
     p.add_argument("--core", type=int, default=0)
+    p.add_argument("--skip-build", action="store_true", help="only the per-step table")
+    p.add_argument("--envs", type=int, nargs="*", default=[1, 50], help="env batch sizes")
+    p.add_argument("--every", type=int, nargs="*", default=[1, 10, 50], help="replan cadences")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     if hasattr(os, "sched_setaffinity"):
@@ -190,7 +193,7 @@ def main(argv=None) -> None:
         "Floyd-Warshall s | Dijkstra (SciPy) s | edges |"
     )
     print("|---|---|---|---|---|---|---|")
-    for k in nodes:
+    for k in [] if args.skip_build else nodes:
         r = bench_build(data, k, distance, 10.0, args.fw_limit)
         fw = "not run" if r["fw"] != r["fw"] else f"{r['fw']:.2f}"
         print(
@@ -206,8 +209,8 @@ def main(argv=None) -> None:
     print(f"\n## per-step time, 3 x 256 MLP actor, K = {step_k} nodes (ms per env step)\n")
     print("| envs | replan every | actor ms | actor + waypoints ms | overhead |")
     print("|---|---|---|---|---|")
-    for envs in (1, 50):
-        for every in (1, 10, 50):
+    for envs in args.envs:
+        for every in args.every:
             t = bench_step(graph, actor, data, envs, steps, every, repeats)
             over = t["wrapped"] / t["actor"] - 1
             print(

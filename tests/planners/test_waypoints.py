@@ -207,6 +207,122 @@ def test_replan_every_keeps_waypoints_and_is_init_replans(toy_graph):
     assert torch.equal(w3[1], TOY_GOALS[1]) and torch.equal(w3[2:], w0[2:])
 
 
+class _CountingGoalSide:
+    """Wraps a planner's ``goal_side`` and records how many goals each call computed."""
+
+    def __init__(self, planner):
+        self.calls, self._inner = [], planner.goal_side
+        planner.goal_side = self
+
+    def __call__(self, goal):
+        self.calls.append(goal.shape[0])
+        return self._inner(goal)
+
+
+def test_goal_side_is_cached_and_refreshed_on_new_goal_is_init_and_reset(toy_graph):
+    planner = WaypointPlanner(greedy_actor(), toy_graph, reach=1.4)
+    count = _CountingGoalSide(planner)
+    goals = TOY_GOALS.clone()
+    td = TensorDict({"observation": TOY_STARTS, "desired_goal": goals}, [4])
+
+    def step(obs, goal, init=None):
+        td = TensorDict({"observation": obs, "desired_goal": goal}, [4])
+        if init is not None:
+            td["is_init"] = torch.tensor(init)[:, None]
+        wp = planner(td)["waypoint", "goal"]
+        fresh = WaypointPlanner(greedy_actor(), toy_graph, reach=1.4).plan(obs, goal)[0]
+        assert torch.equal(wp, fresh)  # the cached goal side gives the uncached waypoints
+        return wp
+
+    step(TOY_STARTS, goals)
+    assert count.calls == [4]
+    moved = TOY_STARTS + 0.1
+    step(moved, goals)  # same goals, new states: no goal-side work
+    assert count.calls == [4]
+    goals[2] = torch.tensor([0.5, 3.5])
+    step(moved, goals)  # one new goal: only its env
+    assert count.calls == [4, 1]
+    step(moved, goals, init=[True, False, False, False])  # a reset env: its goal side again
+    assert count.calls == [4, 1, 1]
+    planner.reset(torch.tensor([False, False, False, True]))
+    step(moved, goals)
+    assert count.calls == [4, 1, 1, 1]
+    planner.reset()
+    step(moved, goals)
+    assert count.calls == [4, 1, 1, 1, 4]
+    td["desired_goal"] = goals  # with a cadence, a new goal waits for the env's replan
+    planner = WaypointPlanner(greedy_actor(), toy_graph, reach=1.4, replan_every=3)
+    count = _CountingGoalSide(planner)
+    for t in range(7):
+        planner(td.clone())
+    assert count.calls == [4]
+
+
+@pytest.mark.parametrize("key", [None, "achieved_goal"])
+def test_candidate_preselection_equals_full_search_when_it_covers_all_nodes(toy_graph, key):
+    g = torch.Generator().manual_seed(2)
+    data = toy_dataset(num_envs=4, steps=30, seed=5)
+    states = data["observation"][torch.randperm(len(data), generator=g)[:16]]
+    goals = toy_graph.node_target[torch.randperm(toy_graph.num_nodes, generator=g)[:16]] + 0.05
+    full = WaypointPlanner(greedy_actor(), toy_graph, reach=1.4)
+    want = full.plan(states, goals)
+    k = toy_graph.num_nodes
+    for c in (k, k + 7):
+        near = WaypointPlanner(
+            greedy_actor(), toy_graph, reach=1.4, candidates=c, candidate_key=key
+        )
+        assert near.candidates == k
+        got = near.plan(states, goals, point=states)
+        assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+    # through forward, reading the state's candidate_key entry (the achieved goal here)
+    td = TensorDict({"observation": states, "achieved_goal": states, "desired_goal": goals}, [16])
+    near = WaypointPlanner(greedy_actor(), toy_graph, reach=1.4, candidates=k, candidate_key=key)
+    assert torch.equal(near(td)["waypoint", "goal"], want[0])
+    # a few candidates: the distance scores B * c state rows, not B * K
+    rows = []
+
+    class Counting(EuclideanDistance):
+        def forward(self, source, target):
+            rows.append(source.shape[0])
+            return super().forward(source, target)
+
+    few = WaypointPlanner(greedy_actor(), toy_graph, reach=1.4, candidates=8, candidate_key=key)
+    few.graph.distance, saved = Counting(step_size=STEP), few.graph.distance
+    try:
+        wp, no_path = few.plan(states, goals, point=states, goal_side=full.goal_side(goals))
+    finally:
+        few.graph.distance = saved
+    assert rows == [16 * 8, 16]  # the candidates, then the direct d(s, g)
+    assert wp.shape == goals.shape and not no_path.any()
+    with pytest.raises(ValueError, match="candidates must be >= 1"):
+        WaypointPlanner(greedy_actor(), toy_graph, reach=1.4, candidates=0)
+    if key is not None:
+        with pytest.raises(ValueError, match="pass point="):
+            few.plan(states, goals)
+        with pytest.raises(KeyError, match="achieved_goal"):
+            few(TensorDict({"observation": states, "desired_goal": goals}, [16]))
+    with pytest.raises(ValueError, match="candidate_key 'pixels'"):
+        WaypointPlanner(greedy_actor(), toy_graph, reach=1.4, candidates=4, candidate_key="pixels")
+
+
+def test_no_path_steps_count_the_flagged_env_steps():
+    xy = torch.tensor([[0.0, 0.0], [1.0, 0.0], [10.0, 0.0], [11.0, 0.0]])
+    nodes = TensorDict({"observation": xy, "achieved_goal": xy}, [4])
+    graph = WaypointGraph(nodes, EuclideanDistance(), max_edge_length=1.5)
+    planner = WaypointPlanner(greedy_actor(), graph, reach=1.2, replan_every=3)
+    flagged = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for t in range(10):
+            goal = torch.tensor([[11.0, 0.0], [1.0, 0.5] if t < 4 else [10.0, 0.0]])
+            td = TensorDict({"observation": torch.zeros(2, 2), "desired_goal": goal}, [2])
+            td["is_init"] = torch.tensor([[t == 5], [t == 5]])
+            flagged += int(planner(td)["waypoint", "no_path"].sum())
+            assert int(planner.no_path_steps) == flagged
+        planner.reset()
+        assert int(planner.no_path_steps) == flagged > 10
+
+
 def test_no_path_gives_the_goal_warns_once_and_flags():
     xy = torch.tensor([[0.0, 0.0], [1.0, 0.0], [10.0, 0.0], [11.0, 0.0]])
     nodes = TensorDict({"observation": xy, "achieved_goal": xy}, [4])

@@ -20,6 +20,30 @@ from torchrl_goalplan.planners.waypoints.graph import WaypointGraph, pairwise_di
 __all__ = ["WaypointPlanner"]
 
 
+def _reach_table(
+    dist: Tensor, reach: float, *, max_fraction: float = 0.5, chunk: int = 256
+) -> tuple[Tensor | None, Tensor | None]:
+    """For every node the nodes at most ``reach`` from it, in node order (waypoint candidates).
+
+    Returns ``(nodes (K, R) int64, valid (K, R) bool)``, ``R`` the largest such count (rows
+    padded with masked entries), or ``(None, None)`` when ``R > max_fraction K`` (the full
+    ``(B, K)`` search is then as cheap).
+    """
+    k = dist.shape[0]
+    counts = torch.cat([(dist[a : a + chunk] <= reach).sum(1) for a in range(0, k, chunk)])
+    r = int(counts.max()) if k else 0
+    if r > max_fraction * k:
+        return None, None
+    nodes, valid = [], []
+    for a in range(0, k, chunk):
+        inside = dist[a : a + chunk] <= reach
+        # stable sort of "outside" (False first): the nodes within reach first, in node order
+        order = torch.argsort((~inside).to(torch.uint8), dim=1, stable=True)[:, :r]
+        nodes.append(order)
+        valid.append(inside.gather(1, order))
+    return torch.cat(nodes), torch.cat(valid)
+
+
 class WaypointPlanner(TensorDictModuleBase):
     """Hands a goal-conditioned controller waypoints on shortest graph paths (SoRB).
 
@@ -31,9 +55,10 @@ class WaypointPlanner(TensorDictModuleBase):
        ``dg[b, j] = d(n_j, g_b)`` (pruned at the graph's ``max_edge_length``), which gives every
        node's cost to the goal, ``to_goal[b, i] = min_j D[i, j] + dg[b, j]``, and the node ``j``
        by which it leaves the graph. This **goal side depends on the goal only**: it is cached
-       per env and computed again only for envs whose goal changed, whose ``is_init_key`` entry
-       is set, or that were passed to :meth:`reset` (one ``(K, R)`` distance call for the ``R``
-       refreshed envs);
+       per env and computed again only when an env's goal changed, its ``is_init_key`` entry
+       is set, or it was passed to :meth:`reset` (one ``(K, R)`` distance call for the ``R``
+       refreshed envs; for all ``B`` envs when the distance has a ``pairwise`` fast path, so
+       that its rounding does not depend on which envs reset);
     2. the state joins the graph: ``ds[b, i] = d(s_b, n_i)``, pruned at ``max_edge_length``, for
        all ``K`` nodes, or, with ``candidates = c``, only for the ``c`` nodes nearest to the
        state (Euclidean, in the ``candidate_key`` space, e.g. achieved goals): ``B c`` distance
@@ -181,6 +206,9 @@ class WaypointPlanner(TensorDictModuleBase):
         points = graph.node_source if candidate_key is None else graph.nodes.get(candidate_key)
         points = points.reshape(graph.num_nodes, -1).float().clone()
         self.register_buffer("node_candidate", points, persistent=False)
+        nodes, valid = _reach_table(graph.dist, self.reach)
+        self.register_buffer("reach_nodes", nodes, persistent=False)
+        self.register_buffer("reach_valid", valid, persistent=False)
         in_keys = [observation_key, goal_key, *policy.in_keys, is_init_key]
         if candidate_key is not None:
             in_keys.append(candidate_key)
@@ -276,6 +304,11 @@ class WaypointPlanner(TensorDictModuleBase):
         g = self.graph
         b = obs.shape[0]
         if self.candidates is None:
+            fast = getattr(g.distance, "pairwise", None)
+            if callable(fast) and g.max_edge_length is not None:
+                # NaN (no edge) and pruning in one (B, K) op: pairwise_distances' values
+                ds = fast(obs, g.node_target).float()
+                return torch.where(ds <= g.max_edge_length, ds, _INF), None
             ds = pairwise_distances(g.distance, obs, g.node_target, chunk_size=g.chunk_size)
             near = None
         else:
@@ -351,12 +384,22 @@ class WaypointPlanner(TensorDictModuleBase):
         # the path s -> p_0 = start -> ... -> exit -> g: the farthest node p on a shortest path
         # from p_0 to the exit (D[p_0, p] + D[p, exit] = D[p_0, exit]) within reach of s (p_0 when
         # p_0 itself is out of reach): a few (B, K) ops, no walk, no host synchronisation
-        d_start = dist[start]  # (B, K): D[p_0, p]
-        d_exit = g.dist_t[exit_node]  # (B, K): D[p, exit]
-        length = d_start.gather(1, exit_node[:, None])  # (B, 1)
-        on_path = d_start + d_exit <= length * (1 + 1e-5) + 1e-4
-        within = on_path & (cost0[:, None] + d_start <= self.reach)
-        far = torch.where(within, d_start, -1.0).argmax(-1)
+        if self.reach_nodes is None:
+            d_start = dist[start]  # (B, K): D[p_0, p]
+            d_exit = g.dist_t[exit_node]  # (B, K): D[p, exit]
+            length = d_start.gather(1, exit_node[:, None])  # (B, 1)
+            on_path = d_start + d_exit <= length * (1 + 1e-5) + 1e-4
+            within = on_path & (cost0[:, None] + d_start <= self.reach)
+            far = torch.where(within, d_start, -1.0).argmax(-1)
+        else:  # only the nodes within reach of p_0 (in node order: the same ties)
+            cand = self.reach_nodes[start]  # (B, R)
+            d_start = dist[start[:, None], cand]  # (B, R): D[p_0, p]
+            d_exit = dist[cand, exit_node[:, None]]  # (B, R): D[p, exit]
+            length = dist[start, exit_node][:, None]  # (B, 1)
+            on_path = d_start + d_exit <= length * (1 + 1e-5) + 1e-4
+            within = self.reach_valid[start] & on_path & (cost0[:, None] + d_start <= self.reach)
+            pick = torch.where(within, d_start, -1.0).argmax(-1, keepdim=True)
+            far = cand.gather(1, pick).squeeze(1)
         node = torch.where(cost0 <= self.reach, far, start)
         arrived = (node == start) & (cost0 <= self.arrival_radius)
         node = torch.where(arrived, nxt[start, exit_node].clamp_min(0), node)
@@ -376,6 +419,10 @@ class WaypointPlanner(TensorDictModuleBase):
         if is_init is not None:
             stale = stale | is_init
         rows = (need & stale).nonzero().squeeze(1)  # the one host sync of the refresh
+        if rows.numel() and callable(getattr(self.graph.distance, "pairwise", None)):
+            # a cheap (cdist / table) distance: all rows, so that every goal side is computed
+            # with the same shapes (cdist's rounding depends on them) whichever envs reset
+            rows = torch.arange(goal.shape[0], device=goal.device)
         if rows.numel():
             to_goal, exit_of = self.goal_side(goal[rows])
             self._to_goal.index_copy_(0, rows, to_goal)

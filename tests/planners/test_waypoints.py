@@ -219,43 +219,62 @@ class _CountingGoalSide:
         return self._inner(goal)
 
 
+class _RowWise(EuclideanDistance):
+    """The toy's distance without the ``pairwise`` fast path (as a learned distance)."""
+
+    pairwise = None
+
+
 def test_goal_side_is_cached_and_refreshed_on_new_goal_is_init_and_reset(toy_graph):
-    planner = WaypointPlanner(greedy_actor(), toy_graph, reach=1.4)
+    saved = toy_graph.distance
+    toy_graph.distance = _RowWise(step_size=STEP)
+    try:
+        _check_goal_side_cache(toy_graph, fast=False)
+    finally:
+        toy_graph.distance = saved
+    _check_goal_side_cache(toy_graph, fast=True)
+
+
+def _check_goal_side_cache(graph, fast):
+    planner = WaypointPlanner(greedy_actor(), graph, reach=1.4)
     count = _CountingGoalSide(planner)
     goals = TOY_GOALS.clone()
-    td = TensorDict({"observation": TOY_STARTS, "desired_goal": goals}, [4])
 
     def step(obs, goal, init=None):
         td = TensorDict({"observation": obs, "desired_goal": goal}, [4])
         if init is not None:
             td["is_init"] = torch.tensor(init)[:, None]
         wp = planner(td)["waypoint", "goal"]
-        fresh = WaypointPlanner(greedy_actor(), toy_graph, reach=1.4).plan(obs, goal)[0]
+        fresh = WaypointPlanner(greedy_actor(), graph, reach=1.4).plan(obs, goal)[0]
         assert torch.equal(wp, fresh)  # the cached goal side gives the uncached waypoints
         return wp
 
+    one = 4 if fast else 1  # a cheap (pairwise) distance refreshes every env's goal side
     step(TOY_STARTS, goals)
     assert count.calls == [4]
     moved = TOY_STARTS + 0.1
     step(moved, goals)  # same goals, new states: no goal-side work
     assert count.calls == [4]
     goals[2] = torch.tensor([0.5, 3.5])
-    step(moved, goals)  # one new goal: only its env
-    assert count.calls == [4, 1]
+    step(moved, goals)  # one new goal
+    assert count.calls == [4, one]
     step(moved, goals, init=[True, False, False, False])  # a reset env: its goal side again
-    assert count.calls == [4, 1, 1]
+    assert count.calls == [4, one, one]
     planner.reset(torch.tensor([False, False, False, True]))
     step(moved, goals)
-    assert count.calls == [4, 1, 1, 1]
+    assert count.calls == [4, one, one, one]
     planner.reset()
     step(moved, goals)
-    assert count.calls == [4, 1, 1, 1, 4]
-    td["desired_goal"] = goals  # with a cadence, a new goal waits for the env's replan
-    planner = WaypointPlanner(greedy_actor(), toy_graph, reach=1.4, replan_every=3)
+    assert count.calls == [4, one, one, one, 4]
+    # with a cadence, a new goal is picked up at the env's next replanning step
+    planner = WaypointPlanner(greedy_actor(), graph, reach=1.4, replan_every=3)
     count = _CountingGoalSide(planner)
+    td = TensorDict({"observation": moved, "desired_goal": TOY_GOALS.clone()}, [4])
     for t in range(7):
+        if t == 1:
+            td["desired_goal"][0] = torch.tensor([0.5, 3.5])
         planner(td.clone())
-    assert count.calls == [4]
+    assert count.calls == [4, one]  # steps 0 and 3 replanned
 
 
 @pytest.mark.parametrize("key", [None, "achieved_goal"])
@@ -303,6 +322,23 @@ def test_candidate_preselection_equals_full_search_when_it_covers_all_nodes(toy_
             few(TensorDict({"observation": states, "desired_goal": goals}, [16]))
     with pytest.raises(ValueError, match="candidate_key 'pixels'"):
         WaypointPlanner(greedy_actor(), toy_graph, reach=1.4, candidates=4, candidate_key="pixels")
+
+
+def test_reach_table_gives_the_waypoints_of_the_search_over_all_nodes(toy_graph):
+    g = torch.Generator().manual_seed(4)
+    data = toy_dataset(num_envs=6, steps=40, seed=7)
+    states = data["observation"][torch.randperm(len(data), generator=g)[:64]]
+    goals = data["achieved_goal"][torch.randperm(len(data), generator=g)[:64]]
+    for reach in (0.5, 1.4, 3.0):
+        table = WaypointPlanner(greedy_actor(), toy_graph, reach=reach)
+        assert table.reach_nodes is not None and table.reach_nodes.shape[1] < toy_graph.num_nodes
+        assert bool(table.reach_valid.any(1).all())  # every node is within reach of itself
+        full = WaypointPlanner(greedy_actor(), toy_graph, reach=reach)
+        full.reach_nodes = full.reach_valid = None
+        a, b = table.plan(states, goals), full.plan(states, goals)
+        assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+    far = WaypointPlanner(greedy_actor(), toy_graph, reach=1e6)
+    assert far.reach_nodes is None  # every node within reach: the (B, K) search
 
 
 def test_no_path_steps_count_the_flagged_env_steps():

@@ -3,6 +3,7 @@
 import json
 
 import pytest
+import torch
 
 from torchrl_goalplan.cli import main
 from torchrl_goalplan.recipes import train
@@ -65,3 +66,29 @@ def test_eval_waypoints_refuses_a_recipe_whose_evaluation_it_cannot_wrap(
     argv = ["eval", str(gcbc_run), "--waypoints", "oracle", "--graph-nodes", "40"]
     assert main(argv) == 2
     assert "cannot wrap its methods" in capsys.readouterr().err
+
+
+def test_a_learned_distance_scores_64_candidate_nodes_and_the_others_all_nodes():
+    from tensordict import TensorDict
+    from tensordict.nn import TensorDictModule
+
+    from torchrl_goalplan.planners import EuclideanDistance, WaypointGraph
+    from torchrl_goalplan.recipes import common
+    from torchrl_goalplan.recipes.config import ConfigError
+    from torchrl_goalplan.recipes.waypoints import WaypointOptions, waypoint_evaluation
+
+    assert WaypointOptions(distance="run", distance_run="x").resolved_candidates() == 64
+    assert WaypointOptions(distance="euclidean").resolved_candidates() is None
+    assert WaypointOptions(distance="oracle", candidates=8).resolved_candidates() == 8
+    with pytest.raises(ConfigError, match="candidates must be >= 1"):
+        WaypointOptions(candidates=0)
+    xy = torch.arange(6.0)[:, None].repeat(1, 2)
+    graph = WaypointGraph(
+        TensorDict({"observation": xy, "achieved_goal": xy}, [6]), EuclideanDistance()
+    )
+    actor = TensorDictModule(lambda s, g: g - s, ["observation", "desired_goal"], ["action"])
+    options = WaypointOptions(distance="run", distance_run="x", candidates=4)
+    with waypoint_evaluation(graph, options) as made:
+        planner = common._POLICY_WRAPPERS[-1](actor)
+    assert made == [planner] and planner.candidates == 4
+    assert planner.candidate_key == "achieved_goal"

@@ -241,12 +241,14 @@ def waypoint_rows(
         planners: the planners :func:`waypoint_evaluation` made (their no-path counts).
 
     Returns:
-        The rows, each with ``waypoints`` (the options) and ``no_path_steps`` (env steps at
+        The rows, each with ``waypoints`` (the options; ``candidates`` when the state side is
+        preselected) and ``no_path_steps`` (env steps at
         which the graph had no path to the goal, summed over the evaluation's planners).
     """
     no_path = sum(int(p.no_path_steps) for p in planners)
-    info = {"distance": options.distance, "nodes": options.nodes, "reach": options.resolved_reach(),
-            "candidates": options.resolved_candidates()}  # fmt: skip
+    info = {"distance": options.distance, "nodes": options.nodes, "reach": options.resolved_reach()}
+    if options.resolved_candidates() is not None:
+        info["candidates"] = options.resolved_candidates()
     return [
         {**row, "method": f"{row['method']} + {options.label}", "waypoints": info,
          "no_path_steps": no_path}

@@ -78,6 +78,9 @@ class WaypointOptions:
             space (the planner's ``candidates``; default: all nodes for oracle / euclidean,
             whose distances are one table lookup or ``cdist``, and 64 for a learned distance,
             whose every pair is a critic row).
+        min_distance: the learned distance's floor (``LearnedStepDistance``'s
+            ``min_distance``; default 1, the one-step distance of an optimal critic, so that
+            no edge has length 0; ``0.0``: the clamp at 0 of earlier versions).
     """
 
     distance: Literal["oracle", "euclidean", "run"] = "oracle"
@@ -88,6 +91,7 @@ class WaypointOptions:
     replan_every: int = 1
     method: Literal["dijkstra", "floyd_warshall"] = "dijkstra"
     candidates: int | None = None
+    min_distance: float | None = None
 
     def __post_init__(self) -> None:
         if self.distance not in _DEFAULTS:
@@ -162,7 +166,8 @@ def _distance(recipe: Any, options: WaypointOptions) -> torch.nn.Module:
             f"--graph-distance-run {options.distance_run} was trained on {other.cfg.task}, "
             f"this run on {task}"
         )
-    return LearnedStepDistance(loss.eval())
+    floor = 1.0 if options.min_distance is None else options.min_distance
+    return LearnedStepDistance(loss.eval(), min_distance=floor)
 
 
 def build_graph(recipe: Any, options: WaypointOptions, data: TensorDictBase) -> WaypointGraph:
@@ -249,6 +254,8 @@ def waypoint_rows(
     info = {"distance": options.distance, "nodes": options.nodes, "reach": options.resolved_reach()}
     if options.resolved_candidates() is not None:
         info["candidates"] = options.resolved_candidates()
+    if options.distance == "run":
+        info["min_distance"] = 1.0 if options.min_distance is None else options.min_distance
     return [
         {**row, "method": f"{row['method']} + {options.label}", "waypoints": info,
          "no_path_steps": no_path}

@@ -171,8 +171,12 @@ class LearnedStepDistance(LearnedDistanceCost):
     ``Q(s, pi(s, g), g)`` turned into steps by its ``qvalue_to_distance``, ``>= 1`` for an
     optimal critic) and :class:`~torchrl_goalplan.objectives.TemporalDistanceLoss` (a regressed
     offset in steps, clipped at its ``maxdist`` during training: edges longer than ``maxdist``
-    cannot be told apart, so prune at ``max_edge_length < maxdist``). Negative outputs are
-    clamped to 0. Called without gradients. It is the planning cost
+    cannot be told apart, so prune at ``max_edge_length < maxdist``). Outputs are clamped to
+    at least ``min_distance`` (0 by default). A critic that over-estimates near pairs (a
+    Q-value above the one-step value maps to a distance below 1, and 0 after the clamp) gives
+    zero-length edges, and a graph of them puts every goal within ``reach``; SoRB's distances
+    count at least one step per edge, so ``min_distance=1`` (the one-step distance of an
+    optimal critic) restores that. Called without gradients. It is the planning cost
     :class:`~torchrl_goalplan.planners.LearnedDistanceCost` read on one state instead of a
     predicted trajectory's last.
 
@@ -182,9 +186,11 @@ class LearnedStepDistance(LearnedDistanceCost):
     Keyword Args:
         observation_key: where the source goes in the loss's networks.
         goal_key: where the target goes.
+        min_distance: the smallest distance returned (``>= 0``).
 
     Raises:
         TypeError: if ``loss`` has no ``distance`` method.
+        ValueError: for ``min_distance < 0``.
 
     Examples:
         >>> class Toy:
@@ -192,12 +198,27 @@ class LearnedStepDistance(LearnedDistanceCost):
         ...         return (td["observation"][:, :2] - td["desired_goal"]).abs().sum(-1)
         >>> LearnedStepDistance(Toy())(torch.zeros(2, 4), torch.ones(2, 2))
         tensor([2., 2.])
+        >>> LearnedStepDistance(Toy(), min_distance=1.0)(torch.zeros(1, 4), torch.zeros(1, 2))
+        tensor([1.])
     """
+
+    def __init__(
+        self,
+        loss: Any,
+        *,
+        observation_key: Any = "observation",
+        goal_key: Any = "desired_goal",
+        min_distance: float = 0.0,
+    ) -> None:
+        super().__init__(loss, observation_key=observation_key, goal_key=goal_key)
+        if not min_distance >= 0:
+            raise ValueError(f"min_distance must be >= 0, got {min_distance}")
+        self.min_distance = float(min_distance)
 
     @torch.no_grad()
     def forward(self, source: Tensor, target: Tensor) -> Tensor:
         """``(M, D_s), (M, G) -> (M,)`` steps."""
-        return super().forward(source.unsqueeze(1), target).clamp_min(0.0)
+        return super().forward(source.unsqueeze(1), target).clamp_min(self.min_distance)
 
 
 class GoalValueStepDistance(nn.Module):

@@ -7,7 +7,9 @@
    alone and wrapped in the WaypointPlanner (Euclidean distance on the achieved goal, K nodes,
    replanning every step and every 10 steps), at 1 and 50 envs.
 
-Runs on one core (``torch.set_num_threads(1)``, ``os.sched_setaffinity``).
+Runs on one core (``torch.set_num_threads(1)``, ``os.sched_setaffinity``); times are the
+process's CPU time by default (``--clock cpu``: robust to other jobs on a shared core; ``--clock
+wall`` for wall time), best of the repeats.
 
     python benchmarks/bench_waypoints.py              # full: 1k / 5k / 10k nodes
     python benchmarks/bench_waypoints.py --smoke      # tiny, a few seconds
@@ -67,12 +69,18 @@ def maze_dataset(n: int, obs_dim: int, seed: int = 0) -> TensorDict:
     )
 
 
+#: the clock: the process's CPU time (``--clock cpu``, the default: time the process spent
+#: descheduled by other jobs on the core does not count) or wall time (``--clock wall``)
+CLOCK = {"fn": time.process_time}
+
+
 def timed(fn, repeats: int = 1):
+    clock = CLOCK["fn"]
     best, out = float("inf"), None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         out = fn()
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, clock() - t0)
     return best, out
 
 
@@ -169,7 +177,11 @@ def main(argv=None) -> None:
     p.add_argument("--skip-build", action="store_true", help="only the per-step table")
     p.add_argument("--envs", type=int, nargs="*", default=[1, 50], help="env batch sizes")
     p.add_argument("--every", type=int, nargs="*", default=[1, 10, 50], help="replan cadences")
+    p.add_argument("--steps", type=int, default=50, help="steps per timed run")
+    p.add_argument("--repeats", type=int, default=5, help="interleaved runs (best kept)")
+    p.add_argument("--clock", choices=["cpu", "wall"], default="cpu", help="what is timed")
     args = p.parse_args(argv)
+    CLOCK["fn"] = time.process_time if args.clock == "cpu" else time.perf_counter
     torch.set_num_threads(1)
     if hasattr(os, "sched_setaffinity"):
         try:
@@ -181,7 +193,10 @@ def main(argv=None) -> None:
     n = args.dataset or (5000 if smoke else 200_000)
     step_k = args.step_nodes or (200 if smoke else 1000)
     obs_dim, goal_dim, action_dim = 29, 2, 8
-    print(f"CPU: {cpu_name()}, 1 torch thread, core {args.core}; torch {torch.__version__}")
+    print(
+        f"CPU: {cpu_name()}, 1 torch thread, core {args.core}; torch {torch.__version__}; "
+        f"{args.clock} time; load average {os.getloadavg()[0]:.1f}"
+    )
     data = maze_dataset(n, obs_dim)
     all_pairs_shortest_paths(torch.zeros(2, 2), "dijkstra")  # import SciPy before timing
     distance = EuclideanDistance(goal_indices=(0, 1), step_size=0.1)
@@ -205,7 +220,7 @@ def main(argv=None) -> None:
         data, step_k, distance, max_edge_length=10.0, k_neighbors=16, method="dijkstra"
     )
     actor = make_actor(obs_dim, goal_dim, action_dim)
-    steps, repeats = (5, 2) if smoke else (50, 5)
+    steps, repeats = (5, 2) if smoke else (args.steps, args.repeats)
     print(f"\n## per-step time, 3 x 256 MLP actor, K = {step_k} nodes (ms per env step)\n")
     print("| envs | replan every | actor ms | actor + waypoints ms | overhead |")
     print("|---|---|---|---|---|")

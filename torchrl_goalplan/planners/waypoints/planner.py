@@ -44,6 +44,25 @@ def _reach_table(
     return torch.cat(nodes), torch.cat(valid)
 
 
+class _Clock:
+    """The planner's host-side step counters."""
+
+    __slots__ = ("t", "next_due", "cold_any", "segment_start")
+
+    def __init__(self) -> None:
+        self.t = 0  # env steps taken
+        self.next_due = 0  # min over envs of the step of their next replan
+        self.cold_any = True  # some env was reset (or nothing planned yet)
+        self.segment_start = 0  # the step of the last replan (no-path accounting)
+
+
+def _any(flag: Tensor) -> bool:
+    """``bool(flag.any())``; through NumPy on the CPU (a few microseconds less per step)."""
+    if flag.device.type == "cpu":
+        return bool(flag.numpy().any())
+    return bool(flag.any())
+
+
 class WaypointPlanner(TensorDictModuleBase):
     """Hands a goal-conditioned controller waypoints on shortest graph paths (SoRB).
 
@@ -218,8 +237,7 @@ class WaypointPlanner(TensorDictModuleBase):
         # no-path env steps, summed on the device per segment between replans (see the property)
         self.register_buffer("_no_path_total", torch.zeros((), dtype=torch.long), persistent=False)
         self._no_path_sum: Tensor | None = None
-        self._segment_start = 0
-        self._t = 0
+        self._clock = _Clock()  # the host-side cadence (a plain object: no Module.__setattr__)
         self._shape: tuple[torch.Size, torch.Size] | None = None
         self.reset()
 
@@ -229,12 +247,12 @@ class WaypointPlanner(TensorDictModuleBase):
         """``()`` int64: the env steps at which a goal had no path (read it when done)."""
         if self._no_path_sum is None:
             return self._no_path_total.clone()
-        return self._no_path_total + self._no_path_sum * (self._t - self._segment_start)
+        return self._no_path_total + self._no_path_sum * (self._clock.t - self._clock.segment_start)
 
     def _close_segment(self) -> None:
         if self._no_path_sum is not None:
-            self._no_path_total += self._no_path_sum * (self._t - self._segment_start)
-        self._segment_start = self._t
+            self._no_path_total += self._no_path_sum * (self._clock.t - self._clock.segment_start)
+        self._clock.segment_start = self._clock.t
 
     def reset(self, mask: Tensor | None = None) -> None:
         """Forgets the kept waypoints and goal sides, for all envs or where ``mask`` is ``True``.
@@ -249,9 +267,9 @@ class WaypointPlanner(TensorDictModuleBase):
             self._waypoint: Tensor | None = None
             self._no_path: Tensor | None = None
             self._due: Tensor | None = None  # step at which each env replans next
-            self._next_due = 0  # min(_due) on the host: no env replans before it
+            self._clock.next_due = 0  # min(_due) on the host: no env replans before it
             self._cold: Tensor | None = None
-            self._cold_any = True
+            self._clock.cold_any = True
             self._goal_of: Tensor | None = None  # the goals of the cached goal sides
             self._goal_stale: Tensor | None = None
             self._to_goal: Tensor | None = None
@@ -260,7 +278,7 @@ class WaypointPlanner(TensorDictModuleBase):
         mask = mask.reshape(-1).to(self._cold.device)
         self._cold = self._cold | mask
         self._goal_stale = self._goal_stale | mask
-        self._cold_any = True
+        self._clock.cold_any = True
 
     # ------------------------------------------------------------------ planning
     def _check_inputs(self, obs: Tensor, goal: Tensor) -> None:
@@ -392,17 +410,20 @@ class WaypointPlanner(TensorDictModuleBase):
             within = on_path & (cost0[:, None] + d_start <= self.reach)
             far = torch.where(within, d_start, -1.0).argmax(-1)
         else:  # only the nodes within reach of p_0 (in node order: the same ties)
+            k = dist.shape[0]
             cand = self.reach_nodes[start]  # (B, R)
-            d_start = dist[start[:, None], cand]  # (B, R): D[p_0, p]
-            d_exit = dist[cand, exit_node[:, None]]  # (B, R): D[p, exit]
-            length = dist[start, exit_node][:, None]  # (B, 1)
+            # flat gathers (torch.take) of the (K, K) matrix: far cheaper than 2-D indexing
+            d_start = dist.take(start[:, None] * k + cand)  # (B, R): D[p_0, p]
+            d_exit = dist.take(cand * k + exit_node[:, None])  # (B, R): D[p, exit]
+            length = dist.take(start * k + exit_node)[:, None]  # (B, 1)
             on_path = d_start + d_exit <= length * (1 + 1e-5) + 1e-4
             within = self.reach_valid[start] & on_path & (cost0[:, None] + d_start <= self.reach)
             pick = torch.where(within, d_start, -1.0).argmax(-1, keepdim=True)
             far = cand.gather(1, pick).squeeze(1)
         node = torch.where(cost0 <= self.reach, far, start)
         arrived = (node == start) & (cost0 <= self.arrival_radius)
-        node = torch.where(arrived, nxt[start, exit_node].clamp_min(0), node)
+        hop = nxt.take(start * nxt.shape[1] + exit_node)  # next_hop[p_0, exit]
+        node = torch.where(arrived, hop.clamp_min(0), node)
         use_goal = (~reachable) | (best <= self.reach) | (direct <= self.reach)
         use_goal |= arrived & (start == exit_node)
         wp = torch.where(
@@ -460,7 +481,7 @@ class WaypointPlanner(TensorDictModuleBase):
                     "absent from the tensordict"
                 )
             point = point.reshape(b, -1)
-        need = self._cold | (self._due <= self._t)
+        need = self._cold | (self._due <= self._clock.t)
         if is_init is not None:
             need = need | is_init
         self._check_inputs(obs_f, goal_f)
@@ -469,14 +490,14 @@ class WaypointPlanner(TensorDictModuleBase):
         self._waypoint = torch.where(need.reshape(b, *([1] * len(gshape))), wp, self._waypoint)
         self._no_path = torch.where(need, no_path, self._no_path)
         self._cold = torch.zeros_like(self._cold)
-        self._cold_any = False
+        self._clock.cold_any = False
         self._close_segment()
         self._no_path_sum = self._no_path.sum()
         if self.replan_every == 1:
-            self._next_due = self._t + 1
+            self._clock.next_due = self._clock.t + 1
         else:
-            self._due = torch.where(need, self._t + self.replan_every, self._due)
-            self._next_due = int(self._due.min())
+            self._due = torch.where(need, self._clock.t + self.replan_every, self._due)
+            self._clock.next_due = int(self._due.min())
         self._wp_out = self._waypoint.reshape(*batch, *gshape)
         self._no_path_out = self._no_path.reshape(*batch, 1)
         if not self.warned_no_path and bool(no_path.any()):
@@ -517,15 +538,13 @@ class WaypointPlanner(TensorDictModuleBase):
             b = batch.numel()
             self._init_batch(b, goal.reshape(b, *shape[1]), shape)
         is_init = tensordict.get(self.is_init_key, None)
-        if is_init is not None:
-            is_init = is_init.reshape(batch.numel(), -1).any(-1).to(goal.device)
-        if (
-            self._cold_any
-            or self._t >= self._next_due
-            or (is_init is not None and bool(is_init.any()))
-        ):
+        if is_init is not None and not _any(is_init):  # the step's one host sync
+            is_init = None
+        if self._clock.cold_any or self._clock.t >= self._clock.next_due or is_init is not None:
+            if is_init is not None:
+                is_init = is_init.reshape(batch.numel(), -1).any(-1).to(goal.device)
             self._replan(tensordict, obs, goal, is_init)
-        self._t += 1
+        self._clock.t += 1
         tensordict.set(self.goal_key, self._wp_out)
         try:
             out = self.policy(tensordict)

@@ -450,6 +450,10 @@ def test_learned_adapters_give_steps():
     d = LearnedStepDistance(loss)
     td = TensorDict({"observation": s, "desired_goal": g}, [6])
     assert torch.allclose(d(s, g), loss.distance(td).clamp_min(0).detach())
+    floored = LearnedStepDistance(loss, min_distance=1.0)  # no zero-length edges
+    assert torch.allclose(floored(s, g), loss.distance(td).clamp_min(1).detach())
+    with pytest.raises(ValueError, match="min_distance must be >= 0"):
+        LearnedStepDistance(loss, min_distance=-1.0)
     # GOPlan's value: V = gamma^(d - 1) -> d; the TensorDict module GoalValue is accepted
     gamma = 0.9
     v = GoalValueStepDistance(lambda s, g: gamma ** (s[:, 0].abs() + 2), gamma=gamma)

@@ -207,6 +207,158 @@ def test_replan_every_keeps_waypoints_and_is_init_replans(toy_graph):
     assert torch.equal(w3[1], TOY_GOALS[1]) and torch.equal(w3[2:], w0[2:])
 
 
+class _CountingGoalSide:
+    """Wraps a planner's ``goal_side`` and records how many goals each call computed."""
+
+    def __init__(self, planner):
+        self.calls, self._inner = [], planner.goal_side
+        planner.goal_side = self
+
+    def __call__(self, goal):
+        self.calls.append(goal.shape[0])
+        return self._inner(goal)
+
+
+class _RowWise(EuclideanDistance):
+    """The toy's distance without the ``pairwise`` fast path (as a learned distance)."""
+
+    pairwise = None
+
+
+def test_goal_side_is_cached_and_refreshed_on_new_goal_is_init_and_reset(toy_graph):
+    saved = toy_graph.distance
+    toy_graph.distance = _RowWise(step_size=STEP)
+    try:
+        _check_goal_side_cache(toy_graph, fast=False)
+    finally:
+        toy_graph.distance = saved
+    _check_goal_side_cache(toy_graph, fast=True)
+
+
+def _check_goal_side_cache(graph, fast):
+    planner = WaypointPlanner(greedy_actor(), graph, reach=1.4)
+    count = _CountingGoalSide(planner)
+    goals = TOY_GOALS.clone()
+
+    def step(obs, goal, init=None):
+        td = TensorDict({"observation": obs, "desired_goal": goal}, [4])
+        if init is not None:
+            td["is_init"] = torch.tensor(init)[:, None]
+        wp = planner(td)["waypoint", "goal"]
+        fresh = WaypointPlanner(greedy_actor(), graph, reach=1.4).plan(obs, goal)[0]
+        assert torch.equal(wp, fresh)  # the cached goal side gives the uncached waypoints
+        return wp
+
+    one = 4 if fast else 1  # a cheap (pairwise) distance refreshes every env's goal side
+    step(TOY_STARTS, goals)
+    assert count.calls == [4]
+    moved = TOY_STARTS + 0.1
+    step(moved, goals)  # same goals, new states: no goal-side work
+    assert count.calls == [4]
+    goals[2] = torch.tensor([0.5, 3.5])
+    step(moved, goals)  # one new goal
+    assert count.calls == [4, one]
+    step(moved, goals, init=[True, False, False, False])  # a reset env: its goal side again
+    assert count.calls == [4, one, one]
+    planner.reset(torch.tensor([False, False, False, True]))
+    step(moved, goals)
+    assert count.calls == [4, one, one, one]
+    planner.reset()
+    step(moved, goals)
+    assert count.calls == [4, one, one, one, 4]
+    # with a cadence, a new goal is picked up at the env's next replanning step
+    planner = WaypointPlanner(greedy_actor(), graph, reach=1.4, replan_every=3)
+    count = _CountingGoalSide(planner)
+    td = TensorDict({"observation": moved, "desired_goal": TOY_GOALS.clone()}, [4])
+    for t in range(7):
+        if t == 1:
+            td["desired_goal"][0] = torch.tensor([0.5, 3.5])
+        planner(td.clone())
+    assert count.calls == [4, one]  # steps 0 and 3 replanned
+
+
+@pytest.mark.parametrize("key", [None, "achieved_goal"])
+def test_candidate_preselection_equals_full_search_when_it_covers_all_nodes(toy_graph, key):
+    g = torch.Generator().manual_seed(2)
+    data = toy_dataset(num_envs=4, steps=30, seed=5)
+    states = data["observation"][torch.randperm(len(data), generator=g)[:16]]
+    goals = toy_graph.node_target[torch.randperm(toy_graph.num_nodes, generator=g)[:16]] + 0.05
+    full = WaypointPlanner(greedy_actor(), toy_graph, reach=1.4)
+    want = full.plan(states, goals)
+    k = toy_graph.num_nodes
+    for c in (k, k + 7):
+        near = WaypointPlanner(
+            greedy_actor(), toy_graph, reach=1.4, candidates=c, candidate_key=key
+        )
+        assert near.candidates == k
+        got = near.plan(states, goals, point=states)
+        assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+    # through forward, reading the state's candidate_key entry (the achieved goal here)
+    td = TensorDict({"observation": states, "achieved_goal": states, "desired_goal": goals}, [16])
+    near = WaypointPlanner(greedy_actor(), toy_graph, reach=1.4, candidates=k, candidate_key=key)
+    assert torch.equal(near(td)["waypoint", "goal"], want[0])
+    # a few candidates: the distance scores B * c state rows, not B * K
+    rows = []
+
+    class Counting(EuclideanDistance):
+        def forward(self, source, target):
+            rows.append(source.shape[0])
+            return super().forward(source, target)
+
+    few = WaypointPlanner(greedy_actor(), toy_graph, reach=1.4, candidates=8, candidate_key=key)
+    few.graph.distance, saved = Counting(step_size=STEP), few.graph.distance
+    try:
+        wp, no_path = few.plan(states, goals, point=states, goal_side=full.goal_side(goals))
+    finally:
+        few.graph.distance = saved
+    assert rows == [16 * 8, 16]  # the candidates, then the direct d(s, g)
+    assert wp.shape == goals.shape and not no_path.any()
+    with pytest.raises(ValueError, match="candidates must be >= 1"):
+        WaypointPlanner(greedy_actor(), toy_graph, reach=1.4, candidates=0)
+    if key is not None:
+        with pytest.raises(ValueError, match="pass point="):
+            few.plan(states, goals)
+        with pytest.raises(KeyError, match="achieved_goal"):
+            few(TensorDict({"observation": states, "desired_goal": goals}, [16]))
+    with pytest.raises(ValueError, match="candidate_key 'pixels'"):
+        WaypointPlanner(greedy_actor(), toy_graph, reach=1.4, candidates=4, candidate_key="pixels")
+
+
+def test_reach_table_gives_the_waypoints_of_the_search_over_all_nodes(toy_graph):
+    g = torch.Generator().manual_seed(4)
+    data = toy_dataset(num_envs=6, steps=40, seed=7)
+    states = data["observation"][torch.randperm(len(data), generator=g)[:64]]
+    goals = data["achieved_goal"][torch.randperm(len(data), generator=g)[:64]]
+    for reach in (0.5, 1.4, 3.0):
+        table = WaypointPlanner(greedy_actor(), toy_graph, reach=reach)
+        assert table.reach_nodes is not None and table.reach_nodes.shape[1] < toy_graph.num_nodes
+        assert bool(table.reach_valid.any(1).all())  # every node is within reach of itself
+        full = WaypointPlanner(greedy_actor(), toy_graph, reach=reach)
+        full.reach_nodes = full.reach_valid = None
+        a, b = table.plan(states, goals), full.plan(states, goals)
+        assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+    far = WaypointPlanner(greedy_actor(), toy_graph, reach=1e6)
+    assert far.reach_nodes is None  # every node within reach: the (B, K) search
+
+
+def test_no_path_steps_count_the_flagged_env_steps():
+    xy = torch.tensor([[0.0, 0.0], [1.0, 0.0], [10.0, 0.0], [11.0, 0.0]])
+    nodes = TensorDict({"observation": xy, "achieved_goal": xy}, [4])
+    graph = WaypointGraph(nodes, EuclideanDistance(), max_edge_length=1.5)
+    planner = WaypointPlanner(greedy_actor(), graph, reach=1.2, replan_every=3)
+    flagged = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for t in range(10):
+            goal = torch.tensor([[11.0, 0.0], [1.0, 0.5] if t < 4 else [10.0, 0.0]])
+            td = TensorDict({"observation": torch.zeros(2, 2), "desired_goal": goal}, [2])
+            td["is_init"] = torch.tensor([[t == 5], [t == 5]])
+            flagged += int(planner(td)["waypoint", "no_path"].sum())
+            assert int(planner.no_path_steps) == flagged
+        planner.reset()
+        assert int(planner.no_path_steps) == flagged > 10
+
+
 def test_no_path_gives_the_goal_warns_once_and_flags():
     xy = torch.tensor([[0.0, 0.0], [1.0, 0.0], [10.0, 0.0], [11.0, 0.0]])
     nodes = TensorDict({"observation": xy, "achieved_goal": xy}, [4])
@@ -298,6 +450,10 @@ def test_learned_adapters_give_steps():
     d = LearnedStepDistance(loss)
     td = TensorDict({"observation": s, "desired_goal": g}, [6])
     assert torch.allclose(d(s, g), loss.distance(td).clamp_min(0).detach())
+    floored = LearnedStepDistance(loss, min_distance=1.0)  # no zero-length edges
+    assert torch.allclose(floored(s, g), loss.distance(td).clamp_min(1).detach())
+    with pytest.raises(ValueError, match="min_distance must be >= 0"):
+        LearnedStepDistance(loss, min_distance=-1.0)
     # GOPlan's value: V = gamma^(d - 1) -> d; the TensorDict module GoalValue is accepted
     gamma = 0.9
     v = GoalValueStepDistance(lambda s, g: gamma ** (s[:, 0].abs() + 2), gamma=gamma)

@@ -55,6 +55,8 @@ __all__ = [
 
 #: (reach, max_edge_length) by distance, in the distance's units.
 _DEFAULTS = {"oracle": (1.5, 2.0), "euclidean": (1.5, 2.0), "run": (10.0, 15.0)}
+#: state-side candidate nodes by distance (``None``: all nodes, the exact search).
+_CANDIDATES: dict[str, int | None] = {"oracle": None, "euclidean": None, "run": 64}
 
 
 @dataclass
@@ -71,6 +73,13 @@ class WaypointOptions:
         replan_every: steps between replans.
         method: all-pairs shortest paths, ``"dijkstra"`` (SciPy, fast on CPUs for sparse
             graphs) or ``"floyd_warshall"`` (torch, any device).
+        candidates: nodes a state is scored against at a replan, its nearest in achieved-goal
+            space (the planner's ``candidates``; default: all nodes for oracle / euclidean,
+            whose distances are one table lookup or ``cdist``, and 64 for a learned distance,
+            whose every pair is a critic row).
+        min_distance: the learned distance's floor (``LearnedStepDistance``'s
+            ``min_distance``; default 1, the one-step distance of an optimal critic, so that
+            no edge has length 0; ``0.0``: the clamp at 0 of earlier versions).
     """
 
     distance: Literal["oracle", "euclidean", "run"] = "oracle"
@@ -80,6 +89,8 @@ class WaypointOptions:
     max_edge_length: float | None = None
     replan_every: int = 1
     method: Literal["dijkstra", "floyd_warshall"] = "dijkstra"
+    candidates: int | None = None
+    min_distance: float | None = None
 
     def __post_init__(self) -> None:
         if self.distance not in _DEFAULTS:
@@ -93,6 +104,8 @@ class WaypointOptions:
                 f"need --graph-nodes >= 2 and --replan-every >= 1, got {self.nodes}, "
                 f"{self.replan_every}"
             )
+        if self.candidates is not None and self.candidates < 1:
+            raise ConfigError(f"candidates must be >= 1, got {self.candidates}")
         if self.method not in ("dijkstra", "floyd_warshall"):
             raise ConfigError(f"--graph-method {self.method!r}: dijkstra or floyd_warshall")
 
@@ -105,6 +118,12 @@ class WaypointOptions:
         if self.max_edge_length is not None:
             return self.max_edge_length
         return _DEFAULTS[self.distance][1]
+
+    def resolved_candidates(self) -> int | None:
+        """``candidates``, or its default for the distance (``None``: all nodes)."""
+        if self.candidates is not None:
+            return self.candidates
+        return _CANDIDATES[self.distance]
 
     @property
     def label(self) -> str:
@@ -146,7 +165,8 @@ def _distance(recipe: Any, options: WaypointOptions) -> torch.nn.Module:
             f"--graph-distance-run {options.distance_run} was trained on {other.cfg.task}, "
             f"this run on {task}"
         )
-    return LearnedStepDistance(loss.eval())
+    floor = 1.0 if options.min_distance is None else options.min_distance
+    return LearnedStepDistance(loss.eval(), min_distance=floor)
 
 
 def build_graph(recipe: Any, options: WaypointOptions, data: TensorDictBase) -> WaypointGraph:
@@ -195,8 +215,14 @@ def waypoint_evaluation(graph: WaypointGraph, options: WaypointOptions) -> Itera
     made: list[WaypointPlanner] = []
 
     def wrap(policy: Any) -> WaypointPlanner:
+        candidates = options.resolved_candidates()
         planner = WaypointPlanner(
-            policy, graph, reach=options.resolved_reach(), replan_every=options.replan_every
+            policy,
+            graph,
+            reach=options.resolved_reach(),
+            replan_every=options.replan_every,
+            candidates=candidates,
+            candidate_key=None if candidates is None else "achieved_goal",
         )
         made.append(planner)
         return planner
@@ -219,11 +245,16 @@ def waypoint_rows(
         planners: the planners :func:`waypoint_evaluation` made (their no-path counts).
 
     Returns:
-        The rows, each with ``waypoints`` (the options) and ``no_path_steps`` (env steps at
+        The rows, each with ``waypoints`` (the options; ``candidates`` when the state side is
+        preselected) and ``no_path_steps`` (env steps at
         which the graph had no path to the goal, summed over the evaluation's planners).
     """
     no_path = sum(int(p.no_path_steps) for p in planners)
     info = {"distance": options.distance, "nodes": options.nodes, "reach": options.resolved_reach()}
+    if options.resolved_candidates() is not None:
+        info["candidates"] = options.resolved_candidates()
+    if options.distance == "run":
+        info["min_distance"] = 1.0 if options.min_distance is None else options.min_distance
     return [
         {**row, "method": f"{row['method']} + {options.label}", "waypoints": info,
          "no_path_steps": no_path}

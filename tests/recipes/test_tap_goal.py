@@ -298,3 +298,21 @@ def test_presets_may_need_fields_of_later_sources():
         TAPGoalConfig.from_sources(preset="ogbench")
     cfg = TAPGoalConfig.from_sources(preset="ogbench", overrides=["--dataset-root", "d"])
     assert cfg.dataset_root == "d" and cfg.replan_every == 5 and cfg.eval_max_steps == 1000
+
+
+def test_waypoints_wrap_every_method_of_the_recipe(ref_run, maze_data):
+    """tap-goal evaluates through the engine's runner, so `eval --waypoints` wraps TAP's beam
+    search and GCBC alike: one waypoint planner per method, each asked for every decision."""
+    from torchrl_goalplan.recipes import waypoints
+
+    options = waypoints.WaypointOptions(distance="oracle", nodes=20)
+    data = maze_data.clone()
+    data["step"] = torch.arange(30).repeat(4)  # the dataset layout's step index
+    graph = waypoints.build_graph(ref_run, options, data)
+    with waypoints.waypoint_evaluation(graph, options) as planners:
+        rows = ref_run.evaluate()
+    assert [r["method"] for r in rows] == list(ref_run.methods)
+    assert len(planners) == len(ref_run.methods)
+    assert [type(p.policy).__name__ for p in planners] == [
+        "GCActor" if m == "GCBC" else "NormalizedPlanner" for m in ref_run.methods
+    ]

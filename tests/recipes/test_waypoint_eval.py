@@ -73,7 +73,7 @@ def test_a_learned_distance_scores_64_candidate_nodes_and_the_others_all_nodes()
     from tensordict.nn import TensorDictModule
 
     from torchrl_goalplan.planners import EuclideanDistance, WaypointGraph
-    from torchrl_goalplan.recipes import common
+    from torchrl_goalplan.recipes import evaluation
     from torchrl_goalplan.recipes.config import ConfigError
     from torchrl_goalplan.recipes.waypoints import WaypointOptions, waypoint_evaluation
 
@@ -89,6 +89,6 @@ def test_a_learned_distance_scores_64_candidate_nodes_and_the_others_all_nodes()
     actor = TensorDictModule(lambda s, g: g - s, ["observation", "desired_goal"], ["action"])
     options = WaypointOptions(distance="run", distance_run="x", candidates=4)
     with waypoint_evaluation(graph, options) as made:
-        planner = common._POLICY_WRAPPERS[-1](actor)
+        planner = evaluation._POLICY_WRAPPERS[-1](actor)
     assert made == [planner] and planner.candidates == 4
     assert planner.candidate_key == "achieved_goal"

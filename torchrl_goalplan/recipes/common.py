@@ -22,12 +22,8 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_goalplan._deprecation import renamed
-from torchrl_goalplan.recipes.evaluation import (  # noqa: F401 (_POLICY_WRAPPERS: the same list)
-    _POLICY_WRAPPERS,
-    evaluate_on_goals,
-    markdown_table,
+from torchrl_goalplan.recipes.evaluation import (
     run_test_goals,
-    success_row,
 )
 
 # evaluate_on_goals, success_row and markdown_table stay importable from here

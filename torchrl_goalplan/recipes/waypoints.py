@@ -35,6 +35,10 @@ from typing import Any, Literal
 import torch
 from tensordict import TensorDictBase
 
+from torchrl_goalplan.data import load_lerobot_dataset
+from torchrl_goalplan.data.collection.maze_expert import MazeGeometry
+from torchrl_goalplan.data.ogbench import load_ogbench_dataset
+from torchrl_goalplan.envs import get_task, make_env
 from torchrl_goalplan.planners.waypoints import (
     EuclideanDistance,
     LearnedStepDistance,
@@ -43,6 +47,7 @@ from torchrl_goalplan.planners.waypoints import (
     WaypointPlanner,
 )
 from torchrl_goalplan.recipes.config import ConfigError
+from torchrl_goalplan.recipes.evaluation import _POLICY_WRAPPERS
 
 __all__ = [
     "WaypointOptions",
@@ -133,13 +138,9 @@ class WaypointOptions:
 
 def _distance(recipe: Any, options: WaypointOptions) -> torch.nn.Module:
     """The step distance the options name, for the run's task."""
-    from torchrl_goalplan.envs import get_task, make_env
-
     task = recipe.cfg.task
     spec = get_task(task)
     if options.distance == "oracle":
-        from torchrl_goalplan.data.collection.maze_expert import MazeGeometry
-
         env = make_env(task)
         read = MazeGeometry.from_ogbench_env if spec.family == "ogbench" else MazeGeometry.from_env
         try:
@@ -151,7 +152,7 @@ def _distance(recipe: Any, options: WaypointOptions) -> torch.nn.Module:
         return MazeOracleDistance(geometry, goal_indices=spec.achieved_indices)
     if options.distance == "euclidean":
         return EuclideanDistance(goal_indices=spec.achieved_indices)
-    from torchrl_goalplan.recipes import load_run
+    from torchrl_goalplan.recipes import load_run  # the recipes package imports this module
 
     other = load_run(options.distance_run)
     loss = getattr(other, "distance_loss", None)
@@ -200,7 +201,7 @@ def build_graph(recipe: Any, options: WaypointOptions, data: TensorDictBase) -> 
 
 @contextlib.contextmanager
 def waypoint_evaluation(graph: WaypointGraph, options: WaypointOptions) -> Iterator[list[Any]]:
-    """Wrap every policy that :func:`~.common.evaluate_on_goals` builds in a waypoint planner.
+    """Wrap every policy that :func:`~.evaluation.evaluate_methods` builds in a waypoint planner.
 
     Args:
         graph: from :func:`build_graph`.
@@ -210,8 +211,6 @@ def waypoint_evaluation(graph: WaypointGraph, options: WaypointOptions) -> Itera
         The list of planners made in the block (one per evaluation), e.g. to read their
         no-path counts.
     """
-    from torchrl_goalplan.recipes import common
-
     made: list[WaypointPlanner] = []
 
     def wrap(policy: Any) -> WaypointPlanner:
@@ -227,11 +226,11 @@ def waypoint_evaluation(graph: WaypointGraph, options: WaypointOptions) -> Itera
         made.append(planner)
         return planner
 
-    common._POLICY_WRAPPERS.append(wrap)
+    _POLICY_WRAPPERS.append(wrap)
     try:
         yield made
     finally:
-        common._POLICY_WRAPPERS.remove(wrap)
+        _POLICY_WRAPPERS.remove(wrap)
 
 
 def waypoint_rows(
@@ -273,9 +272,6 @@ def run_dataset(recipe: Any) -> TensorDictBase:
     Raises:
         ConfigError: if it is not there.
     """
-    from torchrl_goalplan.data import load_lerobot_dataset
-    from torchrl_goalplan.data.ogbench import load_ogbench_dataset
-
     path = recipe.dataset_path
     if not path.exists():
         raise ConfigError(f"the run's dataset {path} is not there: the graph is built from it")

@@ -225,6 +225,8 @@ def _eval(argv: list[str]) -> int:
             method=args.graph_method,
         )
         graph = waypoints.build_graph(recipe, options, waypoints.run_dataset(recipe))
+        picture = recipe.run_dir / f"{waypoints.results_stem(options)}_paths.png"
+        waypoints.save_path_picture(graph, recipe.test_goals(), picture)
         with waypoints.waypoint_evaluation(graph, options) as planners:
             rows = recipe.evaluate()
         if not rows:

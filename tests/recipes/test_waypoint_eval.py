@@ -37,6 +37,7 @@ def test_eval_with_oracle_waypoints_writes_its_own_results(gcbc_run, capsys):
     assert rows[0]["waypoints"] == {"distance": "oracle", "nodes": 40, "reach": 1.5}
     assert rows[0]["no_path_steps"] >= 0 and rows[0]["episodes"] == 4
     assert (gcbc_run / "results.json").read_text() == own  # the run's own results stay
+    assert (gcbc_run / "results_waypoints-oracle_paths.png").stat().st_size > 0  # the picture
     assert _POLICY_WRAPPERS == []  # the wrapping ended with the evaluation
 
 

@@ -30,6 +30,7 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal
 
 import torch
@@ -50,6 +51,7 @@ from torchrl_goalplan.recipes.config import ConfigError
 from torchrl_goalplan.recipes.evaluation import _POLICY_WRAPPERS
 
 __all__ = [
+    "save_path_picture",
     "WaypointOptions",
     "build_graph",
     "results_stem",
@@ -259,6 +261,63 @@ def waypoint_rows(
          "no_path_steps": no_path}
         for row in rows
     ]  # fmt: skip
+
+
+def save_path_picture(
+    graph: WaypointGraph, goals: TensorDictBase, path: Path, *, num_paths: int = 5
+) -> list[list[int]]:
+    """Draws the graph's nodes and its shortest paths for the first test goals to ``path``.
+
+    Each path runs from the node nearest to a goal's start (``start_achieved_goal``) to the
+    node nearest to its goal, on the first two coordinates of the nodes' achieved goals (a
+    maze's x-y): the route the waypoint planner hands its controller, one waypoint at a time.
+
+    Args:
+        graph: the waypoint graph.
+        goals: test goals with ``start_achieved_goal`` and ``desired_goal``.
+        path: the picture (``.png``).
+
+    Keyword Args:
+        num_paths: how many goals' paths are drawn.
+
+    Returns:
+        The node indices of each drawn path (``[]`` where the graph has none).
+
+    Examples:
+        >>> import tempfile
+        >>> from tensordict import TensorDict
+        >>> from torchrl_goalplan.planners.waypoints import EuclideanDistance
+        >>> xy = torch.tensor([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
+        >>> g = WaypointGraph(TensorDict(observation=xy, achieved_goal=xy, batch_size=[3]),
+        ...                   EuclideanDistance(), max_edge_length=1.5)
+        >>> goals = TensorDict(start_achieved_goal=xy[:1], desired_goal=xy[2:], batch_size=[1])
+        >>> save_path_picture(g, goals, Path(tempfile.mkdtemp()) / "paths.png")
+        [[0, 1, 2]]
+    """
+    import matplotlib  # local: start-up time, and the Agg backend comes before pyplot
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    xy = graph.node_target[:, :2].cpu()
+    n = min(num_paths, goals.shape[0])
+    starts = torch.cdist(goals["start_achieved_goal"][:n, :2].float(), xy).argmin(-1)
+    ends = torch.cdist(goals["desired_goal"][:n, :2].float(), xy).argmin(-1)
+    paths = [graph.path(int(a), int(b)) for a, b in zip(starts, ends, strict=True)]
+    fig, ax = plt.subplots(figsize=(6, 6))
+    ax.scatter(xy[:, 0], xy[:, 1], s=3, color="0.75", label=f"{xy.shape[0]} nodes")
+    for k, nodes in enumerate(paths):
+        line = xy[nodes] if nodes else xy[[int(starts[k]), int(ends[k])]]
+        ax.plot(line[:, 0], line[:, 1], "-o" if nodes else ":", markersize=3, label=f"goal {k}")
+        ax.plot(*goals["start_achieved_goal"][k, :2].tolist(), "ks", markersize=5)
+        ax.plot(*goals["desired_goal"][k, :2].tolist(), "r*", markersize=10)
+    ax.set_aspect("equal")
+    ax.set_title("shortest paths over the dataset graph (square: start, star: goal)", fontsize=9)
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return paths
 
 
 def results_stem(options: WaypointOptions) -> str:

@@ -189,6 +189,13 @@ def test_former_names_warn_and_give_the_same_goals(tmp_path):
     assert out["success"].shape == (2,)
 
 
+def test_the_runner_is_still_importable_from_its_former_home():
+    from torchrl_goalplan.recipes import common, evaluation
+
+    for name in ("evaluate_on_goals", "success_row", "markdown_table"):
+        assert getattr(common, name) is getattr(evaluation, name)
+
+
 def test_every_evaluating_recipe_implements_the_contract():
     """A recipe evaluates through the runner (eval_settings + make_policy) or overrides
     evaluate as a whole (returns on a reward task); none keeps a loop of its own beside it."""

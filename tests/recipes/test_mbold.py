@@ -10,8 +10,8 @@ import torch
 
 from torchrl_goalplan.cli import main as cli_main
 from torchrl_goalplan.recipes import ConfigError, MBOLDConfig, MBOLDRecipe, restore, train
-from torchrl_goalplan.recipes.common import evaluate_on_goals, load_or_collect
-from torchrl_goalplan.recipes.evaluation import _zero_actions
+from torchrl_goalplan.recipes.common import load_or_collect
+from torchrl_goalplan.recipes.evaluation import _zero_actions, evaluate_on_goals
 from torchrl_goalplan.recipes.fused import UnsupportedModuleError
 
 sys.path.insert(0, str(Path(__file__).parent))

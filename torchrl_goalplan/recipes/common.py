@@ -22,11 +22,13 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_goalplan._deprecation import renamed
-from torchrl_goalplan.recipes.evaluation import (
+from torchrl_goalplan.recipes.evaluation import (  # noqa: F401 (former home: still importable)
+    evaluate_on_goals,
+    markdown_table,
     run_test_goals,
+    success_row,
 )
 
-# evaluate_on_goals, success_row and markdown_table stay importable from here
 __all__ = ["adam", "load_or_collect", "recipe_dataset"]
 
 

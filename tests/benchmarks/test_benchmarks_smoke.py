@@ -31,6 +31,9 @@ BENCHMARKS = ROOT / "benchmarks"
 OWN_TESTS = {"soak_resume", "bench_peers", "bench_waypoints"}
 #: benchmarks that must run in a process of their own (thread counts or env vars set at import)
 SUBPROCESS: set[str] = set()
+#: benchmarks whose smoke run needs a package some dependency sets leave out (the Python 3.13
+#: set has no ogbench: docs/ogbench.md)
+NEEDS = {"calibrate_gcbc": "ogbench"}
 ALL = sorted(p.stem for p in BENCHMARKS.glob("*.py"))
 SMOKED = [name for name in ALL if name not in OWN_TESTS]
 
@@ -72,6 +75,8 @@ def restore_torch_state():
 
 @pytest.mark.parametrize("name", SMOKED)
 def test_benchmark_smoke(name, restore_torch_state, capsys, monkeypatch, tmp_path):
+    if name in NEEDS:
+        pytest.importorskip(NEEDS[name], reason=f"benchmarks/{name}.py --smoke needs {NEEDS[name]}")
     monkeypatch.chdir(tmp_path)  # anything a benchmark writes lands here
     if name in SUBPROCESS:
         env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(BENCHMARKS)])}

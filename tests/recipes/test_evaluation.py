@@ -92,6 +92,8 @@ def test_settings_refuse_bad_values_and_mixed_arguments(goals):
         EvalSettings(steps=5, success="last")
     with pytest.raises(ValueError, match="either settings or"):
         evaluate_on_goals(TASK, goals, _toward_goal, steps=5, settings=EvalSettings(steps=5))
+    with pytest.raises(ValueError, match="either settings or"):  # a seed is not dropped silently
+        evaluate_on_goals(TASK, goals, _toward_goal, seed=3, settings=EvalSettings(steps=5))
     with pytest.raises(ValueError, match="needs steps"):
         evaluate_on_goals(TASK, goals, _toward_goal)
 

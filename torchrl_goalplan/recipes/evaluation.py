@@ -356,7 +356,7 @@ def run_episodes(
     first_goal = td["desired_goal"].clone() if has_goal else None
     final_achieved = None
     action_shape = env.action_spec.shape[1:]
-    decisions, t_policy = 0, 0.0
+    decisions, t_policy = torch.zeros((), dtype=torch.long), 0.0  # summed here, read once
     for t in range(steps):
         t0 = time.perf_counter()
         if stop_at_success:
@@ -367,7 +367,7 @@ def run_episodes(
             action = torch.zeros(n, *action_shape)
             action[active] = out["action"].to(action.device, action.dtype)[active[rows]]
             td["action"] = action
-            decisions += int(active.sum())
+            decisions += active.sum()
         elif device is None or torch.device(device) == td.device:
             td.update(policy(td))
             decisions += n
@@ -403,7 +403,7 @@ def run_episodes(
         "length": alive_t.sum(1),
         "first_desired_goal": first_goal,
         "final_achieved_goal": final_achieved,
-        "decisions": decisions,
+        "decisions": int(decisions),
         "policy_seconds": t_policy,
     }
 
@@ -502,8 +502,10 @@ def evaluate_on_goals(
         settings = EvalSettings(
             steps=steps, num_envs=num_envs, seed=seed, env_kwargs=env_kwargs, parallel=parallel
         )
-    elif steps is not None or num_envs is not None or env_kwargs is not None or parallel:
-        raise ValueError("pass either settings or num_envs/steps/env_kwargs/parallel, not both")
+    elif steps is not None or num_envs is not None or env_kwargs is not None or parallel or seed:
+        raise ValueError(
+            "pass either settings or num_envs/steps/seed/env_kwargs/parallel, not both"
+        )
     n = goals.shape[0]
     wanted = min(settings.num_envs or n, n)
     m = max(d for d in range(1, wanted + 1) if n % d == 0)

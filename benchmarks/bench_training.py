@@ -89,6 +89,7 @@ import torch.nn.functional as F  # noqa: E402
 import torchrl  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
+from torchrl_goalplan._sampling import filter_correlated_noise  # noqa: E402
 from torchrl_goalplan.data.relabel.knn import cross_episode_neighbors  # noqa: E402
 from torchrl_goalplan.envs.tasks import get_task  # noqa: E402
 
@@ -236,14 +237,9 @@ def _episode_tensors(
 
 
 def _correlated_actions(e: int, t: int, dim: int, g: torch.Generator) -> torch.Tensor:
-    """Correlated-noise actions in [-1, 1] (a random walk, like the collection policy)."""
+    """Correlated-noise actions in [-1, 1] (PDDM's filter from rest, like the collection policy)."""
     noise = torch.randn(e, t, dim, generator=g) * 0.6
-    out = torch.empty(e, t, dim)
-    prev = torch.zeros(e, dim)
-    for k in range(t):
-        prev = 0.5 * prev + 0.5 * noise[:, k]
-        out[:, k] = prev
-    return out.clamp(-1.0, 1.0)
+    return filter_correlated_noise(noise, 0.5, start="zero").clamp(-1.0, 1.0)
 
 
 def synthetic_reach(num_episodes: int = 200, steps: int = 30, seed: int = 0) -> TensorDict:

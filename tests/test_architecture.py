@@ -13,7 +13,7 @@ ALLOWED = {
     "training": set(),
     "runs": set(),
     "distributed": {"training"},
-    "envs": set(),
+    "envs": {"_sampling"},
     "agents": {"training"},
     "data": {"agents", "envs", "compat", "_sampling", "training"},
     "modules": {"_sampling", "distributed"},

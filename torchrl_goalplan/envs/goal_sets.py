@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from torchrl_goalplan._sampling import correlated_noise_step
 from torchrl_goalplan.envs.adapters import make_goal_env
 from torchrl_goalplan.envs.tasks import get_task
 
@@ -32,13 +33,14 @@ _MAX_TRIES = 200
 def _correlated_noise(
     rng: np.random.Generator, steps: int, std: np.ndarray, beta: float
 ) -> np.ndarray:
-    """Correlated Gaussian noise: ``u_t = beta * n_t + (1 - beta) * u_{t-1}``, clipped."""
-    out = np.empty((steps, std.size))
-    u = np.zeros(std.size)
-    for t in range(steps):
-        u = beta * rng.normal(0.0, std) + (1.0 - beta) * u
+    """MBOLD's rollout noise: PDDM's filter run from rest (``u_{-1} = 0``), in float64, clipped."""
+    white = torch.from_numpy(rng.normal(0.0, std, size=(steps, std.size)))
+    out = torch.empty_like(white)
+    u = None
+    for t in range(steps):  # step by step, so the saved test goals stay bit for bit
+        u = correlated_noise_step(white[t], beta, u, start="zero")
         out[t] = u
-    return np.clip(out, -1.0, 1.0)
+    return out.clamp(-1.0, 1.0).numpy()
 
 
 def generate_test_goals(

@@ -33,7 +33,12 @@ from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
 from torchrl.data import Bounded, TensorSpec
 
-from torchrl_goalplan._sampling import draw
+from torchrl_goalplan._sampling import (
+    correlated_noise_filter_matrix,
+    correlated_noise_start_scale,
+    draw,
+    filter_correlated_noise,
+)
 
 __all__ = [
     "PredictiveModel",
@@ -577,58 +582,17 @@ def planner_autocast(device: torch.device | str, dtype: torch.dtype | None) -> t
     return torch.autocast(device_type, dtype=dtype or torch.bfloat16, enabled=dtype is not None)
 
 
-def correlated_noise_filter_matrix(
-    horizon: int,
-    beta: float,
-    *,
-    device: torch.device | str | None = None,
-    dtype: torch.dtype = torch.float32,
-) -> Tensor:
-    r"""Lower-triangular matrix ``F`` with ``u = F @ n`` implementing PDDM's noise filter.
-
-    The filter of Nagabandi et al. (2020, https://arxiv.org/abs/1909.11652),
-
-    .. math::
-
-        u_0 = n_0, \qquad u_t = \beta n_t + (1 - \beta) u_{t-1},
-
-    unrolled: ``F[t, 0] = (1 - beta)^t`` and ``F[t, s] = beta (1 - beta)^(t - s)`` for
-    ``1 <= s <= t``. ``beta = 1`` gives the identity (independent noise).
-
-    Args:
-        horizon: number of time steps ``h``.
-        beta: filter coefficient in ``(0, 1]``.
-        device: device of the result.
-        dtype: dtype of the result.
-
-    Returns:
-        ``(h, h)`` matrix.
-
-    Examples:
-        >>> correlated_noise_filter_matrix(3, 0.5)
-        tensor([[1.0000, 0.0000, 0.0000],
-                [0.5000, 0.5000, 0.0000],
-                [0.2500, 0.2500, 0.5000]])
-    """
-    if not 0.0 < beta <= 1.0:
-        raise ValueError(f"beta must be in (0, 1], got {beta}")
-    t = torch.arange(horizon, device=device, dtype=dtype)
-    lag = (t[:, None] - t[None, :]).clamp_min(0.0)
-    powers = torch.full_like(lag, 1.0 - beta).pow(lag)
-    coef = torch.where(t[None, :] == 0, torch.ones_like(lag), torch.full_like(lag, beta))
-    return torch.where(t[None, :] <= t[:, None], coef * powers, torch.zeros_like(lag))
-
-
 class CorrelatedNoiseSampler(nn.Module):
     r"""Temporally correlated Gaussian noise over a planning horizon (PDDM's filter).
 
     Draws ``n_t ~ N(0, diag(std_t^2))`` i.i.d. over time and filters it along the horizon
     (the second-to-last dimension) with ``u_0 = n_0``, ``u_t = beta n_t + (1 - beta) u_{t-1}``
-    (Nagabandi et al. 2020, https://arxiv.org/abs/1909.11652; beta = 0.5 in MBOLD). The filter
-    is one ``(h, h)`` matrix product, so the sampler is batched over any leading dimensions and
-    traceable by ``torch.compile``. Away from ``t = 0`` the filtered noise is stationary with
-    ``std(u) = std * beta / sqrt(1 - (1 - beta)^2)`` (``std / sqrt(3)`` for ``beta = 0.5``)
-    and lag-1 autocorrelation ``1 - beta``.
+    (Nagabandi et al. 2020, https://arxiv.org/abs/1909.11652; beta = 0.5 in MBOLD), by
+    :func:`~torchrl_goalplan._sampling.filter_correlated_noise`, the package's one
+    implementation of that filter. The filter is one ``(h, h)`` matrix product, so the sampler
+    is batched over any leading dimensions and traceable by ``torch.compile``. Away from
+    ``t = 0`` the filtered noise is stationary with ``std(u) = std * beta / sqrt(1 - (1 - beta)^2)``
+    (``std / sqrt(3)`` for ``beta = 0.5``) and lag-1 autocorrelation ``1 - beta``.
 
     Args:
         beta: filter coefficient in ``(0, 1]``; ``1`` disables the correlation.
@@ -656,7 +620,7 @@ class CorrelatedNoiseSampler(nn.Module):
     @property
     def stationary_std_factor(self) -> float:
         """Ratio ``std(u_t) / std(n_t)`` away from ``t = 0``: ``beta / sqrt(1 - (1-beta)^2)``."""
-        return self.beta / (1.0 - (1.0 - self.beta) ** 2) ** 0.5
+        return correlated_noise_start_scale(self.beta, "stationary")
 
     def filter(self, noise: Tensor) -> Tensor:
         """Filters white noise ``(..., h, A)`` along ``h``.
@@ -667,10 +631,7 @@ class CorrelatedNoiseSampler(nn.Module):
         Returns:
             ``(..., h, A)`` correlated noise.
         """
-        f = correlated_noise_filter_matrix(
-            noise.shape[-2], self.beta, device=noise.device, dtype=noise.dtype
-        )
-        return torch.matmul(f, noise)
+        return filter_correlated_noise(noise, self.beta)
 
     def forward(
         self,

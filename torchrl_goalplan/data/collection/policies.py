@@ -13,7 +13,6 @@ number of leading batch dimensions and writes an action into it, so it can be pa
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -23,7 +22,11 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Composite, TensorSpec
 
-from torchrl_goalplan._sampling import make_generator
+from torchrl_goalplan._sampling import (
+    correlated_noise_start_scale,
+    correlated_noise_step,
+    make_generator,
+)
 from torchrl_goalplan.data.collection.maze_expert import (
     MazeGeometry,
     MazeWaypointPolicy,
@@ -119,8 +122,10 @@ class CorrelatedNoisePolicy(_RandomPolicyBase):
     :class:`~torchrl.modules.OrnsteinUhlenbeckProcessModule`), and restarted wherever
     ``is_init_key`` is ``True`` (TorchRL's :class:`~torchrl.envs.InitTracker` writes it; our
     ``make_env`` always does) or where the state is absent. A restart draws
-    ``u_0 = n_0`` (``init="noise"``, as the sampler of visual_foresight that MBOLD uses) or
-    ``u_0`` from the stationary law (``init="stationary"``). Away from restarts the process is
+    ``u_0 = n_0`` (``init="noise"``, as the sampler of visual_foresight that MBOLD uses),
+    ``u_0 = beta n_0`` (``init="zero"``: the filter run from rest) or ``u_0`` from the stationary
+    law (``init="stationary"``); the filter is the package's one implementation,
+    :func:`~torchrl_goalplan._sampling.correlated_noise_step`. Away from restarts the process is
     stationary with, per dimension,
 
     .. math::
@@ -138,7 +143,7 @@ class CorrelatedNoisePolicy(_RandomPolicyBase):
         beta: filter coefficient in ``(0, 1]``; ``1`` gives white noise. Default 0.5.
 
     Keyword Args:
-        init: ``"noise"`` (default) or ``"stationary"``: how the filter restarts.
+        init: ``"noise"`` (default), ``"zero"`` or ``"stationary"``: how the filter restarts.
         action_key: where to write the action. Default ``"action"``.
         is_init_key: the episode-start flag. Default ``"is_init"``.
         state_key: where the filter state is carried. Default ``"_corr_noise"``.
@@ -180,8 +185,8 @@ class CorrelatedNoisePolicy(_RandomPolicyBase):
         super().__init__(action_spec, action_key=action_key, seed=seed)
         if not 0.0 < float(beta) <= 1.0:
             raise ValueError(f"beta must be in (0, 1], got {beta}.")
-        if init not in ("noise", "stationary"):
-            raise ValueError(f"init must be 'noise' or 'stationary', got {init!r}.")
+        if init not in ("noise", "zero", "stationary"):
+            raise ValueError(f"init must be 'noise', 'zero' or 'stationary', got {init!r}.")
         std_t = torch.as_tensor(std, dtype=torch.float32).flatten()
         if std_t.numel() == 1:
             std_t = std_t.expand(self.action_dim).clone()
@@ -202,25 +207,24 @@ class CorrelatedNoisePolicy(_RandomPolicyBase):
     @property
     def stationary_std(self) -> torch.Tensor:
         """Per-dimension std of the unclipped filter output in steady state."""
-        b = self.beta
-        return self.std * b / math.sqrt(1.0 - (1.0 - b) ** 2)
+        return self.std * correlated_noise_start_scale(self.beta, "stationary")
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write a correlated-noise action and the updated filter state into ``tensordict``."""
         shape = self._shape(tensordict)
         device = self._device(tensordict)
         noise = torch.randn(shape, generator=self.generator).to(device) * self.std.to(device)
-        restart_scale = 1.0 if self.init == "noise" else self.stationary_std.to(device) / self.std
-        restart_scale = torch.nan_to_num(torch.as_tensor(restart_scale, device=device), nan=0.0)
         prev = tensordict.get(self.state_key, None)
-        if prev is None:
-            u = noise * restart_scale
-        else:
-            u = self.beta * noise + (1.0 - self.beta) * prev.to(device)
-            is_init = tensordict.get(self.is_init_key, None)
-            if is_init is not None:
-                is_init = is_init.to(device).reshape(*tensordict.batch_size, -1)[..., :1]
-                u = torch.where(is_init, noise * restart_scale, u)
+        is_init = None if prev is None else tensordict.get(self.is_init_key, None)
+        if is_init is not None:
+            is_init = is_init.to(device).reshape(*tensordict.batch_size, -1)[..., :1]
+        u = correlated_noise_step(
+            noise,
+            self.beta,
+            None if prev is None else prev.to(device),
+            start=self.init,
+            restart=is_init,
+        )
         action = torch.clamp(u, self.low.to(device), self.high.to(device))
         tensordict.set(self.state_key, u)
         tensordict.set(self.action_key, action)

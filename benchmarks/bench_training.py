@@ -440,8 +440,11 @@ class MboldPlain:
         self.polyak = cfg.polyak
         anet = dl.actor_network.module  # StandardizedInputs
         self.goal_slice = anet.goal_slice
-        self.obs_loc, self.obs_scale = anet.obs_loc.clone(), anet.obs_scale.clone()
-        self.goal_loc, self.goal_scale = anet.goal_loc.clone(), anet.goal_scale.clone()
+        self.obs_loc, self.obs_scale = (
+            anet.observation_norm.loc.clone(),
+            anet.observation_norm.scale.clone(),
+        )
+        self.goal_loc, self.goal_scale = anet.goal_norm.loc.clone(), anet.goal_norm.scale.clone()
         p = ref.parameters()
         self.actor = clone_params(p["actor"])
         self.critic = clone_params(p["critic"])
@@ -450,9 +453,15 @@ class MboldPlain:
         self.log_alpha = clone_params(p["log_alpha"])[0]
         self.predictor = clone_params(p["predictor"])
         pred = ref.predictor
-        self.p_obs_loc, self.p_obs_scale = pred.obs_loc.clone(), pred.obs_scale.clone()
-        self.p_diff_loc, self.p_diff_scale = pred.diff_loc.clone(), pred.diff_scale.clone()
-        self.p_delta_scale = pred.delta_scale.clone()
+        self.p_obs_loc, self.p_obs_scale = (
+            pred.observation_norm.loc.clone(),
+            pred.observation_norm.scale.clone(),
+        )
+        self.p_diff_loc, self.p_diff_scale = (
+            pred.difference_norm.loc.clone(),
+            pred.difference_norm.scale.clone(),
+        )
+        self.p_delta_scale = pred.delta_norm.scale.clone()
         half = spec.obs_dim // 2
         assert pred.diff_first.tolist() == list(range(half)), "velocity features expected"
         self.half = half

@@ -106,7 +106,7 @@ predictor = ResidualStatePredictor(
 )
 predictor.fit_normalization(data["observation"], data["next", "observation"])
 prediction = MultiStepPredictionLoss(
-    predictor, horizon=HORIZON, error_scale=predictor.delta_scale.clone()
+    predictor, horizon=HORIZON, error_scale=predictor.delta_norm.scale.clone()
 )
 predictor_opt = torch.optim.Adam(predictor.parameters(), lr=1e-3)
 

@@ -39,7 +39,7 @@ def test_autoregressive_consistency_and_causality(device, on_device, tol):
     torch.nn.init.normal_(model.net[-1].weight, std=0.3)
     model.to(device)
     model.fit_normalization((torch.randn(50, 3) * 2 + 1).to(device), torch.randn(50, 3).to(device))
-    on_device(model.obs_loc, model.obs_scale, model.delta_scale)
+    on_device(model.observation_norm.loc, model.observation_norm.scale, model.delta_norm.scale)
     obs, act = torch.randn(4, 3).to(device), torch.randn(4, 5, 2).to(device)
     pred = model(obs, act)
     on_device(pred)
@@ -47,8 +47,8 @@ def test_autoregressive_consistency_and_causality(device, on_device, tol):
     for k in range(5):
         step = model.step(state, act[:, k])
         # residual form with the fitted scales
-        x = torch.cat([(state - model.obs_loc) / model.obs_scale, act[:, k]], -1)
-        torch.testing.assert_close(step, state + model.delta_scale * model.net(x), **tol)
+        x = torch.cat([model.observation_norm(state), act[:, k]], -1)
+        torch.testing.assert_close(step, state + model.delta_norm.scale * model.net(x), **tol)
         torch.testing.assert_close(pred[:, k], step, **tol)
         state = step
     # prediction k depends on actions[:, :k + 1] only
@@ -62,9 +62,9 @@ def test_fit_normalization_constant_dims():
     obs = torch.randn(20, 3)
     obs[:, 1] = 5.0
     model.fit_normalization(obs, obs)
-    assert model.obs_scale[1] == 1.0 and model.obs_loc[1] == 5.0
-    assert torch.all(model.delta_scale == 1.0)  # zero residual everywhere
-    assert "obs_scale" in model.state_dict()
+    assert model.observation_norm.scale[1] == 1.0 and model.observation_norm.loc[1] == 5.0
+    assert torch.all(model.delta_norm.scale == 1.0)  # zero residual everywhere
+    assert "observation_norm.scale" in model.state_dict()
 
 
 def test_loss_outputs_gradients_and_input_unchanged(device, on_device, tol):
@@ -159,8 +159,8 @@ def test_difference_features():
     obs = torch.randn(30, 4)
     model.fit_normalization(obs, obs + 0.01)
     diff = obs[:, :2] - obs[:, 2:]
-    torch.testing.assert_close(model.diff_loc, diff.mean(0))
-    torch.testing.assert_close(model.diff_scale, diff.std(0))
+    torch.testing.assert_close(model.difference_norm.loc, diff.mean(0))
+    torch.testing.assert_close(model.difference_norm.scale, diff.std(0))
     assert model(obs[:3], torch.zeros(3, 5, 1)).shape == (3, 5, 4)
     with pytest.raises(ValueError):
         ResidualStatePredictor(4, 1, difference_indices=([0], [1, 2]))

@@ -23,12 +23,12 @@ from torchrl_goalplan.modules.gc_networks import (
     make_gc_actor,
     make_gc_qvalue,
 )
-from torchrl_goalplan.modules.goal_value import GoalValue, GoalValueNet, Standardize
+from torchrl_goalplan.modules.goal_value import GoalValue, GoalValueNet
 from torchrl_goalplan.modules.image_predictor import (
     ConvActionConditionedPredictor,
     ConvLatentActionPredictor,
 )
-from torchrl_goalplan.modules.input_norm import StandardizedInputs
+from torchrl_goalplan.modules.input_norm import Standardize, StandardizedInputs
 from torchrl_goalplan.modules.latent_prior import LatentPrior
 from torchrl_goalplan.modules.pair_mlp import PairMLP
 from torchrl_goalplan.modules.state_predictor import ResidualStatePredictor

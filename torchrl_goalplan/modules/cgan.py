@@ -11,7 +11,7 @@ The losses are in :mod:`torchrl_goalplan.objectives.awcgan`.
 Architecture of the original code (``networks/networks.py``): generator ``Linear(512) -> BN ->
 ReLU -> Linear(512) -> BN -> ReLU -> Linear(A) -> tanh``; discriminator ``Linear(512) ->
 LeakyReLU -> Linear(512) -> LeakyReLU -> Linear(1) -> sigmoid -> clip``. Both read standardised
-states and goals (see :class:`~torchrl_goalplan.modules.goal_value.Standardize`).
+states and goals (see :class:`~torchrl_goalplan.modules.input_norm.Standardize`).
 
 .. note:: With ``batch_norm=True`` (the original code's choice) the generator must be put in
    ``eval()`` mode for acting and planning (the original code does so after every update), and a

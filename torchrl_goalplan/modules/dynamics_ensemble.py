@@ -44,7 +44,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 
 from torchrl_goalplan._sampling import draw
-from torchrl_goalplan.modules.goal_value import Standardize
+from torchrl_goalplan.modules.input_norm import Standardize
 
 __all__ = ["EnsembleLinear", "EnsembleMLP", "DynamicsEnsemble"]
 

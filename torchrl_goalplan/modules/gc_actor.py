@@ -22,11 +22,8 @@ from torch import Tensor, nn
 from torch.distributions import Independent, Normal
 from torchrl.modules import MLP
 
-from torchrl_goalplan.modules.goal_value import (
-    DeterministicModeMixin,
-    GoalNormalizationMixin,
-    Standardize,
-)
+from torchrl_goalplan.modules.goal_value import DeterministicModeMixin, GoalNormalizationMixin
+from torchrl_goalplan.modules.input_norm import Standardize
 
 __all__ = ["INITS", "GCActorNet", "GCActor", "GCGaussianActor", "GCCVAEActor"]
 

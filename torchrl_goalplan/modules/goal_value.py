@@ -6,9 +6,8 @@ Learned Models", TMLR 2024, https://arxiv.org/abs/2310.20025) learns a value fun
 ``A = r + (1 - r) * gamma * V(s', g) - V(s, g)`` that weights the conditional GAN (Eqs. 5, 7).
 
 The original code feeds every network standardised states and goals (``StandardScaler`` fitted on
-the dataset). :class:`Standardize` keeps those statistics as buffers inside the network, so that
-raw observations (from the env, the data or a dynamics model) can be passed everywhere; it is the
-identity until :meth:`Standardize.fit` or :meth:`Standardize.set_stats` is called.
+the dataset): :class:`~torchrl_goalplan.modules.input_norm.Standardize` keeps those statistics
+as buffers inside the network (re-exported here for the imports that found it here).
 """
 
 from __future__ import annotations
@@ -21,67 +20,9 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.modules import MLP
 
+from torchrl_goalplan.modules.input_norm import Standardize
+
 __all__ = ["Standardize", "GoalValueNet", "GoalValue"]
-
-
-class Standardize(nn.Module):
-    """Affine standardisation ``(x - loc) / scale`` with the statistics kept as buffers.
-
-    Identity (``loc = 0``, ``scale = 1``) until fitted. The buffers travel with ``state_dict`` and
-    ``.to(device)``.
-
-    Args:
-        dim: size of the last dimension of the inputs.
-        eps: lower bound on ``scale``.
-
-    Examples:
-        >>> import torch
-        >>> norm = Standardize(2)
-        >>> norm.fit(torch.tensor([[0.0, 10.0], [2.0, 30.0]]))
-        >>> norm(torch.tensor([[1.0, 20.0]]))
-        tensor([[0., 0.]])
-        >>> norm.inverse(torch.zeros(1, 2))
-        tensor([[ 1., 20.]])
-    """
-
-    loc: Tensor
-    scale: Tensor
-
-    def __init__(self, dim: int, eps: float = 1e-6) -> None:
-        super().__init__()
-        self.eps = eps
-        self.register_buffer("loc", torch.zeros(dim))
-        self.register_buffer("scale", torch.ones(dim))
-
-    @torch.no_grad()
-    def set_stats(self, loc: Tensor | float, scale: Tensor | float) -> None:
-        """Sets ``loc`` and ``scale`` (broadcast to ``(dim,)``; ``scale`` clamped to ``eps``)."""
-        self.loc.copy_(torch.as_tensor(loc, dtype=self.loc.dtype).expand_as(self.loc))
-        scale = torch.as_tensor(scale, dtype=self.scale.dtype).expand_as(self.scale)
-        self.scale.copy_(scale.clamp_min(self.eps))
-
-    @torch.no_grad()
-    def fit(self, data: Tensor, noise_std: float = 0.0) -> None:
-        """Fits mean and standard deviation over all leading dimensions of ``data``.
-
-        Args:
-            data: samples ``(..., dim)``.
-            noise_std: the original code fits its ``StandardScaler`` on ``data + noise_std *
-                N(0, I)`` (0.05 for states and goals, 0.01 for state differences); the same
-                effect, without sampling, is ``scale = sqrt(var + noise_std ** 2)``, a floor on
-                the scale of (nearly) constant dimensions.
-        """
-        flat = data.reshape(-1, data.shape[-1]).to(self.loc.dtype)
-        var = flat.var(dim=0, unbiased=False) if flat.shape[0] > 1 else torch.zeros_like(self.loc)
-        self.set_stats(flat.mean(dim=0), (var + noise_std**2).sqrt())
-
-    def forward(self, x: Tensor) -> Tensor:
-        """Returns ``(x - loc) / scale``."""
-        return (x - self.loc) / self.scale
-
-    def inverse(self, x: Tensor) -> Tensor:
-        """Returns ``x * scale + loc``."""
-        return x * self.scale + self.loc
 
 
 class GoalValueNet(nn.Module):

@@ -26,6 +26,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from torchrl_goalplan.modules.input_norm import Standardize, load_legacy_keys
+
 __all__ = ["ResidualStatePredictor"]
 
 
@@ -45,10 +47,12 @@ class ResidualStatePredictor(nn.Module):
             the velocity, which the standardised positions hide (their std across episodes is
             ~50x a step's displacement). Default ``None``.
 
-    Buffers (saved in the ``state_dict``): ``obs_loc``, ``obs_scale`` (input standardisation,
-    default 0 and 1), ``diff_loc``, ``diff_scale`` (of the difference features) and
-    ``delta_scale`` (output scale of ``f``, default 1); set them from data
-    with :meth:`fit_normalization`. The last layer of ``f`` starts at zero, so that an untrained
+    Statistics (:class:`~torchrl_goalplan.modules.input_norm.Standardize`, saved in the
+    ``state_dict``): ``observation_norm`` (input standardisation, default the identity),
+    ``difference_norm`` (of the difference features) and ``delta_norm`` (its ``scale`` is the
+    output scale of ``f``, default 1); set them from data with :meth:`fit_normalization`.
+    Checkpoints with the former buffer names (``obs_loc``, ``delta_scale``, ...) still load.
+    The last layer of ``f`` starts at zero, so that an untrained
     model predicts ``s' = s``.
 
     Shapes:
@@ -66,7 +70,7 @@ class ResidualStatePredictor(nn.Module):
         True
         >>> data_obs = torch.randn(100, 3)
         >>> model.fit_normalization(data_obs, data_obs + 0.1 * torch.randn(100, 3))
-        >>> model.obs_scale.shape
+        >>> model.observation_norm.scale.shape
         torch.Size([3])
     """
 
@@ -107,11 +111,10 @@ class ResidualStatePredictor(nn.Module):
         nn.init.zeros_(last.bias)
         layers.append(last)
         self.net = nn.Sequential(*layers)
-        self.register_buffer("obs_loc", torch.zeros(observation_dim))
-        self.register_buffer("obs_scale", torch.ones(observation_dim))
-        self.register_buffer("delta_scale", torch.ones(observation_dim))
-        self.register_buffer("diff_loc", torch.zeros(num_diff))
-        self.register_buffer("diff_scale", torch.ones(num_diff))
+        self.observation_norm = Standardize(observation_dim, small_scale="one")
+        self.difference_norm = Standardize(num_diff, small_scale="one")
+        self.delta_norm = Standardize(observation_dim, small_scale="one")  # loc stays 0
+        load_legacy_keys(self)
 
     @torch.no_grad()
     def fit_normalization(
@@ -124,27 +127,26 @@ class ResidualStatePredictor(nn.Module):
 
         Args:
             observation: ``(N, D)`` states ``s_t``.
-            next_observation: ``(N, D)`` states ``s_{t+1}``; without it ``delta_scale`` stays 1.
+            next_observation: ``(N, D)`` states ``s_{t+1}``; without it the residual's scale
+                (``delta_norm.scale``) stays as it is (1 until fitted).
 
         Keyword Args:
-            eps: std below which a dimension counts as constant.
+            eps: std below which a dimension counts as constant (kept as the
+                standardisers' ``eps``).
         """
-        obs = observation.reshape(-1, self.observation_dim).to(self.obs_loc)
-        std = obs.std(0)
-        self.obs_loc.copy_(obs.mean(0))
-        self.obs_scale.copy_(torch.where(std > eps, std, torch.ones_like(std)))
+        for norm in (self.observation_norm, self.difference_norm, self.delta_norm):
+            norm.eps = float(eps)
+        obs = observation.reshape(-1, self.observation_dim).to(self.observation_norm.loc)
+        self.observation_norm.fit(obs, unbiased=True)
         if self.diff_first.numel():
             diff = obs[:, self.diff_first] - obs[:, self.diff_second]
-            dstd = diff.std(0)
-            self.diff_loc.copy_(diff.mean(0))
-            self.diff_scale.copy_(torch.where(dstd > eps, dstd, torch.ones_like(dstd)))
+            self.difference_norm.fit(diff, unbiased=True)
         if next_observation is not None:
             delta = next_observation.reshape(-1, self.observation_dim).to(obs) - obs
-            dstd = delta.std(0)
-            self.delta_scale.copy_(torch.where(dstd > eps, dstd, torch.ones_like(dstd)))
+            self.delta_norm.fit(delta, unbiased=True, center=False)
 
     def step(self, observation: Tensor, action: Tensor) -> Tensor:
-        """One step: ``s + delta_scale * f((s - obs_loc) / obs_scale, a)``.
+        """One step: ``s + delta_norm.scale * f(observation_norm(s), a)``.
 
         Args:
             observation: ``(*B, D)`` current state.
@@ -153,13 +155,13 @@ class ResidualStatePredictor(nn.Module):
         Returns:
             ``(*B, D)`` predicted next state.
         """
-        return observation + self.delta_scale * self.net(self._features(observation, action))
+        return observation + self.delta_norm.scale * self.net(self._features(observation, action))
 
     def _features(self, observation: Tensor, action: Tensor) -> Tensor:
-        feats = [(observation - self.obs_loc) / self.obs_scale]
+        feats = [self.observation_norm(observation)]
         if self.diff_first.numel():
             diff = observation[..., self.diff_first] - observation[..., self.diff_second]
-            feats.append((diff - self.diff_loc) / self.diff_scale)
+            feats.append(self.difference_norm(diff))
         return torch.cat([*feats, action], dim=-1)
 
     def forward(self, observation: Tensor, actions: Tensor) -> Tensor:
@@ -210,17 +212,17 @@ class ResidualStatePredictor(nn.Module):
         first, last, middle = layers[0], layers[-1], layers[1:-1]
         d, nd = self.observation_dim, self.diff_first.numel()
         w = first.weight
-        w_obs = w[:, :d] / self.obs_scale
-        bias = first.bias - w_obs @ self.obs_loc
+        w_obs = w[:, :d] / self.observation_norm.scale
+        bias = first.bias - w_obs @ self.observation_norm.loc
         if nd:
-            w_diff = w[:, d : d + nd] / self.diff_scale
+            w_diff = w[:, d : d + nd] / self.difference_norm.scale
             w_obs = w_obs.index_add(1, self.diff_first, w_diff).index_add(
                 1, self.diff_second, -w_diff
             )
-            bias = bias - w_diff @ self.diff_loc
+            bias = bias - w_diff @ self.difference_norm.loc
         w_in_t = torch.cat([w_obs, w[:, d + nd :]], dim=1).t()
-        w_out_t = (last.weight * self.delta_scale[:, None]).t()
-        b_out = last.bias * self.delta_scale
+        w_out_t = (last.weight * self.delta_norm.scale[:, None]).t()
+        b_out = last.bias * self.delta_norm.scale
         h = actions.shape[-2]
         batch = observation.shape[:-1]
         state = observation.reshape(-1, d)

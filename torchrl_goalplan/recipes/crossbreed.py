@@ -38,6 +38,7 @@ from torch import nn
 from torchrl_goalplan.planners import GoalValueCost, GOPlanPlanner, LearnedDistanceCost
 from torchrl_goalplan.recipes.evaluation import EvalSettings, evaluate_methods, run_test_goals
 from torchrl_goalplan.recipes.mbold import make_cem_planner
+from torchrl_goalplan.recipes.tap.data import standardizer
 from torchrl_goalplan.training import atomic_write_text, wilson_interval
 
 __all__ = [
@@ -77,13 +78,14 @@ class DecodedCostScore(nn.Module):
         super().__init__()
         self.cost = cost
         self.stats = stats
+        self.observation_norm = standardizer(stats, "obs")
+        self.goal_norm = standardizer(stats, "goal")
 
     def forward(self, trajectory: TensorDictBase) -> torch.Tensor:
         """``(M,)`` scores of ``[M, T]`` decoded trajectories."""
         obs = trajectory["observation"]
-        st = {k: v.to(obs.device) for k, v in self.stats.items()}
-        raw = obs * st["obs_std"] + st["obs_mean"]
-        goal = trajectory["goal"][:, 0] * st["goal_std"] + st["goal_mean"]
+        raw = self.observation_norm.to(obs.device).inverse(obs)
+        goal = self.goal_norm.to(obs.device).inverse(trajectory["goal"][:, 0])
         return -self.cost(raw, goal)
 
 

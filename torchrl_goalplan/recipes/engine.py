@@ -71,6 +71,7 @@ from torchrl_goalplan.distributed import (
     init_process_group,
     launched_by_torchrun,
 )
+from torchrl_goalplan.modules.input_norm import upgrade_legacy_keys
 from torchrl_goalplan.recipes.config import ConfigError, RecipeConfig
 from torchrl_goalplan.recipes.evaluation import (
     EvalSettings,
@@ -356,6 +357,8 @@ class Recipe:
                     f"the checkpoint's {part} are {sorted(saved)}, this recipe has {sorted(own)}"
                 )
             for key, obj in own.items():
+                if isinstance(obj, torch.nn.Module):  # runs saved before Standardize was shared
+                    upgrade_legacy_keys(saved[key], obj.state_dict().keys())
                 obj.load_state_dict(saved[key])
 
 

@@ -135,10 +135,10 @@ class _GoalInputs:
 
     def __call__(self, s: Tensor, g: Tensor) -> Tensor:
         m = self.module
-        parts = [(s - m.obs_loc) / m.obs_scale]
+        parts = [m.observation_norm(s)]
         if m.relative:
             parts.append((g - s[..., m.goal_slice]) / 0.01)
-        parts.append((g - m.goal_loc) / m.goal_scale)
+        parts.append(m.goal_norm(g))
         return torch.cat(parts, -1)
 
 

@@ -87,6 +87,7 @@ from torchrl_goalplan.recipes.evaluation import (
     run_test_goals,
 )
 from torchrl_goalplan.recipes.tap.config import TAPModelConfig
+from torchrl_goalplan.recipes.tap.data import fit_statistics, standardizer
 from torchrl_goalplan.recipes.tap.models import _clipped_step, build_tap_models, transformer_adamw
 from torchrl_goalplan.recipes.tap.planning import NormalizedPlanner, return_score, tap_beam_planner
 
@@ -143,15 +144,16 @@ class DecodedDistanceScore(torch.nn.Module):
     ) -> None:
         super().__init__()
         self.stats = stats
+        self.observation_norm = standardizer(stats, "obs")
+        self.goal_norm = standardizer(stats, "goal")
         self.goal_indices = None if goal_indices is None else list(goal_indices)
 
     def forward(self, trajectory: TensorDictBase) -> torch.Tensor:
         """``(M,)`` scores of ``[M, T]`` decoded trajectories."""
         obs = trajectory["observation"][:, -1]
-        st = {k: v.to(obs.device) for k, v in self.stats.items()}
-        g = st["goal_mean"].numel()
-        pos = obs * st["obs_std"] + st["obs_mean"]
-        goal = trajectory["goal"][:, -1] * st["goal_std"] + st["goal_mean"]
+        g = self.goal_norm.loc.numel()
+        pos = self.observation_norm.to(obs.device).inverse(obs)
+        goal = self.goal_norm.to(obs.device).inverse(trajectory["goal"][:, -1])
         achieved = pos[..., :g] if self.goal_indices is None else pos[..., self.goal_indices]
         return -(achieved - goal).norm(dim=-1)
 
@@ -375,18 +377,15 @@ class TAPGoalRecipe(Recipe):
         # sampled chunks (they depend on the goal distribution)
         probe = self.sampler.sample(cfg.stats_chunks)
         self._set_stats(
-            {
-                "obs_mean": data["observation"].mean(0),
-                "obs_std": data["observation"].std(0).clamp_min(1e-6),
-                "goal_mean": data["achieved_goal"].mean(0),
-                "goal_std": data["achieved_goal"].std(0).clamp_min(1e-6),
-                "act_mean": data["action"].mean(0),
-                "act_std": data["action"].std(0).clamp_min(1e-6),
-                "rew_mean": probe["next", "reward"].mean(),
-                "rew_std": probe["next", "reward"].std().clamp_min(1e-6),
-                "rtg_mean": probe["return_to_go"].mean(),
-                "rtg_std": probe["return_to_go"].std().clamp_min(1e-6),
-            }
+            fit_statistics(
+                {
+                    "obs": data["observation"],
+                    "goal": data["achieved_goal"],
+                    "act": data["action"],
+                    "rew": probe["next", "reward"].reshape(-1, 1),
+                    "rtg": probe["return_to_go"].reshape(-1, 1),
+                }
+            )
         )
         del probe
         self.vqvae, self.prior = build_tap_models(obs_dim + goal_dim, act_dim, cfg)

@@ -140,7 +140,9 @@ class MBOLDRecipe(Recipe):
         self.predictor.fit_normalization(data["observation"], data["next", "observation"])
         self.predictor = self.predictor.to(cfg.device)
         self.prediction_loss = MultiStepPredictionLoss(
-            self.predictor, horizon=cfg.cem_horizon, error_scale=self.predictor.delta_scale.clone()
+            self.predictor,
+            horizon=cfg.cem_horizon,
+            error_scale=self.predictor.delta_norm.scale.clone(),
         ).to(cfg.device)
         dl = self.distance_loss
         self.optimizers = {

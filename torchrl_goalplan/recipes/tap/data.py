@@ -2,12 +2,72 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from torchrl_goalplan.modules.input_norm import Standardize
 from torchrl_goalplan.objectives.vqvae import compute_returns_to_go
 
-__all__ = ["ChunkSampler", "add_return_tokens"]
+__all__ = ["ChunkSampler", "add_return_tokens", "fit_statistics", "standardizer"]
+
+TAP_EPS = 1e-6
+"""The smallest standard deviation TAP's statistics keep."""
+
+
+def fit_statistics(values: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """TAP's standardisation statistics, ``{key_mean, key_std}`` for each ``(key, value)``.
+
+    Each value's statistics are those of a
+    :class:`~torchrl_goalplan.modules.input_norm.Standardize` fitted on it (over its leading
+    dimensions: unbiased std, at least ``1e-6``). This plain dictionary is what TAP's
+    checkpoints keep (``"stats"``), and :func:`standardizer` turns an entry back into a module.
+
+    Args:
+        values: ``{key: (..., D) tensor}``.
+
+    Returns:
+        ``{key + "_mean": (D,), key + "_std": (D,)}``.
+
+    Examples:
+        >>> st = fit_statistics({"obs": torch.tensor([[0.0, 1.0], [2.0, 1.0]])})
+        >>> st["obs_mean"], st["obs_std"]
+        (tensor([1., 1.]), tensor([1.4142e+00, 1.0000e-06]))
+    """
+    stats = {}
+    for key, value in values.items():
+        norm = Standardize(value.shape[-1], TAP_EPS)
+        norm.fit(value, unbiased=True)
+        stats[key + "_mean"], stats[key + "_std"] = norm.loc, norm.scale
+    return stats
+
+
+def standardizer(stats: Mapping[str, torch.Tensor], key: str) -> Standardize:
+    """The :class:`~torchrl_goalplan.modules.input_norm.Standardize` of one key of ``stats``.
+
+    Args:
+        stats: statistics as :func:`fit_statistics` returns them.
+        key: ``"obs"``, ``"act"``, ``"goal"``, ...
+
+    Returns:
+        A module computing ``(x - stats[key_mean]) / stats[key_std]`` (and its ``inverse``).
+
+    Raises:
+        KeyError: if ``stats`` lacks the key's mean or std.
+
+    Examples:
+        >>> st = {"obs_mean": torch.ones(2), "obs_std": torch.full((2,), 2.0)}
+        >>> standardizer(st, "obs").inverse(torch.zeros(1, 2))
+        tensor([[1., 1.]])
+    """
+    missing = [k for k in (key + "_mean", key + "_std") if k not in stats]
+    if missing:
+        raise KeyError(f"the statistics have no {missing} (keys: {sorted(stats)})")
+    loc, scale = stats[key + "_mean"], stats[key + "_std"]
+    norm = Standardize(loc.reshape(-1).shape[0], TAP_EPS).to(loc.device)
+    norm.set_stats(loc.reshape(-1), scale.reshape(-1))
+    return norm
 
 
 class ChunkSampler:
@@ -59,7 +119,7 @@ class ChunkSampler:
         self.horizon = horizon
 
         def norm(x: torch.Tensor, key: str) -> torch.Tensor:
-            return (x - stats[key + "_mean"]) / stats[key + "_std"]
+            return standardizer(stats, key)(x)
 
         self.obs = norm(data["observation"], "obs")
         self.act = norm(data["action"], "act")

@@ -9,6 +9,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_goalplan.planners.latent_beam import DiscountedReturnScore, LatentBeamPlanner
+from torchrl_goalplan.recipes.tap.data import standardizer
 
 __all__ = ["NormalizedPlanner", "make_tap_planner", "return_score", "tap_beam_planner"]
 
@@ -51,6 +52,9 @@ class NormalizedPlanner(TensorDictModuleBase):
             raise ValueError(f"replan_every must be >= 1, got {replan_every}")
         self.planner = planner
         self.stats = stats
+        self.observation_norm = standardizer(stats, "obs")
+        self.action_norm = standardizer(stats, "act")
+        self.goal_norm = standardizer(stats, "goal") if goal_key is not None else None
         self.low, self.high = low, high
         self.goal_key = goal_key
         self.replan_every = int(replan_every)
@@ -81,17 +85,16 @@ class NormalizedPlanner(TensorDictModuleBase):
                 f"{tuple(self._plan.shape[:-2])} to {tuple(obs.shape[:-1])} within a plan"
             )
         if replan:
-            st = {key: v.to(obs.device) for key, v in self.stats.items()}
-            obs = (obs - st["obs_mean"]) / st["obs_std"]
+            obs = self.observation_norm.to(obs.device)(obs)
             goal = None
-            if self.goal_key is not None:
-                goal = (tensordict[self.goal_key] - st["goal_mean"]) / st["goal_std"]
+            if self.goal_norm is not None:
+                goal = self.goal_norm.to(obs.device)(tensordict[self.goal_key])
             out = self.planner.plan(obs, goal)
             actions = out["action"].unsqueeze(-2)  # the first action as the planner projects it
             if self.replan_every > 1:  # then the plan's next ones
                 rest = out["trajectory", "action"][..., 1 : self.replan_every, :]
                 actions = torch.cat([actions, rest], -2)
-            actions = actions * st["act_std"] + st["act_mean"]
+            actions = self.action_norm.to(actions.device).inverse(actions)
             self._plan = actions.clamp(self.low, self.high)
             self._age = 0
         step = min(self._age, self._plan.shape[-2] - 1)  # a plan shorter than replan_every

@@ -20,7 +20,7 @@ from torchrl_goalplan.objectives.vqvae import TrajectoryVQVAELoss
 from torchrl_goalplan.recipes.common import adam
 from torchrl_goalplan.recipes.engine import Recipe
 from torchrl_goalplan.recipes.tap.config import TAPConfig
-from torchrl_goalplan.recipes.tap.data import ChunkSampler, add_return_tokens
+from torchrl_goalplan.recipes.tap.data import ChunkSampler, add_return_tokens, fit_statistics
 from torchrl_goalplan.recipes.tap.evaluation import _return_row, rollout_returns
 from torchrl_goalplan.recipes.tap.models import _clipped_step, build_tap_models, transformer_adamw
 from torchrl_goalplan.recipes.tap.planning import make_tap_planner
@@ -77,15 +77,14 @@ class TAPRecipe(Recipe):
         self.dataset_returns = torch.zeros(int(ep_ids.max()) + 1).index_add_(
             0, ep_ids, reward[:, 0]
         )
-        self.stats = {}
-        for key, value in (
-            ("obs", data["observation"]),
-            ("act", data["action"]),
-            ("rew", data["reward_tok"]),
-            ("rtg", data["return_to_go"]),
-        ):
-            self.stats[key + "_mean"] = value.mean(0)
-            self.stats[key + "_std"] = value.std(0).clamp_min(1e-6)
+        self.stats = fit_statistics(
+            {
+                "obs": data["observation"],
+                "act": data["action"],
+                "rew": data["reward_tok"],
+                "rtg": data["return_to_go"],
+            }
+        )
         obs_dim, act_dim = data["observation"].shape[-1], data["action"].shape[-1]
         self.sampler = ChunkSampler(data, cfg.horizon, self.stats)
         self.transitions = data.select("observation", "action")

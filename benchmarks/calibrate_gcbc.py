@@ -80,6 +80,101 @@ def overlap(a: tuple[float, float], b: tuple[float, float]) -> bool:
     return a[0] <= b[1] and b[0] <= a[1]
 
 
+def welch_t(a: Sequence[float], b: Sequence[float]) -> tuple[float, float]:
+    """Welch's ``t`` of ``mean(a) - mean(b)`` and its Welch-Satterthwaite degrees of freedom.
+
+    Examples:
+        >>> t, df = welch_t([1.0, 2.0, 3.0], [1.0, 2.0, 3.0])
+        >>> t, df
+        (0.0, 4.0)
+    """
+    na, nb = len(a), len(b)
+    ma, mb = sum(a) / na, sum(b) / nb
+    va = sum((x - ma) ** 2 for x in a) / (na - 1)
+    vb = sum((x - mb) ** 2 for x in b) / (nb - 1)
+    se2 = va / na + vb / nb
+    if se2 == 0:
+        return 0.0, float(na + nb - 2)
+    df = se2**2 / ((va / na) ** 2 / (na - 1) + (vb / nb) ** 2 / (nb - 1))
+    return (ma - mb) / math.sqrt(se2), df
+
+
+def _relabelings(a: Sequence[float], b: Sequence[float]):
+    """Every split of ``a + b`` into groups of ``len(a)`` and ``len(b)`` (exact tests)."""
+    from itertools import combinations
+
+    pool = list(a) + list(b)
+    for chosen in combinations(range(len(pool)), len(a)):
+        picked = set(chosen)
+        yield [pool[i] for i in chosen], [pool[i] for i in range(len(pool)) if i not in picked]
+
+
+def permutation_p(a: Sequence[float], b: Sequence[float]) -> float:
+    """Exact two-sided permutation p of ``|mean(a) - mean(b)|`` over all relabelings.
+
+    Examples:
+        >>> permutation_p([1.0, 2.0, 3.0], [4.0, 5.0, 6.0])  # the most extreme of 20 splits, x2
+        0.1
+    """
+    obs = abs(sum(a) / len(a) - sum(b) / len(b))
+    n = hits = 0
+    for x, y in _relabelings(a, b):
+        n += 1
+        hits += abs(sum(x) / len(x) - sum(y) / len(y)) >= obs - 1e-12
+    return hits / n
+
+
+def rank_sum_p(a: Sequence[float], b: Sequence[float]) -> tuple[float, float]:
+    """Exact Wilcoxon rank-sum (Mann-Whitney) p: one-sided ``a > b`` and two-sided.
+
+    Ties get mid-ranks; the null distribution is the exact one of the rank sum of ``a`` over
+    all relabelings (for the few seeds of a calibration).
+
+    Examples:
+        >>> rank_sum_p([4.0, 5.0, 6.0], [1.0, 2.0, 3.0])
+        (0.05, 0.1)
+    """
+    pool = sorted(list(a) + list(b))
+    ranks: dict[float, float] = {}
+    for v in set(pool):
+        first = pool.index(v)
+        ranks[v] = first + 1 + (pool.count(v) - 1) / 2
+    expect = len(a) * (len(pool) + 1) / 2
+    obs = sum(ranks[v] for v in a)
+    sums = [sum(ranks[v] for v in x) for x, _ in _relabelings(a, b)]
+    greater = sum(s >= obs - 1e-12 for s in sums) / len(sums)
+    two = sum(abs(s - expect) >= abs(obs - expect) - 1e-12 for s in sums) / len(sums)
+    return greater, two
+
+
+def seed_tests(results: dict[int, dict[str, dict[str, Any] | None]]) -> str | None:
+    """The seed-level comparison (the independent units): Welch's t, exact permutation and
+    rank-sum p over the per-seed success rates; ``None`` with fewer than 2 seeds a side."""
+    rates = {
+        side: [100 * r["successes"] / r["episodes"] for s in results.values()
+               if (r := s.get(side)) is not None]
+        for side in ("ours", "theirs")
+    }  # fmt: skip
+    a, b = rates["ours"], rates["theirs"]
+    if len(a) < 2 or len(b) < 2:
+        return None
+    t, df = welch_t(a, b)
+    greater, two = rank_sum_p(a, b)
+    paired = [
+        100 * (s["ours"]["successes"] / s["ours"]["episodes"]
+               - s["theirs"]["successes"] / s["theirs"]["episodes"])
+        for s in results.values() if s.get("ours") and s.get("theirs")
+    ]  # fmt: skip
+    higher = sum(d > 0 for d in paired)
+    return (
+        f"Seed level ({len(a)} seeds ours, {len(b)} OGBench): mean difference "
+        f"{sum(a) / len(a) - sum(b) / len(b):+.1f} points, Welch's t = {t:.2f} (df {df:.1f}), "
+        f"exact permutation p = {permutation_p(a, b):.3f} (two-sided), rank-sum p = "
+        f"{greater:.3f} (ours > OGBench) / {two:.3f} (two-sided); ours higher in {higher} of "
+        f"{len(paired)} seeds (seed numbers are not shared streams, so this is no paired test)."
+    )
+
+
 # ------------------------------------------------------------------------------ the sides
 def ours_command(args: argparse.Namespace, seed: int, run_dir: Path) -> list[str]:
     """The CLI command of our side for ``seed``."""
@@ -362,6 +457,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             "theirs": read_theirs(out / "theirs" / f"seed{seed}.json"),
         }
         text = table(results)
+        tests = seed_tests(results)
+        if tests:
+            text += "\n\n" + tests
         (out / "calibration.md").write_text(
             f"CPU: {cpu_model()}; {args.task}, {args.steps} updates per side, "
             f"{NUM_TASKS} tasks x {args.eval_episodes} episodes per run\n\n{text}\n"

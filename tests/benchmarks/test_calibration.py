@@ -89,3 +89,31 @@ def test_a_missing_side_is_not_run(tmp_path):
     assert mod.read_theirs(tmp_path / "theirs" / "seed0.json") is None
     row = mod.table({0: {"ours": mod.read_ours(tmp_path / "ours" / "seed0"), "theirs": None}})
     assert "not run" in row.splitlines()[2]
+
+
+def test_seed_level_tests_match_scipy_and_exact_counts():
+    mod = _load()
+    a, b = [54.4, 43.2, 68.4], [44.0, 28.8, 53.6]
+    t, df = mod.welch_t(a, b)
+    assert math.isclose(t, 1.28658, rel_tol=1e-4)  # scipy.stats.ttest_ind(..., equal_var=False)
+    assert math.isclose(df, 3.99963, rel_tol=1e-4)
+    # 3 vs 3 with ours above in every split's extreme: 1 of 20 relabelings one-sided
+    assert mod.rank_sum_p([4.0, 5.0, 6.0], [1.0, 2.0, 3.0]) == (0.05, 0.1)
+    assert mod.rank_sum_p(a, b) == (0.2, 0.4)
+    assert mod.permutation_p([1.0, 1.0], [1.0, 1.0]) == 1.0
+    assert mod.permutation_p(a, b) == 0.4
+
+
+def test_report_adds_the_seed_level_line(tmp_path):
+    mod = _load()
+    results = {}
+    for seed, (ours, theirs) in enumerate([([50, 40], [40, 30]), ([30, 20], [35, 25])]):
+        _write_ours(tmp_path / "ours" / f"seed{seed}", ours)
+        _write_theirs(tmp_path / "theirs" / f"seed{seed}.json", theirs)
+        results[seed] = {
+            "ours": mod.read_ours(tmp_path / "ours" / f"seed{seed}"),
+            "theirs": mod.read_theirs(tmp_path / "theirs" / f"seed{seed}.json"),
+        }
+    line = mod.seed_tests(results)
+    assert "2 seeds ours, 2 OGBench" in line and "ours higher in 1 of 2 seeds" in line
+    assert mod.seed_tests({0: results[0]}) is None

@@ -187,6 +187,21 @@ def offsets_report(recipe: GCBCRecipe, trace: np.lib.npyio.NpzFile, npz: str, dr
     }
 
 
+def evaluate(recipe: GCBCRecipe, result: dict, name: str) -> None:
+    """The actor by our protocol (the run's fixed test goals), into ``result["eval"]``."""
+    recipe.actor.eval()
+    t1, c1 = time.perf_counter(), time.process_time()
+    res = evaluate_on_goals(
+        recipe.cfg.task, recipe.test_goals(), recipe.actor, settings=recipe.eval_settings()
+    )
+    row = success_row(name, res)
+    result["eval"] = {
+        k: row[k] for k in ("successes", "episodes", "success_rate", "per_task") if k in row
+    }
+    result["eval_s"], result["eval_cpu_s"] = time.perf_counter() - t1, time.process_time() - c1
+    print(json.dumps(result["eval"]), flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Build our run, swap in OGBench's init and/or batches, train, compare, evaluate."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -197,7 +212,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--task", default="pointmaze-medium-navigate-v0")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=None, help="default: the trace's")
-    p.add_argument("--init", choices=("ours", "ogbench"), default="ogbench")
+    p.add_argument(
+        "--init",
+        choices=("ours", "ogbench", "ogbench-final"),
+        default="ogbench",
+        help="ogbench-final: OGBench's trained actor, evaluated without training",
+    )
     p.add_argument("--batches", choices=("ours", "ogbench", "ogbench-rule"), default="ogbench")
     p.add_argument("--eval-goals", type=int, default=250, help="0: no evaluation")
     p.add_argument("--offsets", type=int, default=0, help="> 0: histogram this many draws, exit")
@@ -228,6 +248,12 @@ def main(argv: list[str] | None = None) -> int:
     trained = {t.data_ptr() for t in loss_fn.actor_network_params.values(True, True)}
     if not all(p.data_ptr() in trained for p in actor.parameters()):
         raise SystemExit("the loss does not train the actor's own tensors")
+    if args.init == "ogbench-final":  # OGBench's trained policy in our evaluation
+        load_flax_actor(actor, trace, "final")
+        result = {"init": args.init, "seed": args.seed, "trace": os.path.abspath(args.trace)}
+        evaluate(recipe, result, f"ogbench-final-seed{args.seed}")
+        Path(args.out).write_text(json.dumps(result, indent=1, default=float))
+        return 0
     if args.init == "ogbench":
         load_flax_actor(actor, trace, "init")
     init_diffs = param_diffs(actor, trace, "init")
@@ -305,17 +331,7 @@ def main(argv: list[str] | None = None) -> int:
         }
     print(json.dumps(result, indent=1, default=float), flush=True)
     if args.eval_goals:
-        actor.eval()
-        t1, c1 = time.perf_counter(), time.process_time()
-        res = evaluate_on_goals(
-            cfg.task, recipe.test_goals(), actor, settings=recipe.eval_settings()
-        )
-        row = success_row(f"gcbc-init_{args.init}-batches_{args.batches}", res)
-        result["eval"] = {
-            k: row[k] for k in ("successes", "episodes", "success_rate", "per_task") if k in row
-        }
-        result["eval_s"], result["eval_cpu_s"] = time.perf_counter() - t1, time.process_time() - c1
-        print(json.dumps(result["eval"]), flush=True)
+        evaluate(recipe, result, f"gcbc-init_{args.init}-batches_{args.batches}")
     Path(args.out).write_text(json.dumps(result, indent=1, default=float))
     return 0
 

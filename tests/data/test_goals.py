@@ -152,6 +152,31 @@ def test_geometric_offsets_follow_geometric_distribution(device, on_device):
     assert delta.min() >= 1
 
 
+def test_geometric_max_offset_draws_the_truncated_distribution():
+    """``max_offset = H``: offsets in 1..H with pmf q^(k-1) p / (1 - q^H); None: MBOLD's."""
+    p, cap, n = 0.05, 10, 200_000
+    data = make_data([2100])
+    idx = torch.zeros(n, dtype=torch.long)
+    out = relabel(FutureGeometricGoals(p, max_offset=cap), data, idx)
+    delta = out["goal_info", "offset"]
+    assert delta.min() >= 1 and delta.max() == cap  # capped, and the cap is drawn
+    mass = 1 - (1 - p) ** cap
+    for k in range(1, cap + 1):  # binomial s.e. <= 0.0011
+        expected = (1 - p) ** (k - 1) * p / mass
+        assert abs((delta == k).double().mean().item() - expected) < 0.005, k
+    # without a cap the same draws give the uncapped offsets, far beyond 10 (mean 20)
+    gen = torch.Generator().manual_seed(3)
+    plain = GoalRelabeler({FutureGeometricGoals(p): 1.0}, success_fn=ThresholdSuccess(0.0))
+    default = GoalRelabeler(
+        {FutureGeometricGoals(p, max_offset=None): 1.0}, success_fn=ThresholdSuccess(0.0)
+    )
+    a = plain(data, idx[:1000], generator=gen)["goal_info", "offset"]
+    b = default(data, idx[:1000], generator=torch.Generator().manual_seed(3))["goal_info", "offset"]
+    assert torch.equal(a, b) and a.max() > 50
+    with pytest.raises(ValueError, match="max_offset"):
+        FutureGeometricGoals(p, max_offset=0)
+
+
 def test_geometric_clamps_to_episode_end():
     data = make_data([4])
     idx = torch.full((5000,), 2)  # transition t = 2, only s_3 and s_4 are ahead

@@ -138,11 +138,25 @@ def test_fused_pretraining_matches_the_loss_modules(tmp_path, reach_root):
         ({"finetune_data_fraction": 1.0}, "finetune_data_fraction"),
         ({"task": "FetchTeleport-v1"}, "task"),
         ({"finetune_steps": 0}, "finetune_steps"),
+        ({"goal_max_offset": -1}, "goal_max_offset"),
     ],
 )
 def test_config_errors_name_the_field(override, match):
     with pytest.raises(ConfigError, match=match):
         replace(GOPlanConfig(), **override).validate()
+
+
+@pytest.mark.parametrize("max_offset", [0, 3])
+def test_goal_max_offset_caps_the_hindsight_goals(tmp_path, reach_root, max_offset):
+    """The relabelled batches (prior, value, GCSL, WGCSL): goals at most H steps ahead; 0: any."""
+    recipe = GOPlanRecipe(config(tmp_path, "run", reach_root, goal_max_offset=max_offset))
+    restore(recipe)
+    offsets = torch.cat([recipe.rb.sample()["goal_info", "offset"] for _ in range(20)])
+    assert offsets.min() >= 1
+    if max_offset:
+        assert offsets.max() == max_offset  # capped, and the cap is reached
+    else:  # 20-step episodes: goals up to the episode's end, far beyond 3 steps
+        assert offsets.max() > 10
 
 
 def test_cli_trains_and_evaluates(tmp_path, reach_root, capsys):

@@ -136,11 +136,30 @@ def test_resume_continues_bit_for_bit(tmp_path, reach_root):
         ({"reset_obj_offset": 0.0}, "reset_obj_offset"),
         ({"gamma": 0.99}, "reward_scheme"),  # (1, 10) rewards need gamma < 0.9
         ({"reward_scheme": (1.0, 1.0)}, "r_goal > r_step"),
+        ({"goal_max_offset": -1}, "goal_max_offset"),
     ],
 )
 def test_config_errors_name_the_field(override, match):
     with pytest.raises(ConfigError, match=match):
         replace(MBOLDConfig(), **override).validate()
+
+
+@pytest.mark.parametrize("max_offset", [0, 3])
+def test_goal_max_offset_caps_the_future_goals(tmp_path, reach_root, max_offset):
+    """Distance / actor positives and the gcbc pairs at most H steps ahead; 0: up to the end."""
+    recipe = make(
+        tmp_path, "run", reach_root, geometric_p=0.05, goal_max_offset=max_offset,
+        methods=("actor", "gcbc"), **TINY,
+    )  # fmt: skip
+    infos = torch.cat([recipe.sample()[0]["goal_info"] for _ in range(20)])
+    future = infos["offset"][infos["strategy"] == 0]  # the geometric positives
+    pairs = torch.cat([recipe.pairs_rb.sample()["goal_info", "offset"] for _ in range(20)])
+    assert future.min() >= 1 and pairs.min() >= 1
+    if max_offset:
+        assert future.max() == max_offset and pairs.max() == max_offset
+    else:  # 30-step episodes, p = 0.05 (mean offset 20): far beyond 3 steps
+        assert future.max() > 10 and pairs.max() > 10
+    assert (infos["strategy"] == 1).any()  # the negatives are still drawn
 
 
 def test_cli_trains_and_evaluates(tmp_path, reach_root, capsys):

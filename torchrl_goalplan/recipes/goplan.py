@@ -5,7 +5,8 @@ Models", TMLR 2024 (arXiv 2310.20025), with the GCSL and WGCSL baselines trained
 relabelled batches. The run is one schedule of training steps, in three phases:
 
 1. ``pretrain_steps`` pretraining steps on hindsight-relabelled batches (uniform future goals
-   with probability 1, 0/1 rewards at the task threshold, discount 0.98): one
+   with probability 1, at most ``goal_max_offset`` steps ahead when it is set, 0/1 rewards
+   at the task threshold, discount 0.98): one
    :class:`~torchrl_goalplan.objectives.dynamics.DynamicsEnsembleLoss` step, then the
    discriminator and the generator of
    :class:`~torchrl_goalplan.objectives.awcgan.AdvantageWeightedCGANLoss` (Eq. 7, with the
@@ -194,6 +195,9 @@ class GOPlanConfig(TrainConfig):
     "Reanalysis buffer size (paper: 2M)."
     reanalysis_horizon: int = 0
     "Most imagined steps per reanalysis, intra offsets and inter horizon (0: episode length)."
+    goal_max_offset: int = 0
+    "Hindsight goals of the relabelled batches (prior, value, GCSL, WGCSL) at most this many "
+    "steps ahead (0: up to the episode's end); for waypoints."
     uncertainty_threshold: float = 0.1
     "Imagination is truncated above this ensemble disagreement (Eq. 4)."
     num_candidates: int = 20
@@ -298,7 +302,12 @@ class GOPlanConfig(TrainConfig):
             1, "num_episodes", "episode_steps", "batch_size", "num_goals", "eval_envs"
         )
         self.check_at_least(
-            0, "pretrain_steps", "bc_steps", "finetune_rounds", "reanalysis_horizon"
+            0,
+            "pretrain_steps",
+            "bc_steps",
+            "finetune_rounds",
+            "reanalysis_horizon",
+            "goal_max_offset",
         )
         if self.finetune_rounds and self.finetune_steps < 1:
             raise ConfigError(f"finetune_steps must be >= 1, got {self.finetune_steps}")
@@ -397,7 +406,7 @@ class GOPlanRecipe(Recipe):
         if goal_indices is None:
             raise ValueError("GOPlan needs the achieved goal to be a slice of the observation")
         self.rb = GoalRelabelReplayBuffer(
-            {FutureUniformGoals(): 1.0},
+            {FutureUniformGoals(max_offset=self.cfg.goal_max_offset or None): 1.0},
             success_fn=ThresholdSuccess(success_threshold),
             storage=LazyTensorStorage(data.shape[0]),
             batch_size=self.cfg.batch_size,

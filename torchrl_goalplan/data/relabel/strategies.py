@@ -156,10 +156,17 @@ class FutureGeometricGoals(GoalStrategy):
     """The state ``Delta`` steps ahead, ``Delta ~ Geometric(p)`` on ``{1, 2, ...}`` (MBOLD).
 
     ``P(Delta = k) = (1 - p)^(k - 1) p``; offsets past the episode end are clamped to its final
-    state ``s_T``, as in MBOLD's code. MBOLD uses ``p = 0.3``.
+    state ``s_T``, as in MBOLD's code. MBOLD uses ``p = 0.3``. With ``max_offset = H`` the
+    offset is drawn from the geometric distribution conditioned on ``Delta <= H`` (inverse CDF of
+    the truncated distribution, one uniform draw as without it): goals at most ``H`` steps
+    ahead, for distances that only need to be right at short range (waypoints).
 
     Args:
         p: success probability of the geometric distribution, in ``(0, 1]``.
+        max_offset: the farthest goal, in steps (``None``: no cap but the episode's end).
+
+    Raises:
+        ValueError: if ``p`` is outside ``(0, 1]`` or ``max_offset < 1``.
 
     Example:
         >>> import torch
@@ -171,22 +178,31 @@ class FutureGeometricGoals(GoalStrategy):
         True
     """
 
-    def __init__(self, p: float = 0.3) -> None:
+    def __init__(self, p: float = 0.3, max_offset: int | None = None) -> None:
         self.p = _check_p(p)
+        if max_offset is not None and max_offset < 1:
+            raise ValueError(f"max_offset must be >= 1 or None, got {max_offset}")
+        self.max_offset = max_offset
 
     def sample(self, idx, bounds, generator=None):  # noqa: D102
         u = draw(torch.rand, idx.shape, device=idx.device, generator=generator)
         if self.p == 1.0:
             delta = torch.ones_like(idx)
-        else:
+        elif self.max_offset is None:
             # inverse CDF of Geometric(p) on {1, 2, ...}
             delta = (torch.log1p(-u) / math.log1p(-self.p)).floor().long() + 1
+        else:
+            # inverse CDF of Geometric(p) conditioned on {1, ..., H}: P(Delta <= H) = 1 - q^H
+            mass = -math.expm1(self.max_offset * math.log1p(-self.p))
+            delta = (torch.log1p(-u * mass) / math.log1p(-self.p)).floor().long() + 1
+            delta = delta.clamp(1, self.max_offset)  # rounding at u -> 1
         # s_{t+delta} is ("next", key) at transition t + delta - 1, at most the episode's last
         j = torch.minimum(idx + delta - 1, bounds.end.index_select(0, idx))
         return j, torch.ones_like(idx, dtype=torch.bool)
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(p={self.p})"
+        cap = "" if self.max_offset is None else f", max_offset={self.max_offset}"
+        return f"{type(self).__name__}(p={self.p}{cap})"
 
 
 class FutureUniformGoals(GoalStrategy):

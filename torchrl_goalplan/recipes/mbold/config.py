@@ -118,6 +118,9 @@ class MBOLDConfig(CEMConfig, MBOLDBaseConfig):
     "(r_step, r_goal) of the distance's MDP: (1, 10) MBOLD's code, (0, 1) the paper's."
     random_goal_fraction: float = 0.0
     "Part of negative_fraction drawn uniformly from the whole dataset instead (not MBOLD's: 0)."
+    goal_max_offset: int = 0
+    "Future goals (the distance's and actor's positives, the gcbc / cem_temporal pairs) at most "
+    "this many steps ahead (0: up to the episode's end); for waypoints."
     train_success: Literal["exact", "threshold"] = "exact"
     "Goal indicator: exact (next state's achieved goal equals the goal, MBOLD) or threshold."
     relative_goal: bool = True
@@ -212,6 +215,7 @@ class MBOLDConfig(CEMConfig, MBOLDBaseConfig):
             raise ConfigError(f"reset_obj_offset must be > 0, got {self.reset_obj_offset}")
         if self.heatmap_half_width <= 0:
             raise ConfigError(f"heatmap_half_width must be > 0, got {self.heatmap_half_width}")
+        self.check_at_least(0, "goal_max_offset")
         if not 0.0 < self.geometric_p < 1.0:
             raise ConfigError(f"geometric_p must be in (0, 1), got {self.geometric_p}")
         if self.noise_std is not None and (

@@ -31,7 +31,10 @@ def achieved_slice(task: str) -> slice:
 
 
 def goal_strategies(
-    geometric_p: float, negative_fraction: float, random_fraction: float = 0.0
+    geometric_p: float,
+    negative_fraction: float,
+    random_fraction: float = 0.0,
+    max_offset: int | None = None,
 ) -> dict[Any, float]:
     """MBOLD's goal mix of a distance batch: geometric future positives and negatives.
 
@@ -40,6 +43,9 @@ def goal_strategies(
         negative_fraction: share of proprio nearest-neighbour negatives (MBOLD: 0.5).
         random_fraction: part of that share drawn uniformly from the dataset instead (not
             MBOLD's; 0).
+        max_offset: the positives at most this many steps ahead (the geometric offset
+            conditioned on it); ``None``: up to the episode's end (MBOLD). The negatives are
+            not future states and are not capped.
 
     Returns:
         ``{strategy: weight}`` for :class:`~torchrl_goalplan.data.GoalRelabelReplayBuffer`.
@@ -48,7 +54,8 @@ def goal_strategies(
         >>> sorted(type(s).__name__ for s in goal_strategies(0.3, 0.5, 0.2))
         ['FutureGeometricGoals', 'ProprioNeighborGoals', 'RandomGoals']
     """
-    strategies: dict[Any, float] = {FutureGeometricGoals(geometric_p): 1.0 - negative_fraction}
+    positives = FutureGeometricGoals(geometric_p, max_offset=max_offset)
+    strategies: dict[Any, float] = {positives: 1.0 - negative_fraction}
     if negative_fraction - random_fraction > 0:
         strategies[ProprioNeighborGoals(1)] = negative_fraction - random_fraction
     if random_fraction > 0:

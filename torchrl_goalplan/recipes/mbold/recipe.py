@@ -94,7 +94,12 @@ class MBOLDRecipe(Recipe):
         cfg, n = self.cfg, data.shape[0]
         exact = cfg.train_success == "exact"
         self.distance_rb = GoalRelabelReplayBuffer(
-            goal_strategies(cfg.geometric_p, cfg.negative_fraction, cfg.random_goal_fraction),
+            goal_strategies(
+                cfg.geometric_p,
+                cfg.negative_fraction,
+                cfg.random_goal_fraction,
+                max_offset=cfg.goal_max_offset or None,
+            ),
             success_fn=ExactMatchSuccess() if exact else ThresholdSuccess.for_task(cfg.task),
             terminate_on_success=True,
             storage=LazyTensorStorage(n),
@@ -179,14 +184,15 @@ class MBOLDRecipe(Recipe):
         """The temporal-regression distance (MBOLD C.2) and GCBC, when they are evaluated.
 
         Both train on pairs ``(s_t, g = achieved goal of s_t')`` with ``t'`` uniform after ``t``
-        (``FutureUniformGoals``), one batch per step beside the distance and the predictor.
+        (``FutureUniformGoals``, at most ``goal_max_offset`` steps ahead when it is set), one
+        batch per step beside the distance and the predictor.
         """
         cfg, spec = self.cfg, get_task(self.cfg.task)
         self.temporal_loss = self.gcbc_loss = self.pairs_rb = None
         if "cem_temporal" not in cfg.methods and "gcbc" not in cfg.methods:
             return
         self.pairs_rb = GoalRelabelReplayBuffer(
-            {FutureUniformGoals(): 1.0},
+            {FutureUniformGoals(max_offset=self.cfg.goal_max_offset or None): 1.0},
             storage=LazyTensorStorage(data.shape[0]),
             batch_size=cfg.distance_batch_size,
         )

@@ -7,6 +7,7 @@
     torchrl-goalplan train gcbc --preset quick --seed 1 --run-dir outputs/gcbc_s1
     torchrl-goalplan train gcbc --config my.yaml --lr 1e-3    # YAML, then --key value overrides
     torchrl-goalplan eval outputs/gcbc_s1                     # re-evaluate a run's checkpoint
+    torchrl-goalplan eval outputs/gcbc_s1 --last 3            # the 3 newest kept, and their mean
     torchrl-goalplan aggregate outputs/gcbc_s*                # pool runs' results over seeds
     torchrl-goalplan collect --env FetchReach-v4 ...          # the LeRobot collector
     torchrl-goalplan convert data/x.npz data/x_lerobot        # OGBench .npz <-> LeRobot folder
@@ -55,6 +56,7 @@ USAGE = """usage: torchrl-goalplan {recipes,train,eval,aggregate,collect,reward-
                                train (or resume) a recipe, then evaluate it
   train RECIPE --help          every config field with its type, default and doc
   eval RUN_DIR [--step N]      evaluate a run's newest checkpoint again (or its kept step N)
+  eval RUN_DIR --last K        each of the K newest kept checkpoints and their mean (OGBench: 3)
   eval RUN_DIR --waypoints {oracle,euclidean,run} [--graph-nodes N] [--reach R] ...
                                every method with waypoints over a graph of the run's dataset
   aggregate RUN_DIR ...        pool the runs' results (mean and 95% interval over runs)
@@ -172,7 +174,8 @@ def _train(argv: list[str]) -> int:
 def _eval_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="torchrl-goalplan eval",
-        usage="torchrl-goalplan eval RUN_DIR [--step N] [--waypoints {oracle,euclidean,run}] "
+        usage="torchrl-goalplan eval RUN_DIR [--step N] [--last K] "
+        "[--waypoints {oracle,euclidean,run}] "
         "[--graph-nodes N] [--graph-distance-run RUN] [--reach R] [--max-edge L] "
         "[--replan-every K] [--graph-method M]",
         description="Evaluate a run's newest (or a kept) checkpoint again; with --waypoints, "
@@ -180,6 +183,14 @@ def _eval_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("run_dir", help="the run folder")
     p.add_argument("--step", type=int, default=None, help="a kept checkpoint's step")
+    p.add_argument(
+        "--last",
+        type=int,
+        default=None,
+        metavar="K",
+        help="evaluate each of the K newest kept checkpoints and their mean (OGBench: 3); "
+        "the run must keep >= K (keep_checkpoints)",
+    )
     p.add_argument(
         "--waypoints",
         choices=("oracle", "euclidean", "run"),
@@ -196,50 +207,117 @@ def _eval_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _waypoint_options(args: argparse.Namespace) -> Any:
+    """The ``WaypointOptions`` of the eval arguments, or ``None`` without ``--waypoints``."""
+    if args.waypoints is None:
+        return None
+    from torchrl_goalplan.recipes import waypoints
+
+    return waypoints.WaypointOptions(
+        distance=args.waypoints,
+        distance_run=args.graph_distance_run,
+        nodes=args.graph_nodes,
+        reach=args.reach,
+        max_edge_length=args.max_edge,
+        replan_every=args.replan_every,
+        method=args.graph_method,
+    )
+
+
+def _evaluate(recipe: Recipe, options: Any, graph: Any) -> list[dict[str, Any]]:
+    """Every method of ``recipe``, wrapped in waypoint planners over ``graph`` with ``options``."""
+    if options is None:
+        return recipe.evaluate() or []
+    from torchrl_goalplan.recipes import waypoints
+
+    with waypoints.waypoint_evaluation(graph, options) as planners:
+        rows = recipe.evaluate()
+    if not rows:
+        return []
+    if not planners:  # an evaluation of its own, outside the engine's runner
+        raise ConfigError(
+            f"recipe {recipe.name} does not evaluate through the engine's runner "
+            "(recipes.evaluation.evaluate_methods): --waypoints cannot wrap its methods"
+        )
+    return waypoints.waypoint_rows(rows, options, planners)
+
+
+def _graph(recipe: Recipe, options: Any) -> Any:
+    """The waypoint graph over the run's dataset, its picture written beside the results."""
+    from torchrl_goalplan.recipes import waypoints
+
+    graph = waypoints.build_graph(recipe, options, waypoints.run_dataset(recipe))
+    picture = recipe.run_dir / f"{waypoints.results_stem(options)}_paths.png"
+    waypoints.save_path_picture(graph, recipe.test_goals(), picture)
+    return graph
+
+
+def _stem(options: Any) -> str:
+    if options is None:
+        return "results"
+    from torchrl_goalplan.recipes import waypoints
+
+    return waypoints.results_stem(options)
+
+
 def _eval(argv: list[str]) -> int:
     try:
         args = _eval_parser().parse_args(argv)
     except SystemExit as stop:  # argparse's --help (0) or a usage error (2, message printed)
         return int(stop.code or 0)
+    if args.last is not None and args.step is not None:
+        print("torchrl-goalplan eval: give --step or --last, not both", file=sys.stderr)
+        return 2
     run_dir = args.run_dir
     if not (Path(run_dir) / "config.yaml").is_file():
         load_run(run_dir, args.step)  # raises the reader's error, before any lock file is made
+    options = _waypoint_options(args)
     with RunLock(run_dir):  # evaluation writes results: one writer at a time
+        if args.last is not None:
+            return _eval_last(Path(run_dir), args.last, options)
         recipe = load_run(run_dir, args.step)
-        if args.waypoints is None:
-            rows = recipe.evaluate()
-            if not rows:
-                print(f"recipe {recipe.name} has nothing to evaluate")
-                return 0
-            print(_write_results(recipe, rows, newest=args.step is None))
-            return 0
-        from torchrl_goalplan.recipes import waypoints
-
-        options = waypoints.WaypointOptions(
-            distance=args.waypoints,
-            distance_run=args.graph_distance_run,
-            nodes=args.graph_nodes,
-            reach=args.reach,
-            max_edge_length=args.max_edge,
-            replan_every=args.replan_every,
-            method=args.graph_method,
-        )
-        graph = waypoints.build_graph(recipe, options, waypoints.run_dataset(recipe))
-        picture = recipe.run_dir / f"{waypoints.results_stem(options)}_paths.png"
-        waypoints.save_path_picture(graph, recipe.test_goals(), picture)
-        with waypoints.waypoint_evaluation(graph, options) as planners:
-            rows = recipe.evaluate()
+        rows = _evaluate(recipe, options, None if options is None else _graph(recipe, options))
         if not rows:
             print(f"recipe {recipe.name} has nothing to evaluate")
             return 0
-        if not planners:  # an evaluation of its own, outside the engine's runner
-            raise ConfigError(
-                f"recipe {recipe.name} does not evaluate through the engine's runner "
-                "(recipes.evaluation.evaluate_methods): --waypoints cannot wrap its methods"
-            )
-        rows = waypoints.waypoint_rows(rows, options, planners)
-        print(_write_results(recipe, rows, newest=args.step is None,
-                             stem=waypoints.results_stem(options)))  # fmt: skip
+        print(_write_results(recipe, rows, newest=args.step is None, stem=_stem(options)))
+    return 0
+
+
+def _eval_last(run_dir: Path, k: int, options: Any) -> int:
+    """``eval --last K``: the ``K`` newest kept checkpoints, one by one, and their mean.
+
+    Each checkpoint's rows go to its step's copy (``results_step000004000.json``, or the
+    waypoint stem's), as ``eval --step N`` writes them; the combination
+    (:func:`~torchrl_goalplan.recipes.evaluation.mean_over_checkpoints`) to
+    ``<stem>_last<K>.json`` / ``.md``. One waypoint graph serves every checkpoint (it depends on
+    the run's dataset and the distance, not on the checkpoint).
+    """
+    from torchrl_goalplan.recipes.evaluation import (
+        mean_over_checkpoints,
+        mean_over_checkpoints_table,
+    )
+    from torchrl_goalplan.recipes.run_folder import last_kept_steps
+
+    steps = last_kept_steps(run_dir, k)
+    per_step: list[tuple[int, list[dict[str, Any]]]] = []
+    graph = None
+    for step in steps:
+        recipe = load_run(run_dir, step)
+        if options is not None and graph is None:
+            graph = _graph(recipe, options)
+        rows = _evaluate(recipe, options, graph)
+        if not rows:
+            print(f"recipe {recipe.name} has nothing to evaluate")
+            return 0
+        print(f"step {step}:\n{_write_results(recipe, rows, newest=False, stem=_stem(options))}")
+        per_step.append((step, rows))
+    combined = mean_over_checkpoints(per_step)
+    table = mean_over_checkpoints_table(combined)
+    stem = f"{_stem(options)}_last{k}"
+    atomic_write_text(json.dumps(combined, indent=2) + "\n", run_dir / f"{stem}.json")
+    atomic_write_text(table + "\n", run_dir / f"{stem}.md")
+    print(f"mean over the last {k} kept checkpoints (steps {steps}):\n{table}")
     return 0
 
 

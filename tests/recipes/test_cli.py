@@ -4,6 +4,7 @@ import pytest
 
 from torchrl_goalplan.cli import main
 from torchrl_goalplan.recipes import RECIPES, GCBCConfig
+from torchrl_goalplan.training import wilson_interval
 
 
 def test_usage_and_recipe_listing(capsys):
@@ -150,3 +151,45 @@ def test_aggregate_pools_successes_and_any_step_hits_with_wilson_intervals(tmp_p
     gcbc = [c.strip() for c in table[3].split("|")[1:-1]]
     assert gcbc[4].startswith("4.0% (3/75)") and gcbc[5] == "-"
     assert len(gcbc) == len(cells) == len(table[1].split("|")) - 2
+
+
+def test_eval_last_k_evaluates_each_kept_checkpoint_and_their_mean(tmp_path, capsys):
+    run = tmp_path / "run"
+    argv = [
+        "train", "gcbc", "--run-dir", str(run), "--task", "FetchReach-v4",
+        "--num-episodes", "6", "--episode-steps", "10", "--steps", "60", "--log-every", "10",
+        "--checkpoint-every", "20", "--keep-checkpoints", "3", "--batch-size", "64",
+        "--cells", "32", "32", "--num-goals", "4", "--eval-envs", "2", "--policy-kwargs", "{}",
+    ]  # fmt: skip
+    assert main(argv) == 0
+    assert main(["eval", str(run), "--last", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "mean over the last 3 kept checkpoints (steps [20, 40, 60])" in out
+    (row,) = json.loads((run / "results_last3.json").read_text())
+    assert row["method"] == "gcbc" and row["steps"] == [20, 40, 60]
+    # each checkpoint's row is the one `eval --step N` gives for it (the newest: training's own)
+    final = json.loads((run / "results.json").read_text())[0]
+    for cell in row["per_checkpoint"]:
+        if cell["step"] == 60:
+            own = final
+        else:
+            (run / f"results_step{cell['step']:09d}.json").unlink()
+            assert main(["eval", str(run), "--step", str(cell["step"])]) == 0
+            own = json.loads((run / f"results_step{cell['step']:09d}.json").read_text())[0]
+        assert cell["successes"] == own["successes"] and cell["episodes"] == 4
+        assert cell["mean_final_distance"] == pytest.approx(own["mean_final_distance"])
+    distances = [c["mean_final_distance"] for c in row["per_checkpoint"]]
+    assert len(set(distances)) == 3  # three different checkpoints, not one three times
+    counts = [c["successes"] for c in row["per_checkpoint"]]
+    assert row["successes"] == sum(counts) and row["episodes"] == 12
+    assert row["mean_success_rate"] == pytest.approx(sum(counts) / 12)
+    assert (row["ci95_low"], row["ci95_high"]) == pytest.approx(wilson_interval(sum(counts), 12))
+    assert (run / "results_last3.md").read_text().startswith("| method | step 20 | step 40 |")
+    capsys.readouterr()
+    assert main(["eval", str(run), "--last", "4"]) == 2  # 3 kept
+    err = capsys.readouterr().err
+    assert "keeps 3 checkpoint(s) (steps [20, 40, 60])" in err and "keep_checkpoints >= 4" in err
+    assert main(["eval", str(run), "--last", "2", "--step", "40"]) == 2
+    assert "give --step or --last, not both" in capsys.readouterr().err
+    assert main(["eval", str(run), "--last", "0"]) == 2
+    assert "--last must be >= 1" in capsys.readouterr().err

@@ -93,3 +93,16 @@ def test_a_learned_distance_scores_64_candidate_nodes_and_the_others_all_nodes()
         planner = evaluation._POLICY_WRAPPERS[-1](actor)
     assert made == [planner] and planner.candidates == 4
     assert planner.candidate_key == "achieved_goal"
+
+
+def test_eval_last_composes_with_waypoints(gcbc_run, capsys):
+    """`--last K --waypoints`: the waypoint rows per checkpoint and their mean in their own file."""
+    argv = ["eval", str(gcbc_run), "--waypoints", "oracle", "--graph-nodes", "40"]
+    assert main([*argv, "--last", "1"]) == 0
+    (row,) = json.loads((gcbc_run / "results_waypoints-oracle_last1.json").read_text())
+    single = json.loads((gcbc_run / "results_waypoints-oracle_step000000040.json").read_text())
+    assert row["method"] == single[0]["method"] == "gcbc + waypoints (oracle)"
+    assert row["steps"] == [40] and row["successes"] == single[0]["successes"]
+    capsys.readouterr()
+    assert main([*argv, "--last", "2"]) == 2  # the fixture keeps one checkpoint
+    assert "keep_checkpoints >= 2" in capsys.readouterr().err

@@ -28,6 +28,7 @@ __all__ = [
     "CHECKPOINT_FORMAT",
     "RunDirError",
     "checkpoint_at",
+    "last_kept_steps",
     "make_logger",
     "newest_readable",
     "prepare_run_dir",
@@ -151,6 +152,33 @@ def checkpoint_at(run_dir: Path, step: int) -> Path:
             "(keep_checkpoints sets how many are kept)"
         )
     return path
+
+
+def last_kept_steps(run_dir: Path, k: int) -> list[int]:
+    """The steps of the ``k`` newest kept checkpoints of ``run_dir``, oldest first.
+
+    Args:
+        run_dir: a run folder.
+        k: how many (>= 1).
+
+    Returns:
+        ``k`` steps, increasing.
+
+    Raises:
+        ValueError: if ``k < 1``.
+        RunDirError: if fewer than ``k`` checkpoints are kept, naming them and
+            ``keep_checkpoints``.
+    """
+    if k < 1:
+        raise ValueError(f"--last must be >= 1, got {k}")
+    kept = sorted(int(p.stem.split("_")[1]) for p in checkpoints(run_dir / "checkpoints"))
+    if len(kept) < k:
+        raise RunDirError(
+            f"{run_dir} keeps {len(kept)} checkpoint(s) (steps {kept or 'none'}), fewer than the "
+            f"{k} asked for: train with keep_checkpoints >= {k} (the run's checkpoint_every "
+            "sets their spacing)"
+        )
+    return kept[-k:]
 
 
 def truncate_csv_logs(run_dir: Path, step: int) -> None:

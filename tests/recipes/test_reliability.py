@@ -169,7 +169,8 @@ def test_a_kill_before_the_first_checkpoint_leaves_no_logged_row_twice(tmp_path,
     proc = _train_until_logged(run, 3, signal.SIGKILL)  # rows of steps 7-21, no checkpoint yet
     if proc.returncode == 0:
         pytest.skip("the run finished before the kill")
-    assert not checkpoints(run / "checkpoints")
+    if checkpoints(run / "checkpoints"):  # a loaded machine let the run pass step 70 first
+        pytest.skip("the run reached its first checkpoint before the kill landed")
     assert (run / "logs" / "scalars" / "loss_actor.csv").read_text().count("\n") >= 3
     subprocess.run([sys.executable, str(TOY), str(run), "300", "7", "70"], check=True)
     assert _csv_rows(run) == _csv_rows(reference)

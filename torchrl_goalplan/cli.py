@@ -289,11 +289,11 @@ def _eval_last(run_dir: Path, k: int, options: Any) -> int:
 
     Each checkpoint's rows go to its step's copy (``results_step000004000.json``, or the
     waypoint stem's), as ``eval --step N`` writes them; the combination
-    (:func:`~torchrl_goalplan.recipes.evaluation.mean_over_checkpoints`) to
+    (:func:`~torchrl_goalplan.recipes.checkpoint_mean.mean_over_checkpoints`) to
     ``<stem>_last<K>.json`` / ``.md``. One waypoint graph serves every checkpoint (it depends on
     the run's dataset and the distance, not on the checkpoint).
     """
-    from torchrl_goalplan.recipes.evaluation import (
+    from torchrl_goalplan.recipes.checkpoint_mean import (
         mean_over_checkpoints,
         mean_over_checkpoints_table,
     )

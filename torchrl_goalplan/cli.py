@@ -176,7 +176,7 @@ def _eval_parser() -> argparse.ArgumentParser:
         prog="torchrl-goalplan eval",
         usage="torchrl-goalplan eval RUN_DIR [--step N] [--last K] "
         "[--waypoints {oracle,euclidean,run}] "
-        "[--graph-nodes N] [--graph-distance-run RUN] [--reach R] [--max-edge L] "
+        "[--graph-nodes N] [--graph-distance-run RUN [RUN ...]] [--reach R] [--max-edge L] "
         "[--replan-every K] [--graph-method M]",
         description="Evaluate a run's newest (or a kept) checkpoint again; with --waypoints, "
         "every method with its goals rewritten by waypoints on a graph of the run's dataset.",
@@ -199,7 +199,14 @@ def _eval_parser() -> argparse.ArgumentParser:
         "learned distance (--graph-distance-run)",
     )
     p.add_argument("--graph-nodes", type=int, default=1000, help="graph nodes (default 1000)")
-    p.add_argument("--graph-distance-run", default="", help="run whose learned distance to use")
+    p.add_argument(
+        "--graph-distance-run",
+        nargs="+",
+        default=[],
+        metavar="RUN",
+        help="run whose learned distance to use; several: the largest of their distances "
+        "weighs each edge (SoRB's pessimistic ensemble)",
+    )
     p.add_argument("--reach", type=float, default=None, help="farthest waypoint")
     p.add_argument("--max-edge", type=float, default=None, help="longest graph edge")
     p.add_argument("--replan-every", type=int, default=1, help="steps between replans")
@@ -215,7 +222,7 @@ def _waypoint_options(args: argparse.Namespace) -> Any:
 
     return waypoints.WaypointOptions(
         distance=args.waypoints,
-        distance_run=args.graph_distance_run,
+        distance_run=tuple(args.graph_distance_run),
         nodes=args.graph_nodes,
         reach=args.reach,
         max_edge_length=args.max_edge,

@@ -534,3 +534,36 @@ def test_benchmark_smoke():
     )
     assert out.returncode == 0, out.stderr[-2000:]
     assert "overhead" in out.stdout and "CPU" in out.stdout
+
+
+def test_an_ensemble_keeps_the_wall_that_one_member_misses():
+    """SoRB's pessimistic ensemble: one critic's shortcut through a wall is outvoted."""
+    from torchrl_goalplan.planners import EnsembleStepDistance
+
+    class Shortcut(torch.nn.Module):  # the straight line, but 0 -> 5 looks one step long
+        def forward(self, source, target):
+            d = (source - target).norm(dim=-1)
+            jump = (source[:, 0] < 0.5) & (target[:, 0] > 4.5)
+            return torch.where(jump, torch.ones_like(d), d)
+
+    xy = torch.stack([torch.arange(6.0), torch.zeros(6)], -1)
+    nodes = TensorDict({"observation": xy, "achieved_goal": xy}, [6])
+    good = EuclideanDistance()
+    bad = WaypointGraph(nodes, Shortcut(), max_edge_length=1.5)
+    assert bad.path(0, 5) == [0, 5]  # the member alone takes the shortcut
+    ensemble = EnsembleStepDistance([good, Shortcut()])
+    assert not hasattr(ensemble, "pairwise")  # one member has no fast path
+    kept = WaypointGraph(nodes, ensemble, max_edge_length=1.5)
+    assert kept.path(0, 5) == [0, 1, 2, 3, 4, 5]
+    s, g = torch.randn(7, 2), torch.randn(7, 2)
+    both = EnsembleStepDistance([good, EuclideanDistance(step_size=0.5)], reduce="mean")
+    assert torch.allclose(both(s, g), 1.5 * good(s, g))
+    assert torch.allclose(both.pairwise(s, g), 1.5 * torch.cdist(s, g))
+    inf = EnsembleStepDistance([good, lambda s, g: torch.full((s.shape[0],), float("inf"))])
+    assert torch.isinf(inf(s, g)).all()
+    with pytest.raises(ValueError, match="at least two"):
+        EnsembleStepDistance([good])
+    with pytest.raises(ValueError, match="reduce"):
+        EnsembleStepDistance([good, good], reduce="min")
+    with pytest.raises(ValueError, match=r"\(M,\)"):
+        EnsembleStepDistance([good, lambda s, g: torch.zeros(s.shape[0] + 1)])(s, g)

@@ -106,3 +106,49 @@ def test_eval_last_composes_with_waypoints(gcbc_run, capsys):
     capsys.readouterr()
     assert main([*argv, "--last", "2"]) == 2  # the fixture keeps one checkpoint
     assert "keep_checkpoints >= 2" in capsys.readouterr().err
+
+
+class _ToyDistanceLoss:
+    """A loss-like object whose distance is the straight line in steps of 0.1 (x scale)."""
+
+    def __init__(self, scale):
+        self.scale = scale
+
+    def eval(self):
+        return self
+
+    def distance(self, td):
+        obs, goal = td["observation"], td["desired_goal"]
+        return self.scale * (obs[..., -1, :2] - goal).norm(dim=-1) / 0.1
+
+
+def test_eval_with_an_ensemble_of_distance_runs(gcbc_run, capsys, monkeypatch):
+    """Several --graph-distance-run: their distances' maximum weighs the edges (SoRB)."""
+    from torchrl_goalplan.planners import EnsembleStepDistance, LearnedStepDistance
+    from torchrl_goalplan.recipes import waypoints
+
+    made = {}
+
+    def fake_run_distance(run_dir, task, floor):
+        made[run_dir] = LearnedStepDistance(_ToyDistanceLoss(len(made) + 1.0), min_distance=floor)
+        return made[run_dir]
+
+    monkeypatch.setattr(waypoints, "_run_distance", fake_run_distance)
+    options = waypoints.WaypointOptions(distance="run", distance_run=("a", "b"))
+    ensemble = waypoints._distance(GCBCRecipe(GCBCConfig(task=TASK)), options)
+    assert isinstance(ensemble, EnsembleStepDistance) and list(made) == ["a", "b"]
+    s, g = torch.zeros(3, 4), torch.tensor([[0.3, 0.4], [0.0, 0.0], [1.0, 0.0]])
+    assert torch.allclose(ensemble(s, g), torch.stack([d(s, g) for d in made.values()]).amax(0))
+    assert options.label == "waypoints (run x2)"
+    assert waypoints.results_stem(options) == "results_waypoints-run-x2"
+    single = waypoints.WaypointOptions(distance="run", distance_run="a")
+    assert single.distance_runs == ("a",) and waypoints.results_stem(single).endswith("-run")
+
+    made.clear()
+    argv = ["eval", str(gcbc_run), "--waypoints", "run", "--graph-nodes", "40", "--max-edge", "40"]
+    assert main([*argv, "--graph-distance-run", "r1", "r2"]) == 0
+    assert "+ waypoints (run x2)" in capsys.readouterr().out
+    (row,) = json.loads((gcbc_run / "results_waypoints-run-x2.json").read_text())
+    assert row["waypoints"]["distance_runs"] == ["r1", "r2"] and row["episodes"] == 4
+    assert main([*argv, "--graph-distance-run", "r1", "r1"]) == 2
+    assert "names a run twice" in capsys.readouterr().err

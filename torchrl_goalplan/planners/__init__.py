@@ -40,6 +40,7 @@ from torchrl_goalplan.planners.goplan import (
 from torchrl_goalplan.planners.latent_beam import DiscountedReturnScore, LatentBeamPlanner
 from torchrl_goalplan.planners.policies import QShootingPolicy, actor_policy, random_policy
 from torchrl_goalplan.planners.waypoints import (
+    EnsembleStepDistance,
     EuclideanDistance,
     GoalValueStepDistance,
     LearnedStepDistance,
@@ -98,6 +99,7 @@ __all__ = [
     "LearnedStepDistance",
     "GoalValueStepDistance",
     "VAEStepDistance",
+    "EnsembleStepDistance",
     "pairwise_distances",
     "farthest_point_sampling",
     "nearest_nodes",

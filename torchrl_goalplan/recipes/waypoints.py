@@ -17,7 +17,7 @@ Distances (``WaypointOptions.distance``):
   (:class:`~torchrl_goalplan.planners.MazeOracleDistance`, in cells);
 * ``"euclidean"``: the straight line between achieved goals, in goal units;
 * ``"run"``: the learned distance of another run (``distance_run``, an MBOLD run's
-  ``GCDistanceLoss.distance``, in steps).
+  ``GCDistanceLoss.distance``, in steps), or the largest of several runs' (an ensemble).
 
 Example:
     >>> opts = WaypointOptions(distance="oracle")
@@ -28,7 +28,7 @@ Example:
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -41,6 +41,7 @@ from torchrl_goalplan.data.collection.maze_expert import MazeGeometry
 from torchrl_goalplan.data.ogbench import load_ogbench_dataset
 from torchrl_goalplan.envs import get_task, make_env
 from torchrl_goalplan.planners.waypoints import (
+    EnsembleStepDistance,
     EuclideanDistance,
     LearnedStepDistance,
     MazeOracleDistance,
@@ -72,7 +73,10 @@ class WaypointOptions:
 
     Attributes:
         distance: ``"oracle"`` (maze tasks), ``"euclidean"`` or ``"run"``.
-        distance_run: the run folder whose learned distance weighs the edges (``"run"``).
+        distance_run: the run folder whose learned distance weighs the edges (``"run"``), or
+            several: their distances are an ensemble whose largest member weighs each edge
+            (:class:`~torchrl_goalplan.planners.EnsembleStepDistance`, SoRB's pessimistic
+            ensemble of critics).
         nodes: graph nodes, by farthest-point sampling of the dataset's achieved goals.
         reach: the farthest a waypoint may be (default: 1.5 for oracle / euclidean, in cells
             or goal units, 10 steps for a learned distance).
@@ -90,7 +94,7 @@ class WaypointOptions:
     """
 
     distance: Literal["oracle", "euclidean", "run"] = "oracle"
-    distance_run: str = ""
+    distance_run: str | Sequence[str] = ""
     nodes: int = 1000
     reach: float | None = None
     max_edge_length: float | None = None
@@ -102,10 +106,12 @@ class WaypointOptions:
     def __post_init__(self) -> None:
         if self.distance not in _DEFAULTS:
             raise ConfigError(f"--waypoints {self.distance!r}: choose from {sorted(_DEFAULTS)}")
-        if (self.distance == "run") != bool(self.distance_run):
+        if (self.distance == "run") != bool(self.distance_runs):
             raise ConfigError(
                 "--waypoints run needs --graph-distance-run RUN_DIR (and only it takes one)"
             )
+        if len(set(self.distance_runs)) != len(self.distance_runs):
+            raise ConfigError(f"--graph-distance-run names a run twice: {self.distance_runs}")
         if self.nodes < 2 or self.replan_every < 1:
             raise ConfigError(
                 f"need --graph-nodes >= 2 and --replan-every >= 1, got {self.nodes}, "
@@ -115,6 +121,13 @@ class WaypointOptions:
             raise ConfigError(f"candidates must be >= 1, got {self.candidates}")
         if self.method not in ("dijkstra", "floyd_warshall"):
             raise ConfigError(f"--graph-method {self.method!r}: dijkstra or floyd_warshall")
+
+    @property
+    def distance_runs(self) -> tuple[str, ...]:
+        """The distance run folders, as a tuple (empty for oracle / euclidean)."""
+        if isinstance(self.distance_run, str):
+            return (self.distance_run,) if self.distance_run else ()
+        return tuple(str(r) for r in self.distance_run)
 
     def resolved_reach(self) -> float:
         """``reach``, or its default for the distance."""
@@ -134,8 +147,9 @@ class WaypointOptions:
 
     @property
     def label(self) -> str:
-        """The suffix of the method names and results files, e.g. ``waypoints (oracle)``."""
-        return f"waypoints ({self.distance})"
+        """The suffix of the method names: ``waypoints (oracle)``, ``waypoints (run x3)``."""
+        n = len(self.distance_runs)
+        return f"waypoints ({self.distance}{f' x{n}' if n > 1 else ''})"
 
 
 def _distance(recipe: Any, options: WaypointOptions) -> torch.nn.Module:
@@ -154,21 +168,26 @@ def _distance(recipe: Any, options: WaypointOptions) -> torch.nn.Module:
         return MazeOracleDistance(geometry, goal_indices=spec.achieved_indices)
     if options.distance == "euclidean":
         return EuclideanDistance(goal_indices=spec.achieved_indices)
+    floor = 1.0 if options.min_distance is None else options.min_distance
+    members = [_run_distance(run_dir, task, floor) for run_dir in options.distance_runs]
+    return members[0] if len(members) == 1 else EnsembleStepDistance(members, reduce="max")
+
+
+def _run_distance(run_dir: str, task: str, floor: float) -> LearnedStepDistance:
+    """The learned distance of the run at ``run_dir``, checked against ``task``."""
     from torchrl_goalplan.recipes import load_run  # the recipes package imports this module
 
-    other = load_run(options.distance_run)
+    other = load_run(run_dir)
     loss = getattr(other, "distance_loss", None)
     if loss is None:
         raise ConfigError(
-            f"--graph-distance-run {options.distance_run}: a {other.name} run has no learned "
+            f"--graph-distance-run {run_dir}: a {other.name} run has no learned "
             "distance (an MBOLD run has one)"
         )
     if other.cfg.task != task:
         raise ConfigError(
-            f"--graph-distance-run {options.distance_run} was trained on {other.cfg.task}, "
-            f"this run on {task}"
+            f"--graph-distance-run {run_dir} was trained on {other.cfg.task}, this run on {task}"
         )
-    floor = 1.0 if options.min_distance is None else options.min_distance
     return LearnedStepDistance(loss.eval(), min_distance=floor)
 
 
@@ -256,6 +275,7 @@ def waypoint_rows(
         info["candidates"] = options.resolved_candidates()
     if options.distance == "run":
         info["min_distance"] = 1.0 if options.min_distance is None else options.min_distance
+        info["distance_runs"] = list(options.distance_runs)  # more than one: max of them
     return [
         {**row, "method": f"{row['method']} + {options.label}", "waypoints": info,
          "no_path_steps": no_path}
@@ -321,8 +341,13 @@ def save_path_picture(
 
 
 def results_stem(options: WaypointOptions) -> str:
-    """The results files' stem: ``results_waypoints-oracle`` (never the run's own results)."""
-    return f"results_waypoints-{options.distance}"
+    """The results files' stem (never the run's own results).
+
+    ``results_waypoints-oracle``; ``results_waypoints-run-x3`` for an ensemble of three
+    distance runs.
+    """
+    n = len(options.distance_runs)
+    return f"results_waypoints-{options.distance}{f'-x{n}' if n > 1 else ''}"
 
 
 def run_dataset(recipe: Any) -> TensorDictBase:

@@ -25,11 +25,13 @@ The distance adapters: :class:`EuclideanDistance`, :class:`MazeOracleDistance` (
 shortest-path distance over a maze's cells, an upper bound), :class:`LearnedStepDistance`
 (``GCDistanceLoss.distance``, MBOLD; ``TemporalDistanceLoss.distance``),
 :class:`GoalValueStepDistance` (GOPlan's goal value ``V``, inverted into steps) and
-:class:`VAEStepDistance` (the VAE latent distance, scaled). See ``docs/waypoints.md`` for the
-design, the measurements and a script.
+:class:`VAEStepDistance` (the VAE latent distance, scaled), and :class:`EnsembleStepDistance`
+(several of them, reduced pessimistically as SoRB's ensemble of critics). See
+``docs/waypoints.md`` for the design, the measurements and a script.
 """
 
 from torchrl_goalplan.planners.waypoints.distances import (
+    EnsembleStepDistance,
     EuclideanDistance,
     GoalValueStepDistance,
     LearnedStepDistance,
@@ -55,6 +57,7 @@ __all__ = [
     "LearnedStepDistance",
     "GoalValueStepDistance",
     "VAEStepDistance",
+    "EnsembleStepDistance",
     "pairwise_distances",
     "farthest_point_sampling",
     "nearest_nodes",

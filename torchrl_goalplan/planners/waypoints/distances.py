@@ -23,6 +23,7 @@ __all__ = [
     "LearnedStepDistance",
     "GoalValueStepDistance",
     "VAEStepDistance",
+    "EnsembleStepDistance",
 ]
 
 _INF = float("inf")
@@ -321,3 +322,69 @@ class VAEStepDistance(nn.Module):
     def forward(self, source: Tensor, target: Tensor) -> Tensor:
         """``(M, *obs_shape), (M, *obs_shape) -> (M,)``."""
         return self.cost(source.unsqueeze(1), target) * self.steps_per_unit
+
+
+class EnsembleStepDistance(nn.Module):
+    """An ensemble of step distances, reduced pessimistically (SoRB's ensemble of critics).
+
+    SoRB (Eysenbach et al., 2019, Sec. 3.3) trains several critics and weighs each edge by the
+    **largest** of their distances: one critic that thinks two far states are near (an edge
+    through a wall) is outvoted by the others, and a path is short only if every member agrees.
+    ``reduce="mean"`` averages instead. Infinite members stay infinite under both. ``pairwise``
+    is the members' fast paths, reduced the same way, when every member has one (the graph then
+    uses it); otherwise the graph falls back to the row call.
+
+    Args:
+        distances: two or more :class:`StepDistance` members on the same source and target
+            spaces (e.g. :class:`LearnedStepDistance` of critics trained with different
+            seeds).
+
+    Keyword Args:
+        reduce: ``"max"`` (pessimistic, SoRB) or ``"mean"``.
+
+    Raises:
+        ValueError: for fewer than two members or an unknown ``reduce``; when called, if the
+            members' outputs differ in shape.
+
+    Examples:
+        >>> near = EuclideanDistance(step_size=1.0)
+        >>> far = EuclideanDistance(step_size=0.5)     # twice the steps for the same line
+        >>> d = EnsembleStepDistance([near, far])
+        >>> d(torch.zeros(1, 2), torch.tensor([[3.0, 4.0]]))
+        tensor([10.])
+        >>> d.pairwise(torch.zeros(1, 2), torch.tensor([[3.0, 4.0], [0.0, 1.0]]))
+        tensor([[10.,  2.]])
+    """
+
+    def __init__(self, distances: Sequence[StepDistance], *, reduce: str = "max") -> None:
+        super().__init__()
+        members = list(distances)
+        if len(members) < 2:
+            raise ValueError(f"an ensemble needs at least two distances, got {len(members)}")
+        if reduce not in ("max", "mean"):
+            raise ValueError(f"reduce must be 'max' or 'mean', got {reduce!r}")
+        if all(isinstance(m, nn.Module) for m in members):
+            self.members: Sequence[StepDistance] = nn.ModuleList(members)  # moved by .to()
+        else:
+            self.members = tuple(members)
+        self.reduce = reduce
+        if all(callable(getattr(m, "pairwise", None)) for m in members):
+            self.pairwise = self._pairwise
+
+    def _combine(self, outs: list[Tensor]) -> Tensor:
+        shapes = {tuple(o.shape) for o in outs}
+        if len(shapes) != 1:
+            raise ValueError(f"the ensemble's members returned different shapes: {sorted(shapes)}")
+        stacked = torch.stack([o.float() for o in outs])
+        return stacked.amax(0) if self.reduce == "max" else stacked.mean(0)
+
+    @torch.no_grad()
+    def forward(self, source: Tensor, target: Tensor) -> Tensor:
+        """``(M, D_s), (M, G) -> (M,)``: the members' distances, reduced."""
+        m = source.shape[0]
+        return self._combine([_squeeze_rows(d(source, target), m) for d in self.members])
+
+    @torch.no_grad()
+    def _pairwise(self, source: Tensor, target: Tensor) -> Tensor:
+        """``(P, D_s), (Q, G) -> (P, Q)``: the members' ``pairwise``, reduced."""
+        return self._combine([d.pairwise(source, target) for d in self.members])

@@ -33,7 +33,7 @@ def pairwise_distances(
     source: Tensor,
     target: Tensor,
     *,
-    chunk_size: int = 1 << 16,
+    chunk_size: int = 1 << 12,
 ) -> Tensor:
     """All pairs of a step distance: ``out[p, q] = distance(source[p], target[q])``.
 
@@ -47,7 +47,8 @@ def pairwise_distances(
         target: ``(Q, G)``.
 
     Keyword Args:
-        chunk_size: rows per call of the distance.
+        chunk_size: rows per call of the distance (the default keeps a critic's activations
+            in the CPU's caches; see docs/waypoints.md).
 
     Returns:
         ``(P, Q)`` float32 distances.
@@ -349,7 +350,8 @@ class WaypointGraph(nn.Module):
         target_key: the node entry it reads as its target (``"achieved_goal"``; a
             :class:`VAEStepDistance` needs ``"observation"``).
         method: ``"floyd_warshall"`` (torch) or ``"dijkstra"`` (SciPy, CPU).
-        chunk_size: rows per distance call while weighing the ``K^2`` pairs.
+        chunk_size: rows per distance call while weighing the ``K^2`` pairs and joining
+            goals and states (see :func:`pairwise_distances`).
 
     Attributes:
         weights: ``(K, K)`` pruned edge weights (``inf``: no edge, 0 on the diagonal).
@@ -382,7 +384,7 @@ class WaypointGraph(nn.Module):
         source_key: NestedKey = "observation",
         target_key: NestedKey = "achieved_goal",
         method: str = "floyd_warshall",
-        chunk_size: int = 1 << 16,
+        chunk_size: int = 1 << 12,
     ) -> None:
         super().__init__()
         _check_dataset(nodes, [source_key, target_key])

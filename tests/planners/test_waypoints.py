@@ -555,6 +555,12 @@ def test_an_ensemble_keeps_the_wall_that_one_member_misses():
     assert not hasattr(ensemble, "pairwise")  # one member has no fast path
     kept = WaypointGraph(nodes, ensemble, max_edge_length=1.5)
     assert kept.path(0, 5) == [0, 1, 2, 3, 4, 5]
+    # the shortcut shows in the graph's edge lengths before any evaluation
+    assert bad.edge_summary()["edge_target_length_max"] == 5.0
+    assert kept.edge_summary() == {
+        "edges": 10, "edges_per_node": 10 / 6, "edge_target_length_median": 1.0,
+        "edge_target_length_max": 1.0,
+    }  # fmt: skip
     s, g = torch.randn(7, 2), torch.randn(7, 2)
     both = EnsembleStepDistance([good, EuclideanDistance(step_size=0.5)], reduce="mean")
     assert torch.allclose(both(s, g), 1.5 * good(s, g))

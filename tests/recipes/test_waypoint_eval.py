@@ -34,7 +34,10 @@ def test_eval_with_oracle_waypoints_writes_its_own_results(gcbc_run, capsys):
     assert [r["method"] for r in rows] == [
         f"{r['method']} + waypoints (oracle)" for r in json.loads(own)
     ]
+    graph = rows[0]["waypoints"].pop("graph")
     assert rows[0]["waypoints"] == {"distance": "oracle", "nodes": 40, "reach": 1.5}
+    assert graph["edges"] > 0 and 0 < graph["edge_target_length_median"]
+    assert graph["edge_target_length_max"] < 3.0  # oracle edges of <= 2 cells, not across walls
     assert rows[0]["no_path_steps"] >= 0 and rows[0]["episodes"] == 4
     assert (gcbc_run / "results.json").read_text() == own  # the run's own results stay
     assert (gcbc_run / "results_waypoints-oracle_paths.png").stat().st_size > 0  # the picture

@@ -266,7 +266,8 @@ def waypoint_rows(
 
     Returns:
         The rows, each with ``waypoints`` (the options; ``candidates`` when the state side is
-        preselected) and ``no_path_steps`` (env steps at
+        preselected; the graph's :meth:`~torchrl_goalplan.planners.WaypointGraph.edge_summary`
+        under ``graph``) and ``no_path_steps`` (env steps at
         which the graph had no path to the goal, summed over the evaluation's planners).
     """
     no_path = sum(int(p.no_path_steps) for p in planners)
@@ -276,6 +277,8 @@ def waypoint_rows(
     if options.distance == "run":
         info["min_distance"] = 1.0 if options.min_distance is None else options.min_distance
         info["distance_runs"] = list(options.distance_runs)  # more than one: max of them
+    if planners:
+        info["graph"] = planners[0].graph.edge_summary()
     return [
         {**row, "method": f"{row['method']} + {options.label}", "waypoints": info,
          "no_path_steps": no_path}

@@ -516,6 +516,40 @@ class WaypointGraph(nn.Module):
         """``K``."""
         return self.dist.shape[0]
 
+    def edge_summary(self) -> dict[str, float]:
+        """How long the graph's edges are in the targets' own space: a check of the distance.
+
+        A learned distance that joins far states (through a wall) shows here before any
+        evaluation: its edges span several cells of the achieved-goal space where a sound one's
+        stay within about one. Reads only the graph (no evaluation goal is involved).
+
+        Returns:
+            ``edges`` (directed, without self-loops), ``edges_per_node``, and the median and
+            largest Euclidean distance between the two ends' ``target_key`` entries
+            (``edge_target_length_median`` / ``_max``; 0 for a graph without edges).
+
+        Examples:
+            >>> from torchrl_goalplan.planners.waypoints import EuclideanDistance
+            >>> xy = torch.tensor([[0.0], [1.0], [3.0]])
+            >>> g = WaypointGraph(TensorDict(observation=xy, achieved_goal=xy, batch_size=[3]),
+            ...                   EuclideanDistance(), max_edge_length=2.5)
+            >>> summary = g.edge_summary()                   # 0-1, 1-0, 1-2, 2-1
+            >>> summary["edges"], summary["edge_target_length_max"]
+            (4, 2.0)
+        """
+        has = torch.isfinite(self.weights)
+        has.fill_diagonal_(False)
+        i, j = has.nonzero(as_tuple=True)
+        tgt = self.node_target.reshape(self.num_nodes, -1).float()
+        length = (tgt[i] - tgt[j]).norm(dim=-1)
+        empty = length.numel() == 0
+        return {
+            "edges": int(length.numel()),
+            "edges_per_node": length.numel() / self.num_nodes,
+            "edge_target_length_median": 0.0 if empty else float(length.median()),
+            "edge_target_length_max": 0.0 if empty else float(length.max()),
+        }
+
     def path(self, source: int, target: int) -> list[int]:
         """The node indices of a shortest path, for inspection (a Python walk of ``next_hop``).
 

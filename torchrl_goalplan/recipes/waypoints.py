@@ -139,6 +139,10 @@ class WaypointOptions:
             return self.max_edge_length
         return _DEFAULTS[self.distance][1]
 
+    def resolved_min_distance(self) -> float:
+        """``min_distance``, or its default (1 step) for a learned distance."""
+        return 1.0 if self.min_distance is None else self.min_distance
+
     def resolved_candidates(self) -> int | None:
         """``candidates``, or its default for the distance (``None``: all nodes)."""
         if self.candidates is not None:
@@ -168,7 +172,7 @@ def _distance(recipe: Any, options: WaypointOptions) -> torch.nn.Module:
         return MazeOracleDistance(geometry, goal_indices=spec.achieved_indices)
     if options.distance == "euclidean":
         return EuclideanDistance(goal_indices=spec.achieved_indices)
-    floor = 1.0 if options.min_distance is None else options.min_distance
+    floor = options.resolved_min_distance()
     members = [_run_distance(run_dir, task, floor) for run_dir in options.distance_runs]
     return members[0] if len(members) == 1 else EnsembleStepDistance(members, reduce="max")
 
@@ -275,7 +279,7 @@ def waypoint_rows(
     if options.resolved_candidates() is not None:
         info["candidates"] = options.resolved_candidates()
     if options.distance == "run":
-        info["min_distance"] = 1.0 if options.min_distance is None else options.min_distance
+        info["min_distance"] = options.resolved_min_distance()
         info["distance_runs"] = list(options.distance_runs)  # more than one: max of them
     if planners:
         info["graph"] = planners[0].graph.edge_summary()

@@ -177,7 +177,7 @@ def _eval_parser() -> argparse.ArgumentParser:
         usage="torchrl-goalplan eval RUN_DIR [--step N] [--last K] "
         "[--waypoints {oracle,euclidean,run}] "
         "[--graph-nodes N] [--graph-distance-run RUN [RUN ...]] [--reach R] [--max-edge L] "
-        "[--replan-every K] [--graph-method M]",
+        "[--replan-every K] [--graph-method M] [--graph-speed-bound]",
         description="Evaluate a run's newest (or a kept) checkpoint again; with --waypoints, "
         "every method with its goals rewritten by waypoints on a graph of the run's dataset.",
     )
@@ -211,6 +211,12 @@ def _eval_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-edge", type=float, default=None, help="longest graph edge")
     p.add_argument("--replan-every", type=int, default=1, help="steps between replans")
     p.add_argument("--graph-method", choices=("dijkstra", "floyd_warshall"), default="dijkstra")
+    p.add_argument(
+        "--graph-speed-bound",
+        action="store_true",
+        help="no learned edge shorter than the straight line at the dataset's top speed "
+        "(--waypoints run)",
+    )
     return p
 
 
@@ -228,6 +234,7 @@ def _waypoint_options(args: argparse.Namespace) -> Any:
         max_edge_length=args.max_edge,
         replan_every=args.replan_every,
         method=args.graph_method,
+        speed_bound=args.graph_speed_bound,
     )
 
 

@@ -573,3 +573,72 @@ def test_an_ensemble_keeps_the_wall_that_one_member_misses():
         EnsembleStepDistance([good, good], reduce="min")
     with pytest.raises(ValueError, match=r"\(M,\)"):
         EnsembleStepDistance([good, lambda s, g: torch.zeros(s.shape[0] + 1)])(s, g)
+
+
+class _Optimist(torch.nn.Module):
+    """A critic that scores every pair one step apart (through the wall too)."""
+
+    def forward(self, source, target):
+        return torch.ones(source.shape[0])
+
+    def pairwise(self, source, target):
+        return torch.ones(source.shape[0], target.shape[0])
+
+
+def test_the_speed_bound_removes_an_optimistic_critics_edges_through_the_wall():
+    """No edge is shorter than the straight line at the data's top speed (#31)."""
+    from torchrl_goalplan.planners import SpeedBoundDistance
+
+    data = toy_dataset()
+    bound = SpeedBoundDistance.from_data(_Optimist(), data)
+    assert STEP <= bound.max_step <= STEP * 2**0.5 + 1e-6  # one clipped action per axis
+    # 1 step of max_step < the wall's width: no edge can cross it
+    optimist = WaypointGraph.from_dataset(data, 250, _Optimist(), max_edge_length=1.0)
+    bounded = WaypointGraph.from_dataset(data, 250, bound, max_edge_length=1.0)
+    assert optimist.edge_summary()["edge_target_length_max"] > 3.0  # corner to corner
+
+    def crossing(graph):  # edges with one end on each side of the wall, below its top
+        i, j = (torch.isfinite(graph.weights) & ~torch.eye(250, dtype=torch.bool)).nonzero().T
+        a, b = graph.node_target[i], graph.node_target[j]
+        low = (a[:, 1] < WALL_TOP) | (b[:, 1] < WALL_TOP)
+        return int(((a[:, 0] < WALL_X[0]) & (b[:, 0] > WALL_X[1]) & low).sum())
+
+    assert crossing(optimist) > 100 and crossing(bounded) == 0
+    # the critic's edges (not the dataset's transitions) are at most one top-speed step long
+    assert bounded.edge_summary()["edge_target_length_median"] <= bound.max_step
+    fooled = WaypointPlanner(greedy_actor(), optimist, reach=1.0)
+    assert not run_toy(fooled, TOY_STARTS, TOY_GOALS).any()  # straight at the goal, the wall
+    planner = WaypointPlanner(greedy_actor(), bounded, reach=1.0)
+    assert run_toy(planner, TOY_STARTS, TOY_GOALS).all()
+
+
+def test_speed_bound_rows_and_pairs_agree_and_its_refusals():
+    from torchrl_goalplan.planners.waypoints import SpeedBoundDistance, max_goal_step
+
+    g = torch.Generator().manual_seed(0)
+    s, t = torch.randn(9, 3, generator=g), torch.randn(5, 2, generator=g)
+    d = SpeedBoundDistance(EuclideanDistance(goal_indices=(0, 1), step_size=0.1), 0.3,
+                           goal_indices=(0, 1))  # fmt: skip
+    rows = d(s.repeat_interleave(5, 0), t.repeat(9, 1)).reshape(9, 5)
+    assert torch.allclose(d.pairwise(s, t), rows)
+    assert torch.allclose(rows, torch.cdist(s[:, :2], t) / 0.1)  # the inner one is larger
+    loose = SpeedBoundDistance(EuclideanDistance(goal_indices=(0, 1)), 0.5, goal_indices=(0, 1))
+    assert torch.allclose(loose(s[:5], t), (s[:5, :2] - t).norm(dim=-1) / 0.5)
+    assert not hasattr(SpeedBoundDistance(lambda a, b: a[:, 0], 1.0), "pairwise")
+    inf = SpeedBoundDistance(lambda a, b: torch.full((a.shape[0],), float("inf")), 1.0)
+    assert torch.isinf(inf(t, t)).all()
+    # the next key, or consecutive rows of one episode
+    ag = torch.tensor([[0.0, 0.0], [0.6, 0.8], [5.0, 5.0]])
+    nxt = TensorDict({"achieved_goal": ag[[1, 1, 2]]}, [3])
+    assert max_goal_step(TensorDict({"achieved_goal": ag, "next": nxt}, [3])) == 1.0
+    eps = TensorDict({"achieved_goal": ag, "episode": torch.tensor([0, 0, 1])}, [3])
+    assert max_goal_step(eps) == 1.0
+    with pytest.raises(KeyError, match="'episode'"):
+        max_goal_step(TensorDict({"achieved_goal": ag}, [3]))
+    with pytest.raises(KeyError, match="achieved_goal"):
+        max_goal_step(TensorDict({"observation": ag}, [3]))
+    with pytest.raises(ValueError, match="moves"):
+        max_goal_step(TensorDict({"achieved_goal": ag, "episode": torch.arange(3)}, [3]))
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="max_step"):
+            SpeedBoundDistance(EuclideanDistance(), bad)

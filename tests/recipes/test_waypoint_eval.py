@@ -4,9 +4,11 @@ import json
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 from torchrl_goalplan.cli import main
 from torchrl_goalplan.recipes import train
+from torchrl_goalplan.recipes.config import ConfigError
 from torchrl_goalplan.recipes.evaluation import _POLICY_WRAPPERS
 from torchrl_goalplan.recipes.gcbc import GCBCConfig, GCBCRecipe
 
@@ -138,7 +140,8 @@ def test_eval_with_an_ensemble_of_distance_runs(gcbc_run, capsys, monkeypatch):
 
     monkeypatch.setattr(waypoints, "_run_distance", fake_run_distance)
     options = waypoints.WaypointOptions(distance="run", distance_run=("a", "b"))
-    ensemble = waypoints._distance(GCBCRecipe(GCBCConfig(task=TASK)), options)
+    recipe = GCBCRecipe(GCBCConfig(task=TASK))
+    ensemble = waypoints._distance(recipe, options, TensorDict({}, [0]))
     assert isinstance(ensemble, EnsembleStepDistance) and list(made) == ["a", "b"]
     s, g = torch.zeros(3, 4), torch.tensor([[0.3, 0.4], [0.0, 0.0], [1.0, 0.0]])
     assert torch.allclose(ensemble(s, g), torch.stack([d(s, g) for d in made.values()]).amax(0))
@@ -155,3 +158,26 @@ def test_eval_with_an_ensemble_of_distance_runs(gcbc_run, capsys, monkeypatch):
     assert row["waypoints"]["distance_runs"] == ["r1", "r2"] and row["episodes"] == 4
     assert main([*argv, "--graph-distance-run", "r1", "r1"]) == 2
     assert "names a run twice" in capsys.readouterr().err
+
+    # the speed bound: the row says the dataset's top speed, the results go to their own file
+    assert main([*argv, "--graph-distance-run", "r1", "--graph-speed-bound"]) == 0
+    assert "+ waypoints (run, speed bound)" in capsys.readouterr().out
+    (row,) = json.loads((gcbc_run / "results_waypoints-run-speed.json").read_text())
+    assert 0 < row["waypoints"]["speed_bound_max_step"] < 1.0
+    made.clear()  # "a": the straight line in steps of 0.1; the data move 0.05 a step at most
+    bounded = waypoints._distance(
+        recipe,
+        waypoints.WaypointOptions(distance="run", distance_run="a", speed_bound=True),
+        TensorDict({"achieved_goal": g * 0.05, "episode": torch.zeros(3, dtype=torch.long)}, [3]),
+    )
+    assert bounded.max_step == pytest.approx(0.05)
+    assert made["a"](s, g).tolist() == pytest.approx([5.0, 1.0, 10.0])  # floor 1
+    assert bounded(s, g).tolist() == pytest.approx([10.0, 1.0, 20.0])  # the line at top speed
+    assert main(["eval", str(gcbc_run), "--waypoints", "oracle", "--graph-speed-bound"]) == 2
+    assert "in goal units already" in capsys.readouterr().err
+    with pytest.raises(ConfigError, match="graph-speed-bound: no transition"):
+        waypoints._distance(
+            recipe,
+            waypoints.WaypointOptions(distance="run", distance_run="a", speed_bound=True),
+            TensorDict({"achieved_goal": g, "episode": torch.arange(3)}, [3]),
+        )

@@ -19,6 +19,10 @@ Distances (``WaypointOptions.distance``):
 * ``"run"``: the learned distance of another run (``distance_run``, an MBOLD run's
   ``GCDistanceLoss.distance``, in steps), or the largest of several runs' (an ensemble).
 
+``speed_bound`` floors any of them by the straight line at the dataset's top speed
+(:class:`~torchrl_goalplan.planners.SpeedBoundDistance`): no edge is shorter than physics
+allows, whatever a critic says.
+
 Example:
     >>> opts = WaypointOptions(distance="oracle")
     >>> opts.resolved_reach(), opts.resolved_max_edge()   # one and a half cells, two cells
@@ -45,6 +49,7 @@ from torchrl_goalplan.planners.waypoints import (
     EuclideanDistance,
     LearnedStepDistance,
     MazeOracleDistance,
+    SpeedBoundDistance,
     WaypointGraph,
     WaypointPlanner,
 )
@@ -91,6 +96,11 @@ class WaypointOptions:
         min_distance: the learned distance's floor (``LearnedStepDistance``'s
             ``min_distance``; default 1, the one-step distance of an optimal critic, so that
             no edge has length 0; ``0.0``: the clamp at 0 of earlier versions).
+        speed_bound: floor the distance by the straight line between achieved goals at the
+            dataset's largest one-step displacement
+            (:class:`~torchrl_goalplan.planners.SpeedBoundDistance`), in the distance's
+            units: steps for ``"run"``; for ``"euclidean"`` and ``"oracle"`` the line is in
+            goal units too and is never the larger, so it is refused there.
     """
 
     distance: Literal["oracle", "euclidean", "run"] = "oracle"
@@ -102,6 +112,7 @@ class WaypointOptions:
     method: Literal["dijkstra", "floyd_warshall"] = "dijkstra"
     candidates: int | None = None
     min_distance: float | None = None
+    speed_bound: bool = False
 
     def __post_init__(self) -> None:
         if self.distance not in _DEFAULTS:
@@ -121,6 +132,11 @@ class WaypointOptions:
             raise ConfigError(f"candidates must be >= 1, got {self.candidates}")
         if self.method not in ("dijkstra", "floyd_warshall"):
             raise ConfigError(f"--graph-method {self.method!r}: dijkstra or floyd_warshall")
+        if self.speed_bound and self.distance != "run":
+            raise ConfigError(
+                "--graph-speed-bound bounds a learned distance in steps (--waypoints run); "
+                f"the {self.distance} distance is in goal units already"
+            )
 
     @property
     def distance_runs(self) -> tuple[str, ...]:
@@ -151,13 +167,17 @@ class WaypointOptions:
 
     @property
     def label(self) -> str:
-        """The suffix of the method names: ``waypoints (oracle)``, ``waypoints (run x3)``."""
+        """The suffix of the method names: ``waypoints (oracle)``, ``waypoints (run x3)``.
+
+        ``waypoints (run, speed bound)`` with :attr:`speed_bound`.
+        """
         n = len(self.distance_runs)
-        return f"waypoints ({self.distance}{f' x{n}' if n > 1 else ''})"
+        bound = ", speed bound" if self.speed_bound else ""
+        return f"waypoints ({self.distance}{f' x{n}' if n > 1 else ''}{bound})"
 
 
-def _distance(recipe: Any, options: WaypointOptions) -> torch.nn.Module:
-    """The step distance the options name, for the run's task."""
+def _distance(recipe: Any, options: WaypointOptions, data: TensorDictBase) -> torch.nn.Module:
+    """The step distance the options name, for the run's task (``data``: its speed bound)."""
     task = recipe.cfg.task
     spec = get_task(task)
     if options.distance == "oracle":
@@ -174,7 +194,15 @@ def _distance(recipe: Any, options: WaypointOptions) -> torch.nn.Module:
         return EuclideanDistance(goal_indices=spec.achieved_indices)
     floor = options.resolved_min_distance()
     members = [_run_distance(run_dir, task, floor) for run_dir in options.distance_runs]
-    return members[0] if len(members) == 1 else EnsembleStepDistance(members, reduce="max")
+    learned = members[0] if len(members) == 1 else EnsembleStepDistance(members, reduce="max")
+    if not options.speed_bound:
+        return learned
+    try:
+        return SpeedBoundDistance.from_data(
+            learned, data, goal_indices=spec.achieved_indices or None
+        )
+    except (KeyError, ValueError) as err:
+        raise ConfigError(f"--graph-speed-bound: {err}") from err
 
 
 def _run_distance(run_dir: str, task: str, floor: float) -> LearnedStepDistance:
@@ -218,7 +246,7 @@ def build_graph(recipe: Any, options: WaypointOptions, data: TensorDictBase) -> 
     return WaypointGraph.from_dataset(
         data,
         options.nodes,
-        _distance(recipe, options),
+        _distance(recipe, options, data),
         max_edge_length=options.resolved_max_edge(),
         method=options.method,
     )
@@ -281,6 +309,8 @@ def waypoint_rows(
     if options.distance == "run":
         info["min_distance"] = options.resolved_min_distance()
         info["distance_runs"] = list(options.distance_runs)  # more than one: max of them
+    if planners and isinstance(planners[0].graph.distance, SpeedBoundDistance):
+        info["speed_bound_max_step"] = planners[0].graph.distance.max_step
     if planners:
         info["graph"] = planners[0].graph.edge_summary()
     return [
@@ -351,10 +381,11 @@ def results_stem(options: WaypointOptions) -> str:
     """The results files' stem (never the run's own results).
 
     ``results_waypoints-oracle``; ``results_waypoints-run-x3`` for an ensemble of three
-    distance runs.
+    distance runs; ``results_waypoints-run-speed`` with the speed bound.
     """
     n = len(options.distance_runs)
-    return f"results_waypoints-{options.distance}{f'-x{n}' if n > 1 else ''}"
+    bound = "-speed" if options.speed_bound else ""
+    return f"results_waypoints-{options.distance}{f'-x{n}' if n > 1 else ''}{bound}"
 
 
 def run_dataset(recipe: Any) -> TensorDictBase:

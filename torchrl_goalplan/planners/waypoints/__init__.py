@@ -26,7 +26,9 @@ shortest-path distance over a maze's cells, an upper bound), :class:`LearnedStep
 (``GCDistanceLoss.distance``, MBOLD; ``TemporalDistanceLoss.distance``),
 :class:`GoalValueStepDistance` (GOPlan's goal value ``V``, inverted into steps) and
 :class:`VAEStepDistance` (the VAE latent distance, scaled), and :class:`EnsembleStepDistance`
-(several of them, reduced pessimistically as SoRB's ensemble of critics). See
+(several of them, reduced pessimistically as SoRB's ensemble of critics), and
+:class:`SpeedBoundDistance` (any of them, never shorter than the straight line at the data's
+top speed). See
 ``docs/waypoints.md`` for the design, the measurements and a script.
 """
 
@@ -36,8 +38,10 @@ from torchrl_goalplan.planners.waypoints.distances import (
     GoalValueStepDistance,
     LearnedStepDistance,
     MazeOracleDistance,
+    SpeedBoundDistance,
     StepDistance,
     VAEStepDistance,
+    max_goal_step,
 )
 from torchrl_goalplan.planners.waypoints.graph import (
     WaypointGraph,
@@ -58,6 +62,8 @@ __all__ = [
     "GoalValueStepDistance",
     "VAEStepDistance",
     "EnsembleStepDistance",
+    "SpeedBoundDistance",
+    "max_goal_step",
     "pairwise_distances",
     "farthest_point_sampling",
     "nearest_nodes",

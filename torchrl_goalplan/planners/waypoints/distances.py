@@ -10,6 +10,7 @@ from collections.abc import Callable, Sequence
 from typing import Any, Protocol, runtime_checkable
 
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
 
@@ -24,6 +25,8 @@ __all__ = [
     "GoalValueStepDistance",
     "VAEStepDistance",
     "EnsembleStepDistance",
+    "SpeedBoundDistance",
+    "max_goal_step",
 ]
 
 _INF = float("inf")
@@ -388,3 +391,127 @@ class EnsembleStepDistance(nn.Module):
     def _pairwise(self, source: Tensor, target: Tensor) -> Tensor:
         """``(P, D_s), (Q, G) -> (P, Q)``: the members' ``pairwise``, reduced."""
         return self._combine([d.pairwise(source, target) for d in self.members])
+
+
+def max_goal_step(data: TensorDictBase) -> float:
+    """The largest achieved-goal displacement of one transition in ``data``.
+
+    Reads ``("next", "achieved_goal") - "achieved_goal"`` where the data has the next key, and
+    otherwise consecutive rows of the same ``"episode"`` (``[N]`` transitions in episode
+    order). Only rows with finite goals count.
+
+    Args:
+        data: flat ``[N]`` transitions with ``"achieved_goal"`` and either ``("next",
+            "achieved_goal")`` or ``"episode"``.
+
+    Returns:
+        The largest per-step displacement (the Euclidean norm), in goal units.
+
+    Raises:
+        KeyError: without ``"achieved_goal"`` or without both ``("next", "achieved_goal")``
+            and ``"episode"``.
+        ValueError: if no transition moves (every displacement is 0 or none is finite).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> ag = torch.tensor([[0.0, 0.0], [0.3, 0.4], [0.3, 0.5], [9.0, 9.0]])
+        >>> max_goal_step(TensorDict(achieved_goal=ag, episode=torch.tensor([0, 0, 0, 1]),
+        ...                          batch_size=[4]))
+        0.5
+    """
+    if "achieved_goal" not in data.keys():
+        raise KeyError("max_goal_step needs 'achieved_goal' in the data")
+    goal = data["achieved_goal"].float()
+    if ("next", "achieved_goal") in data.keys(include_nested=True):
+        step = (data["next", "achieved_goal"].float() - goal).norm(dim=-1)
+    elif "episode" in data.keys():
+        same = data["episode"][1:] == data["episode"][:-1]
+        step = (goal[1:] - goal[:-1]).norm(dim=-1)[same]
+    else:
+        raise KeyError("max_goal_step needs ('next', 'achieved_goal') or 'episode' in the data")
+    step = step[torch.isfinite(step)]
+    largest = float(step.max()) if step.numel() else 0.0
+    if not largest > 0:
+        raise ValueError("no transition of the data moves its achieved goal: no speed to bound")
+    return largest
+
+
+class SpeedBoundDistance(nn.Module):
+    """A step distance that is never shorter than the straight line at the data's top speed.
+
+    ``max(distance(s, g), ||s[goal_indices] - g|| / max_step)``: a state cannot achieve a goal
+    in fewer steps than the straight line between them takes at the largest displacement one
+    transition of the dataset makes (:func:`max_goal_step`). It is a lower bound that holds for
+    every pair whatever a learned distance says, so it repairs one failure of learned critics
+    in a graph: two states far apart (across a wall, or at two ends of a maze) that the critic
+    scores as a few steps apart give an edge the controller cannot follow. With the bound such
+    an edge is as long as physics makes it, and ``max_edge_length`` prunes it. Near pairs keep
+    the learned distance (it is the larger there). The bound is only as right as the data's
+    speed: a dataset of slow motions under-estimates ``max_step`` and lengthens edges.
+
+    Where the inner distance has ``pairwise``, so does this (with :func:`torch.cdist`).
+
+    Args:
+        distance: any :class:`StepDistance`.
+        max_step: the largest achieved-goal displacement of one step (``> 0``).
+
+    Keyword Args:
+        goal_indices: entries of the source that the target is about; ``None``: the whole
+            source.
+
+    Raises:
+        ValueError: for ``max_step <= 0`` (or not finite).
+
+    Examples:
+        >>> class Optimist(nn.Module):                  # every pair "one step" apart
+        ...     def forward(self, s, g):
+        ...         return torch.ones(s.shape[0])
+        >>> d = SpeedBoundDistance(Optimist(), max_step=0.5)
+        >>> d(torch.zeros(2, 2), torch.tensor([[0.2, 0.0], [3.0, 4.0]]))
+        tensor([ 1., 10.])
+    """
+
+    def __init__(
+        self,
+        distance: StepDistance,
+        max_step: float,
+        *,
+        goal_indices: Sequence[int] | None = None,
+    ) -> None:
+        super().__init__()
+        if not (math.isfinite(max_step) and max_step > 0):
+            raise ValueError(f"max_step must be finite and > 0, got {max_step}")
+        self.distance = distance
+        self.max_step = float(max_step)
+        self.goal_indices = None if goal_indices is None else tuple(int(i) for i in goal_indices)
+        if callable(getattr(distance, "pairwise", None)):
+            self.pairwise = self._pairwise
+
+    @classmethod
+    def from_data(
+        cls,
+        distance: StepDistance,
+        data: TensorDictBase,
+        *,
+        goal_indices: Sequence[int] | None = None,
+    ) -> SpeedBoundDistance:
+        """The bound at ``data``'s top speed (:func:`max_goal_step`).
+
+        Raises:
+            KeyError, ValueError: as :func:`max_goal_step`.
+        """
+        return cls(distance, max_goal_step(data), goal_indices=goal_indices)
+
+    @torch.no_grad()
+    def forward(self, source: Tensor, target: Tensor) -> Tensor:
+        """``(M, D_s), (M, G) -> (M,)`` steps."""
+        inner = _squeeze_rows(self.distance(source, target), source.shape[0]).float()
+        line = (_select(source, self.goal_indices).float() - target.float()).norm(dim=-1)
+        return torch.maximum(inner, line / self.max_step)
+
+    @torch.no_grad()
+    def _pairwise(self, source: Tensor, target: Tensor) -> Tensor:
+        """``(P, D_s), (Q, G) -> (P, Q)``."""
+        inner = self.distance.pairwise(source, target).float()
+        line = torch.cdist(_select(source, self.goal_indices).float(), target.float())
+        return torch.maximum(inner, line / self.max_step)

@@ -147,7 +147,10 @@ def rank_sum_p(a: Sequence[float], b: Sequence[float]) -> tuple[float, float]:
     return greater, two
 
 
-def seed_tests(results: dict[int, dict[str, dict[str, Any] | None]]) -> str | None:
+def seed_tests(
+    results: dict[int, dict[str, dict[str, Any] | None]],
+    labels: tuple[str, str] = ("ours", "OGBench"),
+) -> str | None:
     """The seed-level comparison (the independent units): Welch's t, exact permutation and
     rank-sum p over the per-seed success rates; ``None`` with fewer than 2 seeds a side."""
     rates = {
@@ -166,23 +169,31 @@ def seed_tests(results: dict[int, dict[str, dict[str, Any] | None]]) -> str | No
         for s in results.values() if s.get("ours") and s.get("theirs")
     ]  # fmt: skip
     higher = sum(d > 0 for d in paired)
+    x, y = labels
     return (
-        f"Seed level ({len(a)} seeds ours, {len(b)} OGBench): mean difference "
+        f"Seed level ({len(a)} seeds {x}, {len(b)} {y}): mean difference "
         f"{sum(a) / len(a) - sum(b) / len(b):+.1f} points, Welch's t = {t:.2f} (df {df:.1f}), "
         f"exact permutation p = {permutation_p(a, b):.3f} (two-sided), rank-sum p = "
-        f"{greater:.3f} (ours > OGBench) / {two:.3f} (two-sided); ours higher in {higher} of "
+        f"{greater:.3f} ({x} > {y}) / {two:.3f} (two-sided); {x} higher in {higher} of "
         f"{len(paired)} seeds (seed numbers are not shared streams, so this is no paired test)."
     )
 
 
 # ------------------------------------------------------------------------------ the sides
+def ours_dir(args: argparse.Namespace, rule: str | None = None) -> Path:
+    """Our side's folder: ``OUT/ours`` (the default goal rule) or ``OUT/ours-ogbench-rule``."""
+    rule = args.goal_rule if rule is None else rule
+    return Path(args.out_dir) / ("ours" if rule == "future" else f"ours-{rule}-rule")
+
+
 def ours_command(args: argparse.Namespace, seed: int, run_dir: Path) -> list[str]:
     """The CLI command of our side for ``seed``."""
+    rule = [] if args.goal_rule == "future" else ["--goal-rule", args.goal_rule]
     return [
         sys.executable, "-m", "torchrl_goalplan.cli", "train", "gcbc", "--preset", "ogbench",
         "--task", args.task, "--dataset-root", str(args.dataset_root), "--run-dir", str(run_dir),
         "--seed", str(seed), "--steps", str(args.steps),
-        "--num-goals", str(NUM_TASKS * args.eval_episodes),
+        "--num-goals", str(NUM_TASKS * args.eval_episodes), *rule,
     ]  # fmt: skip
 
 
@@ -254,9 +265,9 @@ def run_seed(args: argparse.Namespace, seed: int) -> None:
     """Run the missing sides of ``seed`` (both at once with ``--parallel 2``)."""
     out = Path(args.out_dir)
     jobs: list[tuple[str, list[str], Path, Path, Path | None]] = []
-    run_dir = out / "ours" / f"seed{seed}"
+    run_dir = ours_dir(args) / f"seed{seed}"
     if "ours" in args.sides and (args.force or read_ours(run_dir) is None):
-        jobs.append(("ours", ours_command(args, seed, run_dir), out / "ours" / f"seed{seed}.log",
+        jobs.append(("ours", ours_command(args, seed, run_dir), run_dir.parent / f"seed{seed}.log",
                      run_dir, run_dir / "wall.json"))  # fmt: skip
     theirs = out / "theirs" / f"seed{seed}.json"
     if "theirs" in args.sides and (args.force or read_theirs(theirs) is None):
@@ -323,12 +334,16 @@ def _verdict(o: dict[str, Any] | None, t: dict[str, Any] | None) -> tuple[str, s
     return f"{p:.3f}", ("yes" if ov else "**no**")
 
 
-def table(results: dict[int, dict[str, dict[str, Any] | None]]) -> str:
+def table(
+    results: dict[int, dict[str, dict[str, Any] | None]],
+    labels: tuple[str, str] = ("ours", "OGBench"),
+) -> str:
     """The markdown table of the seeds' results (``results[seed][side]``), pooled row last."""
+    x, y = labels
     head = (
-        "| seed | ours: successes, rate [Wilson 95%] | OGBench: successes, rate [Wilson 95%] "
-        "| ours per task (1-5) | OGBench per task (1-5) | two-proportion p | intervals overlap "
-        "| ours wall: train + eval (process CPU), s | OGBench wall: train + eval (CPU), s |\n"
+        f"| seed | {x}: successes, rate [Wilson 95%] | {y}: successes, rate [Wilson 95%] "
+        f"| {x} per task (1-5) | {y} per task (1-5) | two-proportion p | intervals overlap "
+        f"| {x} wall: train + eval (process CPU), s | {y} wall: train + eval (CPU), s |\n"
         "|---|---|---|---|---|---:|---|---:|---:|"
     )
     lines = [head]
@@ -402,6 +417,19 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--ogbench-impls", default=None, help="OGBench's impls/ folder")
     p.add_argument("--jax-python", default=None, help="Python of a venv with jax, ogbench, ...")
     p.add_argument("--smoke", action="store_true", help="ours only, tiny, in seconds")
+    p.add_argument(
+        "--goal-rule",
+        choices=("future", "ogbench"),
+        default="future",
+        help="our side's hindsight goal rule (train gcbc --goal-rule); 'ogbench' runs go to "
+        "OUT/ours-ogbench-rule",
+    )
+    p.add_argument(
+        "--compare-rules",
+        action="store_true",
+        help="with --report-only: our two goal rules side by side (OUT/ours vs "
+        "OUT/ours-ogbench-rule), written to OUT/rules.md",
+    )
     args = p.parse_args(argv)
     if args.npz is None:
         args.npz = str(Path(args.out_dir) / f"{args.task}.npz")
@@ -432,6 +460,28 @@ def smoke() -> int:
     return 0
 
 
+def compare_rules(args: argparse.Namespace) -> int:
+    """Our runs with the two goal rules, seed by seed (read only), to ``OUT/rules.md``."""
+    results = {
+        seed: {
+            "ours": read_ours(ours_dir(args, "future") / f"seed{seed}"),
+            "theirs": read_ours(ours_dir(args, "ogbench") / f"seed{seed}"),
+        }
+        for seed in args.seeds
+    }
+    labels = ("FutureUniformGoals", "OGBench's rule")
+    text = table(results, labels)
+    tests = seed_tests(results, labels)
+    if tests:
+        text += "\n\n" + tests
+    (Path(args.out_dir) / "rules.md").write_text(
+        f"CPU: {cpu_model()}; {args.task}, {args.steps} updates, ours with either goal rule\n\n"
+        f"{text}\n"
+    )
+    print(text, flush=True)
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the calibration (or read it) and print and write the table; the exit status."""
     args = parse_args(argv)
@@ -448,12 +498,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         if "theirs" in args.sides:
             export_npz(args)
+    if args.compare_rules:
+        return compare_rules(args)
     results: dict[int, dict[str, dict[str, Any] | None]] = {}
     for seed in args.seeds:
         if not args.report_only:
             run_seed(args, seed)
         results[seed] = {
-            "ours": read_ours(out / "ours" / f"seed{seed}"),
+            "ours": read_ours(ours_dir(args) / f"seed{seed}"),
             "theirs": read_theirs(out / "theirs" / f"seed{seed}.json"),
         }
         text = table(results)

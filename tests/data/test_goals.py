@@ -474,3 +474,48 @@ def test_buffer_sees_data_written_after_the_first_sample():
     ep, k = goal_state(batch)
     assert set(ep.tolist()) == {0, 1, 2, 3}
     assert (k == torch.tensor([5, 6, 4, 7])[ep]).all()
+
+
+def _ogbench_pmf(t, length):
+    """OGBench's goal-state pmf for transition t of a T-transition episode (its s_{T-1} end)."""
+    a, b = min(t + 1, length - 1), length - 1
+    if a == b:
+        return {b: 1.0}
+    pmf = {k: 1.0 / (b - a) for k in range(a, b + 1)}
+    pmf[a] = pmf[b] = 0.5 / (b - a)  # the rounding: half the interval at each end
+    return pmf
+
+
+def test_ogbench_trajectory_goals_draw_ogbench_rule():
+    """s_{t+1} .. s_{T-1}, the ends at half weight, never s_T; the own state at t = T - 1."""
+    from torchrl_goalplan.data import OGBenchTrajectoryGoals
+
+    lengths, n = [6, 1, 2, 12], 40_000
+    data = make_data(lengths)
+    starts = torch.tensor([0, *lengths[:-1]]).cumsum(0)
+    for e, (start, length) in enumerate(zip(starts.tolist(), lengths, strict=True)):
+        for t in {0, length // 2, length - 2, length - 1} - {-1}:
+            out = relabel(OGBenchTrajectoryGoals(), data, torch.full((n,), start + t))
+            ep, k = goal_state(out)
+            assert (ep == e).all()
+            freq = torch.bincount(k, minlength=length + 1).double() / n
+            expected = torch.zeros(length + 1, dtype=torch.double)
+            for state, p in _ogbench_pmf(t, length).items():
+                expected[state] = p
+            assert torch.allclose(freq, expected, atol=0.01), (e, t, freq, expected)
+            own = ~out["goal_info", "from_next"]
+            assert bool(own.any()) == (t == length - 1)  # the own state only there
+
+
+def test_gcbc_goal_rule_picks_the_strategy_and_refuses_a_cap():
+    from torchrl_goalplan.data import OGBenchTrajectoryGoals
+    from torchrl_goalplan.recipes.config import ConfigError
+    from torchrl_goalplan.recipes.gcbc import GCBCConfig, _goal_strategy
+
+    assert isinstance(_goal_strategy(GCBCConfig(goal_rule="ogbench")), OGBenchTrajectoryGoals)
+    capped = _goal_strategy(GCBCConfig(goal_max_offset=50))
+    assert isinstance(capped, FutureUniformGoals) and capped.max_offset == 50
+    with pytest.raises(ConfigError, match="goal_max_offset"):
+        GCBCConfig(goal_rule="ogbench", goal_max_offset=50).validate()
+    with pytest.raises(ConfigError, match="goal_rule"):
+        GCBCConfig(goal_rule="geometric").validate()

@@ -25,7 +25,11 @@ from torch import nn
 from torch.autograd.function import once_differentiable
 from torchrl.data import LazyTensorStorage
 
-from torchrl_goalplan.data import FutureUniformGoals, GoalRelabelReplayBuffer
+from torchrl_goalplan.data import (
+    FutureUniformGoals,
+    GoalRelabelReplayBuffer,
+    OGBenchTrajectoryGoals,
+)
 from torchrl_goalplan.modules.gc_actor import INITS, GCActor
 from torchrl_goalplan.objectives import GCSLLoss
 from torchrl_goalplan.recipes.common import adam, recipe_dataset
@@ -134,6 +138,8 @@ class GCBCConfig(TrainConfig):
     "Standardise observations and goals by the dataset's statistics (OGBench feeds them raw)."
     goal_max_offset: int = 0
     "Hindsight goals at most this many steps ahead (0: up to the episode's end); for waypoints."
+    goal_rule: str = "future"
+    "Hindsight goal: 'future' (uniform over s_t+1..s_T) or 'ogbench' (OGBench's GCDataset rule)."
     batch_size: int = 512
     "Relabelled transitions per update."
     lr: float = 5e-4
@@ -189,9 +195,19 @@ class GCBCConfig(TrainConfig):
         if self.goal_max_offset < 0:
             raise ConfigError(f"goal_max_offset must be >= 0, got {self.goal_max_offset}")
         self.check_choices("activation", tuple(ACTIVATIONS))
+        self.check_choices("goal_rule", ("future", "ogbench"))
+        if self.goal_rule == "ogbench" and self.goal_max_offset:
+            raise ConfigError("goal_rule 'ogbench' has no goal_max_offset (use 'future')")
         self.check_choices("init", INITS)
         if self.final_init_scale <= 0:
             raise ConfigError(f"final_init_scale must be > 0, got {self.final_init_scale}")
+
+
+def _goal_strategy(cfg: GCBCConfig) -> FutureUniformGoals | OGBenchTrajectoryGoals:
+    """The hindsight goal strategy of ``cfg.goal_rule``."""
+    if cfg.goal_rule == "ogbench":
+        return OGBenchTrajectoryGoals()
+    return FutureUniformGoals(max_offset=cfg.goal_max_offset or None)
 
 
 class GCBCRecipe(Recipe):
@@ -227,7 +243,7 @@ class GCBCRecipe(Recipe):
         self.actor = self.actor.to(cfg.device)
         self.loss = GCSLLoss(self.actor).to(cfg.device)
         self.buffer = GoalRelabelReplayBuffer(
-            {FutureUniformGoals(max_offset=cfg.goal_max_offset or None): 1.0},
+            {_goal_strategy(cfg): 1.0},
             storage=LazyTensorStorage(data.shape[0]),
             batch_size=cfg.batch_size,
         )

@@ -33,6 +33,7 @@ from torchrl_goalplan.data.relabel.strategies import (
     FutureGeometricGoals,
     FutureUniformGoals,
     GoalStrategy,
+    OGBenchTrajectoryGoals,
     ProprioNeighborGoals,
     RandomGoals,
 )
@@ -45,6 +46,7 @@ __all__ = [
     "FinalGoals",
     "FutureGeometricGoals",
     "FutureUniformGoals",
+    "OGBenchTrajectoryGoals",
     "GoalChunkSampler",
     "GoalRelabelReplayBuffer",
     "GoalRelabeler",

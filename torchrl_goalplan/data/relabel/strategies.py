@@ -25,6 +25,7 @@ __all__ = [
     "GoalStrategy",
     "FutureGeometricGoals",
     "FutureUniformGoals",
+    "OGBenchTrajectoryGoals",
     "FinalGoals",
     "EpisodeGoals",
     "RandomGoals",
@@ -247,6 +248,45 @@ class FutureUniformGoals(GoalStrategy):
     def __repr__(self) -> str:
         arg = "" if self.max_offset is None else f"max_offset={self.max_offset}"
         return f"{type(self).__name__}({arg})"
+
+
+class OGBenchTrajectoryGoals(GoalStrategy):
+    """OGBench's trajectory goal: ``round(u min(t+1, T-1) + (1-u) (T-1))``, ``u ~ U[0, 1)``.
+
+    The actor goal of OGBench's ``GCDataset.sample`` with ``p_trajgoal = 1`` and
+    ``geom_sample = False`` (its GCBC, GCIVL and HIQL configs; Park et al., "OGBench:
+    Benchmarking Offline Goal-Conditioned RL", ICLR 2025, https://arxiv.org/abs/2410.20092,
+    ``impls/utils/datasets.py``), in this package's layout of ``T`` transitions and ``T + 1``
+    states per episode. OGBench reads its files with ``compact_dataset=True``, which marks
+    each trajectory's last two states terminal, so its "final state" is ``s_{T-1}``: goals are
+    ``s_{t+1} ... s_{T-1}``, the two ends at half weight (the rounding), the last state ``s_T``
+    never, and the last transition's own state ``s_{T-1}``. :class:`FutureUniformGoals` draws
+    ``s_{t+1} ... s_T`` uniformly instead. Provided so that a run can use the reference's rule
+    exactly (``train gcbc --goal-rule ogbench``) and the two can be compared.
+
+    Example:
+        >>> import torch
+        >>> from torchrl_goalplan.data import EpisodeBounds, OGBenchTrajectoryGoals
+        >>> bounds = EpisodeBounds(torch.zeros(4, dtype=torch.long),
+        ...     torch.full((4,), 3), torch.zeros(4, dtype=torch.long))
+        >>> j, from_next = OGBenchTrajectoryGoals().sample(torch.tensor([2, 3]), bounds)
+        >>> j.tolist(), from_next.tolist()   # s_3 (next of 2); the last transition's own s_3
+        ([2, 3], [True, False])
+    """
+
+    def sample(self, idx, bounds, generator=None):  # noqa: D102
+        t = idx - bounds.start.index_select(0, idx)  # position in the episode
+        final = bounds.end.index_select(0, idx) - bounds.start.index_select(0, idx)  # T - 1
+        u = draw(torch.rand, idx.shape, device=idx.device, generator=generator).double()
+        near = torch.minimum(t + 1, final).double()
+        state = torch.round(u * near + (1 - u) * final.double()).long()  # s_state, >= t
+        ahead = state > t
+        # s_state is ("next", key) of transition state - 1; the own state is key of t
+        j = torch.where(ahead, idx + (state - t) - 1, idx)
+        return j, ahead
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
 
 
 class FinalGoals(GoalStrategy):

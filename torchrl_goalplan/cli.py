@@ -177,7 +177,7 @@ def _eval_parser() -> argparse.ArgumentParser:
         usage="torchrl-goalplan eval RUN_DIR [--step N] [--last K] "
         "[--waypoints {oracle,euclidean,run}] "
         "[--graph-nodes N] [--graph-distance-run RUN [RUN ...]] [--reach R] [--max-edge L] "
-        "[--replan-every K] [--graph-method M] [--graph-speed-bound]",
+        "[--replan-every K] [--graph-method M] [--graph-speed-bound {prune,floor}]",
         description="Evaluate a run's newest (or a kept) checkpoint again; with --waypoints, "
         "every method with its goals rewritten by waypoints on a graph of the run's dataset.",
     )
@@ -213,9 +213,11 @@ def _eval_parser() -> argparse.ArgumentParser:
     p.add_argument("--graph-method", choices=("dijkstra", "floyd_warshall"), default="dijkstra")
     p.add_argument(
         "--graph-speed-bound",
-        action="store_true",
-        help="no learned edge shorter than the straight line at the dataset's top speed "
-        "(--waypoints run)",
+        choices=("prune", "floor"),
+        default="",
+        help="hold a learned distance (--waypoints run) to the dataset's top speed: prune "
+        "the pairs no --max-edge-step motion could join, or floor every pair by its straight "
+        "line at that speed",
     )
     return p
 

@@ -585,16 +585,20 @@ class _Optimist(torch.nn.Module):
         return torch.ones(source.shape[0], target.shape[0])
 
 
-def test_the_speed_bound_removes_an_optimistic_critics_edges_through_the_wall():
-    """No edge is shorter than the straight line at the data's top speed (#31)."""
+@pytest.mark.parametrize("horizon", [None, 1.0])
+def test_the_speed_bound_removes_an_optimistic_critics_edges_through_the_wall(horizon):
+    """No edge spans more than the data's top speed allows: the floor or the prune (#31)."""
     from torchrl_goalplan.planners import SpeedBoundDistance
 
     data = toy_dataset()
-    bound = SpeedBoundDistance.from_data(_Optimist(), data)
+    bound = SpeedBoundDistance.from_data(_Optimist(), data, horizon=horizon)
     assert STEP <= bound.max_step <= STEP * 2**0.5 + 1e-6  # one clipped action per axis
     # 1 step of max_step < the wall's width: no edge can cross it
     optimist = WaypointGraph.from_dataset(data, 250, _Optimist(), max_edge_length=1.0)
     bounded = WaypointGraph.from_dataset(data, 250, bound, max_edge_length=1.0)
+    if horizon is not None:  # the prune keeps the critic's lengths of the pairs it keeps
+        kept = torch.isfinite(bounded.weights) & ~torch.eye(250, dtype=torch.bool)
+        assert (bounded.weights[kept] == 1.0).all()
     assert optimist.edge_summary()["edge_target_length_max"] > 3.0  # corner to corner
 
     def crossing(graph):  # edges with one end on each side of the wall, below its top
@@ -624,6 +628,13 @@ def test_speed_bound_rows_and_pairs_agree_and_its_refusals():
     assert torch.allclose(rows, torch.cdist(s[:, :2], t) / 0.1)  # the inner one is larger
     loose = SpeedBoundDistance(EuclideanDistance(goal_indices=(0, 1)), 0.5, goal_indices=(0, 1))
     assert torch.allclose(loose(s[:5], t), (s[:5, :2] - t).norm(dim=-1) / 0.5)
+    # the prune: the inner distance within the horizon at top speed, inf beyond
+    prune = SpeedBoundDistance(EuclideanDistance(goal_indices=(0, 1)), 0.5, goal_indices=(0, 1),
+                               horizon=3.0)  # fmt: skip
+    line = torch.cdist(s[:, :2], t)
+    expected = torch.where(line / 0.5 > 3.0, float("inf"), line)
+    assert torch.equal(prune.pairwise(s, t), expected) and torch.isinf(expected).any()
+    assert torch.equal(prune(s[:5], t), expected.diagonal())
     assert not hasattr(SpeedBoundDistance(lambda a, b: a[:, 0], 1.0), "pairwise")
     inf = SpeedBoundDistance(lambda a, b: torch.full((a.shape[0],), float("inf")), 1.0)
     assert torch.isinf(inf(t, t)).all()
@@ -642,3 +653,26 @@ def test_speed_bound_rows_and_pairs_agree_and_its_refusals():
     for bad in (0.0, -1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="max_step"):
             SpeedBoundDistance(EuclideanDistance(), bad)
+        with pytest.raises(ValueError, match="horizon"):
+            SpeedBoundDistance(EuclideanDistance(), 1.0, horizon=bad)
+
+
+def test_unreachable_pairs_stay_infinite_not_the_largest_float():
+    """``inf`` (and NaN) from a distance is no edge: it must not become float max (3.4e38)."""
+    inf_far = lambda s, g: torch.where(  # noqa: E731
+        (s - g).norm(dim=-1) > 1.5, float("inf"), (s - g).norm(dim=-1)
+    )
+    xy = torch.stack([torch.arange(4.0), torch.zeros(4)], -1)
+    full = pairwise_distances(inf_far, xy, xy)
+    assert torch.isinf(full[0, 2]) and full[0, 1] == 1.0
+    nan = pairwise_distances(lambda s, g: torch.full((s.shape[0],), float("nan")), xy, xy)
+    assert torch.isinf(nan).all()
+    # a known-feasible (episode) edge the distance calls unreachable is no path either
+    nodes = TensorDict({"observation": xy, "achieved_goal": xy}, [4])
+    g = WaypointGraph(nodes, inf_far, max_edge_length=1.5, edges=torch.tensor([[0, 3]]))
+    assert torch.isinf(g.weights[0, 3]) and g.path(0, 3) == [0, 1, 2, 3]
+    # the planner's state-side distances too (row calls on candidate nodes, no edge cut)
+    open_graph = WaypointGraph(nodes, inf_far)
+    planner = WaypointPlanner(greedy_actor(), open_graph, reach=1.0, candidates=4)
+    ds, _ = planner._state_side(xy[:1], xy[:1])
+    assert ds.tolist() == [[0.0, 1.0, float("inf"), float("inf")]]

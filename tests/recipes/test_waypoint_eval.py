@@ -160,24 +160,35 @@ def test_eval_with_an_ensemble_of_distance_runs(gcbc_run, capsys, monkeypatch):
     assert "names a run twice" in capsys.readouterr().err
 
     # the speed bound: the row says the dataset's top speed, the results go to their own file
-    assert main([*argv, "--graph-distance-run", "r1", "--graph-speed-bound"]) == 0
-    assert "+ waypoints (run, speed bound)" in capsys.readouterr().out
-    (row,) = json.loads((gcbc_run / "results_waypoints-run-speed.json").read_text())
-    assert 0 < row["waypoints"]["speed_bound_max_step"] < 1.0
-    made.clear()  # "a": the straight line in steps of 0.1; the data move 0.05 a step at most
-    bounded = waypoints._distance(
-        recipe,
-        waypoints.WaypointOptions(distance="run", distance_run="a", speed_bound=True),
-        TensorDict({"achieved_goal": g * 0.05, "episode": torch.zeros(3, dtype=torch.long)}, [3]),
-    )
-    assert bounded.max_step == pytest.approx(0.05)
-    assert made["a"](s, g).tolist() == pytest.approx([5.0, 1.0, 10.0])  # floor 1
-    assert bounded(s, g).tolist() == pytest.approx([10.0, 1.0, 20.0])  # the line at top speed
-    assert main(["eval", str(gcbc_run), "--waypoints", "oracle", "--graph-speed-bound"]) == 2
+    for mode in ("prune", "floor"):
+        assert main([*argv, "--graph-distance-run", "r1", "--graph-speed-bound", mode]) == 0
+        assert f"+ waypoints (run, speed {mode})" in capsys.readouterr().out
+        (row,) = json.loads((gcbc_run / f"results_waypoints-run-speed-{mode}.json").read_text())
+        assert row["waypoints"]["speed_bound"] == mode
+        assert 0 < row["waypoints"]["speed_bound_max_step"] < 1.0
+    # "a": the straight line in steps of 0.1; the data move 0.05 a step at most
+    slow = TensorDict({"achieved_goal": g * 0.05, "episode": torch.zeros(3, dtype=torch.long)}, [3])
+
+    def bounded(mode, **kw):
+        made.clear()
+        opts = waypoints.WaypointOptions(distance="run", distance_run="a", speed_bound=mode, **kw)
+        return waypoints._distance(recipe, opts, slow)
+
+    floor = bounded("floor")
+    assert floor.max_step == pytest.approx(0.05) and floor.horizon is None
+    assert made["a"](s, g).tolist() == pytest.approx([5.0, 1.0, 10.0])  # min_distance 1
+    assert floor(s, g).tolist() == pytest.approx([10.0, 1.0, 20.0])  # the line at top speed
+    prune = bounded("prune", max_edge_length=15.0)  # the prune's horizon: the longest edge
+    assert prune.horizon == 15.0
+    assert prune(s, g).tolist() == pytest.approx([5.0, 1.0, float("inf")])  # 20 steps > 15
+    argv_oracle = ["eval", str(gcbc_run), "--waypoints", "oracle", "--graph-speed-bound", "prune"]
+    assert main(argv_oracle) == 2
     assert "in goal units already" in capsys.readouterr().err
     with pytest.raises(ConfigError, match="graph-speed-bound: no transition"):
         waypoints._distance(
             recipe,
-            waypoints.WaypointOptions(distance="run", distance_run="a", speed_bound=True),
+            waypoints.WaypointOptions(distance="run", distance_run="a", speed_bound="prune"),
             TensorDict({"achieved_goal": g, "episode": torch.arange(3)}, [3]),
         )
+    with pytest.raises(ConfigError, match="prune or floor"):
+        waypoints.WaypointOptions(distance="run", distance_run="a", speed_bound="max")

@@ -19,9 +19,10 @@ Distances (``WaypointOptions.distance``):
 * ``"run"``: the learned distance of another run (``distance_run``, an MBOLD run's
   ``GCDistanceLoss.distance``, in steps), or the largest of several runs' (an ensemble).
 
-``speed_bound`` floors any of them by the straight line at the dataset's top speed
-(:class:`~torchrl_goalplan.planners.SpeedBoundDistance`): no edge is shorter than physics
-allows, whatever a critic says.
+``speed_bound`` holds a learned distance to the dataset's top speed
+(:class:`~torchrl_goalplan.planners.SpeedBoundDistance`): ``"prune"`` removes the pairs that
+no ``max_edge_length``-step motion of the data could join, ``"floor"`` makes no pair shorter
+than its straight line at that speed.
 
 Example:
     >>> opts = WaypointOptions(distance="oracle")
@@ -96,11 +97,10 @@ class WaypointOptions:
         min_distance: the learned distance's floor (``LearnedStepDistance``'s
             ``min_distance``; default 1, the one-step distance of an optimal critic, so that
             no edge has length 0; ``0.0``: the clamp at 0 of earlier versions).
-        speed_bound: floor the distance by the straight line between achieved goals at the
-            dataset's largest one-step displacement
-            (:class:`~torchrl_goalplan.planners.SpeedBoundDistance`), in the distance's
-            units: steps for ``"run"``; for ``"euclidean"`` and ``"oracle"`` the line is in
-            goal units too and is never the larger, so it is refused there.
+        speed_bound: ``""`` (none), ``"prune"`` or ``"floor"``: the learned distance held to
+            the straight line between achieved goals at the dataset's largest one-step
+            displacement (:class:`~torchrl_goalplan.planners.SpeedBoundDistance`; the prune's
+            horizon is ``max_edge_length``). Only for ``"run"`` (a distance in steps).
     """
 
     distance: Literal["oracle", "euclidean", "run"] = "oracle"
@@ -112,7 +112,7 @@ class WaypointOptions:
     method: Literal["dijkstra", "floyd_warshall"] = "dijkstra"
     candidates: int | None = None
     min_distance: float | None = None
-    speed_bound: bool = False
+    speed_bound: Literal["", "prune", "floor"] = ""
 
     def __post_init__(self) -> None:
         if self.distance not in _DEFAULTS:
@@ -132,6 +132,8 @@ class WaypointOptions:
             raise ConfigError(f"candidates must be >= 1, got {self.candidates}")
         if self.method not in ("dijkstra", "floyd_warshall"):
             raise ConfigError(f"--graph-method {self.method!r}: dijkstra or floyd_warshall")
+        if self.speed_bound not in ("", "prune", "floor"):
+            raise ConfigError(f"--graph-speed-bound {self.speed_bound!r}: prune or floor")
         if self.speed_bound and self.distance != "run":
             raise ConfigError(
                 "--graph-speed-bound bounds a learned distance in steps (--waypoints run); "
@@ -169,10 +171,10 @@ class WaypointOptions:
     def label(self) -> str:
         """The suffix of the method names: ``waypoints (oracle)``, ``waypoints (run x3)``.
 
-        ``waypoints (run, speed bound)`` with :attr:`speed_bound`.
+        ``waypoints (run, speed prune)`` with :attr:`speed_bound`.
         """
         n = len(self.distance_runs)
-        bound = ", speed bound" if self.speed_bound else ""
+        bound = f", speed {self.speed_bound}" if self.speed_bound else ""
         return f"waypoints ({self.distance}{f' x{n}' if n > 1 else ''}{bound})"
 
 
@@ -198,8 +200,9 @@ def _distance(recipe: Any, options: WaypointOptions, data: TensorDictBase) -> to
     if not options.speed_bound:
         return learned
     try:
+        horizon = options.resolved_max_edge() if options.speed_bound == "prune" else None
         return SpeedBoundDistance.from_data(
-            learned, data, goal_indices=spec.achieved_indices or None
+            learned, data, goal_indices=spec.achieved_indices or None, horizon=horizon
         )
     except (KeyError, ValueError) as err:
         raise ConfigError(f"--graph-speed-bound: {err}") from err
@@ -310,6 +313,7 @@ def waypoint_rows(
         info["min_distance"] = options.resolved_min_distance()
         info["distance_runs"] = list(options.distance_runs)  # more than one: max of them
     if planners and isinstance(planners[0].graph.distance, SpeedBoundDistance):
+        info["speed_bound"] = options.speed_bound
         info["speed_bound_max_step"] = planners[0].graph.distance.max_step
     if planners:
         info["graph"] = planners[0].graph.edge_summary()
@@ -381,10 +385,10 @@ def results_stem(options: WaypointOptions) -> str:
     """The results files' stem (never the run's own results).
 
     ``results_waypoints-oracle``; ``results_waypoints-run-x3`` for an ensemble of three
-    distance runs; ``results_waypoints-run-speed`` with the speed bound.
+    distance runs; ``results_waypoints-run-speed-prune`` with the speed bound's prune.
     """
     n = len(options.distance_runs)
-    bound = "-speed" if options.speed_bound else ""
+    bound = f"-speed-{options.speed_bound}" if options.speed_bound else ""
     return f"results_waypoints-{options.distance}{f'-x{n}' if n > 1 else ''}{bound}"
 
 

@@ -437,19 +437,26 @@ def max_goal_step(data: TensorDictBase) -> float:
 
 
 class SpeedBoundDistance(nn.Module):
-    """A step distance that is never shorter than the straight line at the data's top speed.
+    """A step distance held to what the data's top speed allows: a floor, or a prune.
 
-    ``max(distance(s, g), ||s[goal_indices] - g|| / max_step)``: a state cannot achieve a goal
-    in fewer steps than the straight line between them takes at the largest displacement one
-    transition of the dataset makes (:func:`max_goal_step`). It is a lower bound that holds for
-    every pair whatever a learned distance says, so it repairs one failure of learned critics
-    in a graph: two states far apart (across a wall, or at two ends of a maze) that the critic
-    scores as a few steps apart give an edge the controller cannot follow. With the bound such
-    an edge is as long as physics makes it, and ``max_edge_length`` prunes it. Near pairs keep
-    the learned distance (it is the larger there). The bound is only as right as the data's
-    speed: a dataset of slow motions under-estimates ``max_step`` and lengthens edges.
+    A state cannot achieve a goal in fewer steps than the straight line between them takes at
+    the largest displacement one transition of the dataset makes (``max_step``,
+    :func:`max_goal_step`). That lower bound holds for every pair whatever a learned distance
+    says, and it repairs one failure of learned critics in a graph: two states far apart
+    (across a wall, or at two ends of a maze) that the critic scores as a few steps apart give
+    an edge the controller cannot follow. Two ways to apply it:
 
-    Where the inner distance has ``pairwise``, so does this (with :func:`torch.cdist`).
+    * ``horizon=None`` (the floor): ``max(distance(s, g), ||s[goal_indices] - g|| / max_step)``;
+      every pair's length changes where the line is the larger, the near ones too;
+    * ``horizon=H`` (the prune): pairs whose line takes more than ``H`` steps at top speed are
+      unreachable (``inf``), every other pair keeps the inner distance unchanged. With ``H`` the
+      graph's ``max_edge_length`` this removes exactly the edges (and the joins of states and
+      goals) that no ``H``-step motion of the data could make, and leaves a sound critic's graph
+      as it was.
+
+    The bound is only as right as the data's speed: a dataset of slow motions under-estimates
+    ``max_step`` and removes feasible pairs. Where the inner distance has ``pairwise``, so does
+    this (with :func:`torch.cdist`).
 
     Args:
         distance: any :class:`StepDistance`.
@@ -458,17 +465,20 @@ class SpeedBoundDistance(nn.Module):
     Keyword Args:
         goal_indices: entries of the source that the target is about; ``None``: the whole
             source.
+        horizon: ``None`` for the floor; the prune's horizon in steps (``> 0``) otherwise.
 
     Raises:
-        ValueError: for ``max_step <= 0`` (or not finite).
+        ValueError: for ``max_step`` or ``horizon`` not finite and ``> 0``.
 
     Examples:
         >>> class Optimist(nn.Module):                  # every pair "one step" apart
         ...     def forward(self, s, g):
         ...         return torch.ones(s.shape[0])
-        >>> d = SpeedBoundDistance(Optimist(), max_step=0.5)
-        >>> d(torch.zeros(2, 2), torch.tensor([[0.2, 0.0], [3.0, 4.0]]))
+        >>> s, g = torch.zeros(2, 2), torch.tensor([[0.2, 0.0], [3.0, 4.0]])
+        >>> SpeedBoundDistance(Optimist(), max_step=0.5)(s, g)      # 5 units: 10 steps at least
         tensor([ 1., 10.])
+        >>> SpeedBoundDistance(Optimist(), max_step=0.5, horizon=4.0)(s, g)
+        tensor([1., inf])
     """
 
     def __init__(
@@ -477,12 +487,15 @@ class SpeedBoundDistance(nn.Module):
         max_step: float,
         *,
         goal_indices: Sequence[int] | None = None,
+        horizon: float | None = None,
     ) -> None:
         super().__init__()
-        if not (math.isfinite(max_step) and max_step > 0):
-            raise ValueError(f"max_step must be finite and > 0, got {max_step}")
+        for name, value in (("max_step", max_step), ("horizon", horizon)):
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {value}")
         self.distance = distance
         self.max_step = float(max_step)
+        self.horizon = None if horizon is None else float(horizon)
         self.goal_indices = None if goal_indices is None else tuple(int(i) for i in goal_indices)
         if callable(getattr(distance, "pairwise", None)):
             self.pairwise = self._pairwise
@@ -494,24 +507,31 @@ class SpeedBoundDistance(nn.Module):
         data: TensorDictBase,
         *,
         goal_indices: Sequence[int] | None = None,
+        horizon: float | None = None,
     ) -> SpeedBoundDistance:
         """The bound at ``data``'s top speed (:func:`max_goal_step`).
 
         Raises:
-            KeyError, ValueError: as :func:`max_goal_step`.
+            KeyError, ValueError: as :func:`max_goal_step` and the constructor.
         """
-        return cls(distance, max_goal_step(data), goal_indices=goal_indices)
+        return cls(distance, max_goal_step(data), goal_indices=goal_indices, horizon=horizon)
+
+    def _bound(self, inner: Tensor, line: Tensor) -> Tensor:
+        steps = line / self.max_step
+        if self.horizon is None:
+            return torch.maximum(inner, steps)
+        return inner.masked_fill(steps > self.horizon, _INF)
 
     @torch.no_grad()
     def forward(self, source: Tensor, target: Tensor) -> Tensor:
         """``(M, D_s), (M, G) -> (M,)`` steps."""
         inner = _squeeze_rows(self.distance(source, target), source.shape[0]).float()
         line = (_select(source, self.goal_indices).float() - target.float()).norm(dim=-1)
-        return torch.maximum(inner, line / self.max_step)
+        return self._bound(inner, line)
 
     @torch.no_grad()
     def _pairwise(self, source: Tensor, target: Tensor) -> Tensor:
         """``(P, D_s), (Q, G) -> (P, Q)``."""
         inner = self.distance.pairwise(source, target).float()
         line = torch.cdist(_select(source, self.goal_indices).float(), target.float())
-        return torch.maximum(inner, line / self.max_step)
+        return self._bound(inner, line)

@@ -76,7 +76,7 @@ def pairwise_distances(
             out = torch.cat(parts) if parts else source.new_zeros(0, q)
     if out.shape != (p, q):
         raise ValueError(f"pairwise distances of shape {tuple(out.shape)}, expected ({p}, {q})")
-    return torch.nan_to_num(out, nan=_INF)
+    return torch.nan_to_num(out, nan=_INF, posinf=_INF)
 
 
 # ============================================================================ node selection

@@ -337,7 +337,8 @@ class WaypointPlanner(TensorDictModuleBase):
             near = near.sort(dim=1).values  # node order: with c = K, the full search's ties
             src = obs.repeat_interleave(c, dim=0)
             out = g.distance(src, g.node_target[near.reshape(-1)])
-            ds = torch.nan_to_num(_squeeze_rows(out, b * c).float(), nan=_INF).reshape(b, c)
+            ds = torch.nan_to_num(_squeeze_rows(out, b * c).float(), nan=_INF, posinf=_INF)
+            ds = ds.reshape(b, c)
         if g.max_edge_length is not None:
             ds = ds.masked_fill(ds > g.max_edge_length, _INF)
         return ds, near

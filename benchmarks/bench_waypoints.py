@@ -147,6 +147,9 @@ def bench_step(graph, actor, data, envs: int, steps: int, replan_every: int, rep
         [envs],
     )
     wrapped = WaypointPlanner(actor, graph, reach=10.0, replan_every=replan_every)
+    # the wrapper's own work: the same planner around a controller that does nothing
+    noop = TensorDictModule(lambda obs: obs[..., :2], ["observation"], ["action"])
+    alone = WaypointPlanner(noop, graph, reach=10.0, replan_every=replan_every)
 
     def run(policy):
         def go():
@@ -157,10 +160,11 @@ def bench_step(graph, actor, data, envs: int, steps: int, replan_every: int, rep
 
     with torch.no_grad():
         wrapped(td)  # warm-up
+        alone(td)
         run(actor)()
-        times = {"actor": float("inf"), "wrapped": float("inf")}
+        times = {"actor": float("inf"), "wrapped": float("inf"), "alone": float("inf")}
         for _ in range(repeats):  # interleaved
-            for name, policy in (("actor", actor), ("wrapped", wrapped)):
+            for name, policy in (("actor", actor), ("wrapped", wrapped), ("alone", alone)):
                 t, _ = timed(run(policy))
                 times[name] = min(times[name], t / steps)
     return times
@@ -222,15 +226,18 @@ def main(argv=None) -> None:
     actor = make_actor(obs_dim, goal_dim, action_dim)
     steps, repeats = (5, 2) if smoke else (args.steps, args.repeats)
     print(f"\n## per-step time, 3 x 256 MLP actor, K = {step_k} nodes (ms per env step)\n")
-    print("| envs | replan every | actor ms | actor + waypoints ms | overhead |")
-    print("|---|---|---|---|---|")
+    print(
+        "| envs | replan every | actor ms | actor + waypoints ms | overhead | "
+        "waypoints around a no-op controller ms |"
+    )
+    print("|---|---|---|---|---|---|")
     for envs in args.envs:
         for every in args.every:
             t = bench_step(graph, actor, data, envs, steps, every, repeats)
             over = t["wrapped"] / t["actor"] - 1
             print(
                 f"| {envs} | {every} | {1e3 * t['actor']:.3f} | {1e3 * t['wrapped']:.3f} | "
-                f"{100 * over:+.0f}% |",
+                f"{100 * over:+.0f}% | {1e3 * t['alone']:.3f} |",
                 flush=True,
             )
 

@@ -117,3 +117,25 @@ def test_report_adds_the_seed_level_line(tmp_path):
     line = mod.seed_tests(results)
     assert "2 seeds ours, 2 OGBench" in line and "ours higher in 1 of 2 seeds" in line
     assert mod.seed_tests({0: results[0]}) is None
+
+
+def test_compare_rules_reads_our_two_goal_rules_side_by_side(tmp_path, capsys):
+    """``--goal-rule ogbench`` runs go to OUT/ours-ogbench-rule; ``--compare-rules`` pairs them."""
+    mod = _load()
+    args = mod.parse_args(["--out-dir", str(tmp_path), "--goal-rule", "ogbench", "--seeds", "0"])
+    assert mod.ours_dir(args) == tmp_path / "ours-ogbench-rule"
+    assert mod.ours_dir(args, "future") == tmp_path / "ours"
+    cmd = mod.ours_command(args, 0, tmp_path / "x")
+    assert cmd[-2:] == ["--goal-rule", "ogbench"]
+    plain = mod.parse_args(["--out-dir", str(tmp_path)])
+    assert "--goal-rule" not in mod.ours_command(plain, 0, tmp_path / "x")
+    for seed, (a, b) in enumerate([([30] * 5, [10] * 5), ([40] * 5, [20] * 5)]):
+        _write_ours(tmp_path / "ours" / f"seed{seed}", a)
+        _write_ours(tmp_path / "ours-ogbench-rule" / f"seed{seed}", b)
+    argv = ["--out-dir", str(tmp_path), "--seeds", "0", "1", "--report-only", "--compare-rules"]
+    assert mod.main(argv) == 0
+    text = (tmp_path / "rules.md").read_text()
+    assert "FutureUniformGoals: successes" in text and "OGBench's rule: successes" in text
+    assert "150/250 = 60.0%" in text and "50/250 = 20.0%" in text
+    assert "FutureUniformGoals higher in 2 of 2 seeds" in text
+    assert text.split("\n\n", 1)[1] in capsys.readouterr().out

@@ -126,6 +126,7 @@ def test_resume_continues_bit_for_bit(tmp_path, reach_root):
         ({"task": "FetchReach-v4", "reset_hand_z": 0.1}, "FetchReach-v4 has none"),
         ({"task": "push-wall-v3", "reset_obj_offset": 0.02}, "push-wall-v3 has none"),
         ({"task": "PointMaze_UMaze-v3", "cem_init_std": (0.5, 0.5, 0.5)}, "cem_init_std"),
+        ({"cem_candidates": 8, "cem_elites": 10}, "cem_elites must be in"),
         ({"task": "NoSuchTask-v0"}, "Known ids"),
         ({"methods": ("cem_distance", "teleport")}, "teleport"),
         ({"impl": "modules", "compile": True}, "compile needs impl"),

@@ -96,6 +96,19 @@ class CEMConfig(RecipeConfig):
     cem_bf16: bool = False
     "Plan under bfloat16 autocast (faster only with native bfloat16 matmuls: GPUs, AMX CPUs)."
 
+    def validate(self) -> None:
+        """Check the CEM fields, then the rest of the config.
+
+        Raises:
+            ConfigError: naming the field.
+        """
+        super().validate()
+        if not 2 <= self.cem_elites <= self.cem_candidates:
+            raise ConfigError(
+                f"cem_elites must be in [2, cem_candidates = {self.cem_candidates}], "
+                f"got {self.cem_elites}"
+            )
+
 
 @dataclass
 class MBOLDConfig(CEMConfig, MBOLDBaseConfig):

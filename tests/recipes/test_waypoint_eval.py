@@ -203,16 +203,14 @@ def test_eval_waypoints_wraps_every_mbold_method(gcbc_run, tmp_path, capsys):
     cfg = MBOLDConfig(
         run_dir=str(run), task=TASK, dataset_root=str(gcbc_run / "dataset"), steps=4,
         log_every=2, checkpoint_every=4, distance_cells=(16, 16), predictor_cells=(16, 16),
-        distance_batch_size=16, predictor_batch_size=4, cem_candidates=8, cem_elites=4, cem_horizon=3,
-        cem_replan_every=3, shooting_actions=4, num_goals=2, eval_envs=2, eval_steps=10,
-        heatmap=False, methods=methods,
+        distance_batch_size=16, predictor_batch_size=4, cem_candidates=8, cem_elites=4,
+        cem_horizon=3, cem_replan_every=3, shooting_actions=4, num_goals=2, eval_envs=2,
+        eval_steps=10, heatmap=False, methods=methods,
     )  # fmt: skip
     train(MBOLDRecipe(cfg), progress=False)
     argv = ["eval", str(run), "--waypoints", "run", "--graph-distance-run", str(run),
             "--graph-nodes", "20", "--graph-speed-bound", "prune"]  # fmt: skip
     assert main(argv) == 0
     rows = json.loads((run / "results_waypoints-run-speed-prune.json").read_text())
-    assert [r["method"] for r in rows] == [
-        f"{m} + waypoints (run, speed prune)" for m in methods
-    ]
+    assert [r["method"] for r in rows] == [f"{m} + waypoints (run, speed prune)" for m in methods]
     assert all(r["episodes"] == 2 for r in rows)

@@ -240,12 +240,16 @@ def _waypoint_options(args: argparse.Namespace) -> Any:
     )
 
 
-def _evaluate(recipe: Recipe, options: Any, graph: Any) -> list[dict[str, Any]]:
-    """Every method of ``recipe``, wrapped in waypoint planners over ``graph`` with ``options``."""
+def _evaluate(recipe: Recipe, options: Any, built: Any) -> list[dict[str, Any]]:
+    """Every method of ``recipe`` in waypoint planners over ``built``'s graph, with ``options``.
+
+    ``built`` is :func:`_graph`'s ``(graph, check)`` (``None`` without ``--waypoints``).
+    """
     if options is None:
         return recipe.evaluate() or []
     from torchrl_goalplan.recipes import waypoints
 
+    graph, check = built
     with waypoints.waypoint_evaluation(graph, options) as planners:
         rows = recipe.evaluate()
     if not rows:
@@ -255,17 +259,22 @@ def _evaluate(recipe: Recipe, options: Any, graph: Any) -> list[dict[str, Any]]:
             f"recipe {recipe.name} does not evaluate through the engine's runner "
             "(recipes.evaluation.evaluate_methods): --waypoints cannot wrap its methods"
         )
-    return waypoints.waypoint_rows(rows, options, planners)
+    return waypoints.waypoint_rows(rows, options, planners, check)
 
 
-def _graph(recipe: Recipe, options: Any) -> Any:
-    """The waypoint graph over the run's dataset, its picture written beside the results."""
+def _graph(recipe: Recipe, options: Any) -> tuple[Any, dict]:
+    """The waypoint graph over the run's dataset, and its distance's check on the data's pairs.
+
+    The graph's picture is written beside the results; the check is ``{}`` but for a learned
+    distance (:func:`~torchrl_goalplan.recipes.waypoints.distance_check`).
+    """
     from torchrl_goalplan.recipes import waypoints
 
-    graph = waypoints.build_graph(recipe, options, waypoints.run_dataset(recipe))
+    data = waypoints.run_dataset(recipe)
+    graph = waypoints.build_graph(recipe, options, data)
     picture = recipe.run_dir / f"{waypoints.results_stem(options)}_paths.png"
     waypoints.save_path_picture(graph, recipe.test_goals(), picture)
-    return graph
+    return graph, waypoints.distance_check(graph, options, data)
 
 
 def _stem(options: Any) -> str:
@@ -317,12 +326,12 @@ def _eval_last(run_dir: Path, k: int, options: Any) -> int:
 
     steps = last_kept_steps(run_dir, k)
     per_step: list[tuple[int, list[dict[str, Any]]]] = []
-    graph = None
+    built = None
     for step in steps:
         recipe = load_run(run_dir, step)
-        if options is not None and graph is None:
-            graph = _graph(recipe, options)
-        rows = _evaluate(recipe, options, graph)
+        if options is not None and built is None:
+            built = _graph(recipe, options)
+        rows = _evaluate(recipe, options, built)
         if not rows:
             print(f"recipe {recipe.name} has nothing to evaluate")
             return 0

@@ -676,3 +676,29 @@ def test_unreachable_pairs_stay_infinite_not_the_largest_float():
     planner = WaypointPlanner(greedy_actor(), open_graph, reach=1.0, candidates=4)
     ds, _ = planner._state_side(xy[:1], xy[:1])
     assert ds.tolist() == [[0.0, 1.0, float("inf"), float("inf")]]
+
+
+def test_check_step_distance_tells_a_sound_critic_from_an_optimist_and_a_pessimist():
+    """The data's own near pairs should join, pairs no motion could join should not (#31)."""
+    from torchrl_goalplan.planners import check_step_distance, max_goal_step
+
+    data = toy_dataset()
+    gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    kw = dict(max_edge_length=5.0, near_steps=3)
+    sound = check_step_distance(EuclideanDistance(step_size=STEP), data, **kw, generator=gen())
+    assert sound["near_joined"] == 1.0 and sound["far_joined"] == 0.0
+    assert sound["near_pairs"] > 15_000 and sound["far_pairs"] > 5_000
+    assert sound["max_step"] == pytest.approx(max_goal_step(data))
+    optimist = check_step_distance(_Optimist(), data, **kw, generator=gen())
+    assert optimist["near_joined"] == 1.0 and optimist["far_joined"] == 1.0
+    far = lambda s, g: torch.full((s.shape[0],), 100.0)  # noqa: E731
+    pessimist = check_step_distance(far, data, **kw, generator=gen())
+    assert pessimist["near_joined"] == 0.0 and pessimist["far_joined"] == 0.0
+    # the same pairs for the same generator: the reports are comparable across critics
+    assert optimist["far_pairs"] == pessimist["far_pairs"] == sound["far_pairs"]
+    with pytest.raises(ValueError, match="near_steps"):
+        check_step_distance(far, data, max_edge_length=5.0, near_steps=0)
+    with pytest.raises(ValueError, match="no far pairs"):
+        check_step_distance(far, data, max_edge_length=1e6)
+    with pytest.raises(KeyError, match="episode"):
+        check_step_distance(far, data.exclude("episode"), max_edge_length=5.0)

@@ -212,5 +212,8 @@ def test_eval_waypoints_wraps_every_mbold_method(gcbc_run, tmp_path, capsys):
             "--graph-nodes", "20", "--graph-speed-bound", "prune"]  # fmt: skip
     assert main(argv) == 0
     rows = json.loads((run / "results_waypoints-run-speed-prune.json").read_text())
+    check = rows[0]["waypoints"]["distance_check"]  # the critic on the dataset's own pairs
+    assert set(check) == {"near_joined", "far_joined", "near_pairs", "far_pairs", "max_step"}
+    assert 0.0 <= check["near_joined"] <= 1.0 and check["near_pairs"] > 0
     assert [r["method"] for r in rows] == [f"{m} + waypoints (run, speed prune)" for m in methods]
     assert all(r["episodes"] == 2 for r in rows)

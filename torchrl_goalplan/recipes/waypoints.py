@@ -53,6 +53,7 @@ from torchrl_goalplan.planners.waypoints import (
     SpeedBoundDistance,
     WaypointGraph,
     WaypointPlanner,
+    check_step_distance,
 )
 from torchrl_goalplan.recipes.config import ConfigError
 from torchrl_goalplan.recipes.evaluation import _POLICY_WRAPPERS
@@ -61,6 +62,7 @@ __all__ = [
     "save_path_picture",
     "WaypointOptions",
     "build_graph",
+    "distance_check",
     "results_stem",
     "run_dataset",
     "waypoint_evaluation",
@@ -255,6 +257,24 @@ def build_graph(recipe: Any, options: WaypointOptions, data: TensorDictBase) -> 
     )
 
 
+def distance_check(graph: WaypointGraph, options: WaypointOptions, data: TensorDictBase) -> dict:
+    """The graph's learned distance on the dataset's own near and far pairs, or ``{}``.
+
+    :func:`~torchrl_goalplan.planners.check_step_distance` at the graph's edge cut (a fixed
+    draw, seed 0): the share of ``<= 10``-step pairs of the data it joins and of pairs no
+    ``max_edge_length``-step motion could join that it joins anyway. Only for ``"run"``
+    distances (the oracle and the straight line need no check).
+    """
+    if options.distance != "run":
+        return {}
+    return check_step_distance(
+        graph.distance,
+        data,
+        max_edge_length=options.resolved_max_edge(),
+        generator=torch.Generator().manual_seed(0),
+    )
+
+
 @contextlib.contextmanager
 def waypoint_evaluation(graph: WaypointGraph, options: WaypointOptions) -> Iterator[list[Any]]:
     """Wrap every policy that :func:`~.evaluation.evaluate_methods` builds in a waypoint planner.
@@ -290,7 +310,10 @@ def waypoint_evaluation(graph: WaypointGraph, options: WaypointOptions) -> Itera
 
 
 def waypoint_rows(
-    rows: list[dict[str, Any]], options: WaypointOptions, planners: list[WaypointPlanner]
+    rows: list[dict[str, Any]],
+    options: WaypointOptions,
+    planners: list[WaypointPlanner],
+    check: dict | None = None,
 ) -> list[dict[str, Any]]:
     """The recipe's result rows, the method names marked by the options' label.
 
@@ -298,6 +321,7 @@ def waypoint_rows(
         rows: the recipe's :meth:`~torchrl_goalplan.recipes.Recipe.evaluate` rows.
         options: the graph's options.
         planners: the planners :func:`waypoint_evaluation` made (their no-path counts).
+        check: :func:`distance_check`'s report, written under ``waypoints.distance_check``.
 
     Returns:
         The rows, each with ``waypoints`` (the options; ``candidates`` when the state side is
@@ -317,6 +341,8 @@ def waypoint_rows(
         info["speed_bound_max_step"] = planners[0].graph.distance.max_step
     if planners:
         info["graph"] = planners[0].graph.edge_summary()
+    if check:
+        info["distance_check"] = check
     return [
         {**row, "method": f"{row['method']} + {options.label}", "waypoints": info,
          "no_path_steps": no_path}

@@ -41,6 +41,7 @@ from torchrl_goalplan.planners.waypoints.distances import (
     SpeedBoundDistance,
     StepDistance,
     VAEStepDistance,
+    check_step_distance,
     max_goal_step,
 )
 from torchrl_goalplan.planners.waypoints.graph import (
@@ -64,6 +65,7 @@ __all__ = [
     "EnsembleStepDistance",
     "SpeedBoundDistance",
     "max_goal_step",
+    "check_step_distance",
     "pairwise_distances",
     "farthest_point_sampling",
     "nearest_nodes",

@@ -27,6 +27,7 @@ __all__ = [
     "EnsembleStepDistance",
     "SpeedBoundDistance",
     "max_goal_step",
+    "check_step_distance",
 ]
 
 _INF = float("inf")
@@ -535,3 +536,92 @@ class SpeedBoundDistance(nn.Module):
         inner = self.distance.pairwise(source, target).float()
         line = torch.cdist(_select(source, self.goal_indices).float(), target.float())
         return self._bound(inner, line)
+
+
+def check_step_distance(
+    distance: StepDistance,
+    data: TensorDictBase,
+    *,
+    max_edge_length: float,
+    near_steps: int = 10,
+    pairs: int = 20_000,
+    generator: torch.Generator | None = None,
+) -> dict[str, float]:
+    """How a step distance treats pairs of the dataset whose answer the data itself give.
+
+    Two kinds of pairs, both read from ``data`` alone (no map, no evaluation goal):
+
+    * **near**: a state and the achieved goal ``k <= near_steps`` transitions later in its own
+      episode: an ``k``-step motion joins them, so an edge of ``max_edge_length`` should
+      (``near_joined``, the share scored ``<= max_edge_length``; higher is better);
+    * **far**: random pairs whose straight line takes more than ``max_edge_length`` steps at
+      the data's top speed (:func:`max_goal_step`): no such motion joins them
+      (``far_joined``, the share scored ``<= max_edge_length``; lower is better).
+
+    A learned critic that joins states through walls or across the maze shows as a high
+    ``far_joined``; one that cannot tell near states apart as a low ``near_joined``. Use it to
+    reject a critic before building a graph on it (e.g. train another seed), as the waypoint
+    results in ``docs/waypoints.md`` do.
+
+    Args:
+        distance: any :class:`StepDistance` (observations to achieved goals).
+        data: flat ``[N]`` transitions in episode order with ``"observation"``,
+            ``"achieved_goal"`` and ``"episode"``.
+
+    Keyword Args:
+        max_edge_length: the graph's edge cut, in the distance's steps.
+        near_steps: the largest offset of the near pairs.
+        pairs: row draws for each kind (pairs that cross an episode, or are not far, are
+            dropped, so fewer are scored).
+        generator: for the draws.
+
+    Returns:
+        ``near_joined``, ``far_joined``, ``near_pairs``, ``far_pairs`` and ``max_step``.
+
+    Raises:
+        KeyError: without the keys above.
+        ValueError: for ``near_steps < 1``, ``pairs < 1``, or data in which no pair of a kind
+            can be drawn.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> xy = torch.stack([torch.arange(200.0) * 0.1, torch.zeros(200)], -1)
+        >>> data = TensorDict(observation=xy, achieved_goal=xy,
+        ...                   episode=torch.zeros(200, dtype=torch.long), batch_size=[200])
+        >>> gen = torch.Generator().manual_seed(0)
+        >>> report = check_step_distance(EuclideanDistance(step_size=0.1), data,
+        ...                              max_edge_length=15.0, generator=gen)
+        >>> report["near_joined"], report["far_joined"]
+        (1.0, 0.0)
+    """
+    if near_steps < 1 or pairs < 1:
+        raise ValueError(f"need near_steps >= 1 and pairs >= 1, got {near_steps}, {pairs}")
+    for key in ("observation", "achieved_goal", "episode"):
+        if key not in data.keys():
+            raise KeyError(f"check_step_distance needs {key!r} in the data")
+    obs, goal = data["observation"], data["achieved_goal"].float()
+    episode = data["episode"].reshape(-1)
+    n = episode.shape[0]
+    top = max_goal_step(data)
+    i = torch.randint(n, (pairs,), generator=generator)
+    j = (i + torch.randint(1, near_steps + 1, (pairs,), generator=generator)).clamp_max(n - 1)
+    i, j = i[episode[j] == episode[i]], j[episode[j] == episode[i]]
+    a = torch.randint(n, (pairs,), generator=generator)
+    b = torch.randint(n, (pairs,), generator=generator)
+    far = (goal[a] - goal[b]).norm(dim=-1) / top > max_edge_length
+    a, b = a[far], b[far]
+    if i.numel() == 0 or a.numel() == 0:
+        raise ValueError(
+            f"no {'near' if i.numel() == 0 else 'far'} pairs in the data "
+            f"({n} transitions, top speed {top:.4g} per step)"
+        )
+    with torch.no_grad():
+        near_d = _squeeze_rows(distance(obs[i], goal[j]), i.numel())
+        far_d = _squeeze_rows(distance(obs[a], goal[b]), a.numel())
+    return {
+        "near_joined": float((near_d <= max_edge_length).float().mean()),
+        "far_joined": float((far_d <= max_edge_length).float().mean()),
+        "near_pairs": int(i.numel()),
+        "far_pairs": int(a.numel()),
+        "max_step": top,
+    }

@@ -30,6 +30,7 @@ episodes), in seconds.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import os
@@ -122,6 +123,21 @@ def permutation_p(a: Sequence[float], b: Sequence[float]) -> float:
         n += 1
         hits += abs(sum(x) / len(x) - sum(y) / len(y)) >= obs - 1e-12
     return hits / n
+
+
+def sign_flip_p(diffs: Sequence[float]) -> float:
+    """Exact two-sided sign-flip p of ``|mean(diffs)|`` (a paired permutation test).
+
+    Examples:
+        >>> sign_flip_p([1.0, 2.0, 3.0])  # all positive: 2 of the 8 sign patterns as extreme
+        0.25
+    """
+    obs = abs(sum(diffs)) / len(diffs)
+    hits = 0
+    for signs in itertools.product((1.0, -1.0), repeat=len(diffs)):
+        flipped = sum(s * d for s, d in zip(signs, diffs, strict=True))
+        hits += abs(flipped) / len(diffs) >= obs - 1e-12
+    return hits / 2 ** len(diffs)
 
 
 def rank_sum_p(a: Sequence[float], b: Sequence[float]) -> tuple[float, float]:
@@ -474,6 +490,19 @@ def compare_rules(args: argparse.Namespace) -> int:
     tests = seed_tests(results, labels)
     if tests:
         text += "\n\n" + tests
+    diffs = [
+        100 * (r["ours"]["successes"] / r["ours"]["episodes"]
+               - r["theirs"]["successes"] / r["theirs"]["episodes"])
+        for r in results.values() if r["ours"] and r["theirs"]
+    ]  # fmt: skip
+    if len(diffs) >= 2:
+        text += (
+            f"\n\nPaired by seed ({len(diffs)} seeds; a seed draws the same initial weights, "
+            "rows and uniforms under both rules, which map the uniforms to different goals): "
+            f"mean difference "
+            f"{sum(diffs) / len(diffs):+.1f} points, exact sign-flip p = {sign_flip_p(diffs):.3f} "
+            "(two-sided)."
+        )
     (Path(args.out_dir) / "rules.md").write_text(
         f"CPU: {cpu_model()}; {args.task}, {args.steps} updates, ours with either goal rule\n\n"
         f"{text}\n"

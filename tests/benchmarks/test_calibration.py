@@ -138,4 +138,5 @@ def test_compare_rules_reads_our_two_goal_rules_side_by_side(tmp_path, capsys):
     assert "FutureUniformGoals: successes" in text and "OGBench's rule: successes" in text
     assert "150/250 = 60.0%" in text and "50/250 = 20.0%" in text
     assert "FutureUniformGoals higher in 2 of 2 seeds" in text
+    assert "+40.0 points, exact sign-flip p = 0.500" in text  # 2 of the 4 sign patterns
     assert text.split("\n\n", 1)[1] in capsys.readouterr().out

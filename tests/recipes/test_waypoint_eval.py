@@ -217,3 +217,23 @@ def test_eval_waypoints_wraps_every_mbold_method(gcbc_run, tmp_path, capsys):
     assert 0.0 <= check["near_joined"] <= 1.0 and check["near_pairs"] > 0
     assert [r["method"] for r in rows] == [f"{m} + waypoints (run, speed prune)" for m in methods]
     assert all(r["episodes"] == 2 for r in rows)
+
+
+def test_the_distance_check_reads_the_critic_not_its_prune():
+    """Under the speed prune far pairs are unreachable by construction; the check must not
+    report that as the critic's answer."""
+    from torchrl_goalplan.planners import SpeedBoundDistance, WaypointGraph
+    from torchrl_goalplan.recipes import waypoints
+
+    xy = torch.stack([torch.arange(200.0) * 0.1, torch.zeros(200)], -1)
+    data = TensorDict(
+        {"observation": xy, "achieved_goal": xy, "episode": torch.zeros(200, dtype=torch.long)},
+        [200],
+    )
+    optimist = lambda s, g: torch.ones(s.shape[0])  # noqa: E731  (every pair one step)
+    pruned = SpeedBoundDistance(optimist, 0.1, horizon=15.0)
+    graph = WaypointGraph(data[::20], pruned, max_edge_length=15.0)
+    opts = waypoints.WaypointOptions(distance="run", distance_run="a", speed_bound="prune")
+    check = waypoints.distance_check(graph, opts, data)
+    assert check["near_joined"] == 1.0 and check["far_joined"] == 1.0  # the optimist's own
+    assert waypoints.distance_check(graph, waypoints.WaypointOptions(), data) == {}

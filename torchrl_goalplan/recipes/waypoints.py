@@ -263,12 +263,16 @@ def distance_check(graph: WaypointGraph, options: WaypointOptions, data: TensorD
     :func:`~torchrl_goalplan.planners.check_step_distance` at the graph's edge cut (a fixed
     draw, seed 0): the share of ``<= 10``-step pairs of the data it joins and of pairs no
     ``max_edge_length``-step motion could join that it joins anyway. Only for ``"run"``
-    distances (the oracle and the straight line need no check).
+    distances (the oracle and the straight line need no check); it reads the learned distance
+    before any speed bound (the prune would make ``far_joined`` 0 by construction).
     """
     if options.distance != "run":
         return {}
+    learned = graph.distance
+    if isinstance(learned, SpeedBoundDistance):
+        learned = learned.distance
     return check_step_distance(
-        graph.distance,
+        learned,
         data,
         max_edge_length=options.resolved_max_edge(),
         generator=torch.Generator().manual_seed(0),

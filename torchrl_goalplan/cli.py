@@ -216,8 +216,8 @@ def _eval_parser() -> argparse.ArgumentParser:
         choices=("prune", "floor"),
         default="",
         help="hold a learned distance (--waypoints run) to the dataset's top speed: prune "
-        "the pairs no --max-edge-step motion could join, or floor every pair by its straight "
-        "line at that speed",
+        "the pairs that no motion of --max-edge steps could join, or floor every pair by its "
+        "straight line at that speed",
     )
     return p
 

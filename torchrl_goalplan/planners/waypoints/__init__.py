@@ -27,8 +27,9 @@ shortest-path distance over a maze's cells, an upper bound), :class:`LearnedStep
 :class:`GoalValueStepDistance` (GOPlan's goal value ``V``, inverted into steps) and
 :class:`VAEStepDistance` (the VAE latent distance, scaled), and :class:`EnsembleStepDistance`
 (several of them, reduced pessimistically as SoRB's ensemble of critics), and
-:class:`SpeedBoundDistance` (any of them, never shorter than the straight line at the data's
-top speed). See
+:class:`SpeedBoundDistance` (any of them held to the data's top speed: pairs no motion of
+``max_edge_length`` steps could join pruned, or every pair floored by its straight line), with
+:func:`check_step_distance` to test a learned distance on the data's own pairs. See
 ``docs/waypoints.md`` for the design, the measurements and a script.
 """
 

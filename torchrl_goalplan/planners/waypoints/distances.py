@@ -605,7 +605,8 @@ def check_step_distance(
     top = max_goal_step(data)
     i = torch.randint(n, (pairs,), generator=generator)
     j = (i + torch.randint(1, near_steps + 1, (pairs,), generator=generator)).clamp_max(n - 1)
-    i, j = i[episode[j] == episode[i]], j[episode[j] == episode[i]]
+    same = episode[j] == episode[i]
+    i, j = i[same], j[same]
     a = torch.randint(n, (pairs,), generator=generator)
     b = torch.randint(n, (pairs,), generator=generator)
     far = (goal[a] - goal[b]).norm(dim=-1) / top > max_edge_length

@@ -131,6 +131,7 @@ def test_maze_waypoint_is_a_named_behaviour_policy():
         ({"episode_steps": 10}, "episode_steps"),
         ({"methods": ("TAP", "TAP-magic")}, "TAP-magic"),
         ({"goal_strategy": "past"}, "goal_strategy"),
+        ({"goal_max_offset": -1}, "goal_max_offset"),
         ({"goal_min_cells": 5}, "goal_min_cells"),
         ({"max_return_steps": 5}, "max_return_steps"),
         ({"beam_width": 0}, "beam_width"),
@@ -147,6 +148,20 @@ def test_quick_preset_and_command_line():
     assert cfg.steps == 800 + 500 + 100 and cfg.discount == 0.99 and cfg.num_goals == 20
     with pytest.raises(ConfigError, match="return_mode"):
         TAPGoalConfig.from_sources(overrides=["--return-mode", "sideways"])
+
+
+@pytest.mark.parametrize("strategy", ["future_uniform", "future_geometric"])
+def test_goal_max_offset_caps_the_chunks_goals(tmp_path, maze_data, strategy):
+    """With ``goal_max_offset = 3`` no chunk's goal lies more than 3 steps past its start."""
+    run = recipe(tmp_path, strategy, maze_data, goal_strategy=strategy, goal_max_offset=3)
+    run.build()
+    chunks = run.sampler.sample(512)
+    offset = chunks["goal_step"][:, 0] - chunks["step"][:, 0]
+    assert 0 <= offset.min() and offset.max() <= 3 - 1 and offset.max() > 0
+    uncapped = recipe(tmp_path, f"{strategy}-uncapped", maze_data, goal_strategy=strategy)
+    uncapped.build()
+    chunks = uncapped.sampler.sample(512)
+    assert (chunks["goal_step"][:, 0] - chunks["step"][:, 0]).max() > 3
 
 
 def test_trains_the_three_phases_and_checkpoints(ref_run):

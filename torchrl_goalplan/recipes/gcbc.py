@@ -247,7 +247,10 @@ class GCBCRecipe(Recipe):
             storage=LazyTensorStorage(data.shape[0]),
             batch_size=cfg.batch_size,
         )
-        self.buffer.extend(data)
+        # only what a batch is read for: every stored key costs each sample a gather
+        stored = ["observation", "achieved_goal", "action", ("next", "achieved_goal")]
+        stored.append("episode" if "episode" in data.keys() else ("next", "done"))
+        self.buffer.extend(data.select(*stored))
         self.modules = {"actor": self.actor}
         self.optimizers = {"actor": adam(self.loss.actor_network_params.values(True, True), cfg.lr)}
 

@@ -12,7 +12,8 @@ collected by the package's collector (behaviour policy ``maze_waypoint``) in a s
 its folder is missing (:func:`~torchrl_goalplan.recipes.common.load_or_collect`). Chunks of
 ``horizon`` steps get one hindsight goal each
 (:class:`~torchrl_goalplan.data.GoalChunkSampler`: an achieved goal of the chunk's own
-future, drawn by ``goal_strategy``; reward 1 when the next achieved goal
+future, drawn by ``goal_strategy``, at most ``goal_max_offset`` steps ahead when it is set;
+reward 1 when the next achieved goal
 is within the task's 0.45 m of it; discounted returns-to-go on that reward); the tokens
 ``(s ++ g, a, r, R)`` are standardised (states and actions with the data's statistics, rewards
 and returns with those of ``stats_chunks`` sampled chunks, since they depend on the goals).
@@ -175,6 +176,9 @@ class TAPGoalConfig(TAPModelConfig):
     "Hindsight goals of chunks and GCBC transitions: a uniform or geometric future offset."
     geometric_p: float = 0.01
     "Success probability p of future_geometric."
+    goal_max_offset: int = 0
+    "Hindsight goals at most this many steps after the chunk's (or transition's) first state "
+    "(0: up to the episode's end); a short-range controller for waypoints (docs/waypoints.md)."
     discount: float = 0.998
     "Discount of the relabelled returns-to-go and of planning (TAP AntMaze: 0.998)."
     return_mode: Literal["first_hit", "cumulative"] = "first_hit"
@@ -292,6 +296,7 @@ class TAPGoalConfig(TAPModelConfig):
         self.check_choices("methods", METHODS)
         if self.goal_strategy not in GOAL_STRATEGIES:
             raise ConfigError(f"goal_strategy: {self.goal_strategy!r} not in {GOAL_STRATEGIES}")
+        self.check_at_least(0, "goal_max_offset")
         if self.return_mode not in RETURN_MODES:
             raise ConfigError(f"return_mode: {self.return_mode!r} not in {RETURN_MODES}")
         if not 0 < self.goal_min_cells <= self.goal_max_cells:
@@ -357,10 +362,11 @@ class TAPGoalRecipe(Recipe):
         """
         cfg = self.cfg
         torch.set_flush_denormal(True)  # the transformers' tiny activations: ~10x slower otherwise
+        max_offset = cfg.goal_max_offset or None
         strategy = (
-            FutureUniformGoals()
+            FutureUniformGoals(max_offset=max_offset)
             if cfg.goal_strategy == "future_uniform"
-            else FutureGeometricGoals(cfg.geometric_p)
+            else FutureGeometricGoals(cfg.geometric_p, max_offset=max_offset)
         )
         self.sampler = GoalChunkSampler(
             data,

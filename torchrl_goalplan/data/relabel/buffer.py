@@ -160,7 +160,9 @@ class GoalRelabeler:
         self.pack = pack
         self._pack: torch.Tensor | None = None
         self._goal_packs: dict[NestedKey, torch.Tensor] = {}
-        self._layout: list[tuple[NestedKey, torch.dtype, int, int, torch.Size]] = []
+        self._groups: list[
+            tuple[torch.dtype, int, int, list[int], list[tuple[NestedKey, torch.Size]]]
+        ] = []
         self.goal_keys = (
             dict(goal_keys) if goal_keys is not None else {"desired_goal": "achieved_goal"}
         )
@@ -236,10 +238,12 @@ class GoalRelabeler:
 
         One ``index_select`` of whole rows then reads a batch: on 1M transitions of ~20 keys it
         is about 10x faster than one gather per key (and far faster than one per dtype, as
-        ``index_select`` of narrow bool / int64 columns is slow on CPU). Each leaf's bytes start
-        at a multiple of 8, so the gathered rows can be viewed back as their dtypes.
+        ``index_select`` of narrow bool / int64 columns is slow on CPU). The leaves are laid out
+        by dtype, each dtype's columns side by side from a multiple of 8 bytes, so a gathered
+        batch is cut back into its leaves with one dtype view and one split per dtype, not
+        three tensor ops per leaf (the Python cost of a batch of ~13 small leaves).
         """
-        self._pack, self._layout, self._goal_packs = None, [], {}
+        self._pack, self._groups, self._goal_packs = None, [], {}
         leaves = [(key, data.get(key)) for key in data.keys(True, True)]
         pack = self.pack
         if pack is None:
@@ -253,12 +257,18 @@ class GoalRelabeler:
             return
         device = devices.pop() if devices else _data_device(data)
         n = data.shape[0]
-        offset = 0
-        columns = []
+        by_dtype: dict[torch.dtype, list[tuple[NestedKey, torch.Tensor]]] = {}
         for key, value in leaves:
-            raw = value.reshape(n, -1).contiguous().view(torch.uint8)
+            by_dtype.setdefault(value.dtype, []).append((key, value))
+        offset, columns = 0, []
+        for dtype, group in by_dtype.items():
+            flat = [value.reshape(n, -1) for _, value in group]
+            sizes = [f.shape[1] for f in flat]
+            raw = torch.cat(flat, 1).contiguous().view(torch.uint8)
             columns.append((offset, raw))
-            self._layout.append((key, value.dtype, offset, offset + raw.shape[1], value.shape[1:]))
+            self._groups.append(
+                (dtype, offset, offset + raw.shape[1], sizes, [(k, v.shape[1:]) for k, v in group])
+            )
             offset += -(-raw.shape[1] // 8) * 8
         # the goal sources of the current and the next state side by side: one small gather
         for src in self.goal_keys.values():
@@ -271,12 +281,15 @@ class GoalRelabeler:
         self._pack = packed
         # nested layout for building batches without per-key validation
         self._tree: dict = {}
-        for i, (key, *_rest) in enumerate(self._layout):
-            key = (key,) if isinstance(key, str) else key
-            node = self._tree
-            for part in key[:-1]:
-                node = node.setdefault(part, {})
-            node[key[-1]] = i
+        i = 0
+        for *_, keys in self._groups:
+            for key, _shape in keys:
+                key = (key,) if isinstance(key, str) else key
+                node = self._tree
+                for part in key[:-1]:
+                    node = node.setdefault(part, {})
+                node[key[-1]] = i
+                i += 1
 
     def gather(self, data: TensorDictBase, index: torch.Tensor) -> TensorDictBase:
         """Returns ``data[index]`` (a new TensorDict), from the packed copy when there is one.
@@ -284,14 +297,21 @@ class GoalRelabeler:
         Args:
             data: the flat ``[N]`` TensorDict passed to :meth:`prepare`.
             index: ``(B,)`` int64 flat indices.
+
+        Returns:
+            The batch, with the stored keys; its leaves are views of one gathered block.
         """
         if self._pack is None:
             return data[index]
         rows = self._pack.index_select(0, index)
-        values = [
-            rows[:, start:stop].view(dtype).reshape(index.shape[0], *shape)
-            for _, dtype, start, stop, shape in self._layout
-        ]
+        b = index.shape[0]
+        values: list[torch.Tensor] = []
+        for dtype, start, stop, sizes, keys in self._groups:
+            parts = rows[:, start:stop].view(dtype).split(sizes, 1)
+            values.extend(
+                part if len(shape) == 1 else part.reshape(b, *shape)
+                for part, (_, shape) in zip(parts, keys, strict=True)
+            )
         batch_size = index.shape
         device = data.device
 
@@ -339,7 +359,10 @@ class GoalRelabeler:
             strategy = self.strategies[0][0]
             goal_idx, from_next = strategy.sample(index, bounds, generator)
             strategy_id = torch.zeros_like(index)
-            same_ep = torch.full_like(from_next, strategy.same_episode)
+            if strategy.same_episode:
+                offset = goal_idx + from_next - index
+            else:
+                offset = torch.full_like(index, -1)
         else:
             strategy_id = torch.full((b,), -1, dtype=torch.long, device=device)
             goal_idx = torch.full_like(index, -1)
@@ -356,15 +379,15 @@ class GoalRelabeler:
                 strategy_id[sl] = sid
                 same_ep[sl] = strategy.same_episode
                 start += c
-        rel = slice(0, n_rel)
-        gi, fn = goal_idx[rel], from_next[rel]
+            offset = torch.where(same_ep, goal_idx + from_next - index, -1)
+        whole = n_rel == b
+        gi, fn = (goal_idx, from_next) if whole else (goal_idx[:n_rel], from_next[:n_rel])
         for dest, src in self.goal_keys.items():
             cur, nxt = self._gather_goal_states(data, src, gi)
             goal = torch.where(fn.view(-1, *([1] * (cur.ndim - 1))), nxt, cur)
-            self._write(batch, dest, goal, rel)
+            self._write(batch, dest, goal, n_rel)
             if batch.get(_next(dest), None) is not None:
-                self._write(batch, _next(dest), goal, rel)
-        offset = torch.where(same_ep, goal_idx + from_next.long() - index, -1)
+                self._write(batch, _next(dest), goal, n_rel)
         batch.set(
             "goal_info",
             TensorDict._new_unsafe(
@@ -378,19 +401,26 @@ class GoalRelabeler:
                 device=batch.device,
             ),
         )
-        self._recompute(batch, rel)
+        self._recompute(batch, n_rel)
         return batch
 
     @staticmethod
-    def _write(batch: TensorDictBase, key: NestedKey, value: torch.Tensor, rel: slice) -> None:
-        # replaces the entry (cheaper than writing into a strided view of the gathered rows)
+    def _write(batch: TensorDictBase, key: NestedKey, value: torch.Tensor, n_rel: int) -> None:
+        """Writes ``value`` as the first ``n_rel`` rows of ``batch[key]`` (the rest kept).
+
+        Replaces the entry (cheaper than writing into a strided view of the gathered rows).
+        """
         old = batch.get(key, None)
-        if old is None:
-            rest = value.new_zeros((batch.shape[0] - rel.stop, *value.shape[1:]))
-        else:
+        if old is not None and value.dtype != old.dtype:
             value = value.to(old.dtype)
-            rest = old[rel.stop :]
-        batch.set(key, torch.cat([value, rest]) if rest.shape[0] else value)
+        if n_rel == batch.shape[0]:
+            batch.set(key, value)
+        elif old is None:
+            batch.set(
+                key, torch.cat([value, value.new_zeros((batch.shape[0] - n_rel, *value.shape[1:]))])
+            )
+        else:
+            batch.set(key, torch.cat([value, old[n_rel:]]))
 
     def _gather_goal_states(
         self, data: TensorDictBase, src: NestedKey, index: torch.Tensor
@@ -407,23 +437,28 @@ class GoalRelabeler:
         cur, nxt = rows.chunk(2, dim=1)
         return cur.reshape(-1, *shape), nxt.reshape(-1, *shape)
 
-    def _recompute(self, batch: TensorDictBase, rel: slice) -> None:
+    def _recompute(self, batch: TensorDictBase, n_rel: int) -> None:
+        """Success, reward (and with ``terminate_on_success`` done) of the first ``n_rel`` rows."""
         b = batch.shape[0]
-        if rel.stop == 0:
+        if n_rel == 0:
             return
-        # success on the whole batch (cheaper than slicing a TensorDict), kept for ``rel`` only
-        success = self.success_fn(batch).reshape(b, 1).bool()
-        self._write(batch, ("next", "success"), success[rel], rel)
+        # success on the whole batch (cheaper than slicing a TensorDict), kept for n_rel rows
+        success = self.success_fn(batch).reshape(b, 1)
+        if success.dtype != torch.bool:
+            success = success.bool()
+        if n_rel != b:
+            success = success[:n_rel]
+        self._write(batch, ("next", "success"), success, n_rel)
         if self.reward_fn is None:
-            reward = success[rel].float()
+            reward = success.float()
         else:
-            reward = self.reward_fn(batch).reshape(b, 1)[rel]
-        self._write(batch, ("next", "reward"), reward, rel)
+            reward = self.reward_fn(batch).reshape(b, 1)[:n_rel]
+        self._write(batch, ("next", "reward"), reward, n_rel)
         if self.terminate_on_success:
-            self._write(batch, ("next", "terminated"), success[rel], rel)
+            self._write(batch, ("next", "terminated"), success, n_rel)
             trunc = batch.get(("next", "truncated"), None)
-            done = success[rel] if trunc is None else success[rel] | trunc[rel].bool()
-            self._write(batch, ("next", "done"), done, rel)
+            done = success if trunc is None else success | trunc[:n_rel].bool()
+            self._write(batch, ("next", "done"), done, n_rel)
 
 
 class GoalRelabelReplayBuffer(TensorDictReplayBuffer):

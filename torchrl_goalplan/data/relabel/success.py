@@ -58,7 +58,8 @@ class ThresholdSuccess:
     def __call__(self, td: TensorDictBase) -> torch.Tensor:
         """Returns a bool tensor of shape ``(*batch, 1)``."""
         diff = td.get(self.achieved_key) - td.get(self.goal_key)
-        return (diff.flatten(td.ndim).norm(dim=-1, keepdim=True)) <= self.threshold
+        norm = torch.linalg.vector_norm(diff.flatten(td.ndim), dim=-1, keepdim=True)
+        return norm <= self.threshold
 
 
 class ExactMatchSuccess:

@@ -177,12 +177,21 @@ def _eval_parser() -> argparse.ArgumentParser:
         usage="torchrl-goalplan eval RUN_DIR [--step N] [--last K] "
         "[--waypoints {oracle,euclidean,run}] "
         "[--graph-nodes N] [--graph-distance-run RUN [RUN ...]] [--reach R] [--max-edge L] "
-        "[--replan-every K] [--graph-method M] [--graph-speed-bound {prune,floor}]",
+        "[--replan-every K] [--graph-method M] [--graph-speed-bound {prune,floor}] "
+        "[--methods M [M ...]]",
         description="Evaluate a run's newest (or a kept) checkpoint again; with --waypoints, "
         "every method with its goals rewritten by waypoints on a graph of the run's dataset.",
     )
     p.add_argument("run_dir", help="the run folder")
     p.add_argument("--step", type=int, default=None, help="a kept checkpoint's step")
+    p.add_argument(
+        "--methods",
+        nargs="+",
+        default=None,
+        metavar="M",
+        help="evaluate these of the recipe's methods instead of the run's own (its config's "
+        "methods); the results go to files named after them (results_methods-M1-M2...)",
+    )
     p.add_argument(
         "--last",
         type=int,
@@ -277,12 +286,15 @@ def _graph(recipe: Recipe, options: Any) -> tuple[Any, dict]:
     return graph, waypoints.distance_check(graph, options, data)
 
 
-def _stem(options: Any) -> str:
+def _stem(options: Any, methods: list[str] | None = None) -> str:
+    """The results files' stem: the run's own, the waypoints' and/or the chosen methods'."""
     if options is None:
-        return "results"
-    from torchrl_goalplan.recipes import waypoints
+        stem = "results"
+    else:
+        from torchrl_goalplan.recipes import waypoints
 
-    return waypoints.results_stem(options)
+        stem = waypoints.results_stem(options)
+    return stem if methods is None else f"{stem}_methods-{'-'.join(methods)}"
 
 
 def _eval(argv: list[str]) -> int:
@@ -297,19 +309,20 @@ def _eval(argv: list[str]) -> int:
     if not (Path(run_dir) / "config.yaml").is_file():
         load_run(run_dir, args.step)  # raises the reader's error, before any lock file is made
     options = _waypoint_options(args)
+    stem = _stem(options, args.methods)
     with RunLock(run_dir):  # evaluation writes results: one writer at a time
         if args.last is not None:
-            return _eval_last(Path(run_dir), args.last, options)
-        recipe = load_run(run_dir, args.step)
+            return _eval_last(Path(run_dir), args.last, options, args.methods)
+        recipe = load_run(run_dir, args.step, args.methods)
         rows = _evaluate(recipe, options, None if options is None else _graph(recipe, options))
         if not rows:
             print(f"recipe {recipe.name} has nothing to evaluate")
             return 0
-        print(_write_results(recipe, rows, newest=args.step is None, stem=_stem(options)))
+        print(_write_results(recipe, rows, newest=args.step is None, stem=stem))
     return 0
 
 
-def _eval_last(run_dir: Path, k: int, options: Any) -> int:
+def _eval_last(run_dir: Path, k: int, options: Any, methods: list[str] | None = None) -> int:
     """``eval --last K``: the ``K`` newest kept checkpoints, one by one, and their mean.
 
     Each checkpoint's rows go to its step's copy (``results_step000004000.json``, or the
@@ -328,18 +341,19 @@ def _eval_last(run_dir: Path, k: int, options: Any) -> int:
     per_step: list[tuple[int, list[dict[str, Any]]]] = []
     built = None
     for step in steps:
-        recipe = load_run(run_dir, step)
+        recipe = load_run(run_dir, step, methods)
         if options is not None and built is None:
             built = _graph(recipe, options)
         rows = _evaluate(recipe, options, built)
         if not rows:
             print(f"recipe {recipe.name} has nothing to evaluate")
             return 0
-        print(f"step {step}:\n{_write_results(recipe, rows, newest=False, stem=_stem(options))}")
+        stem = _stem(options, methods)
+        print(f"step {step}:\n{_write_results(recipe, rows, newest=False, stem=stem)}")
         per_step.append((step, rows))
     combined = mean_over_checkpoints(per_step)
     table = mean_over_checkpoints_table(combined)
-    stem = f"{_stem(options)}_last{k}"
+    stem = f"{_stem(options, methods)}_last{k}"
     atomic_write_text(json.dumps(combined, indent=2) + "\n", run_dir / f"{stem}.json")
     atomic_write_text(table + "\n", run_dir / f"{stem}.md")
     print(f"mean over the last {k} kept checkpoints (steps {steps}):\n{table}")

@@ -217,6 +217,21 @@ def test_eval_waypoints_wraps_every_mbold_method(gcbc_run, tmp_path, capsys):
     assert 0.0 <= check["near_joined"] <= 1.0 and check["near_pairs"] > 0
     assert [r["method"] for r in rows] == [f"{m} + waypoints (run, speed prune)" for m in methods]
     assert all(r["episodes"] == 2 for r in rows)
+    # --methods: some of the recipe's methods, into files of their own; the run's are kept
+    own = {f.name: f.read_bytes() for f in run.glob("results*")}
+    assert main(["eval", str(run), "--methods", "random", "actor"]) == 0
+    chosen = json.loads((run / "results_methods-random-actor.json").read_text())
+    assert [r["method"] for r in chosen] == ["random", "actor"]
+    assert own and not (run / "results.json").exists()
+    assert main([*argv, "--methods", "actor"]) == 0
+    (row,) = json.loads((run / "results_waypoints-run-speed-prune_methods-actor.json").read_text())
+    assert row["method"] == "actor + waypoints (run, speed prune)"
+    assert all((run / name).read_bytes() == data for name, data in own.items())
+    capsys.readouterr()
+    assert main(["eval", str(run), "--methods", "bogus"]) == 2
+    assert "bogus" in capsys.readouterr().err
+    assert main(["eval", str(gcbc_run), "--methods", "gcbc"]) == 2
+    assert "recipe gcbc has no choice of methods" in capsys.readouterr().err
 
 
 def test_the_distance_check_reads_the_critic_not_its_prune():

@@ -5,6 +5,8 @@ A recipe is one algorithm's training (build, one update, evaluate) on top of
 ``torchrl-goalplan train RECIPE`` command runs.
 """
 
+import dataclasses
+from collections.abc import Sequence
 from pathlib import Path
 
 from torchrl_goalplan.recipes.config import ConfigError, RecipeConfig, parse_overrides
@@ -48,7 +50,9 @@ def get_recipe(name: str) -> type[Recipe]:
     return RECIPES[name]
 
 
-def load_run(run_dir: str | Path, step: int | None = None) -> Recipe:
+def load_run(
+    run_dir: str | Path, step: int | None = None, methods: Sequence[str] | None = None
+) -> Recipe:
     """The recipe of a finished (or stopped) run, rebuilt and restored from its newest checkpoint.
 
     Reads ``config.yaml`` of ``run_dir``, builds the recipe it names (the dataset is loaded from
@@ -58,6 +62,8 @@ def load_run(run_dir: str | Path, step: int | None = None) -> Recipe:
     Args:
         run_dir: a run folder of ``torchrl-goalplan train``.
         step: restore the kept checkpoint of this step instead of the newest.
+        methods: evaluate these of the recipe's methods instead of the config's ``methods``
+            (e.g. a planner the run's own evaluation left out); checked by the config.
 
     Returns:
         The restored recipe (``recipe.step`` is the checkpoint's step).
@@ -65,7 +71,9 @@ def load_run(run_dir: str | Path, step: int | None = None) -> Recipe:
     Raises:
         RunDirError: if the folder has no ``config.yaml`` or no checkpoint (of ``step``), or
             its ``dataset_root`` is not there (nothing is collected in its place).
-        ConfigError: if the config names an unknown recipe or holds a bad value.
+        ConfigError: if the config names an unknown recipe or holds a bad value, or
+            ``methods`` is given for a recipe without a choice of methods or names one it
+            does not have.
 
     Examples:
         >>> try:
@@ -82,6 +90,16 @@ def load_run(run_dir: str | Path, step: int | None = None) -> Recipe:
         raise RunDirError(f"{run_dir} has no config.yaml: not a run of torchrl-goalplan train")
     saved = yaml.safe_load(path.read_text()) or {}
     recipe_cls = get_recipe(saved.pop("recipe", ""))
+    if methods is not None:
+        names = {f.name for f in dataclasses.fields(recipe_cls.config_cls)}
+        if "methods" not in names:
+            raise ConfigError(
+                f"recipe {recipe_cls.name} has no choice of methods: it evaluates "
+                f"{', '.join(getattr(recipe_cls, 'methods', ()) or ('nothing',))}"
+            )
+        # the run's own methods stay in the built recipe: they name the modules it trained
+        own = list(saved.get("methods") or [])
+        saved["methods"] = own + [m for m in methods if m not in own]
     cfg = recipe_cls.config_cls.from_dict({**saved, "run_dir": str(run_dir)}, source=str(path))
     root = getattr(cfg, "dataset_root", "")
     if root and not Path(root).exists():  # never collect a new dataset in its place
@@ -93,6 +111,8 @@ def load_run(run_dir: str | Path, step: int | None = None) -> Recipe:
     recipe = recipe_cls(cfg)
     if restore(recipe, step, write=False) == 0:
         raise RunDirError(f"{run_dir} has no checkpoint")
+    if methods is not None:
+        recipe.cfg = dataclasses.replace(cfg, methods=tuple(methods))
     return recipe
 
 

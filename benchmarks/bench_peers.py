@@ -13,6 +13,9 @@ Rows (issue #32, "Against the reference implementations on the same CPU"):
   ``agents/gcivl.py``;
 * ``sampling``: ``GoalRelabelReplayBuffer`` (uniform future goals) ``.sample()`` against
   ``GCDataset.sample`` at the same batch;
+* ``sampling_plain``: TorchRL's own ``TensorDictReplayBuffer`` on a ``LazyTensorStorage`` of the
+  same stored keys, ``.sample()`` with no relabelling at all, against the same
+  ``GCDataset.sample``: what any relabeller built on TorchRL's buffer starts from;
 * ``matmul bound``: the bare forward + backward matmuls of one update of the ``--hidden`` MLP
   at the batch (torch on our side, jitted JAX on theirs): what the core's matmuls allow.
 
@@ -46,7 +49,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_training import cpu_model  # noqa: E402
 
-ROWS = ("gcbc", "gcbc_before", "distance", "value", "sampling", "bound")
+ROWS = ("gcbc", "gcbc_before", "distance", "value", "sampling", "sampling_plain", "bound")
+SAMPLING = ("sampling", "sampling_plain")
 THEIR_AGENT = {"gcbc": "gcbc", "gcbc_before": "gcbc", "distance": "gciql", "value": "gcivl"}
 
 
@@ -82,7 +86,8 @@ def synthesize(path: Path, episodes: int, steps: int, seed: int = 0) -> None:
 def ours_gcbc(
     data: Path, hidden: Sequence[int], batch: int, run_dir: Path, aten_gelu: bool = False
 ) -> tuple:
-    """``GCBCRecipe`` at the ogbench preset: its ``update`` and its buffer's ``sample``.
+    """``GCBCRecipe`` at the ogbench preset: its ``update``, its buffer's ``sample``, and the
+    ``sample`` of a plain TorchRL buffer holding the same stored keys (no relabelling).
 
     ``aten_gelu``: the actor's activations swapped for ATen's ``nn.GELU(approximate="tanh")``
     (the recipe before the sigmoid-form ``TanhGELU``: the "before" row).
@@ -117,7 +122,17 @@ def ours_gcbc(
         for _ in range(n):
             recipe.buffer.sample()
 
-    return run, sample
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    stored = recipe.buffer[:]
+    plain_rb = TensorDictReplayBuffer(storage=LazyTensorStorage(len(stored)), batch_size=batch)
+    plain_rb.extend(stored)
+
+    def plain(n: int) -> None:
+        for _ in range(n):
+            plain_rb.sample()
+
+    return run, sample, plain
 
 
 def ours_distance(data: Path, hidden: Sequence[int], batch: int, run_dir: Path) -> Callable:
@@ -327,9 +342,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     build_s: dict[str, float] = {}
     for row in args.rows:
         t0 = time.perf_counter()
-        if row == "gcbc" or (row == "sampling" and "gcbc_sample" not in ours):
-            run, sample = ours_gcbc(data, args.hidden, args.batch, tmp / "gcbc")
-            ours["gcbc"], ours["gcbc_sample"] = run, sample
+        if row in ("gcbc", *SAMPLING) and "gcbc" not in ours:
+            run, sample, plain = ours_gcbc(data, args.hidden, args.batch, tmp / "gcbc")
+            ours["gcbc"], ours["sampling"], ours["sampling_plain"] = run, sample, plain
         if row == "gcbc_before":
             ours[row] = ours_gcbc(data, args.hidden, args.batch, tmp / "gcbc0", aten_gelu=True)[0]
         elif row == "distance":
@@ -346,12 +361,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"reference: jax {ref.ready['jax']}, compile (s): {ref.ready['compile_s']}")
 
     def our_call(row: str) -> Callable[[], tuple[float, float]]:
-        if row == "sampling":
-            return lambda: time_ours(ours["gcbc_sample"], args.samples)
-        return lambda: time_ours(ours[row], args.updates)
+        return lambda: time_ours(ours[row], args.samples if row in SAMPLING else args.updates)
 
     def their_call(row: str) -> Callable[[], tuple[float, float]]:
-        if row == "sampling":
+        if row in SAMPLING:
             return lambda: ref.time(f"sample {args.samples}")
         if row == "bound":
             return lambda: ref.time(f"bound {args.updates}")
@@ -375,14 +388,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         if ref is not None:
             ref.close()
-    per = {r: args.samples if r == "sampling" else args.updates for r in args.rows}
-    unit = {r: "samples/s" if r == "sampling" else "updates/s" for r in args.rows}
+    per = {r: args.samples if r in SAMPLING else args.updates for r in args.rows}
+    unit = {r: "samples/s" if r in SAMPLING else "updates/s" for r in args.rows}
     names = {
         "gcbc": ("GCBC (`GCBCRecipe.update`)", "`gcbc.py` (sample + update)"),
         "gcbc_before": ("GCBC, before (ATen tanh-GELU)", "`gcbc.py` (sample + update)"),
         "distance": ("CQL-TD3 distance (`GCDistanceLoss`, fused)", "`gciql.py` (sample + update)"),
         "value": ("goal value + AW actor (`GoalValueLoss` + `WGCSLLoss`)", "`gcivl.py`"),
         "sampling": ("`GoalRelabelReplayBuffer.sample`", "`GCDataset.sample`"),
+        "sampling_plain": (
+            "TorchRL `TensorDictReplayBuffer.sample`, no relabelling",
+            "`GCDataset.sample`",
+        ),
         "bound": ("bare torch matmuls of the GCBC update", "bare jitted JAX matmuls"),
     }
     results = []
@@ -393,13 +410,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     for row in args.rows:
         o = best[(row, "ours")]
         rate = [per[row] / o[0], per[row] / o[1]]
-        if row == "sampling":
+        if row in SAMPLING:
             rate = [x * args.batch for x in rate]
         t = best.get((row, "theirs"))
         trate = None
         if t is not None:
             trate = [per[row] / t[0], per[row] / t[1]]
-            if row == "sampling":
+            if row in SAMPLING:
                 trate = [x * args.batch for x in trate]
         ratio = f"{rate[0] / trate[0]:.2f}x" if trate else "-"
         tr = f"{trate[0]:,.1f} | {trate[1]:,.1f}" if trate else "skipped | -"

@@ -22,7 +22,7 @@ def test_smoke_times_every_row_of_ours_and_skips_the_reference(tmp_path, capsys)
     assert "CPU: " in text and "load average" in text
     results = json.loads(out.read_text())["results"]
     assert [r["row"] for r in results] == [
-        "gcbc", "gcbc_before", "distance", "value", "sampling", "bound",
+        "gcbc", "gcbc_before", "distance", "value", "sampling", "sampling_plain", "bound",
     ]  # fmt: skip
     for r in results:
         assert r["theirs"] is None

@@ -340,6 +340,7 @@ def _eval_last(run_dir: Path, k: int, options: Any, methods: list[str] | None = 
     steps = last_kept_steps(run_dir, k)
     per_step: list[tuple[int, list[dict[str, Any]]]] = []
     built = None
+    stem = _stem(options, methods)
     for step in steps:
         recipe = load_run(run_dir, step, methods)
         if options is not None and built is None:
@@ -348,14 +349,12 @@ def _eval_last(run_dir: Path, k: int, options: Any, methods: list[str] | None = 
         if not rows:
             print(f"recipe {recipe.name} has nothing to evaluate")
             return 0
-        stem = _stem(options, methods)
         print(f"step {step}:\n{_write_results(recipe, rows, newest=False, stem=stem)}")
         per_step.append((step, rows))
     combined = mean_over_checkpoints(per_step)
     table = mean_over_checkpoints_table(combined)
-    stem = f"{_stem(options, methods)}_last{k}"
-    atomic_write_text(json.dumps(combined, indent=2) + "\n", run_dir / f"{stem}.json")
-    atomic_write_text(table + "\n", run_dir / f"{stem}.md")
+    atomic_write_text(json.dumps(combined, indent=2) + "\n", run_dir / f"{stem}_last{k}.json")
+    atomic_write_text(table + "\n", run_dir / f"{stem}_last{k}.md")
     print(f"mean over the last {k} kept checkpoints (steps {steps}):\n{table}")
     return 0
 

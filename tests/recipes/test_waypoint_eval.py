@@ -230,6 +230,8 @@ def test_eval_waypoints_wraps_every_mbold_method(gcbc_run, tmp_path, capsys):
     capsys.readouterr()
     assert main(["eval", str(run), "--methods", "bogus"]) == 2
     assert "bogus" in capsys.readouterr().err
+    assert main(["eval", str(run), "--methods", "actor", "actor"]) == 2
+    assert "['actor'] given more than once" in capsys.readouterr().err
     assert main(["eval", str(gcbc_run), "--methods", "gcbc"]) == 2
     assert "recipe gcbc has no choice of methods" in capsys.readouterr().err
 

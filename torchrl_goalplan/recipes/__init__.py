@@ -97,6 +97,9 @@ def load_run(
                 f"recipe {recipe_cls.name} has no choice of methods: it evaluates "
                 f"{', '.join(getattr(recipe_cls, 'methods', ()) or ('nothing',))}"
             )
+        repeated = sorted({m for m in methods if list(methods).count(m) > 1})
+        if repeated:
+            raise ConfigError(f"methods: {repeated} given more than once")
         # the run's own methods stay in the built recipe: they name the modules it trained
         own = list(saved.get("methods") or [])
         saved["methods"] = own + [m for m in methods if m not in own]
